@@ -1,0 +1,3 @@
+from needlesim.cli import main
+
+raise SystemExit(main())

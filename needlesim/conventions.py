@@ -1,0 +1,62 @@
+"""Conventions used everywhere in needlesim: units, axes, signs and what "depth" means.
+
+This is the one place they are written down; every other module refers here.
+
+Units
+-----
+* Inside the code every quantity is SI (m, N, N m, Pa, s, rad).
+* Public functions, configs and the CLI speak the thesis's units and carry the unit in the name:
+  ``depth_mm``, ``force_N``, ``moment_Nm``, ``stiffness_kPa``, ``EI_Nm2``. They convert at the
+  boundary (see :data:`MM`, :data:`KPA`) and nowhere else.
+* Tissue stiffness K (Chapters 6 to 8) is a force per unit needle length per unit lateral
+  displacement, N/m/m = Pa; configs give it in kPa, as the thesis does.
+
+Axes
+----
+* ``z``: along the unbent needle, pointing in the insertion direction (into the tissue).
+  Its origin is the clamp of the beam being modelled:
+
+  - ``setup.kind = "base_clamped"`` (thesis Section 2.1, Chapters 3 and 4): the tip of the needle
+    base clamp. The free length ``L`` (190 mm for the 200 mm needle) runs from there to the tip.
+  - ``setup.kind = "template"`` (thesis Section 2.2, Chapters 5 to 8): the tissue-side face of the
+    fixed grid template, which holds the needle like a clamp. The modelled length from the template
+    to the tip is ``l = c + d`` (``c``: template to tissue surface).
+* ``y``: the lateral axis of the steering plane. Positive ``y`` is the side toward which the bevel
+  pushes the tip before any rotation, so an unsteered needle deflects toward ``+y``.
+* ``x``: the second lateral axis (``x, y, z`` right-handed). The planar models ignore it; the
+  MuJoCo scene and the sensors report both lateral axes.
+
+Depth
+-----
+* Insertion depth ``d`` is the length of needle inside the tissue, measured along ``z`` from the
+  tissue surface (the entry point) to the tip. It is 0 when the tip touches the surface.
+* In the base-clamped setup the inserted length ``b`` equals ``d`` and the part outside tissue is
+  ``a = L - b``. In the template setup the tissue surface sits at ``z = c`` and the tip at
+  ``z = c + d``.
+* Positions "along the needle" (``z_mm`` of a shape) are measured from the clamp (above), never
+  from the tissue surface.
+
+Signs of loads and deflections
+------------------------------
+* A lateral load is positive when it pushes the needle toward ``+y``; a deflection ``u(z)`` is
+  positive toward ``+y``.
+* The base force/torque sensor reports the resultant of the tissue loads acting on the needle,
+  taken about the clamp: a lone lateral point load ``P`` (toward ``+y``) at distance ``z`` from the
+  clamp gives ``F_b = P`` and ``M_b = P z``, and deflects the needle toward ``+y``. A distributed
+  load ``q(z)`` gives ``F_b = integral(q)`` and ``M_b = integral(q z)``.
+* A sensor whose moment reference sits a distance ``c`` behind the clamp (thesis Section 3.2.1,
+  ``c = 52.75 mm``) measures ``M_R = M_b + F_b c``; the clamp moment is ``M_b = M_R - F_b c``.
+* The bevel sign is +1 while the tip force pushes toward ``+y`` and -1 after an odd number of
+  180-degree rotations. The tip force is ``bevel_sign * F_t`` with ``F_t >= 0``.
+* Lateral guide forces follow the load sign above: the thesis's ``F_l = -2.5 N`` pushes toward
+  ``-y``, against the bevel-induced deflection.
+"""
+
+MM = 1e-3
+"""Metres per millimetre: ``length_m = length_mm * MM``."""
+
+KPA = 1e3
+"""Pascal per kilopascal: ``stiffness_Pa = stiffness_kPa * KPA``."""
+
+EI_18G_NM2 = 0.01572
+"""Flexural rigidity of the 18G brachytherapy needle, E I = 200 GPa x 7.86e-14 m^4 (thesis 3.2.2)."""

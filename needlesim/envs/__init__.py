@@ -1,0 +1,1 @@
+"""Gymnasium environments for controller experiments (added by a later issue)."""

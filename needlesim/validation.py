@@ -1,0 +1,68 @@
+"""Argument checks shared by the models.
+
+Every check raises :class:`ValueError` whose message starts with the argument's name and says what
+was expected, e.g. ``inserted_mm must be > 0, got -3.0``. The functions return the value as a
+float ``numpy`` array (0-d for a scalar), ready for vectorised arithmetic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _describe(value: np.ndarray) -> str:
+    if value.ndim == 0:
+        return repr(float(value))
+    bad = value.ravel()
+    return f"array of shape {value.shape} (first values {bad[:3].tolist()})"
+
+
+def finite(name: str, value) -> np.ndarray:
+    """``value`` as a float array; ValueError unless every entry is finite."""
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number or array of numbers, got {value!r}") from None
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {_describe(array)}")
+    return array
+
+
+def positive(name: str, value) -> np.ndarray:
+    """Finite and strictly greater than zero."""
+    array = finite(name, value)
+    if not np.all(array > 0):
+        raise ValueError(f"{name} must be > 0, got {_describe(array)}")
+    return array
+
+
+def nonnegative(name: str, value) -> np.ndarray:
+    """Finite and greater than or equal to zero."""
+    array = finite(name, value)
+    if not np.all(array >= 0):
+        raise ValueError(f"{name} must be >= 0, got {_describe(array)}")
+    return array
+
+
+def at_most(name: str, value, limit, limit_name: str) -> np.ndarray:
+    """Finite and not larger than ``limit`` (elementwise); the message names ``limit_name``."""
+    array = finite(name, value)
+    if not np.all(array <= limit):
+        raise ValueError(f"{name} must be <= {limit_name}, got {_describe(array)}")
+    return array
+
+
+def one_of(name: str, value, allowed) -> object:
+    """``value`` if it is one of ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {sorted(allowed)}, got {value!r}")
+    return value
+
+
+def same_shape(**arrays: np.ndarray) -> tuple[int, ...]:
+    """The common broadcast shape; ValueError naming the arguments when they do not broadcast."""
+    try:
+        return np.broadcast_shapes(*(np.shape(a) for a in arrays.values()))
+    except ValueError:
+        shapes = ", ".join(f"{k} {np.shape(v)}" for k, v in arrays.items())
+        raise ValueError(f"arguments must be scalars or equal-length arrays, got {shapes}") from None

@@ -1,0 +1,1 @@
+"""Data package: the bundled scenario TOML files, shipped as ``needlesim.scenarios``."""

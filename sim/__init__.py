@@ -1,0 +1,1 @@
+"""Data package: the MJCF scene files and assets, shipped as ``needlesim.sim``."""
