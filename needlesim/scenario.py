@@ -1,0 +1,534 @@
+"""Scenario files: one TOML file per thesis experiment, its schema, defaults and validation.
+
+A scenario is loaded with :func:`load_scenario` from a path or a bundled name (``ch6/scenario3``,
+see :func:`bundled_scenarios`), with optional overrides of dotted keys (the CLI's ``--set``). The
+schema is the set of dataclasses below: every field is one key, its metadata holds the unit and a
+one-line description, and its default is the thesis's standard value. The README's schema table is
+generated from these classes (:func:`schema_rows`), so the two cannot drift apart.
+
+Keys are in the thesis's units with the unit in the name (conventions in
+:mod:`needlesim.conventions`). Every problem with a file is reported as one :class:`ScenarioError`
+(a ``ValueError``) whose message names the key and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import re
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from needlesim.conventions import MM
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override is invalid; the message names the key."""
+
+
+def _key(unit: str, doc: str, **checks) -> dict:
+    """Field metadata: the unit shown in docs and errors, a description, and value checks.
+
+    ``checks`` may hold ``minimum`` (inclusive), ``positive=True``, ``choices`` or ``allow_inf=True``.
+    """
+    return {"unit": unit, "doc": doc, **checks}
+
+
+@dataclass(frozen=True)
+class Needle:
+    """The needle; defaults are the thesis's 18G brachytherapy needle (Sections 3.2.2, 8.4.3)."""
+
+    length_mm: float = field(default=200.0, metadata=_key("mm", "needle length", positive=True))
+    youngs_modulus_GPa: float = field(default=200.0, metadata=_key("GPa", "Young's modulus (steel)", positive=True))
+    outer_diameter_mm: float = field(default=1.27, metadata=_key("mm", "outer diameter (18G)", positive=True))
+    inner_diameter_mm: float = field(default=1.0, metadata=_key("mm", "inner diameter (hollow needle)", minimum=0.0))
+
+    @property
+    def area_moment_m4(self) -> float:
+        """Second moment of area of the hollow section, pi (D^4 - d^4) / 64, in m^4."""
+        return math.pi * ((self.outer_diameter_mm * MM) ** 4 - (self.inner_diameter_mm * MM) ** 4) / 64.0
+
+    @property
+    def EI_Nm2(self) -> float:
+        """Flexural rigidity E I in N m^2 (0.01572 for the defaults)."""
+        return self.youngs_modulus_GPa * 1e9 * self.area_moment_m4
+
+
+@dataclass(frozen=True)
+class Setup:
+    """Which bench of thesis Chapter 2 is reproduced and its geometry (conventions: z from the clamp)."""
+
+    kind: str = field(
+        default="template",
+        metadata=_key("", '"template" (Sec. 2.2, Ch. 5-8) or "base_clamped" (Sec. 2.1, Ch. 3-4)',
+                      choices=("template", "base_clamped")),
+    )
+    template_to_tissue_mm: float = field(default=36.0, metadata=_key("mm", "c: fixed template to tissue surface", positive=True))
+    guide_to_tissue_mm: float = field(default=9.0, metadata=_key("mm", "c1: actuated guide to tissue surface", positive=True))
+    free_length_mm: float = field(default=190.0, metadata=_key("mm", "base_clamped: clamp tip to needle tip (Sec. 3.3.3)", positive=True))
+    sensor_offset_mm: float = field(default=52.75, metadata=_key("mm", "base_clamped: sensor centre to clamp tip (Sec. 3.2.1)", minimum=0.0))
+
+    @property
+    def guide_mm(self) -> float:
+        """c2: fixed template to actuated guide, c - c1."""
+        return self.template_to_tissue_mm - self.guide_to_tissue_mm
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One tissue layer, from ``start_mm`` (depth below the surface) to the next layer's start."""
+
+    start_mm: float = field(default=0.0, metadata=_key("mm", "depth at which the layer starts", minimum=0.0))
+    stiffness_kPa: float = field(default=16.24, metadata=_key("kPa", "spring-bed stiffness K (eq. 6.3)", minimum=0.0))
+
+
+@dataclass(frozen=True)
+class Tissue:
+    layers: tuple[Layer, ...] = field(
+        default=(Layer(),), metadata=_key("", "list of {start_mm, stiffness_kPa}; the first starts at 0")
+    )
+    tip_force_N: float = field(default=0.29, metadata=_key("N", "bevel tip force F_t magnitude (Sec. 6.3.1)", minimum=0.0))
+
+
+@dataclass(frozen=True)
+class Insertion:
+    depth_mm: float = field(default=140.0, metadata=_key("mm", "final insertion depth", positive=True))
+    speed_mm_s: float = field(default=5.0, metadata=_key("mm/s", "insertion speed", positive=True))
+    step_mm: float = field(default=1.0, metadata=_key("mm", "model-engine depth step", positive=True))
+    pre_insertion_mm: float = field(
+        default=0.0, metadata=_key("mm", "inserted straight (no bevel force) before the run; thesis: 5-15 mm", minimum=0.0)
+    )
+
+
+@dataclass(frozen=True)
+class LateralSegment:
+    """A constant lateral guide force applied for ``start_mm <= depth < end_mm``."""
+
+    start_mm: float = field(default=0.0, metadata=_key("mm", "depth at which the force starts", minimum=0.0))
+    end_mm: float = field(default=math.inf, metadata=_key("mm", "depth at which the force is removed (inf: never)", minimum=0.0, allow_inf=True))
+    force_N: float = field(default=0.0, metadata=_key("N", "lateral force (sign per conventions; thesis: -2.5 N)"))
+
+
+@dataclass(frozen=True)
+class Steering:
+    rotations_mm: tuple[float, ...] = field(default=(), metadata=_key("mm", "depths of 180-degree axial rotations"))
+    rotation_ramp_mm: float = field(default=0.0, metadata=_key("mm", "depth over which the bevel sign ramps after a rotation", minimum=0.0))
+    lateral: tuple[LateralSegment, ...] = field(default=(), metadata=_key("", "list of {start_mm, end_mm, force_N}"))
+
+
+@dataclass(frozen=True)
+class NoOptions:
+    """Plain insertions take no ``[options]``."""
+
+
+@dataclass(frozen=True)
+class EstimationOptions:
+    """``experiment = "estimation"`` (Chapter 3): force/torque estimators on the base sensor."""
+
+    models: tuple[int, ...] = field(default=(3, 4, 5), metadata=_key("", "estimator models to run (1-5)", choices=(1, 2, 3, 4, 5)))
+    compare_depths_mm: tuple[float, ...] = field(
+        default=(34.5, 69.0, 103.5, 138.0), metadata=_key("mm", "depths at which errors are reported (Table 3.3)", minimum=0.0)
+    )
+
+
+@dataclass(frozen=True)
+class BicycleOptions:
+    """``experiment = "bicycle"`` (Chapter 4): fit on an unrotated insertion, then one rotation."""
+
+    fit_depth_mm: float = field(default=107.0, metadata=_key("mm", "depth of the unrotated insertion used for the fit (Sec. 4.2)", positive=True))
+    target_depth_mm: float = field(default=160.0, metadata=_key("mm", "depth at which the target lies", positive=True))
+    target_offset_mm: float = field(default=0.0, metadata=_key("mm", "lateral target offset"))
+    grid_mm: float = field(default=2.0, metadata=_key("mm", "rotation-depth search resolution (Alg. 4.1)", positive=True))
+    smoothing_window_mm: float = field(default=11.0, metadata=_key("mm", "Savitzky-Golay window before the fit", positive=True))
+
+
+@dataclass(frozen=True)
+class ControlOptions:
+    """``experiment = "control"`` (Section 6.4): bang-bang rotation and PI lateral force."""
+
+    use_rotation: bool = field(default=True, metadata=_key("", "bang-bang 180-degree rotations"))
+    use_lateral: bool = field(default=True, metadata=_key("", "PI lateral force"))
+    threshold_mm: float = field(default=1.0, metadata=_key("mm", "tip deflection that triggers a rotation (tau)", positive=True))
+    kp_N_per_mm: float = field(default=1.0, metadata=_key("N/mm", "PI proportional gain", minimum=0.0))
+    ki_N_per_mm_s: float = field(default=0.5, metadata=_key("N/(mm s)", "PI integral gain", minimum=0.0))
+    saturation_N: float = field(default=10.0, metadata=_key("N", "lateral force limit", positive=True))
+
+
+@dataclass(frozen=True)
+class PlannedSteeringOptions:
+    """``experiment = "planned_steering"`` (Chapter 7): plan F_lc and d_l1, then track the plan."""
+
+    line_start_mm: float = field(default=0.0, metadata=_key("mm", "d_s: start of the target line section (eq. 7.2)", minimum=0.0))
+    release_depth_mm: float = field(default=100.0, metadata=_key("mm", "d_l2: the force is removed beyond it", positive=True))
+    max_force_N: float = field(default=8.0, metadata=_key("N", "F_l,max safety limit (Sec. 7.2)", positive=True))
+    max_force_step_N: float = field(default=4.0, metadata=_key("N", "Delta F_l safety limit per sample (Sec. 7.2)", positive=True))
+    force_bounds_N: tuple[float, ...] = field(default=(-10.0, 0.0), metadata=_key("N", "search bounds of F_lc"))
+    start_bounds_mm: tuple[float, ...] = field(default=(0.0, 60.0), metadata=_key("mm", "search bounds of d_l1", minimum=0.0))
+
+
+@dataclass(frozen=True)
+class IdentificationOptions:
+    """``experiment = "identification"`` / ``"prediction"`` (Chapter 8)."""
+
+    stiffness_depth_mm: float = field(metadata=_key("mm", "d_K: depth at which the guide displaces the needle", positive=True))
+    guide_displacement_mm: float = field(default=-1.2, metadata=_key("mm", "guide displacement for the identification (Sec. 8.4.3)"))
+    scan_spacing_mm: float = field(default=1.0, metadata=_key("mm", "spacing of the shape samples along the shaft", positive=True))
+    switch_depth_mm: float = field(default=0.0, metadata=_key("mm", "d_s: F_t identified from d_K to d_s, predicted beyond (0: no prediction)", minimum=0.0))
+
+
+OPTIONS = {
+    "insertion": NoOptions,
+    "estimation": EstimationOptions,
+    "bicycle": BicycleOptions,
+    "control": ControlOptions,
+    "sensitivity": NoOptions,
+    "planned_steering": PlannedSteeringOptions,
+    "identification": IdentificationOptions,
+    "prediction": IdentificationOptions,
+}
+"""The ``[options]`` table each experiment understands."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete, validated experiment description."""
+
+    name: str = field(default="", metadata=_key("", "short identifier, e.g. ch6-scenario3"))
+    description: str = field(default="", metadata=_key("", "one line on what the experiment shows"))
+    reference: str = field(default="", metadata=_key("", "the thesis table/figure it reproduces"))
+    experiment: str = field(
+        default="insertion",
+        metadata=_key("", "what the runner does; see README", choices=(
+            "insertion", "estimation", "bicycle", "control", "sensitivity", "planned_steering",
+            "identification", "prediction")),
+    )
+    needle: Needle = field(default_factory=Needle)
+    setup: Setup = field(default_factory=Setup)
+    tissue: Tissue = field(default_factory=Tissue)
+    insertion: Insertion = field(default_factory=Insertion)
+    steering: Steering = field(default_factory=Steering)
+    options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see README)"))
+    published: dict = field(default_factory=dict, metadata=_key("", "[published]: the thesis's numbers for comparison"))
+    source: str = field(default="", metadata=_key("", "where the scenario was loaded from (set by the loader)"))
+
+    def to_dict(self) -> dict:
+        """Plain dict of every key (tuples as lists), for result files."""
+        return _to_plain(dataclasses.asdict(self))
+
+
+def _to_plain(value):
+    if isinstance(value, dict):
+        return {k: _to_plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_plain(v) for v in value]
+    return value
+
+
+def _field_type(cls, f: dataclasses.Field):
+    return typing.get_type_hints(cls)[f.name]
+
+
+def _check_number(key: str, value, meta: dict) -> float:
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{key} must be a number ({meta.get('unit') or 'no unit'}), got {value!r}")
+    value = float(value)
+    if math.isnan(value) or (math.isinf(value) and not meta.get("allow_inf")):
+        raise ScenarioError(f"{key} must be a finite number{unit}, got {value!r}")
+    if meta.get("positive") and not value > 0:
+        raise ScenarioError(f"{key} must be > 0{unit}, got {value!r}")
+    if "minimum" in meta and value < meta["minimum"]:
+        raise ScenarioError(f"{key} must be >= {meta['minimum']}{unit}, got {value!r}")
+    return value
+
+
+def _build(cls, data: Any, prefix: str):
+    """Instantiate dataclass ``cls`` from a TOML table, checking every key and value."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{prefix or 'scenario'} must be a table of keys, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    known = sorted(fields)
+    values = {}
+    for name, value in data.items():
+        key = f"{prefix}{name}"
+        if name not in fields:
+            hint = difflib.get_close_matches(name, known, n=1)
+            suggestion = f"; did you mean '{prefix}{hint[0]}'?" if hint else f"; known keys: {', '.join(known)}"
+            raise ScenarioError(f"unknown key '{key}'{suggestion}")
+        if cls is Scenario and name == "options":
+            continue  # built below, once the experiment (and so the options schema) is known
+        values[name] = _convert(cls, fields[name], value, key)
+    if cls is Scenario:
+        experiment = values.get("experiment", fields["experiment"].default)
+        values["options"] = _build(OPTIONS[experiment], data.get("options", {}), "options.")
+    for name, f in fields.items():
+        if name not in values and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            unit = f" ({f.metadata['unit']})" if f.metadata.get("unit") else ""
+            raise ScenarioError(f"missing key '{prefix}{name}'{unit}: {f.metadata.get('doc', 'required')}")
+    return cls(**values)
+
+
+def _convert(cls, f: dataclasses.Field, value, key: str):
+    meta = dict(f.metadata)
+    kind = _field_type(cls, f)
+    origin = typing.get_origin(kind)
+    if dataclasses.is_dataclass(kind):
+        return _build(kind, value, f"{key}.")
+    if kind in (float, int):
+        return _convert_item(kind, key, value, meta)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{key} must be true or false, got {value!r}")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{key} must be a string, got {value!r}")
+        if "choices" in meta and value not in meta["choices"]:
+            raise ScenarioError(f"{key} must be one of {', '.join(repr(c) for c in meta['choices'])}, got {value!r}")
+        return value
+    if kind is dict:
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{key} must be a table, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ScenarioError(f"{key} must be a list, got {value!r}")
+        item_type = typing.get_args(kind)[0]
+        if dataclasses.is_dataclass(item_type):
+            return tuple(_build(item_type, item, f"{key}[{i}].") for i, item in enumerate(value))
+        return tuple(_convert_item(item_type, f"{key}[{i}]", item, meta) for i, item in enumerate(value))
+    raise AssertionError(f"unsupported schema type for {key}: {kind}")  # pragma: no cover
+
+
+def _convert_item(kind, key: str, value, meta: dict):
+    number = _check_number(key, value, meta)
+    if kind is int:
+        if not number.is_integer():
+            raise ScenarioError(f"{key} must be an integer, got {value!r}")
+        if "choices" in meta and int(number) not in meta["choices"]:
+            raise ScenarioError(f"{key} must be one of {', '.join(map(str, meta['choices']))}, got {value!r}")
+        return int(number)
+    return number
+
+
+def _check_consistency(s: Scenario) -> None:
+    """Cross-key checks: geometry inside the bench, layers ordered, depths reachable."""
+    setup, needle, insertion = s.setup, s.needle, s.insertion
+    if needle.inner_diameter_mm >= needle.outer_diameter_mm:
+        raise ScenarioError(
+            f"needle.inner_diameter_mm must be < needle.outer_diameter_mm={needle.outer_diameter_mm}, "
+            f"got {needle.inner_diameter_mm}"
+        )
+    if setup.kind == "template":
+        if not setup.guide_to_tissue_mm < setup.template_to_tissue_mm:
+            raise ScenarioError(
+                "setup.guide_to_tissue_mm must be < setup.template_to_tissue_mm="
+                f"{setup.template_to_tissue_mm} mm (the guide sits between template and tissue), "
+                f"got {setup.guide_to_tissue_mm}"
+            )
+        reach = needle.length_mm - setup.template_to_tissue_mm
+        if insertion.depth_mm > reach:
+            raise ScenarioError(
+                f"insertion.depth_mm must be <= needle.length_mm - setup.template_to_tissue_mm = {reach} mm, "
+                f"got {insertion.depth_mm}"
+            )
+    else:
+        if setup.free_length_mm > needle.length_mm:
+            raise ScenarioError(
+                f"setup.free_length_mm must be <= needle.length_mm={needle.length_mm} mm, got {setup.free_length_mm}"
+            )
+        if insertion.depth_mm >= setup.free_length_mm:
+            raise ScenarioError(
+                f"insertion.depth_mm must be < setup.free_length_mm={setup.free_length_mm} mm, got {insertion.depth_mm}"
+            )
+    if insertion.pre_insertion_mm >= insertion.depth_mm:
+        raise ScenarioError(
+            f"insertion.pre_insertion_mm must be < insertion.depth_mm={insertion.depth_mm}, "
+            f"got {insertion.pre_insertion_mm}"
+        )
+    layers = s.tissue.layers
+    if not layers:
+        raise ScenarioError("tissue.layers must hold at least one layer")
+    if layers[0].start_mm != 0.0:
+        raise ScenarioError(f"tissue.layers[0].start_mm must be 0 (the tissue surface), got {layers[0].start_mm}")
+    for i in range(1, len(layers)):
+        if not layers[i].start_mm > layers[i - 1].start_mm:
+            raise ScenarioError(
+                f"tissue.layers[{i}].start_mm must be > tissue.layers[{i - 1}].start_mm="
+                f"{layers[i - 1].start_mm}, got {layers[i].start_mm}"
+            )
+    for i, segment in enumerate(s.steering.lateral):
+        if not segment.end_mm > segment.start_mm:
+            raise ScenarioError(
+                f"steering.lateral[{i}].end_mm must be > steering.lateral[{i}].start_mm={segment.start_mm}, "
+                f"got {segment.end_mm}"
+            )
+    for i, depth in enumerate(s.steering.rotations_mm):
+        if not 0 <= depth <= insertion.depth_mm:
+            raise ScenarioError(
+                f"steering.rotations_mm[{i}] must be within [0, insertion.depth_mm={insertion.depth_mm}], got {depth}"
+            )
+
+
+def _bundled_root():
+    return resources.files("needlesim.scenarios")
+
+
+def bundled_scenarios() -> dict[str, Any]:
+    """Bundled scenario names (``ch6/scenario3``) mapped to their resource files, sorted by name."""
+    found = {}
+
+    def walk(folder, prefix):
+        for entry in folder.iterdir():
+            if entry.is_dir() and not entry.name.startswith(("_", ".")):
+                walk(entry, f"{prefix}{entry.name}/")
+            elif entry.name.endswith(".toml"):
+                found[f"{prefix}{entry.name[:-5]}"] = entry
+
+    walk(_bundled_root(), "")
+    return dict(sorted(found.items()))
+
+
+def _parse_override_value(key: str, text: str):
+    """Parse the right-hand side of ``--set key=value`` as a TOML value (bare words are strings)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if text and all(ch.isalnum() or ch in "_-./" for ch in text):
+            return text
+        raise ScenarioError(f"--set {key}: cannot parse value {text!r} (use TOML syntax, e.g. 0.3, [], [1.0, 2.0])") from None
+
+
+def parse_overrides(assignments: list[str]) -> dict[str, Any]:
+    """``["tissue.tip_force_N=0.3", ...]`` -> ``{"tissue.tip_force_N": 0.3, ...}``."""
+    overrides = {}
+    for item in assignments:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ScenarioError(f"--set expects key=value, got {item!r}")
+        overrides[key.strip()] = _parse_override_value(key.strip(), text.strip())
+    return overrides
+
+
+_INDEXED = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:\[(?P<index>\d+)\])?$")
+
+
+def _apply_overrides(data: dict, overrides: dict[str, Any]) -> dict:
+    """Set dotted keys in ``data``; a part may index a list of tables: ``steering.lateral[0].force_N``."""
+    for dotted, value in overrides.items():
+        parts = [_INDEXED.match(part) for part in dotted.split(".")]
+        if not all(parts):
+            raise ScenarioError(f"override key {dotted!r} is not a dotted key such as tissue.tip_force_N")
+        table = data
+        for depth, match in enumerate(parts):
+            name, index, last = match["name"], match["index"], depth == len(parts) - 1
+            where = ".".join(m.group(0) for m in parts[: depth + 1])
+            if index is None:
+                if last:
+                    table[name] = value
+                else:
+                    table = table.setdefault(name, {})
+                    if not isinstance(table, dict):
+                        raise ScenarioError(f"override key {dotted!r}: '{where}' is not a table")
+                continue
+            items = table.get(name)
+            if not isinstance(items, list) or int(index) >= len(items):
+                size = len(items) if isinstance(items, list) else 0
+                raise ScenarioError(f"override key {dotted!r}: '{where}' is beyond the {size} entries of '{name}'")
+            if last:
+                items[int(index)] = value
+            else:
+                table = items[int(index)]
+                if not isinstance(table, dict):
+                    raise ScenarioError(f"override key {dotted!r}: '{where}' is not a table")
+    return data
+
+
+def _read_toml(path_or_name: str | Path) -> tuple[dict, str]:
+    candidate = Path(path_or_name)
+    if candidate.suffix == ".toml" or candidate.exists():
+        if not candidate.is_file():
+            raise ScenarioError(f"scenario file {str(candidate)!r} does not exist")
+        text, source = candidate.read_text(encoding="utf-8"), str(candidate)
+    else:
+        bundled = bundled_scenarios()
+        name = str(path_or_name)
+        if name not in bundled:
+            hint = difflib.get_close_matches(name, list(bundled), n=1)
+            suggestion = f"; did you mean {hint[0]!r}?" if hint else ""
+            raise ScenarioError(f"unknown scenario {name!r}{suggestion} (`needlesim list` shows the bundled ones)")
+        text, source = bundled[name].read_text(encoding="utf-8"), name
+    try:
+        return tomllib.loads(text), source
+    except tomllib.TOMLDecodeError as error:
+        raise ScenarioError(f"{source}: not valid TOML: {error}") from None
+
+
+def scenario_from_dict(data: dict, overrides: dict[str, Any] | None = None, source: str = "") -> Scenario:
+    """Validate a scenario given as a (TOML-shaped) dict, after applying dotted-key overrides."""
+    import copy
+
+    data = _apply_overrides(copy.deepcopy(data), overrides or {})
+    scenario = _build(Scenario, data, "")
+    _check_consistency(scenario)
+    return dataclasses.replace(scenario, source=source)
+
+
+def load_scenario(path_or_name: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Load and validate a scenario from a TOML path or a bundled name such as ``ch6/scenario3``.
+
+    ``overrides`` maps dotted keys to values, as ``--set`` does:
+    ``{"steering.lateral": [{"start_mm": 10.0, "end_mm": 140.0, "force_N": -3.5}]}``.
+    Raises :class:`ScenarioError` naming the offending key.
+    """
+    data, source = _read_toml(path_or_name)
+    return scenario_from_dict(data, overrides, source)
+
+
+def schema_rows() -> list[tuple[str, str, str, str]]:
+    """(key, default, unit, description) for every key, in file order, for the README table.
+
+    List-of-table keys appear once with their default and then their item keys as ``key[].item``;
+    ``[options]`` keys are listed per experiment.
+    """
+    rows = []
+
+    def default_of(f):
+        if f.default is not dataclasses.MISSING:
+            return f.default
+        if f.default_factory is not dataclasses.MISSING:
+            return f.default_factory()
+        return "(required)"
+
+    def walk(cls, prefix, note=""):
+        for f in dataclasses.fields(cls):
+            if f.name in ("source", "options"):
+                continue
+            kind = _field_type(cls, f)
+            if dataclasses.is_dataclass(kind):
+                walk(kind, f"{prefix}{f.name}.")
+                continue
+            default = default_of(f)
+            if isinstance(default, tuple):
+                default = [_to_plain(dataclasses.asdict(d)) if dataclasses.is_dataclass(d) else d for d in default]
+            shown = default if default == "(required)" else repr(default)
+            rows.append((f"{prefix}{f.name}", shown, f.metadata.get("unit", ""), note + f.metadata.get("doc", "")))
+            item = typing.get_args(kind)[0] if typing.get_origin(kind) is tuple else None
+            if item is not None and dataclasses.is_dataclass(item):
+                walk(item, f"{prefix}{f.name}[].")
+
+    walk(Scenario, "")
+    for experiment, cls in OPTIONS.items():
+        if cls is not NoOptions:
+            walk(cls, "options.", f"({experiment}) ")
+    seen, unique = set(), []
+    for row in rows:  # identification and prediction share one options class
+        if row[0] not in seen:
+            seen.add(row[0])
+            unique.append(row)
+    return unique
