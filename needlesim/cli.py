@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from needlesim import __version__
 
@@ -20,6 +21,81 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_list(args: argparse.Namespace) -> int:
+    from needlesim.scenario import bundled_scenarios, load_scenario
+    from needlesim.sweep import is_sweep_file, load_sweep
+
+    rows = []
+    for name in bundled_scenarios():
+        item = load_sweep(name) if is_sweep_file(name) else load_scenario(name)
+        kind = "sweep" if is_sweep_file(name) else item.experiment
+        rows.append((name, kind, item.reference))
+    width = max(len(r[0]) for r in rows)
+    kind_width = max(len(r[1]) for r in rows)
+    for name, kind, reference in rows:
+        print(f"{name:<{width}}  {kind:<{kind_width}}  {reference}")
+    return 0
+
+
+def _format_value(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return str(value)
+
+
+def print_result_table(result) -> None:
+    """The short table ``needlesim run`` prints: metrics, then published-vs-ours rows."""
+    from needlesim.results import flatten
+
+    print(f"{result.scenario}  [{result.engine} engine]  {result.reference}")
+    for key, value in flatten(result.metrics).items():
+        print(f"  {key:<36} {_format_value(value)}")
+    if result.comparison:
+        print(f"  {'published quantity':<36} {'thesis':>9} {'ours':>9} {'diff':>9}")
+        for row in result.comparison:
+            print(f"  {row['quantity']:<36} {_format_value(row['published']):>9} "
+                  f"{_format_value(row['ours']):>9} {_format_value(row['difference']):>9}")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from needlesim.runner import run, write_run
+    from needlesim.scenario import load_scenario, parse_overrides
+    from needlesim.sweep import is_sweep_file
+
+    if is_sweep_file(args.scenario):
+        return _cmd_sweep(args)
+    scenario = load_scenario(args.scenario, parse_overrides(args.set))
+    result = run(scenario, engine=args.engine)
+    out = args.out or Path("out") / args.scenario.replace("/", "-").removesuffix(".toml")
+    written = write_run(result, out, scenario.published)
+    print_result_table(result)
+    print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from needlesim.scenario import parse_overrides
+    from needlesim.sweep import load_sweep, print_sweep_table, run_sweep, write_sweep
+
+    sweep = load_sweep(args.scenario, parse_overrides(args.set))
+    result = run_sweep(sweep, workers=getattr(args, "workers", None), engine=args.engine, progress=True)
+    out = args.out or Path("out") / args.scenario.replace("/", "-").removesuffix(".toml")
+    written = write_sweep(result, out)
+    print_sweep_table(result)
+    print(f"wrote {written / 'sweep.json'}")
+    return 0
+
+
+def _add_common(command: argparse.ArgumentParser) -> None:
+    command.add_argument("scenario", metavar="SCENARIO", help="a bundled name such as ch6/scenario3, or a TOML path")
+    command.add_argument("--engine", default="model", help="model (analytic models) or sim (MuJoCo; not yet available)")
+    command.add_argument("--out", type=Path, help="result directory (default: out/<scenario>)")
+    command.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                         help="override a scenario key, e.g. --set tissue.tip_force_N=0.3 (TOML value syntax)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="needlesim",
@@ -29,6 +105,15 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     demo = commands.add_parser("demo", help="print a short demonstration of the Chapter 3-5 models")
     demo.set_defaults(handler=_cmd_demo)
+    listing = commands.add_parser("list", help="list the bundled scenarios with their thesis reference")
+    listing.set_defaults(handler=_cmd_list)
+    run = commands.add_parser("run", help="run one scenario and write result.json and figure.png")
+    _add_common(run)
+    run.set_defaults(handler=_cmd_run)
+    sweep = commands.add_parser("sweep", help="run a sweep file in parallel processes and print one summary table")
+    _add_common(sweep)
+    sweep.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    sweep.set_defaults(handler=_cmd_sweep)
     return parser
 
 

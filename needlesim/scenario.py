@@ -449,7 +449,8 @@ def _apply_overrides(data: dict, overrides: dict[str, Any]) -> dict:
     return data
 
 
-def _read_toml(path_or_name: str | Path) -> tuple[dict, str]:
+def read_scenario_data(path_or_name: str | Path) -> tuple[dict, str]:
+    """The raw TOML table of a scenario or sweep file (path or bundled name) and its source label."""
     candidate = Path(path_or_name)
     if candidate.suffix == ".toml" or candidate.exists():
         if not candidate.is_file():
@@ -486,7 +487,7 @@ def load_scenario(path_or_name: str | Path, overrides: dict[str, Any] | None = N
     ``{"steering.lateral": [{"start_mm": 10.0, "end_mm": 140.0, "force_N": -3.5}]}``.
     Raises :class:`ScenarioError` naming the offending key.
     """
-    data, source = _read_toml(path_or_name)
+    data, source = read_scenario_data(path_or_name)
     return scenario_from_dict(data, overrides, source)
 
 

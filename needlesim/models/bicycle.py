@@ -184,7 +184,9 @@ def tip_trajectory(depth_mm, l_mm, phi_rad, theta0_rad, rotations_mm=(), reset_h
     depth = validation.nonnegative("depth_mm", depth_mm)
     kappa, theta0 = _check_bicycle(l_mm, phi_rad, theta0_rad, reset_heading)
     rotations = _check_rotations(rotations_mm)
-    offsets, rotation_reached = _offsets_m((depth * MM).ravel(), kappa, theta0, rotations[None, :], reset_heading)
+    offsets, rotation_reached = _offsets_m(
+        (depth * MM).ravel(), kappa, theta0, rotations[None, :], reset_heading
+    )
     if not rotation_reached.all():
         first = rotations[~rotation_reached[0]][0] / MM
         raise ValueError(
@@ -237,12 +239,15 @@ def optimal_rotation_depth(
     target_depth = validation.positive("target_depth_mm", target_depth_mm)
     target_offset = validation.finite("target_offset_mm", target_offset_mm)
     grid = validation.positive("grid_mm", grid_mm)
-    for name, value in (("target_depth_mm", target_depth), ("target_offset_mm", target_offset), ("grid_mm", grid)):
+    scalars = {"target_depth_mm": target_depth, "target_offset_mm": target_offset, "grid_mm": grid}
+    for name, value in scalars.items():
         if value.ndim != 0:
             raise ValueError(f"{name} must be a scalar, got shape {value.shape}")
     n_steps = int(np.floor(float(target_depth) / float(grid) * (1.0 + 1e-12)))
     if n_steps + 1 > _MAX_CANDIDATES:
-        raise ValueError(f"grid_mm gives {n_steps + 1} candidates (more than {_MAX_CANDIDATES}); use a coarser grid")
+        raise ValueError(
+            f"grid_mm gives {n_steps + 1} candidates (more than {_MAX_CANDIDATES}); use a coarser grid"
+        )
     candidates_mm = float(grid) * np.arange(n_steps + 1)
     offsets, _ = _offsets_m(
         np.array([float(target_depth) * MM]), kappa, theta0, candidates_mm[:, None] * MM, reset_heading
@@ -283,7 +288,9 @@ def _window_samples(depth_mm, window_mm, window_samples):
     spacing = np.diff(depth_mm)
     median = float(np.median(spacing))
     if np.max(np.abs(spacing - median)) > _SPACING_RTOL * median:
-        raise ValueError("depth_mm must be evenly spaced (within 1%) for smoothing; resample or pass smooth=False")
+        raise ValueError(
+            "depth_mm must be evenly spaced (within 1%) for smoothing; resample or pass smooth=False"
+        )
     if window_samples is None:
         window = validation.positive("window_mm", window_mm)
         window_samples = max(int(round(float(window) / median)) | 1, SAVGOL_ORDER + 1)
@@ -341,7 +348,9 @@ def fit_bicycle(
     if np.any(np.diff(depth) <= 0):
         raise ValueError("depth_mm must be strictly increasing")
     if phi_rad is not None and l_mm is not None:
-        raise ValueError("phi_rad and l_mm: give at most one of them to hold (kappa = tan(phi)/l is what is fitted)")
+        raise ValueError(
+            "phi_rad and l_mm: give at most one of them to hold (kappa = tan(phi)/l is what is fitted)"
+        )
     if l_mm is not None:
         held_l_m = float(validation.positive("l_mm", l_mm)) * MM
     else:

@@ -1,4 +1,4 @@
-"""Chapter 5 (Section 5.3, Figure 5.2): template-clamped needle pushed sideways by the actuated guide.
+"""Chapter 5 (Section 5.3, Figure 5.2): template-clamped needle pushed sideways by the guide.
 
 Model
 -----
@@ -51,8 +51,7 @@ of a bed of stiffness ``K`` (N/m^2 = Pa) over the inserted part,
     q_t = K * mean(u over (c, l]) = (K / d) * integral_c^l u dz.                           (B)
 
 ``u`` in (A) is linear in ``F_l`` and ``q_t``, so (B) is one linear equation for ``q_t``. With the
-cantilever compliances (integrals of the two shape functions of (A) over ``(c, l]``, divided by
-``d``)
+mean values over ``(c, l]`` of the two bracketed unit shapes of (A) (point load, uniform load)
 
     p = c2^2 [3 (c + l) - 2 c2] / 12,      r = d [(c + l)^3 + d^3 / 5] / 24,
 
@@ -61,8 +60,12 @@ cantilever compliances (integrals of the two shape functions of (A) over ``(c, l
     q_t = F_l p / (EI / K + r).                                                             (C)
 
 ``K = 0`` gives the bare cantilever (``q_t = 0``); ``K -> inf`` (rigid tissue) gives
-``q_t = F_l p / r``, for which the mean in-tissue displacement is zero. The default
-``K = 11 kPa`` is the stiffness of the Chapter 5 phantom (thesis Section 5.4.1).
+``q_t = F_l p / r``, for which the mean in-tissue displacement is zero (the needle still moves
+inside the tissue; only a point-wise bed would pin it). The default ``K = 11 kPa`` is the
+stiffness of the Chapter 5 phantom (thesis Section 5.4.1). With it, ``c = 50 mm``, ``c1 = 9 mm``
+and ``F_l = -2.5 N`` the tip slope is -0.091, -0.055, -0.028 rad at ``d = 10, 20, 30 mm``: the
+heading change shrinks with depth, the finding of thesis Figure 5.2b. For much stiffer tissue
+(100 kPa: +0.007 rad at 20 mm) the tip slope changes sign, the tissue acting as a fulcrum.
 
 Clamp reactions
 ---------------
@@ -153,6 +156,7 @@ class LateralLoadSolution:
         (for array parameters of shape ``S`` pass e.g. ``z_mm[:, None]`` to get ``(n,) + S``).
         """
         z_mm = validation.nonnegative("z_mm", z_mm)
+        validation.same_shape(z_mm=z_mm, depth_mm=self.depth_mm)
         validation.at_most("z_mm", z_mm, np.asarray(self.tissue_mm) + self.depth_mm,
                            "tissue_mm + depth_mm")
         point, _, patch, _ = _unit_shapes(z_mm * MM, np.asarray(self.guide_mm) * MM,
@@ -162,7 +166,8 @@ class LateralLoadSolution:
 
 
 def solve_lateral_load(depth_mm, force_N, guide_mm, tissue_mm,
-                       stiffness_kPa=PHANTOM_STIFFNESS_KPA, EI_Nm2=EI_18G_NM2) -> LateralLoadSolution:
+                       stiffness_kPa=PHANTOM_STIFFNESS_KPA,
+                       EI_Nm2=EI_18G_NM2) -> LateralLoadSolution:
     """Solve the Section 5.3 model: tissue reaction, clamp reactions, tip deflection and slope.
 
     Args:
@@ -182,33 +187,34 @@ def solve_lateral_load(depth_mm, force_N, guide_mm, tissue_mm,
     Raises:
         ValueError naming the offending argument.
     """
-    depth = validation.positive("depth_mm", depth_mm) * MM
+    depth_mm = validation.positive("depth_mm", depth_mm)
     force = validation.finite("force_N", force_N)
-    guide = validation.positive("guide_mm", guide_mm) * MM
-    tissue = validation.positive("tissue_mm", tissue_mm) * MM
-    if not np.all(guide < tissue):
+    guide_mm = validation.positive("guide_mm", guide_mm)
+    tissue_mm = validation.positive("tissue_mm", tissue_mm)
+    if not np.all(guide_mm < tissue_mm):
         raise ValueError(f"guide_mm must be < tissue_mm, got guide_mm={guide_mm!r}, "
                          f"tissue_mm={tissue_mm!r}")
     stiffness = _stiffness_Pa(stiffness_kPa)
     rigidity = validation.positive("EI_Nm2", EI_Nm2)
-    validation.same_shape(depth_mm=depth, force_N=force, guide_mm=guide, tissue_mm=tissue,
-                          stiffness_kPa=stiffness, EI_Nm2=rigidity)
+    validation.same_shape(depth_mm=depth_mm, force_N=force, guide_mm=guide_mm,
+                          tissue_mm=tissue_mm, stiffness_kPa=stiffness, EI_Nm2=rigidity)
+    depth, guide, tissue = depth_mm * MM, guide_mm * MM, tissue_mm * MM
 
     tip = tissue + depth
-    point_compliance = guide**2 * (3 * (tissue + tip) - 2 * guide) / 12
-    patch_compliance = depth * ((tissue + tip) ** 3 + depth**3 / 5) / 24
+    point_mean = guide**2 * (3 * (tissue + tip) - 2 * guide) / 12  # p of (C)
+    patch_mean = depth * ((tissue + tip) ** 3 + depth**3 / 5) / 24  # r of (C)
     with np.errstate(divide="ignore"):
-        bed_compliance = rigidity / stiffness  # inf for K = 0, 0 for K = inf
-    q_t = force * point_compliance / (bed_compliance + patch_compliance)
+        bed_term = rigidity / stiffness  # EI / K: inf for K = 0, 0 for K = inf
+    q_t = force * point_mean / (bed_term + patch_mean)
 
     point, point_slope, patch, patch_slope = _unit_shapes(tip, guide, tissue, depth)
     tissue_force = q_t * depth
     return LateralLoadSolution(
-        depth_mm=_scalar_or_array(depth / MM),
+        depth_mm=_scalar_or_array(depth_mm),
         force_N=_scalar_or_array(force),
-        guide_mm=_scalar_or_array(guide / MM),
-        tissue_mm=_scalar_or_array(tissue / MM),
-        stiffness_kPa=_scalar_or_array(stiffness / KPA),
+        guide_mm=_scalar_or_array(guide_mm),
+        tissue_mm=_scalar_or_array(tissue_mm),
+        stiffness_kPa=_scalar_or_array(np.asarray(stiffness_kPa, dtype=float)),
         EI_Nm2=_scalar_or_array(rigidity),
         q_t_N_per_m=_scalar_or_array(q_t),
         F_R_N=_scalar_or_array(tissue_force - force),
