@@ -24,16 +24,16 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
     """
     from needlesim.experiments import EXPERIMENTS
 
-    if not isinstance(scenario, Scenario):
-        scenario = load_scenario(scenario, overrides)
-    elif overrides:
-        raise ScenarioError("overrides apply when loading; pass a name or path, or use scenario_from_dict")
     if engine not in ENGINES:
         raise ScenarioError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if engine == "sim":
         raise ScenarioError(
             "engine 'sim' (the MuJoCo testbed) is not available in this version; use --engine model"
         )
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario, overrides)
+    elif overrides:
+        raise ScenarioError("overrides apply when loading; pass a name or path, or use scenario_from_dict")
     result = EXPERIMENTS[scenario.experiment](scenario)
     result.engine = engine
     result.reference = scenario.reference

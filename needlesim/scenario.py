@@ -178,6 +178,8 @@ class IdentificationOptions:
     stiffness_depth_mm: float = field(metadata=_key("mm", "d_K: depth at which the guide displaces the needle", positive=True))
     guide_displacement_mm: float = field(default=-1.2, metadata=_key("mm", "guide displacement for the identification (Sec. 8.4.3)"))
     scan_spacing_mm: float = field(default=1.0, metadata=_key("mm", "spacing of the shape samples along the shaft", positive=True))
+    shape_model: str = field(default="thesis", metadata=_key(
+        "", '"thesis" (Sec. 8.2 polynomials) or "beam" (beam-consistent pieces)', choices=("thesis", "beam")))
     switch_depth_mm: float = field(default=0.0, metadata=_key("mm", "d_s: F_t identified from d_K to d_s, predicted beyond (0: no prediction)", minimum=0.0))
 
 

@@ -46,8 +46,9 @@ admissible ``v`` is
 
 an error of second order in the shape error ``w`` (Rayleigh-Ritz). The "beam" shape is admissible
 by construction. The thesis's cubic is not (it does not pass through the measured ``u(c2)``; at
-``d_K = 40 mm`` it misses by 2 to 3 %), so its error is of first order and, because the bending
-energy outside tissue is about two thirds of the work, amplified about three-fold in ``K``.
+``d_K = 40 mm`` it misses by about 2 %), so its error is of first order and, because the bending
+energy is 0.64 to 0.73 of the work (almost all of it outside tissue), amplified about three-fold
+in ``K``.
 Against a finite-element reference (tests/test_identification.py; ``c = 36 mm``, ``c1 = 9 mm``,
 ``u(c2) = -1.2 mm``, samples every 1 mm, K = 16.23 and 12.6 kPa) the "thesis" model recovers K
 within +2 to +3 % at ``d_K = 20 mm``, -8 to -10 % at 30 mm and -32 to -39 % at 40 mm (the
@@ -71,7 +72,7 @@ potential ``Pi(u) = U_s + U_d - F_l u(c2)`` is stationary at equilibrium, and si
 ``U_s + U_d`` is quadratic in ``u``, the variation ``u -> (1 + eps) u`` gives
 ``2 (U_s + U_d) - F_l u(c2) = 0``, not ``U_s + U_d - V_l = 0``. Hence (8.5) should read
 ``EI int u''^2 + K int u^2 - F_l u(c2) = 0`` and (8.6) the corrected form above. The printed (8.6)
-returns ``K + F_l u(c2) / int u^2 = 2 K + EI int u''^2 / int u^2``, about 3.5 to 4 times the true
+returns ``K + F_l u(c2) / int u^2 = 2 K + EI int u''^2 / int u^2``, 3.8 to 4.7 times the true
 K for the Section 8.4.3 geometry (the finite-element check in the tests confirms the 1/2 form to
 1e-6 and refutes the printed one).
 
@@ -102,7 +103,7 @@ INDENTER_RADIUS_MM = 2.1
 
 @dataclass(frozen=True)
 class _Piece:
-    """One polynomial piece ``u(z) = sum_k theta_k ((z - origin) / scale)^k`` on [start, end] (SI)."""
+    """Polynomial piece ``u(z) = sum_k theta_k ((z - origin) / scale)^k`` on [start, end] (SI)."""
 
     start: float
     end: float
@@ -111,7 +112,7 @@ class _Piece:
 
 
 def _basis_row(piece: _Piece, z: float, derivative: int, scale: float) -> np.ndarray:
-    """Row of ``scale^derivative d^derivative u / dz^derivative`` at ``z`` in ``piece``'s coefficients."""
+    """Coefficient row of ``scale^m d^m u / dz^m`` (``m = derivative``) at ``z`` in ``piece``."""
     xi = (z - piece.origin) / scale
     row = np.zeros(piece.degree + 1)
     for power in range(derivative, piece.degree + 1):

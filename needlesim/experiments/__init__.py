@@ -1,0 +1,14 @@
+"""One function per experiment kind: ``Scenario -> RunResult`` on the model engine.
+
+``EXPERIMENTS`` maps ``scenario.experiment`` to that function; :func:`needlesim.runner.run` adds the
+engine name, the published comparison and the scenario settings.
+"""
+
+from needlesim.experiments.identification import run_identification, run_prediction
+from needlesim.experiments.insertion import run_insertion
+
+EXPERIMENTS = {
+    "insertion": run_insertion,
+    "identification": run_identification,
+    "prediction": run_prediction,
+}

@@ -1,0 +1,48 @@
+"""Scenario-to-model plumbing shared by the experiments."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from needlesim.models.energy import InsertionModel, insertion_depths
+from needlesim.models.profiles import bevel_sign, lateral_force_profile
+from needlesim.scenario import Scenario
+
+REPORT_DEPTHS_MM = (30.0, 60.0, 80.0, 90.0, 100.0, 120.0, 140.0)
+"""Depths at which tip values are reported (those of Tables 6.2 and 8.2)."""
+
+
+def layers_of(scenario: Scenario) -> list[tuple[float, float]]:
+    """``[(start_mm, stiffness_kPa), ...]`` of the scenario's tissue."""
+    return [(layer.start_mm, layer.stiffness_kPa) for layer in scenario.tissue.layers]
+
+
+def energy_model(scenario: Scenario, stiffness_scale: float = 1.0) -> InsertionModel:
+    """The Chapter 6 model of the scenario's template bench (optionally with scaled stiffness)."""
+    layers = [(start, k * stiffness_scale) for start, k in layers_of(scenario)]
+    return InsertionModel(scenario.setup.template_to_tissue_mm, scenario.setup.guide_mm, layers,
+                          EI_Nm2=scenario.needle.EI_Nm2)
+
+
+def step_depths(scenario: Scenario) -> np.ndarray:
+    """The model-engine step depths from the pre-insertion to the final depth."""
+    ins = scenario.insertion
+    return insertion_depths(ins.depth_mm, ins.step_mm, ins.pre_insertion_mm)
+
+
+def steering_inputs(scenario: Scenario, depth_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scenario's lateral guide force [N] and bevel sign at each depth."""
+    segments = [(seg.start_mm, seg.end_mm, seg.force_N) for seg in scenario.steering.lateral]
+    force = lateral_force_profile(depth_mm, segments)
+    sign = bevel_sign(depth_mm, scenario.steering.rotations_mm, scenario.steering.rotation_ramp_mm)
+    return force, sign
+
+
+def values_at(depth_mm, values, at_mm=REPORT_DEPTHS_MM) -> dict[str, float]:
+    """``{"60": value at 60 mm, ...}`` by linear interpolation, for the depths inside the run."""
+    depth = np.asarray(depth_mm, dtype=float)
+    out = {}
+    for d in at_mm:
+        if depth[0] <= d <= depth[-1]:
+            out[f"{d:g}"] = float(np.interp(d, depth, values))
+    return out

@@ -1,0 +1,189 @@
+"""Closed-loop tip deflection control with the Chapter 6 energy model (thesis Section 6.4).
+
+The plant is the quasi-static insertion of :class:`needlesim.models.energy.InsertionModel` (eq. 6.1
+to 6.15); signs, axes and units follow :mod:`needlesim.conventions`. Two ad-hoc controllers act on
+the measured tip deflection ``u_t`` (reference 0), Figure 6.5:
+
+* :class:`BangBangRotation`: a 180-degree axial rotation (bevel sign ``s -> -s``) is commanded
+  when the tip has passed the threshold ``tau`` (thesis: 1 mm) on the side the bevel currently
+  pushes it to, ``s u_t > tau``. Testing the side, not only ``|u_t| > tau``, keeps it from firing
+  again right after a rotation while the tip is still beyond ``tau`` but already moving back.
+* :class:`PILateralForce`: the guide force ``F_l`` from a discrete PI law on the error
+  ``e = 0 - u_t`` with the control period ``T`` as time step (backward-Euler integral)::
+
+      I_k = I_{k-1} + e_k T,    F_l,k = clip(k_p e_k + k_i I_k, -F_max, F_max)
+
+  Anti-windup by conditional integration: the integral is not updated in a step where the
+  unclamped output with the updated integral would exceed ``F_max`` with the same sign as ``e_k``
+  (integrating would only drive the output deeper into saturation). Since an unsteered needle
+  deflects toward ``+y`` (``u_t > 0``), the error and hence the force are negative, as the thesis's
+  ``F_l < 0``.
+
+Loop (:func:`simulate_control`), not spelled out in the thesis: the insertion advances in steps of
+``step_mm`` at ``speed_mm_s``, so the control period is ``T = step_mm / speed_mm_s``. Before each step
+the controllers read the tip measured at the end of the previous step (causal, one sample of
+delay; 0 at the start) and set the bevel sign and guide force held during the step. A rotation is
+instantaneous (the bevel sign flips between two steps, no gradual ramp) and is recorded at the
+depth where it was commanded, i.e. the previous step's depth, so
+``profiles.bevel_sign(depth_mm, rotation_depths_mm)`` reproduces the per-step bevel signs.
+
+The thesis does not print its PI gains ("empirically determined"). The defaults
+``k_p = 2 N/mm``, ``k_i = 2 N/(mm s)`` were tuned here for the Section 6.4 case (K = 16.24 kPa,
+F_t = 0.29 N, c = 36 mm, c2 = 27 mm, 140 mm at 5 mm/s in 1 mm steps): see :data:`DEFAULT_KP_N_PER_MM`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from needlesim import validation
+from needlesim.conventions import EI_18G_NM2
+from needlesim.models.energy import DEFAULT_N_MODES, InsertionModel, insertion_depths
+
+THRESHOLD_MM = 1.0
+"""Rotation threshold ``tau`` of the bang-bang controller [mm] (thesis Section 6.4)."""
+
+SATURATION_N = 10.0
+"""Largest guide force magnitude [N] (thesis Section 6.4, Figure 6.6)."""
+
+DEFAULT_KP_N_PER_MM = 2.0
+"""Default proportional gain [N/mm]. Tuned for the Section 6.4 case: with lateral force and
+rotation it needs the fewest rotations (3, as the thesis) while keeping the tip within 1 mm and
+the force well below saturation; larger gains gain little and make the force jumpier."""
+
+DEFAULT_KI_N_PER_MM_S = 2.0
+"""Default integral gain [N/(mm s)] (tuned with :data:`DEFAULT_KP_N_PER_MM`)."""
+
+
+class BangBangRotation:
+    """Bang-bang 180-degree rotation controller (Section 6.4, Figure 6.5).
+
+    ``threshold_mm``: the tip deflection magnitude ``tau`` [mm] (> 0) beyond which a rotation is
+    commanded, on the side the bevel pushes to. State: ``bevel_sign`` (+1 initially, see
+    conventions) and ``rotations`` (number commanded so far).
+    """
+
+    def __init__(self, threshold_mm: float = THRESHOLD_MM):
+        self.threshold_mm = float(validation.positive("threshold_mm", threshold_mm))
+        self.bevel_sign = 1
+        self.rotations = 0
+
+    def update(self, tip_mm: float) -> int:
+        """Read the measured tip deflection [mm]; rotate if ``bevel_sign * tip_mm > threshold_mm``.
+        Returns the bevel sign (+1 or -1) to hold until the next update."""
+        tip = float(validation.finite("tip_mm", tip_mm))
+        if self.bevel_sign * tip > self.threshold_mm:
+            self.bevel_sign = -self.bevel_sign
+            self.rotations += 1
+        return self.bevel_sign
+
+
+class PILateralForce:
+    """PI controller of the guide force with output saturation and anti-windup (Section 6.4).
+
+    ``kp_N_per_mm`` and ``ki_N_per_mm_s``: gains (>= 0) acting on the error ``e = -tip`` [mm];
+    ``saturation_N``: the output limit ``F_max`` (> 0). The law and the anti-windup rule are in the
+    module docstring. State: ``integral_mm_s`` (the error integral ``I`` [mm s]).
+    """
+
+    def __init__(self, kp_N_per_mm: float, ki_N_per_mm_s: float, saturation_N: float = SATURATION_N):
+        self.kp = float(validation.nonnegative("kp_N_per_mm", kp_N_per_mm))
+        self.ki = float(validation.nonnegative("ki_N_per_mm_s", ki_N_per_mm_s))
+        self.saturation_N = float(validation.positive("saturation_N", saturation_N))
+        self.integral_mm_s = 0.0
+
+    def update(self, tip_mm: float, period_s: float) -> float:
+        """Read the measured tip deflection [mm] after a control period [s] (> 0); return the guide
+        force [N] (positive toward +y) to hold until the next update."""
+        error = -float(validation.finite("tip_mm", tip_mm))
+        period = float(validation.positive("period_s", period_s))
+        integral = self.integral_mm_s + error * period
+        raw = self.kp * error + self.ki * integral
+        if abs(raw) > self.saturation_N and raw * error > 0:
+            integral = self.integral_mm_s          # anti-windup: hold the integral
+            raw = self.kp * error + self.ki * integral
+        self.integral_mm_s = integral
+        return float(np.clip(raw, -self.saturation_N, self.saturation_N))
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """A simulated controlled insertion (:func:`simulate_control`).
+
+    Per step: ``depth_mm`` [mm], ``tip_mm`` (tip deflection at the end of the step) [mm],
+    ``lateral_force_N`` (guide force held during the step) [N], ``bevel_sign`` (held during the
+    step). ``rotations``: number of 180-degree rotations; ``rotation_depths_mm``: the depths where
+    they were commanded; ``peak_abs_force_N``: the largest ``|F_l|``; ``shape_z_mm``/``shape_u_mm``:
+    the needle shape at the final depth (from the template, about 1 mm apart).
+    """
+
+    depth_mm: np.ndarray
+    tip_mm: np.ndarray
+    lateral_force_N: np.ndarray
+    bevel_sign: np.ndarray
+    rotations: int
+    rotation_depths_mm: np.ndarray
+    peak_abs_force_N: float
+    shape_z_mm: np.ndarray
+    shape_u_mm: np.ndarray
+
+
+def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: float, *,
+                     depth_mm: float = 140.0, step_mm: float = 1.0, speed_mm_s: float = 5.0,
+                     pre_insertion_mm: float = 0.0, use_rotation: bool = True,
+                     use_lateral: bool = True, threshold_mm: float = THRESHOLD_MM,
+                     kp_N_per_mm: float = DEFAULT_KP_N_PER_MM,
+                     ki_N_per_mm_s: float = DEFAULT_KI_N_PER_MM_S,
+                     saturation_N: float = SATURATION_N, EI_Nm2: float = EI_18G_NM2,
+                     n_modes: int = DEFAULT_N_MODES) -> ControlResult:
+    """Simulate the Section 6.4 closed-loop insertion (loop described in the module docstring).
+
+    ``tissue_mm``, ``guide_mm``, ``layers``, ``EI_Nm2``, ``n_modes``: as
+    :class:`~needlesim.models.energy.InsertionModel`. ``tip_force_N``: the tip force magnitude
+    ``F_t >= 0`` [N] (signed by the bevel). ``depth_mm``: final depth [mm]; ``step_mm``: depth step
+    [mm]; ``speed_mm_s``: insertion speed [mm/s]; ``pre_insertion_mm``: straight pre-insertion [mm].
+    ``use_rotation`` / ``use_lateral`` pick the Table 6.3 scenario (both False: uncontrolled, bevel
+    +1 and no guide force). The remaining arguments configure :class:`BangBangRotation` and
+    :class:`PILateralForce`.
+    """
+    tip_force = float(validation.nonnegative("tip_force_N", tip_force_N))
+    speed = float(validation.positive("speed_mm_s", speed_mm_s))
+    for name, flag in (("use_rotation", use_rotation), ("use_lateral", use_lateral)):
+        validation.one_of(name, flag, {False, True})
+    depths = insertion_depths(depth_mm, step_mm, pre_insertion_mm)
+    rotation = BangBangRotation(threshold_mm)
+    lateral = PILateralForce(kp_N_per_mm, ki_N_per_mm_s, saturation_N)
+    model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
+    model.reset(pre_insertion_mm)
+
+    tips = np.empty_like(depths)
+    forces = np.zeros_like(depths)
+    signs = np.ones_like(depths)
+    rotation_depths = []
+    measured, previous_depth = model.tip_mm, model.depth_mm
+    for k, depth in enumerate(depths):
+        if use_rotation:
+            before = rotation.rotations
+            signs[k] = rotation.update(measured)
+            if rotation.rotations > before:
+                rotation_depths.append(previous_depth)
+        if use_lateral:
+            forces[k] = lateral.update(measured, (depth - previous_depth) / speed)
+        measured = model.step(depth, forces[k], signs[k] * tip_force)
+        tips[k], previous_depth = measured, depth
+    z, u = model.sampled_shape()
+    return ControlResult(depths, tips, forces, signs, rotation.rotations,
+                         np.array(rotation_depths, dtype=float),
+                         float(np.max(np.abs(forces))), z, u)
+
+
+SCENARIOS = {
+    1: dict(use_lateral=False, use_rotation=False),
+    2: dict(use_lateral=False, use_rotation=True),
+    3: dict(use_lateral=True, use_rotation=False),
+    4: dict(use_lateral=True, use_rotation=True),
+}
+"""The control scenarios of thesis Table 6.3 as :func:`simulate_control` keyword arguments:
+1 none, 2 rotation only, 3 lateral force only, 4 both."""

@@ -1,0 +1,56 @@
+"""The ``needlesim`` console command, run as a user would (a subprocess of the installed script)."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+import needlesim
+
+
+def needlesim_cmd(*args, cwd=None):
+    exe = shutil.which("needlesim") or None
+    command = [exe, *args] if exe else [sys.executable, "-m", "needlesim", *args]
+    return subprocess.run(command, capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_version_and_help():
+    version = needlesim_cmd("--version")
+    assert version.returncode == 0 and needlesim.__version__ in version.stdout
+    helptext = needlesim_cmd("--help")
+    assert helptext.returncode == 0
+    for command in ("demo", "list", "run", "sweep"):
+        assert command in helptext.stdout
+
+
+def test_demo_prints_the_three_chapters():
+    result = needlesim_cmd("demo")
+    assert result.returncode == 0, result.stderr
+    for fragment in ("Chapter 3", "Model 5 estimate", "Chapter 4", "Chapter 5"):
+        assert fragment in result.stdout
+
+
+def test_list_shows_bundled_scenarios_with_references():
+    result = needlesim_cmd("list")
+    assert result.returncode == 0, result.stderr
+    assert "ch6/scenario3" in result.stdout and "Table 6.1" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["run", "ch6/scenari3"], "did you mean 'ch6/scenario3'"),
+        (["run", "ch6/scenario3", "--set", "tissue.layers[0].stiffness_kPa=-1"], "stiffness_kPa must be >= 0"),
+        (["run", "ch6/scenario3", "--set", "tissue.tip_forse_N=1"], "unknown key 'tissue.tip_forse_N'"),
+        (["run", "ch6/scenario3", "--engine", "warp"], "engine must be one of"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(args, fragment, tmp_path):
+    result = needlesim_cmd(*args, "--out", str(tmp_path / "out"), cwd=tmp_path)
+    assert result.returncode == 2
+    assert fragment in result.stderr
+    assert result.stderr.strip().count("\n") == 0, result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "out").exists()
