@@ -34,6 +34,11 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
         scenario = load_scenario(scenario, overrides)
     elif overrides:
         raise ScenarioError("overrides apply when loading; pass a name or path, or use scenario_from_dict")
+    if scenario.experiment not in EXPERIMENTS:
+        raise ScenarioError(
+            f"experiment {scenario.experiment!r} has no model-engine runner in this version "
+            f"(available: {', '.join(sorted(EXPERIMENTS))})"
+        )
     result = EXPERIMENTS[scenario.experiment](scenario)
     result.engine = engine
     result.reference = scenario.reference

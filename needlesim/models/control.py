@@ -22,13 +22,17 @@ the measured tip deflection ``u_t`` (reference 0), Figure 6.5:
 Loop (:func:`simulate_control`), not spelled out in the thesis: the insertion advances in steps of
 ``step_mm`` at ``speed_mm_s``, so the control period is ``T = step_mm / speed_mm_s``. Before each step
 the controllers read the tip measured at the end of the previous step (causal, one sample of
-delay; 0 at the start) and set the bevel sign and guide force held during the step. A rotation is
-instantaneous (the bevel sign flips between two steps, no gradual ramp) and is recorded at the
-depth where it was commanded, i.e. the previous step's depth, so
-``profiles.bevel_sign(depth_mm, rotation_depths_mm)`` reproduces the per-step bevel signs.
+delay; 0 at the start) and set the bevel command and guide force held during the step. A rotation
+is recorded at the depth where it was commanded (the previous step's depth). Section 6.2.1 requires
+the sign change of ``F_t`` after a rotation to be gradual, "e.g. within 3 seconds"; the applied
+bevel sign therefore ramps linearly from the old to the new value over ``rotation_ramp_s`` of
+insertion (``rotation_ramp_s * speed_mm_s`` of depth), exactly as
+``profiles.bevel_sign(depth_mm, rotation_depths_mm, ramp_mm)``; ``rotation_ramp_s = 0`` flips it
+at once. The bang-bang controller works on the commanded sign. The ramp matters: with 1 mm steps
+an instant flip needs 8 rotations in the Section 6.4 case, the 3 s ramp 4, as the thesis reports.
 
 The thesis does not print its PI gains ("empirically determined"). The defaults
-``k_p = 2 N/mm``, ``k_i = 2 N/(mm s)`` were tuned here for the Section 6.4 case (K = 16.24 kPa,
+``k_p = 0.5 N/mm``, ``k_i = 0.5 N/(mm s)`` were tuned here for the Section 6.4 case (K = 16.24 kPa,
 F_t = 0.29 N, c = 36 mm, c2 = 27 mm, 140 mm at 5 mm/s in 1 mm steps): see :data:`DEFAULT_KP_N_PER_MM`.
 """
 
@@ -41,6 +45,7 @@ import numpy as np
 from needlesim import validation
 from needlesim.conventions import EI_18G_NM2
 from needlesim.models.energy import DEFAULT_N_MODES, InsertionModel, insertion_depths
+from needlesim.models.profiles import bevel_sign
 
 THRESHOLD_MM = 1.0
 """Rotation threshold ``tau`` of the bang-bang controller [mm] (thesis Section 6.4)."""
@@ -48,12 +53,17 @@ THRESHOLD_MM = 1.0
 SATURATION_N = 10.0
 """Largest guide force magnitude [N] (thesis Section 6.4, Figure 6.6)."""
 
-DEFAULT_KP_N_PER_MM = 2.0
-"""Default proportional gain [N/mm]. Tuned for the Section 6.4 case: with lateral force and
-rotation it needs the fewest rotations (3, as the thesis) while keeping the tip within 1 mm and
-the force well below saturation; larger gains gain little and make the force jumpier."""
+ROTATION_RAMP_S = 3.0
+"""Duration [s] of the gradual tip force sign change after a rotation (thesis Section 6.2.1)."""
 
-DEFAULT_KI_N_PER_MM_S = 2.0
+DEFAULT_KP_N_PER_MM = 0.5
+"""Default proportional gain [N/mm], tuned for the Section 6.4 case on a grid of k_p 0.1 to 0.5
+and k_i 0.1 to 1: with lateral force and rotation the tip stays within 1.02 mm, 3 rotations (as
+the thesis), peak force 3.5 N. Higher k_i trades rotations for force (k_i = 1: 2 rotations,
+6.6 N); k_p above about 1 N/mm makes the one-step-delayed loop oscillate at shallow depth, where
+the tip is most sensitive to F_l (about 0.8 mm/N at 10 mm depth)."""
+
+DEFAULT_KI_N_PER_MM_S = 0.5
 """Default integral gain [N/(mm s)] (tuned with :data:`DEFAULT_KP_N_PER_MM`)."""
 
 
@@ -113,8 +123,8 @@ class ControlResult:
     """A simulated controlled insertion (:func:`simulate_control`).
 
     Per step: ``depth_mm`` [mm], ``tip_mm`` (tip deflection at the end of the step) [mm],
-    ``lateral_force_N`` (guide force held during the step) [N], ``bevel_sign`` (held during the
-    step). ``rotations``: number of 180-degree rotations; ``rotation_depths_mm``: the depths where
+    ``lateral_force_N`` (guide force held during the step) [N], ``bevel_sign`` (applied during
+    the step, between -1 and +1 during a rotation ramp). ``rotations``: number of 180-degree rotations; ``rotation_depths_mm``: the depths where
     they were commanded; ``peak_abs_force_N``: the largest ``|F_l|``; ``shape_z_mm``/``shape_u_mm``:
     the needle shape at the final depth (from the template, about 1 mm apart).
     """
@@ -132,7 +142,8 @@ class ControlResult:
 
 def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: float, *,
                      depth_mm: float = 140.0, step_mm: float = 1.0, speed_mm_s: float = 5.0,
-                     pre_insertion_mm: float = 0.0, use_rotation: bool = True,
+                     pre_insertion_mm: float = 0.0, rotation_ramp_s: float = ROTATION_RAMP_S,
+                     use_rotation: bool = True,
                      use_lateral: bool = True, threshold_mm: float = THRESHOLD_MM,
                      kp_N_per_mm: float = DEFAULT_KP_N_PER_MM,
                      ki_N_per_mm_s: float = DEFAULT_KI_N_PER_MM_S,
@@ -143,7 +154,8 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
     ``tissue_mm``, ``guide_mm``, ``layers``, ``EI_Nm2``, ``n_modes``: as
     :class:`~needlesim.models.energy.InsertionModel`. ``tip_force_N``: the tip force magnitude
     ``F_t >= 0`` [N] (signed by the bevel). ``depth_mm``: final depth [mm]; ``step_mm``: depth step
-    [mm]; ``speed_mm_s``: insertion speed [mm/s]; ``pre_insertion_mm``: straight pre-insertion [mm].
+    [mm]; ``speed_mm_s``: insertion speed [mm/s]; ``pre_insertion_mm``: straight pre-insertion [mm];
+    ``rotation_ramp_s``: duration [s] of the gradual bevel sign change after a rotation.
     ``use_rotation`` / ``use_lateral`` pick the Table 6.3 scenario (both False: uncontrolled, bevel
     +1 and no guide force). The remaining arguments configure :class:`BangBangRotation` and
     :class:`PILateralForce`.
@@ -152,6 +164,7 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
     speed = float(validation.positive("speed_mm_s", speed_mm_s))
     for name, flag in (("use_rotation", use_rotation), ("use_lateral", use_lateral)):
         validation.one_of(name, flag, {False, True})
+    ramp_mm = float(validation.nonnegative("rotation_ramp_s", rotation_ramp_s)) * speed
     depths = insertion_depths(depth_mm, step_mm, pre_insertion_mm)
     rotation = BangBangRotation(threshold_mm)
     lateral = PILateralForce(kp_N_per_mm, ki_N_per_mm_s, saturation_N)
@@ -166,9 +179,10 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
     for k, depth in enumerate(depths):
         if use_rotation:
             before = rotation.rotations
-            signs[k] = rotation.update(measured)
+            rotation.update(measured)
             if rotation.rotations > before:
                 rotation_depths.append(previous_depth)
+            signs[k] = bevel_sign(depth, rotation_depths, ramp_mm)
         if use_lateral:
             forces[k] = lateral.update(measured, (depth - previous_depth) / speed)
         measured = model.step(depth, forces[k], signs[k] * tip_force)
