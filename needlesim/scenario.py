@@ -154,7 +154,7 @@ class ControlOptions:
     use_rotation: bool = field(default=True, metadata=_key("", "bang-bang 180-degree rotations"))
     use_lateral: bool = field(default=True, metadata=_key("", "PI lateral force"))
     threshold_mm: float = field(default=1.0, metadata=_key("mm", "tip deflection that triggers a rotation (tau)", positive=True))
-    kp_N_per_mm: float = field(default=1.0, metadata=_key("N/mm", "PI proportional gain", minimum=0.0))
+    kp_N_per_mm: float = field(default=0.5, metadata=_key("N/mm", "PI proportional gain", minimum=0.0))
     ki_N_per_mm_s: float = field(default=0.5, metadata=_key("N/(mm s)", "PI integral gain", minimum=0.0))
     saturation_N: float = field(default=10.0, metadata=_key("N", "lateral force limit", positive=True))
 
@@ -167,7 +167,7 @@ class PlannedSteeringOptions:
     release_depth_mm: float = field(default=100.0, metadata=_key("mm", "d_l2: the force is removed beyond it", positive=True))
     max_force_N: float = field(default=8.0, metadata=_key("N", "F_l,max safety limit (Sec. 7.2)", positive=True))
     max_force_step_N: float = field(default=4.0, metadata=_key("N", "Delta F_l safety limit per sample (Sec. 7.2)", positive=True))
-    force_bounds_N: tuple[float, ...] = field(default=(-10.0, 0.0), metadata=_key("N", "search bounds of F_lc"))
+    force_bounds_N: tuple[float, ...] = field(default=(-3.9, 0.0), metadata=_key("N", "search bounds of F_lc (within max_force_step_N, so the plan can be flown)"))
     start_bounds_mm: tuple[float, ...] = field(default=(0.0, 60.0), metadata=_key("mm", "search bounds of d_l1", minimum=0.0))
 
 

@@ -76,54 +76,51 @@ def gere_inserted_load(kind, q0, a, b, z, EI=EI):
     return outside + slope_a * x + gere_full_span(kind, q0, b, x, EI)
 
 
-def solve_clamped_free(load, a, L, tip_force=0.0, EI=EI):
-    """solve_bvp solution of EI u'''' = load(z) on [0, L] (clamped at 0, free at L, tip force).
+def solve_clamped_free(inserted_load, a, L, tip_force=0.0, EI=EI):
+    """solve_bvp solution of EI u'''' = q on [0, L], clamped at 0, free at L with a tip force.
 
-    Returns f(z) -> (u, u', EI u'', EI u''') = (u, slope, M, -V) in SI.
+    ``inserted_load(z)`` (vectorised, N/m) acts on the inserted part [a, L]; q = 0 on [0, a].
+    The two parts are mapped onto t in [0, 1] and joined by continuity of u, u', u'', u''', so
+    the load jump sits on a boundary. Returns f(z) -> (u, u', EI u'', EI u''') = (u, slope, M, -V).
     """
     b = L - a
 
     def rhs(t, y):
         dy = np.empty_like(y)
-        for seg, (start, length) in enumerate(((0.0, a), (a, b))):
-            s = 4 * seg
-            z = start + length * t
-            dy[s] = length * y[s + 1]
-            dy[s + 1] = length * y[s + 2] / EI
-            dy[s + 2] = length * y[s + 3]
-            dy[s + 3] = length * np.array([load(zi) for zi in z])
+        dy[0:3] = a * y[1:4]
+        dy[3] = 0.0
+        dy[4:7] = b * y[5:8]
+        dy[7] = b * inserted_load(a + b * t) / EI
         return dy
 
     def bc(ya, yb):
         continuity = [yb[k] - ya[4 + k] for k in range(4)]
-        return np.array([ya[0], ya[1], yb[6], yb[7] + tip_force, *continuity])
+        return np.array([ya[0], ya[1], yb[6], yb[7] + tip_force / EI, *continuity])
 
-    t = np.linspace(0.0, 1.0, 41)
+    t = np.linspace(0.0, 1.0, 21)
     sol = solve_bvp(rhs, bc, t, np.zeros((8, t.size)), tol=1e-10, max_nodes=20000)
     assert sol.success, sol.message
 
     def evaluate(z):
         z = np.atleast_1d(np.asarray(z, dtype=float))
-        out = np.where(z <= a, sol.sol(z / a)[:4], sol.sol((z - a) / b)[4:])
-        return out
+        y = np.where(z <= a, sol.sol(z / a)[:4], sol.sol((z - a) / b)[4:])
+        return y[0], y[1], EI * y[2], EI * y[3]
 
     return evaluate
 
 
-def polynomial_load(q, tip_force, a, b):
-    """The load sum_i q_i ((z-a)/b)^i on (a, a+b] as a plain function (independent of the code)."""
+def polynomial_load(q, a, b):
+    """sum_i q_i ((z-a)/b)^i, the load on the inserted part, as a plain vectorised function."""
 
     def load(z):
-        if z <= a:
-            return 0.0
-        s = (z - a) / b
-        return sum(qi * s**i for i, qi in enumerate(q))
+        s = (np.asarray(z, dtype=float) - a) / b
+        return sum(qi * s**i for i, qi in enumerate(q)) + 0.0 * s
 
     return load
 
 
 def base_resultants(load, a, L, tip_force=0.0):
-    """F_b, M_b of a load function (plus a tip force) by quadrature."""
+    """F_b, M_b of a load on [a, L] (plus a tip force at L) by quadrature."""
     F = quad(load, a, L, epsabs=1e-13)[0] + tip_force
     M = quad(lambda z: z * load(z), a, L, epsabs=1e-13)[0] + tip_force * L
     return F, M
@@ -140,11 +137,13 @@ def test_point_load_models_exact_for_their_point_loads(inserted_mm):
     for model, (p1, p2) in positions.items():
         for P1, P2 in [(0.3, -0.12), (-0.05, 0.2), (0.4, 0.0)]:
             F_b, M_b = P1 + P2, P1 * p1 + P2 * p2
-            expected = gere_point_load(P1, p1, Z_MM * 1e-3) + gere_point_load(P2, p2, Z_MM * 1e-3)
+            z = Z_MM * 1e-3
+            expected = gere_point_load(P1, p1, z) + gere_point_load(P2, p2, z)
             shape = estimate_shape(F_b, M_b, inserted_mm, L_MM, Z_MM, model=model)
             np.testing.assert_allclose(shape, expected * 1e3, rtol=1e-10, atol=1e-12)
             tip = P1 * p1**2 * (3 * L - p1) / (6 * EI) + P2 * p2**2 * (3 * L - p2) / (6 * EI)
-            assert estimate_tip(F_b, M_b, inserted_mm, L_MM, model=model) == pytest.approx(tip * 1e3)
+            tip_mm = estimate_tip(F_b, M_b, inserted_mm, L_MM, model=model)
+            assert tip_mm == pytest.approx(tip * 1e3)
 
 
 @pytest.mark.parametrize("kind", ["uniform", "falling", "rising"])
@@ -167,8 +166,12 @@ def test_singularity_load_matches_gere_for_uniform_and_triangular(kind, inserted
 def test_model_5_tip_and_shape_for_triangular_and_uniform_loads(inserted_mm):
     L, b = L_MM * 1e-3, inserted_mm * 1e-3
     a = L - b
-    for kind, (F_b, M_b) in {"uniform": (b, b * (a + b / 2)), "rising": (b / 2, b / 2 * (a + 2 * b / 3)),
-                             "falling": (b / 2, b / 2 * (a + b / 3))}.items():
+    resultants = {  # force and moment about the clamp of unit-peak loads (centroid arms)
+        "uniform": (b, b * (a + b / 2)),
+        "rising": (b / 2, b / 2 * (a + 2 * b / 3)),
+        "falling": (b / 2, b / 2 * (a + b / 3)),
+    }
+    for kind, (F_b, M_b) in resultants.items():
         expected = gere_inserted_load(kind, 1.0, a, b, Z_MM * 1e-3) * 1e3
         np.testing.assert_allclose(estimate_shape(F_b, M_b, inserted_mm, L_MM, Z_MM), expected,
                                    rtol=1e-10, atol=1e-12)
@@ -183,23 +186,25 @@ def test_model_5_tip_and_shape_for_triangular_and_uniform_loads(inserted_mm):
 def test_singularity_model_matches_bvp(q, tip_force):
     L, b = 0.19, 0.12
     a = L - b
-    reference = solve_clamped_free(polynomial_load(q, tip_force, a, b), a, L, tip_force)
+    reference = solve_clamped_free(polynomial_load(q, a, b), a, L, tip_force)
     load = SingularityLoad(q, tip_force, b, L)
     z = np.linspace(0.0, L, 47)
     u, slope, moment, minus_shear = reference(z)
     scale = np.max(np.abs(u))
     np.testing.assert_allclose(load.deflection_m(z, EI), u, atol=1e-8 * scale)
     np.testing.assert_allclose(load.slope_rad(z, EI), slope, atol=1e-8 * np.max(np.abs(slope)))
-    np.testing.assert_allclose(load.bending_moment_Nm(z), moment, atol=1e-8 * np.max(np.abs(moment)))
-    np.testing.assert_allclose(load.shear_N(z), -minus_shear, atol=1e-8 * np.max(np.abs(minus_shear)))
-    F_b, M_b = base_resultants(polynomial_load(q, tip_force, a, b), a, L, tip_force)
+    np.testing.assert_allclose(load.bending_moment_Nm(z), moment,
+                               atol=1e-8 * np.max(np.abs(moment)))
+    np.testing.assert_allclose(load.shear_N(z), -minus_shear,
+                               atol=1e-8 * np.max(np.abs(minus_shear)))
+    F_b, M_b = base_resultants(polynomial_load(q, a, b), a, L, tip_force)
     assert load.base_force_N == pytest.approx(F_b, rel=1e-10)
     assert load.base_moment_Nm == pytest.approx(M_b, rel=1e-10)
     assert load.shear_N(L) == pytest.approx(tip_force, abs=1e-12)  # left limit at the tip
     assert load.bending_moment_Nm(L) == pytest.approx(0.0, abs=1e-12)
-    zq = np.array([a - 0.01, a + 0.3 * b, L])
-    expected_q = [polynomial_load(q, tip_force, a, b)(zi) for zi in zq]
-    np.testing.assert_allclose(load.load_N_per_m(zq), expected_q, rtol=1e-12)
+    zq = np.array([a + 0.3 * b, a + 0.8 * b, L])
+    np.testing.assert_allclose(load.load_N_per_m(zq), polynomial_load(q, a, b)(zq), rtol=1e-12)
+    assert load.load_N_per_m(a - 0.01) == 0.0 and load.load_N_per_m(a) == 0.0
 
 
 @pytest.mark.parametrize("alpha, beta", [(2.0, 0.0), (1.5, -20.0), (-0.8, 25.0), (0.0, -12.0)])
@@ -209,7 +214,7 @@ def test_model_5_exact_for_linear_loads(alpha, beta, inserted_mm):
     a = L - b
 
     def load(z):  # alpha + beta (z - a) on the inserted part, N/m
-        return alpha + beta * (z - a) if z > a else 0.0
+        return alpha + beta * (np.asarray(z) - a)
 
     F_b, M_b = base_resultants(load, a, L)
     reference = solve_clamped_free(load, a, L)(Z_MM * 1e-3)[0] * 1e3
@@ -223,7 +228,7 @@ def test_model_5_exact_for_linear_loads(alpha, beta, inserted_mm):
 def test_model_4_exact_for_uniform_plus_tip_load_and_model_3_is_not(q0, tip_force):
     L, b = L_MM * 1e-3, 0.14
     a = L - b
-    load = polynomial_load((q0,), tip_force, a, b)
+    load = polynomial_load((q0,), a, b)
     F_b, M_b = base_resultants(load, a, L, tip_force)
     reference = solve_clamped_free(load, a, L, tip_force)(Z_MM * 1e-3)[0] * 1e3
     scale = np.max(np.abs(reference))
@@ -242,11 +247,11 @@ def test_model_4_exact_for_uniform_plus_tip_load_and_model_3_is_not(q0, tip_forc
 def test_model_5_not_exact_for_a_quadratic_load():
     L, b = L_MM * 1e-3, 0.14
     a = L - b
-    load = polynomial_load((0.0, 0.0, 6.0), 0.0, a, b)
+    load = polynomial_load((0.0, 0.0, 6.0), a, b)
     F_b, M_b = base_resultants(load, a, L)
     reference = solve_clamped_free(load, a, L)(Z_MM * 1e-3)[0] * 1e3
     error = estimate_shape(F_b, M_b, b * 1e3, L_MM, Z_MM, model=5) - reference
-    assert np.max(np.abs(error)) > 5e-3 * np.max(np.abs(reference))
+    assert np.max(np.abs(error)) > 1e-3 * np.max(np.abs(reference))  # 0.2 of 30 mm
 
 
 # ----------------------------------------------------------------------------- clamp, vectors, API
@@ -341,7 +346,7 @@ def test_identification_recovers_synthetic_load_and_residual_decreases():
     L, b = L_MM * 1e-3, 0.14
     a = L - b
     q_true, tip_true = (-0.45, -7.6, 9.0), 0.44  # N/m, N (magnitudes like Figure 3.5b)
-    reference = solve_clamped_free(polynomial_load(q_true, tip_true, a, b), a, L, tip_true)
+    reference = solve_clamped_free(polynomial_load(q_true, a, b), a, L, tip_true)
     z_mm = np.linspace(60.0, 190.0, 9)
     u_mm = reference(z_mm * 1e-3)[0] * 1e3
     fits = identify_load_shape(z_mm, u_mm, b * 1e3, L_MM, max_order=3, with_tip_force=True)
@@ -364,7 +369,7 @@ def test_identification_without_tip_force_and_underdetermined_orders():
     L, b = L_MM * 1e-3, 0.14
     a = L - b
     q_true = (-13.6, 21.8)  # N/m, like Figure 3.5a (m = 1, no F_t)
-    reference = solve_clamped_free(polynomial_load(q_true, 0.0, a, b), a, L)
+    reference = solve_clamped_free(polynomial_load(q_true, a, b), a, L)
     z_mm = np.array([82.0, 118.0, 154.0, 190.0])  # the thesis's shape points (Section 3.3.2)
     u_mm = reference(z_mm * 1e-3)[0] * 1e3
     fits = identify_load_shape(z_mm, u_mm, 140.0, L_MM, max_order=3, with_tip_force=False)

@@ -4,11 +4,15 @@
 engine name, the published comparison and the scenario settings.
 """
 
+from needlesim.experiments.control import run_control
 from needlesim.experiments.identification import run_identification, run_prediction
 from needlesim.experiments.insertion import run_insertion
+from needlesim.experiments.planned import run_planned_steering
 
 EXPERIMENTS = {
     "insertion": run_insertion,
     "identification": run_identification,
     "prediction": run_prediction,
+    "control": run_control,
+    "planned_steering": run_planned_steering,
 }

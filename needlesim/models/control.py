@@ -19,21 +19,24 @@ the measured tip deflection ``u_t`` (reference 0), Figure 6.5:
   deflects toward ``+y`` (``u_t > 0``), the error and hence the force are negative, as the thesis's
   ``F_l < 0``.
 
-Loop (:func:`simulate_control`), not spelled out in the thesis: the insertion advances in steps of
-``step_mm`` at ``speed_mm_s``, so the control period is ``T = step_mm / speed_mm_s``. Before each step
-the controllers read the tip measured at the end of the previous step (causal, one sample of
-delay; 0 at the start) and set the bevel command and guide force held during the step. A rotation
+Loop (:func:`simulate_control`), not spelled out in the thesis: the insertion advances in steps
+of ``step_mm`` at ``speed_mm_s``, so the control period is ``T = step_mm / speed_mm_s``. Before
+each step the controllers read the tip measured at the end of the previous step (causal, one sample
+of delay; 0 at the start) and set the bevel command and guide force held during the step. A rotation
 is recorded at the depth where it was commanded (the previous step's depth). Section 6.2.1 requires
 the sign change of ``F_t`` after a rotation to be gradual, "e.g. within 3 seconds"; the applied
 bevel sign therefore ramps linearly from the old to the new value over ``rotation_ramp_s`` of
 insertion (``rotation_ramp_s * speed_mm_s`` of depth), exactly as
 ``profiles.bevel_sign(depth_mm, rotation_depths_mm, ramp_mm)``; ``rotation_ramp_s = 0`` flips it
-at once. The bang-bang controller works on the commanded sign. The ramp matters: with 1 mm steps
-an instant flip needs 8 rotations in the Section 6.4 case, the 3 s ramp 4, as the thesis reports.
+at once, from the step after the rotation depth on (the profile's instant flip would already
+apply at the rotation depth itself, i.e. to the step that ended there). The bang-bang controller
+works on the commanded sign. The ramp matters: in the Section 6.4 case an instant flip needs 8
+rotations, the 3 s ramp 4 as the thesis reports (same count with 0.5, 1 and 2 mm steps).
 
 The thesis does not print its PI gains ("empirically determined"). The defaults
 ``k_p = 0.5 N/mm``, ``k_i = 0.5 N/(mm s)`` were tuned here for the Section 6.4 case (K = 16.24 kPa,
-F_t = 0.29 N, c = 36 mm, c2 = 27 mm, 140 mm at 5 mm/s in 1 mm steps): see :data:`DEFAULT_KP_N_PER_MM`.
+F_t = 0.29 N, c = 36 mm, c2 = 27 mm, 140 mm at 5 mm/s in 1 mm steps); see
+:data:`DEFAULT_KP_N_PER_MM`.
 """
 
 from __future__ import annotations
@@ -98,7 +101,8 @@ class PILateralForce:
     module docstring. State: ``integral_mm_s`` (the error integral ``I`` [mm s]).
     """
 
-    def __init__(self, kp_N_per_mm: float, ki_N_per_mm_s: float, saturation_N: float = SATURATION_N):
+    def __init__(self, kp_N_per_mm: float, ki_N_per_mm_s: float,
+                 saturation_N: float = SATURATION_N):
         self.kp = float(validation.nonnegative("kp_N_per_mm", kp_N_per_mm))
         self.ki = float(validation.nonnegative("ki_N_per_mm_s", ki_N_per_mm_s))
         self.saturation_N = float(validation.positive("saturation_N", saturation_N))
@@ -124,9 +128,10 @@ class ControlResult:
 
     Per step: ``depth_mm`` [mm], ``tip_mm`` (tip deflection at the end of the step) [mm],
     ``lateral_force_N`` (guide force held during the step) [N], ``bevel_sign`` (applied during
-    the step, between -1 and +1 during a rotation ramp). ``rotations``: number of 180-degree rotations; ``rotation_depths_mm``: the depths where
-    they were commanded; ``peak_abs_force_N``: the largest ``|F_l|``; ``shape_z_mm``/``shape_u_mm``:
-    the needle shape at the final depth (from the template, about 1 mm apart).
+    the step, between -1 and +1 during a rotation ramp). ``rotations``: number of 180-degree
+    rotations; ``rotation_depths_mm``: the depths where they were commanded;
+    ``peak_abs_force_N``: the largest ``|F_l|``; ``shape_z_mm``/``shape_u_mm``: the needle shape at
+    the final depth (from the template, about 1 mm apart).
     """
 
     depth_mm: np.ndarray
@@ -143,8 +148,8 @@ class ControlResult:
 def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: float, *,
                      depth_mm: float = 140.0, step_mm: float = 1.0, speed_mm_s: float = 5.0,
                      pre_insertion_mm: float = 0.0, rotation_ramp_s: float = ROTATION_RAMP_S,
-                     use_rotation: bool = True,
-                     use_lateral: bool = True, threshold_mm: float = THRESHOLD_MM,
+                     use_rotation: bool = True, use_lateral: bool = True,
+                     threshold_mm: float = THRESHOLD_MM,
                      kp_N_per_mm: float = DEFAULT_KP_N_PER_MM,
                      ki_N_per_mm_s: float = DEFAULT_KI_N_PER_MM_S,
                      saturation_N: float = SATURATION_N, EI_Nm2: float = EI_18G_NM2,
@@ -182,7 +187,8 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
             rotation.update(measured)
             if rotation.rotations > before:
                 rotation_depths.append(previous_depth)
-            signs[k] = bevel_sign(depth, rotation_depths, ramp_mm)
+            signs[k] = (bevel_sign(depth, rotation_depths, ramp_mm) if ramp_mm > 0
+                        else rotation.bevel_sign)
         if use_lateral:
             forces[k] = lateral.update(measured, (depth - previous_depth) / speed)
         measured = model.step(depth, forces[k], signs[k] * tip_force)

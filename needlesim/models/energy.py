@@ -29,32 +29,38 @@ One routine, :func:`bordered_solve`, serves both.
 Implementation notes and deviations from the printed thesis:
 
 * Modes. (6.9)/(6.10) are the standard clamped-free modes (``gamma_i`` is the reciprocal of the
-  usual ``sigma_i = (cosh b + cos b) / (sinh b + sin b)``, ``kappa_i`` the value at ``z = l``), but the
-  printed ``beta_1 = 1.857`` is a typo: the first root of ``cos(b) cosh(b) = -1`` is 1.8751. The
-  roots are computed numerically (``cos b + 1/cosh b = 0``, one root in each ``[(i-1) pi, i pi]``).
-  The modes are evaluated as ``phi(x) = A e^{-b(1-x)} + B e^{-b x} - cos(b x) + sigma sin(b x)``
-  with ``A = (1 - sigma) e^{b} / 2`` and ``B = (1 + sigma) / 2`` rewritten without ``e^{b}``, which
-  avoids the overflow and the ``cosh - sigma sinh`` cancellation of the printed form for large
-  ``b``. The modes are orthogonal in ``int q_i'' q_j''``, so the strain part of ``Phi`` is the
-  diagonal ``EI b_i^4 / (l^3 phi_i(1)^2)`` (``int_0^1 phi_i^2 = 1``, ``phi_i(1) = +-2``).
-* Thesis (6.13) writes ``sum phi g - omega - gamma - F_t = 0`` with ``gamma_j`` the guide term, i.e.
-  the same system as (6.14); (7.4) is the same bordering with ``q(c2)`` as the load column.
+  usual ``sigma_i = (cosh b + cos b) / (sinh b + sin b)``; ``kappa_i`` is the value at ``z = l``),
+  but the printed ``beta_1 = 1.857`` is a typo: the first root of ``cos(b) cosh(b) = -1`` is
+  1.8751. The roots are computed numerically (``cos b + 1/cosh b = 0``, one root in each
+  ``[(i-1) pi, i pi]``). The modes are evaluated as
+  ``phi(x) = A e^{-b(1-x)} + B e^{-b x} - cos(b x) + sigma sin(b x)`` with
+  ``A = (1 - sigma) e^{b} / 2`` and ``B = (1 + sigma) / 2`` written without ``e^{b}``, which avoids
+  the overflow and the ``sinh - cosh`` cancellation of the printed form for large ``b``. The
+  modes are orthogonal in ``int q_i'' q_j''``, so the strain part of ``Phi`` is the diagonal
+  ``EI b_i^4 / (l^3 phi_i(1)^2)`` (``int_0^1 phi_i^2 = 1``, ``phi_i(1) = +-2``).
+* Thesis (6.13) writes ``gamma_j`` for the guide term, a name (6.10) already uses; it is
+  ``F_l q_j(c2)`` as in (7.3).
 * Quasi-static insertion (not spelled out in the thesis): the depth advances in steps; each step
   solves (6.14) at the new depth and appends the new tip deflection to the tip path, which is
   piecewise linear between the recorded tips. The path starts at the tissue surface with ``u_t = 0``
   and may first be pre-inserted straight (``u_t = 0``, no load).
 * Newest segment: the springs between the previous tip and the new tip are tied to the straight
   line from the previous tip to the new, still unknown, tip ``u(l) = 1^T g``. This keeps the
-  system linear: the unknown part of ``Omega`` moves to the left, ``(Phi - K w 1^T) g = ...`` with
-  ``w_j = int t(z) q_j`` over that segment (``t`` the linear ramp from 0 to 1). The spring force acts
-  on the needle only (the path is the tissue anchor), so the tip is not differentiated through the
-  path; the resulting matrix is not symmetric. The springs at the tip are thus unstretched, as
-  for tissue just cut. Halving the step changes the final tip by a few hundredths of a mm
-  (tests/test_energy.py).
-* Integrals: Gauss-Legendre (3 points) on every piece of the path cut by the layer boundaries
-  (the integrand is smooth there), with pieces further split so that none is longer than
-  ``l / b_n`` at the depth the piece enters the model; the path values at the Gauss points are
-  stored once the segment is committed, so a step only evaluates the modes.
+  system linear: the unknown part of ``Omega`` moves to the left, ``(Phi - w 1^T) g = ...`` with
+  ``w_j = int K t(z) q_j`` over that segment (``t`` the linear ramp from 0 to 1 along it). The
+  spring force acts on the needle only (the path is the tissue's anchor, it is not varied with
+  ``g``), so the matrix is not symmetric. The springs at the tip are thus unstretched, as for
+  tissue just cut. Halving the 1 mm step changes the final tip of a 140 mm insertion by about
+  0.05 mm (see tests/test_energy.py).
+* Integrals: Gauss-Legendre (2 points, exact for cubics) on every piece of the path cut by the
+  layer boundaries, where the integrand is smooth; a piece is further split so that none is longer
+  than ``l / b_n`` at the depth where it enters the model (1 mm steps are never split).
+* Speed: a whole insertion's systems are assembled in one vectorised pass
+  (:class:`InsertionResponse`). The tip is affine in the loads and in the earlier path, so with
+  ``r_k = Phi_k^{-T} 1`` the tip at step ``k`` is
+  ``u_k = (r_k . q(c2) F_l + r_k . 1 F_t + sum_{m<k} h_km u_m) / (1 - h_kk)`` with
+  ``h_km = r_k^T W_k[:, m]`` (``W_k`` the path-to-Omega map): the coefficients do not depend on
+  the loads, and replaying an insertion with new loads is a scalar recurrence.
 
 Units: SI inside; the public API speaks mm, N, kPa and N m^2 (see :mod:`needlesim.conventions`).
 """
@@ -64,7 +70,7 @@ from __future__ import annotations
 import copy as _copy
 import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -81,9 +87,10 @@ DEFAULT_N_MODES = 8
 MAX_N_MODES = 100
 """Largest accepted number of modes."""
 
-_GAUSS_T, _GAUSS_W = np.polynomial.legendre.leggauss(3)
+_GAUSS_T, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_T = 0.5 * (_GAUSS_T + 1.0)  # nodes on [0, 1]
 _GAUSS_W = 0.5 * _GAUSS_W
+_MAX_ROWS = 1 << 18  # Gauss points assembled at once (bounds memory for long insertions)
 
 
 # --------------------------------------------------------------------------------------- modes
@@ -91,10 +98,10 @@ _GAUSS_W = 0.5 * _GAUSS_W
 
 class _Modes(NamedTuple):
     beta: np.ndarray     # roots of cos(b) cosh(b) = -1
-    a: np.ndarray        # coefficient of exp(-b (1 - x))
-    b: np.ndarray        # coefficient of exp(-b x)
-    sigma: np.ndarray
-    scale: np.ndarray    # 1 / phi(1), so that q(1) = 1
+    grow: np.ndarray     # coefficient of exp(-b (1 - x)), divided by phi(1)
+    decay: np.ndarray    # coefficient of exp(-b x), divided by phi(1)
+    cos: np.ndarray      # coefficient of cos(b x): -1 / phi(1)
+    sin: np.ndarray      # coefficient of sin(b x): sigma / phi(1)
     strain: np.ndarray   # int_0^1 q''(x)^2 dx = b^4 / phi(1)^2
 
 
@@ -114,10 +121,10 @@ def _modes(n_modes: int) -> _Modes:
     e = np.exp(-beta)
     denominator = 1.0 - e * e + 2.0 * e * np.sin(beta)    # 2 e^{-b} (sinh b + sin b)
     sigma = (1.0 + e * e + 2.0 * e * np.cos(beta)) / denominator
-    a = (np.sin(beta) - np.cos(beta) - e) / denominator    # (1 - sigma) e^{b} / 2
-    b = 0.5 * (1.0 + sigma)
-    tip = a + b * e - np.cos(beta) + sigma * np.sin(beta)
-    modes = _Modes(beta, a, b, sigma, 1.0 / tip, beta**4 / tip**2)
+    grow = (np.sin(beta) - np.cos(beta) - e) / denominator  # (1 - sigma) e^{b} / 2
+    decay = 0.5 * (1.0 + sigma)
+    tip = grow + decay * e - np.cos(beta) + sigma * np.sin(beta)
+    modes = _Modes(beta, grow / tip, decay / tip, -1.0 / tip, sigma / tip, beta**4 / tip**2)
     for array in modes:
         array.setflags(write=False)
     return modes
@@ -125,21 +132,28 @@ def _modes(n_modes: int) -> _Modes:
 
 def _mode_values(x: np.ndarray, modes: _Modes, derivative: int = 0) -> np.ndarray:
     """``d^k q_i / dx^k`` at the points ``x`` (any shape, in [0, 1]); shape ``x.shape + (n,)``."""
-    x = np.asarray(x, dtype=float)[..., None]
     beta = modes.beta
-    grow = modes.a * np.exp(-beta * (1.0 - x))
-    decay = modes.b * np.exp(-beta * x)
-    bx = beta * x
-    cos, sin = np.cos(bx), np.sin(bx)
-    if derivative == 0:
-        value = grow + decay - cos + modes.sigma * sin
-    elif derivative == 1:
-        value = beta * (grow - decay + sin + modes.sigma * cos)
-    elif derivative == 2:
-        value = beta**2 * (grow + decay + cos - modes.sigma * sin)
+    bx = np.multiply.outer(np.asarray(x, dtype=float), beta)
+    value = np.exp(bx - beta)
+    value *= modes.grow
+    decay = np.exp(-bx)
+    decay *= modes.decay if derivative % 2 == 0 else -modes.decay
+    value += decay
+    cos, sin = np.cos(bx), np.sin(bx, out=bx)
+    # d/dx (C cos + S sin) = b (S cos - C sin); d2/dx2 = -b^2 (C cos + S sin)
+    if derivative % 2 == 0:
+        cos *= modes.cos
+        sin *= modes.sin
     else:
-        value = beta**3 * (grow - decay - sin - modes.sigma * cos)
-    return value * modes.scale
+        cos *= modes.sin
+        sin *= -modes.cos
+    if derivative in (0, 1):
+        value += cos
+        value += sin
+    else:
+        value -= cos
+        value -= sin
+    return value * beta**derivative if derivative else value
 
 
 def cantilever_eigenvalues(n_modes: int) -> np.ndarray:
@@ -158,6 +172,12 @@ def cantilever_modes(x, n_modes: int, derivative: int = 0) -> np.ndarray:
     x = validation.nonnegative("x", x)
     validation.at_most("x", x, 1.0, "1")
     return _mode_values(x, modes, derivative)
+
+
+def strain_integrals(n_modes: int) -> np.ndarray:
+    """``int_0^1 q_i''(x) q_j''(x) dx`` as the model uses it: the diagonal ``b_i^4 / phi_i(1)^2``
+    (the modes are orthogonal); the strain part of ``Phi`` is ``EI / l^3`` times this."""
+    return np.diag(_modes(_validated_n_modes(n_modes)).strain)
 
 
 # ---------------------------------------------------------------------------------- geometry
@@ -185,10 +205,22 @@ def _parse_layers(layers) -> tuple[np.ndarray, np.ndarray]:
     return starts * MM, stiffness * KPA
 
 
+class _Points(NamedTuple):
+    """Gauss points along a tip path, sorted by segment."""
+
+    s: np.ndarray        # depth below the surface [m]
+    weight: np.ndarray   # Gauss weight x piece length x layer stiffness [Pa m]
+    seg: np.ndarray      # segment: between path nodes seg and seg + 1
+    t: np.ndarray        # position along the segment, 0 to 1
+
+    def __add__(self, other):  # concatenation
+        return _Points(*(np.concatenate(pair) for pair in zip(self, other)))
+
+
 class _Setup:
     """Geometry, tissue and needle of one model, in SI (immutable)."""
 
-    __slots__ = ("tissue", "guide", "layer_start", "layer_k", "EI", "modes")
+    __slots__ = ("tissue", "guide", "layer_start", "layer_k", "EI", "modes", "key")
 
     def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes):
         tissue = float(validation.nonnegative("tissue_mm", tissue_mm))
@@ -199,27 +231,29 @@ class _Setup:
         self.layer_start, self.layer_k = _parse_layers(layers)
         self.EI = float(validation.positive("EI_Nm2", EI_Nm2))
         self.modes = _modes(_validated_n_modes(n_modes))
+        self.key = (self.tissue, self.guide, tuple(self.layer_start), tuple(self.layer_k), self.EI,
+                    self.modes.beta.size)
 
-    def pieces(self, s_from: float, s_to: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Gauss points of the path segment ``[s_from, s_to]`` (depths [m]).
-
-        Returns the points' depths, their weights times the layer stiffness [Pa m], and their
-        position ``t`` in [0, 1] along the segment.
-        """
-        inside = self.layer_start[(self.layer_start > s_from) & (self.layer_start < s_to)]
-        edges = np.concatenate(([s_from], inside, [s_to]))
-        longest = (self.tissue + s_to) / self.modes.beta[-1]
-        counts = np.maximum(1, np.ceil(np.diff(edges) / longest).astype(int))
-        if counts.size == 1 and counts[0] == 1:
-            starts, lengths = edges[:1], edges[1:] - edges[:1]
+    def points(self, node_s: np.ndarray, first_segment: int = 0) -> _Points:
+        """Gauss points of the path segments between the nodes ``node_s`` (depths [m])."""
+        starts = self.layer_start
+        edges = np.union1d(node_s, starts[(starts > node_s[0]) & (starts < node_s[-1])])
+        seg = np.searchsorted(node_s, edges[:-1], side="right") - 1
+        lengths = np.diff(edges)
+        longest = (self.tissue + node_s[seg + 1]) / self.modes.beta[-1]
+        counts = np.maximum(1, np.ceil(lengths / longest - 1e-9).astype(int))
+        if np.all(counts == 1):
+            begin = edges[:-1]
         else:
-            starts = np.concatenate([np.linspace(a, b, m, endpoint=False)
-                                     for a, b, m in zip(edges[:-1], edges[1:], counts)])
-            lengths = np.repeat(np.diff(edges) / counts, counts)
-        s = (starts[:, None] + lengths[:, None] * _GAUSS_T).ravel()
-        layer = np.searchsorted(self.layer_start, starts, side="right") - 1
-        weight = (lengths[:, None] * _GAUSS_W * self.layer_k[layer][:, None]).ravel()
-        return s, weight, (s - s_from) / (s_to - s_from)
+            seg, lengths = np.repeat(seg, counts), np.repeat(lengths / counts, counts)
+            within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+            begin = np.repeat(edges[:-1], counts) + within * lengths
+        layer = np.searchsorted(starts, begin + 0.5 * lengths, side="right") - 1
+        s = (begin[:, None] + lengths[:, None] * _GAUSS_T).ravel()
+        weight = (lengths[:, None] * (_GAUSS_W * self.layer_k[layer][:, None])).ravel()
+        seg = np.repeat(seg, _GAUSS_T.size)
+        t = (s - node_s[seg]) / (node_s[seg + 1] - node_s[seg])
+        return _Points(s, weight, seg + first_segment, t)
 
 
 # ------------------------------------------------------------------------- linear systems
@@ -242,47 +276,67 @@ def bordered_solve(matrix, rhs, load_direction, tip):
     bordered[..., :n, :n] = matrix
     bordered[..., :n, n] = -direction
     bordered[..., n, :n] = 1.0
-    right = np.concatenate((rhs, tip[..., :1]), axis=-1)
-    right = np.broadcast_to(right, batch + (n + 1,))
+    right = np.broadcast_to(np.concatenate((rhs, tip[..., :1]), axis=-1), batch + (n + 1,))
     solution = np.linalg.solve(bordered, right[..., None])[..., 0]
     return solution[..., :n], solution[..., n]
 
 
-class _StepSystem(NamedTuple):
-    """(6.14) at a new depth, before the new tip is known."""
+class _Systems(NamedTuple):
+    """(6.14) at a batch of steps; step ``j`` has the beam at path node ``node[j]``."""
 
-    length: float            # l [m]
-    phi: np.ndarray          # Phi (n, n)
-    omega: np.ndarray        # Omega from the known path, newest segment at its start value
-    newest: np.ndarray       # w: Omega = omega + w * u_tip (newest-segment coupling)
-    guide: np.ndarray        # q(c2)
-    points: tuple            # the newest segment's Gauss points (s, weight, t)
+    node: np.ndarray     # (S,) path node index of each step's tip
+    length: np.ndarray   # (S,) l [m]
+    phi: np.ndarray      # (S, n, n)
+    guide: np.ndarray    # (S, n) q(c2)
+    qw: np.ndarray       # (R, n) weighted mode values at the Gauss points, in step blocks
+    row: np.ndarray      # (R,) index of each row's Gauss point
+    block: np.ndarray    # (S + 1,) first row of each step
 
-    def forward(self) -> np.ndarray:
-        """Mode weights per unit load: columns for F_l, F_t and the path, ``g = G @ [F_l, F_t, 1]``."""
-        matrix = self.phi - self.newest[:, None]
-        right = np.stack((self.guide, np.ones_like(self.guide), self.omega), axis=1)
-        return np.linalg.solve(matrix, right)
-
-    def bordered(self, unknown: str, known_force, tip):
-        """Mode weights and the unknown load (``"lateral"`` or ``"tip"``) giving the tip ``tip`` [m]."""
-        known_force = np.asarray(known_force, dtype=float)[..., None]
-        tip = np.asarray(tip, dtype=float)
-        if unknown == "lateral":
-            direction, rhs = self.guide, known_force * 1.0
-        else:
-            direction, rhs = np.ones_like(self.guide), known_force * self.guide
-        rhs = rhs + self.omega + tip[..., None] * self.newest
-        return bordered_solve(self.phi, rhs, direction, tip)
+    def omega(self, path_at_points: np.ndarray) -> np.ndarray:
+        """Omega (S, n) for the path values at the Gauss points."""
+        return np.add.reduceat(self.qw * path_at_points[self.row][:, None], self.block[:-1], axis=0)
 
 
-def _system(setup: _Setup, s: np.ndarray, weight: np.ndarray, path: np.ndarray, length: float):
-    """Phi, Omega and the weighted mode values at the Gauss points for a beam of length ``length``."""
-    q = _mode_values((setup.tissue + s) / length, setup.modes)
-    qw = q * weight[:, None]
-    phi = qw.T @ q
-    phi[np.diag_indices_from(phi)] += setup.EI * setup.modes.strain / length**3
-    return phi, qw.T @ path, qw
+def _assemble(setup: _Setup, points: _Points, node_s: np.ndarray, node: np.ndarray) -> _Systems:
+    """Phi, q(c2) and the Gauss-point mode values for the steps with tips at ``node_s[node]``."""
+    counts = np.searchsorted(points.seg, node)  # the points of segments below the tip
+    block = np.concatenate(([0], np.cumsum(counts)))
+    step = np.repeat(np.arange(node.size), counts)
+    row = np.arange(block[-1]) - np.repeat(block[:-1], counts)
+    length = setup.tissue + node_s[node]
+    x = np.concatenate(((setup.tissue + points.s[row]) / length[step], setup.guide / length))
+    values = _mode_values(x, setup.modes)
+    q, guide = values[:row.size], values[row.size:]
+    qw = q * points.weight[row][:, None]
+    if node.size == 1:
+        phi = (qw.T @ q)[None]
+    else:
+        n = guide.shape[1]
+        padded_q = np.zeros((node.size, counts.max(), n))
+        padded_q[step, row] = q
+        padded_qw = np.zeros_like(padded_q)
+        padded_qw[step, row] = qw
+        phi = padded_qw.transpose(0, 2, 1) @ padded_q
+    diagonal = np.arange(guide.shape[1])
+    phi[:, diagonal, diagonal] += setup.EI * setup.modes.strain / length[:, None] ** 3
+    return _Systems(node, length, phi, guide, qw, row, block)
+
+
+def _assemble_all(setup: _Setup, points: _Points, node_s: np.ndarray,
+                  node: np.ndarray) -> Iterator[tuple[slice, _Systems]]:
+    """:func:`_assemble` over ``node`` in chunks of at most ``_MAX_ROWS`` Gauss points."""
+    counts = np.searchsorted(points.seg, node)
+    begin = 0
+    while begin < node.size:
+        total = np.cumsum(counts[begin:])
+        end = begin + max(1, int(np.searchsorted(total, _MAX_ROWS, side="right")))
+        yield slice(begin, end), _assemble(setup, points, node_s, node[begin:end])
+        begin = end
+
+
+def _path_at(points: _Points, node_u: np.ndarray) -> np.ndarray:
+    """The piecewise-linear path at the Gauss points."""
+    return (1.0 - points.t) * node_u[points.seg] + points.t * node_u[points.seg + 1]
 
 
 # ---------------------------------------------------------------------------- stepping model
@@ -295,6 +349,33 @@ class TipPath(NamedTuple):
     tip_mm: np.ndarray
 
 
+class _Step(NamedTuple):
+    """(6.14) for one new step, before its tip is known."""
+
+    depth: float          # new depth [m]
+    phi: np.ndarray       # (n, n)
+    guide: np.ndarray     # q(c2)
+    omega: np.ndarray     # Omega from the known path (newest segment at its start value)
+    newest: np.ndarray    # w: the full Omega is omega + w * (new tip)
+    points: _Points       # the newest segment's Gauss points
+
+    def forward(self) -> np.ndarray:
+        """Mode weights per load, ``g = G @ [F_l, F_t, 1]``: columns for F_l, F_t and the path."""
+        right = np.stack((self.guide, np.ones_like(self.guide), self.omega), axis=1)
+        return np.linalg.solve(self.phi - self.newest[:, None], right)
+
+    def bordered(self, unknown: str, known_force, tip):
+        """Mode weights and the unknown load (``"lateral"`` or ``"tip"``) for the tip ``tip`` [m]."""
+        known = np.asarray(known_force, dtype=float)[..., None]
+        tip = np.asarray(tip, dtype=float)
+        if unknown == "lateral":
+            direction, rhs = self.guide, known * np.ones_like(self.guide)
+        else:
+            direction, rhs = np.ones_like(self.guide), known * self.guide
+        return bordered_solve(self.phi, rhs + self.omega + tip[..., None] * self.newest,
+                              direction, tip)
+
+
 class InsertionModel:
     """Quasi-static insertion with the Chapter 6 model, one depth step at a time.
 
@@ -304,8 +385,9 @@ class InsertionModel:
     flexural rigidity; ``n_modes``: number of Rayleigh-Ritz modes.
 
     The state is the tip path (in fixed tissue coordinates) and the current shape. ``step`` commits
-    a new depth; ``predict`` and ``lateral_force_for_tip`` evaluate the next step without committing;
-    ``copy`` is cheap (the state's arrays are never modified in place, so copies share them).
+    a new depth; ``predict``, ``lateral_force_for_tip`` and ``tip_force_for_tip`` evaluate the next
+    step without committing it; ``copy`` is cheap (the state's arrays are never modified in place,
+    so copies share them).
     """
 
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
@@ -326,7 +408,7 @@ class InsertionModel:
             depth = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
             depths = np.array([0.0, depth]) if depth > 0 else np.zeros(1)
             tips = np.zeros_like(depths)
-            self._g = np.zeros(self._setup.modes.beta.size)
+            self._g = np.zeros(self.n_modes)
         else:
             if path_depth_mm is None or path_tip_mm is None:
                 raise ValueError("path_depth_mm and path_tip_mm must be given together")
@@ -342,13 +424,12 @@ class InsertionModel:
             self._g = None
         self._node_s = depths * MM
         self._node_u = tips * MM
-        parts = [self._setup.pieces(a, b) for a, b in zip(self._node_s[:-1], self._node_s[1:])]
-        u = self._node_u
-        self._pts_s = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
-        self._pts_w = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0)
-        self._pts_u = (np.concatenate([(1 - p[2]) * u[i] + p[2] * u[i + 1]
-                                       for i, p in enumerate(parts)]) if parts else np.zeros(0))
-        self._length = self._setup.tissue + self._node_s[-1]
+        if depths.size > 1:
+            self._points = self._setup.points(self._node_s)
+            self._path = _path_at(self._points, self._node_u)
+        else:
+            self._points = _Points(np.zeros(0), np.zeros(0), np.zeros(0, int), np.zeros(0))
+            self._path = np.zeros(0)
 
     def copy(self) -> InsertionModel:
         """An independent copy of the model and its state (cheap: arrays are shared, never mutated)."""
@@ -362,7 +443,7 @@ class InsertionModel:
     @property
     def length_mm(self) -> float:
         """Current modelled beam length ``l = c + d`` [mm]."""
-        return float(self._length / MM)
+        return float((self._setup.tissue + self._node_s[-1]) / MM)
 
     @property
     def tip_mm(self) -> float:
@@ -376,52 +457,43 @@ class InsertionModel:
 
     @property
     def n_modes(self) -> int:
+        """Number of Rayleigh-Ritz modes."""
         return int(self._setup.modes.beta.size)
 
     # one step ------------------------------------------------------------------------------
-    def _next_system(self, depth_mm) -> _StepSystem:
+    def _next(self, depth_mm) -> _Step:
         depth = float(validation.finite("depth_mm", depth_mm))
         if not depth > self.depth_mm:
             raise ValueError(f"depth_mm must be > the current depth {self.depth_mm}, got {depth}")
-        return self._system_at(depth * MM)
+        return self._step_at(depth * MM)
 
-    def _system_at(self, s_new: float) -> _StepSystem:
-        setup = self._setup
-        new_s, new_w, new_t = setup.pieces(self._node_s[-1], s_new)
-        length = setup.tissue + s_new
-        s = np.concatenate((self._pts_s, new_s))
-        weight = np.concatenate((self._pts_w, new_w))
-        path = np.concatenate((self._pts_u, (1.0 - new_t) * self._node_u[-1]))
-        phi, omega, qw = _system(setup, s, weight, path, length)
-        newest = qw[self._pts_s.size:].T @ new_t
-        guide = _mode_values(setup.guide / length, setup.modes)
-        return _StepSystem(length, phi, omega, newest, guide, (new_s, new_w, new_t))
+    def _step_at(self, s_new: float) -> _Step:
+        setup, k = self._setup, self._node_s.size
+        node_s = np.append(self._node_s, s_new)
+        new = setup.points(node_s[-2:], first_segment=k - 1)
+        systems = _assemble(setup, self._points + new, node_s, np.array([k]))
+        path = np.concatenate((self._path, (1.0 - new.t) * self._node_u[-1]))
+        qw = systems.qw
+        return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
+                     qw[self._path.size:].T @ new.t, new)
 
-    def _commit(self, system: _StepSystem, g: np.ndarray) -> float:
+    def _commit(self, step: _Step, g: np.ndarray) -> float:
         tip = float(g.sum())
-        new_s, new_w, new_t = system.points
-        self._pts_u = np.concatenate((self._pts_u, (1.0 - new_t) * self._node_u[-1] + new_t * tip))
-        self._pts_s = np.concatenate((self._pts_s, new_s))
-        self._pts_w = np.concatenate((self._pts_w, new_w))
-        self._node_s = np.append(self._node_s, system.length - self._setup.tissue)
+        new = step.points
+        self._path = np.concatenate((self._path, (1.0 - new.t) * self._node_u[-1] + new.t * tip))
+        self._points = self._points + new
+        self._node_s = np.append(self._node_s, step.depth)
         self._node_u = np.append(self._node_u, tip)
-        self._length = system.length
         self._g = g
         return tip / MM
-
-    def _advance(self, s_new: float, lateral: float, tip_force: float) -> float:
-        system = self._system_at(s_new)
-        g = system.forward() @ np.array([lateral, tip_force, 1.0])
-        return self._commit(system, g)
 
     def step(self, depth_mm: float, lateral_force_N: float, tip_force_N: float) -> float:
         """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l`` and the signed tip
         force ``F_t`` [N] (see conventions), append the new tip to the path; return the tip [mm]."""
         lateral = float(validation.finite("lateral_force_N", lateral_force_N))
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
-        system = self._next_system(depth_mm)
-        g = system.forward() @ np.array([lateral, tip_force, 1.0])
-        return self._commit(system, g)
+        step = self._next(depth_mm)
+        return self._commit(step, step.forward() @ np.array([lateral, tip_force, 1.0]))
 
     def predict(self, depth_mm: float, lateral_force_N, tip_force_N) -> np.ndarray:
         """Tip deflection [mm] the next step to ``depth_mm`` would give, without committing it.
@@ -432,29 +504,31 @@ class InsertionModel:
         lateral = validation.finite("lateral_force_N", lateral_force_N)
         tip_force = validation.finite("tip_force_N", tip_force_N)
         validation.same_shape(lateral_force_N=lateral, tip_force_N=tip_force)
-        per_load = self._next_system(depth_mm).forward().sum(axis=0)
+        per_load = self._next(depth_mm).forward().sum(axis=0)
         return (per_load[0] * lateral + per_load[1] * tip_force + per_load[2]) / MM
 
-    def lateral_force_for_tip(self, depth_mm: float, desired_tip_mm, tip_force_N: float) -> np.ndarray:
+    def lateral_force_for_tip(self, depth_mm: float, desired_tip_mm, tip_force_N) -> np.ndarray:
         """Inverse model (7.3)-(7.5): the guide force [N] that puts the tip at ``desired_tip_mm``
         when the next step reaches ``depth_mm`` with the signed tip force ``tip_force_N``.
 
-        Nothing is committed; ``desired_tip_mm`` may be an array. The newest springs are tied to the
-        line from the current tip to the desired tip (the same rule as :meth:`step`), so stepping
-        with the returned force reproduces the desired tip.
+        Nothing is committed; the arguments broadcast. The newest springs are tied to the line from
+        the current tip to the desired tip (the rule of :meth:`step`), so stepping with the
+        returned force reproduces the desired tip.
         """
-        return self._load_for_tip("lateral", depth_mm, desired_tip_mm, tip_force_N, "tip_force_N")
+        return self._load_for_tip("lateral", depth_mm, "desired_tip_mm", desired_tip_mm,
+                                  "tip_force_N", tip_force_N)
 
-    def tip_force_for_tip(self, depth_mm: float, tip_mm, lateral_force_N: float) -> np.ndarray:
-        """Tip force identification (6.16)-(6.18) for one step: the signed tip force [N] that puts the
-        tip at ``tip_mm`` when the next step reaches ``depth_mm`` with the guide force given."""
-        return self._load_for_tip("tip", depth_mm, tip_mm, lateral_force_N, "lateral_force_N")
+    def tip_force_for_tip(self, depth_mm: float, tip_mm, lateral_force_N) -> np.ndarray:
+        """Tip force identification (6.16)-(6.18) for the next step: the signed tip force [N] that
+        puts the tip at ``tip_mm`` when the step reaches ``depth_mm`` with the guide force given."""
+        return self._load_for_tip("tip", depth_mm, "tip_mm", tip_mm, "lateral_force_N",
+                                  lateral_force_N)
 
-    def _load_for_tip(self, unknown, depth_mm, tip_mm, known_force_N, known_name):
+    def _load_for_tip(self, unknown, depth_mm, tip_name, tip_mm, known_name, known_force_N):
+        tip = validation.finite(tip_name, tip_mm)
         known = validation.finite(known_name, known_force_N)
-        tip = validation.finite("tip_mm" if unknown == "tip" else "desired_tip_mm", tip_mm)
-        validation.same_shape(**{known_name: known, "tip": tip})
-        _, load = self._next_system(depth_mm).bordered(unknown, known, tip * MM)
+        validation.same_shape(**{tip_name: tip, known_name: known})
+        _, load = self._next(depth_mm).bordered(unknown, known, tip * MM)
         return load
 
     # shape ---------------------------------------------------------------------------------
@@ -464,11 +538,11 @@ class InsertionModel:
             raise RuntimeError("the shape is unknown after a reset from a recorded path; call step()")
         z = validation.nonnegative("z_mm", z_mm)
         validation.at_most("z_mm", z, self.length_mm * (1 + 1e-12), "the beam length c + d")
-        x = np.minimum(z * MM / self._length, 1.0)
+        x = np.minimum(z / self.length_mm, 1.0)
         return _mode_values(x, self._setup.modes) @ self._g / MM
 
     def sampled_shape(self, spacing_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """``(z_mm, u_mm)`` sampled from the template to the tip, about ``spacing_mm`` apart."""
+        """``(z_mm, u_mm)`` sampled from the template to the tip, at most ``spacing_mm`` apart."""
         spacing = float(validation.positive("spacing_mm", spacing_mm))
         z = np.linspace(0.0, self.length_mm, max(2, math.ceil(self.length_mm / spacing) + 1))
         return z, self.shape(z)
@@ -503,35 +577,126 @@ def insertion_depths(final_depth_mm: float, step_mm: float = 1.0, start_mm: floa
 
 
 def _load(name: str, load, depth: np.ndarray) -> np.ndarray:
-    values = load(depth) if callable(load) else load
-    values = validation.finite(name, values)
+    values = validation.finite(name, load(depth) if callable(load) else load)
     validation.same_shape(**{"depth_mm": depth, name: values})
     return np.broadcast_to(values, depth.shape).astype(float)
+
+
+def _step_depths(depth_mm) -> np.ndarray:
+    depth = np.atleast_1d(validation.finite("depth_mm", depth_mm))
+    if depth.ndim != 1 or depth.size == 0 or np.any(np.diff(depth) <= 0):
+        raise ValueError("depth_mm must be a non-empty, strictly increasing 1-d sequence")
+    return depth
+
+
+class InsertionResponse:
+    """The load-independent part of an insertion over fixed step depths, for fast replays.
+
+    Assembles every step's system once (vectorised); :meth:`simulate` then runs the insertion for
+    any loads with a scalar recurrence (see the module notes). Arguments as for
+    :func:`simulate_insertion`. Sweeps and planners that vary only the loads should hold one.
+    """
+
+    def __init__(self, depth_mm, *, tissue_mm: float, guide_mm: float, layers,
+                 EI_Nm2: float = EI_18G_NM2, n_modes: int = DEFAULT_N_MODES,
+                 pre_insertion_mm: float = 0.0):
+        depth = _step_depths(depth_mm)
+        pre = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
+        if not depth[0] > pre:
+            raise ValueError(f"depth_mm must be > pre_insertion_mm {pre}, got {depth[0]}")
+        self._setup = setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
+        self.depth_mm = depth
+        self.pre_insertion_mm = pre
+        start = [0.0, pre] if pre > 0 else [0.0]
+        node_s = np.concatenate((start, depth)) * MM
+        node = np.arange(len(start), node_s.size)
+        points = setup.points(node_s)
+        self._node_s, self._node, self._points = node_s, node, points
+        self._lateral = np.empty(node.size)
+        self._tip = np.empty(node.size)
+        self._history = []  # (S,) arrays: h_k for nodes 0..node[k]
+        for part, systems in _assemble_all(setup, points, node_s, node):
+            ones = np.ones_like(systems.guide)
+            r = np.linalg.solve(systems.phi.transpose(0, 2, 1), ones[..., None])[..., 0]
+            self._lateral[part] = np.einsum("sn,sn->s", r, systems.guide)
+            self._tip[part] = r.sum(axis=1)
+            step = np.repeat(np.arange(systems.node.size), np.diff(systems.block))
+            v = np.einsum("rn,rn->r", systems.qw, r[step])
+            seg, t = points.seg[systems.row], points.t[systems.row]
+            offset = np.concatenate(([0], np.cumsum(systems.node + 1)))
+            index = offset[step] + seg
+            flat = (np.bincount(index, v * (1.0 - t), minlength=offset[-1])
+                    + np.bincount(index + 1, v * t, minlength=offset[-1]))
+            self._history.extend(np.split(flat, offset[1:-1]))
+            last = systems
+        self._last = _last_step(last)
+
+    def simulate(self, lateral_force_N, tip_force_N, shape_spacing_mm: float = 1.0) -> InsertionResult:
+        """Run the insertion with the guide force and signed tip force [N] at each step depth
+        (scalars, arrays like ``depth_mm`` or callables of the depth array)."""
+        depth = self.depth_mm
+        lateral = _load("lateral_force_N", lateral_force_N, depth)
+        tip_force = _load("tip_force_N", tip_force_N, depth)
+        spacing = float(validation.positive("shape_spacing_mm", shape_spacing_mm))
+        node_u = np.zeros(self._node_s.size)
+        first = int(self._node[0])
+        drive = self._lateral * lateral + self._tip * tip_force
+        for k, (history, load) in enumerate(zip(self._history, drive), start=first):
+            node_u[k] = (load + history[:k] @ node_u[:k]) / (1.0 - history[k])
+        last = self._last
+        path = _path_at(self._points, node_u)
+        omega = last.omega(path)[0]
+        g = np.linalg.solve(last.phi[0], lateral[-1] * last.guide[0] + tip_force[-1] + omega)
+        length_mm = last.length[0] / MM
+        z = np.linspace(0.0, length_mm, max(2, math.ceil(length_mm / spacing) + 1))
+        shape = _mode_values(z / length_mm, self._setup.modes) @ g / MM
+        return InsertionResult(depth, node_u[first:] / MM, lateral, tip_force, z, shape)
+
+
+def _last_step(systems: _Systems) -> _Systems:
+    """The last step of ``systems`` as a one-step batch."""
+    rows = slice(systems.block[-2], systems.block[-1])
+    return _Systems(systems.node[-1:], systems.length[-1:], systems.phi[-1:], systems.guide[-1:],
+                    systems.qw[rows], systems.row[rows], np.array([0, rows.stop - rows.start]))
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_response(key) -> InsertionResponse:
+    depth, tissue, guide, layers, EI, n_modes, pre = key
+    return InsertionResponse(np.frombuffer(depth), tissue_mm=tissue, guide_mm=guide, layers=layers,
+                             EI_Nm2=EI, n_modes=n_modes, pre_insertion_mm=pre)
+
+
+def _hashable_layers(layers):
+    if np.ndim(layers) == 0:
+        return float(layers)
+    return tuple((float(start), float(stiffness)) for start, stiffness in layers)
 
 
 def simulate_insertion(depth_mm, lateral_force_N, tip_force_N, *, tissue_mm: float, guide_mm: float,
                        layers, EI_Nm2: float = EI_18G_NM2, n_modes: int = DEFAULT_N_MODES,
                        pre_insertion_mm: float = 0.0, shape_spacing_mm: float = 1.0) -> InsertionResult:
-    """Simulate a whole insertion with :class:`InsertionModel`.
+    """Simulate a whole insertion (same model and result as stepping :class:`InsertionModel`).
 
     ``depth_mm``: the step depths (strictly increasing, all > ``pre_insertion_mm``; see
     :func:`insertion_depths`). ``lateral_force_N`` and ``tip_force_N`` (signed): scalars, arrays like
     ``depth_mm``, or callables of the depth array (e.g. built from :mod:`needlesim.models.profiles`).
-    The other arguments are those of :class:`InsertionModel`.
+    The other arguments are those of :class:`InsertionModel`. The load-independent
+    :class:`InsertionResponse` of the last few geometries is cached, so repeated calls that change
+    only the loads are fast.
     """
-    depth = np.atleast_1d(validation.finite("depth_mm", depth_mm))
-    if depth.ndim != 1 or depth.size == 0 or np.any(np.diff(depth) <= 0):
-        raise ValueError("depth_mm must be a non-empty, strictly increasing 1-d sequence")
-    lateral = _load("lateral_force_N", lateral_force_N, depth)
-    tip_force = _load("tip_force_N", tip_force_N, depth)
-    model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
-    model.reset(pre_insertion_mm)
-    if not depth[0] > model.depth_mm:
-        raise ValueError(f"depth_mm must be > pre_insertion_mm {model.depth_mm}, got {depth[0]}")
-    tips = np.array([model._advance(s, f_l, f_t)
-                     for s, f_l, f_t in zip(depth * MM, lateral, tip_force)])
-    z, u = model.sampled_shape(shape_spacing_mm)
-    return InsertionResult(depth, tips, lateral, tip_force, z, u)
+    depth = _step_depths(depth_mm)
+    try:
+        key = (depth.tobytes(), float(tissue_mm), float(guide_mm), _hashable_layers(layers),
+               float(EI_Nm2), _validated_n_modes(n_modes), float(pre_insertion_mm))
+    except (TypeError, ValueError):  # let the constructor name the bad argument
+        key = None
+    if key is None:
+        response = InsertionResponse(depth, tissue_mm=tissue_mm, guide_mm=guide_mm, layers=layers,
+                                     EI_Nm2=EI_Nm2, n_modes=n_modes, pre_insertion_mm=pre_insertion_mm)
+    else:
+        response = _cached_response(key)
+    return response.simulate(lateral_force_N, tip_force_N, shape_spacing_mm)
 
 
 # ------------------------------------------------------------------ tip force identification
@@ -558,9 +723,9 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
                        lateral_force_N=None, bevel_sign=None, from_depth_mm: float = 30.0,
                        to_depth_mm: float | None = None, *, EI_Nm2: float = EI_18G_NM2,
                        n_modes: int = DEFAULT_N_MODES) -> TipForceEstimate:
-    """Identify the tip force from a measured tip trajectory (Section 6.2.3 and 6.3.1, eq. 6.16-6.18).
+    """Identify the tip force from a measured tip trajectory (Sections 6.2.3, 6.3.1; eq. 6.16-6.18).
 
-    At each sample the path up to it is the measured trajectory (piecewise linear, starting at the
+    At each sample the path up to it is the measured trajectory (piecewise linear; it starts at the
     surface with 0 when ``depth_mm[0] > 0``); (6.14) bordered with the measured tip gives the signed
     tip force there. ``lateral_force_N`` and ``bevel_sign``: None (0 and +1), scalars, or arrays like
     ``depth_mm``. The average uses the samples with ``from_depth_mm <= depth <= to_depth_mm``
@@ -580,21 +745,24 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     upper = math.inf if to_depth_mm is None else float(validation.finite("to_depth_mm", to_depth_mm))
     if not upper >= lower:
         raise ValueError(f"to_depth_mm must be >= from_depth_mm, got {upper} and {lower}")
-    model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
+    setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
 
-    first = 1 if depth[0] == 0 else 0
-    if first:
-        model.reset(path_depth_mm=depth[:1], path_tip_mm=tip[:1])
+    surface = depth[0] > 0
+    node_s = (np.concatenate(([0.0], depth)) if surface else depth) * MM
+    node_u = (np.concatenate(([0.0], tip)) if surface else tip) * MM
+    samples = np.arange(depth.size) if surface else np.arange(1, depth.size)
     signed = np.full(depth.shape, np.nan)
-    for k in range(first, depth.size):
-        system = model._system_at(depth[k] * MM)
-        g, load = system.bordered("tip", lateral[k], tip[k] * MM)
-        signed[k] = load
-        model._commit(system, g)
+    if samples.size:
+        points = setup.points(node_s)
+        path = _path_at(points, node_u)
+        node = samples + (1 if surface else 0)
+        for part, systems in _assemble_all(setup, points, node_s, node):
+            rhs = lateral[samples[part], None] * systems.guide + systems.omega(path)
+            _, signed[samples[part]] = bordered_solve(systems.phi, rhs, 1.0, node_u[node[part]])
     with np.errstate(divide="ignore", invalid="ignore"):
         magnitude = np.where(sign != 0, signed / sign, np.nan)
     window = (depth >= lower) & (depth <= upper) & np.isfinite(signed)
-    if not np.any(window & (sign != 0)):
+    if not np.any(sign[window] != 0):
         raise ValueError(f"from_depth_mm..to_depth_mm [{lower}, {upper}] contains no samples "
                          f"with a nonzero bevel sign")
     mean = float(np.sum(sign[window] * signed[window]) / np.sum(sign[window] ** 2))

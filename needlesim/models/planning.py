@@ -16,8 +16,14 @@ Two phases, both built on the Chapter 6 energy model :mod:`needlesim.models.ener
 
    sampled about ``spacing`` apart over ``c + line_start <= z <= c + d_f`` (``line_start`` is a depth
    below the surface, the thesis's ``d_s``). Each evaluation is one
-   :func:`~needlesim.models.energy.simulate_insertion`. ``(F_lc, d_l1)`` minimise R by the
-   bounded compass search :func:`pattern_search`, as the thesis uses (MATLAB) pattern search.
+   :func:`~needlesim.models.energy.simulate_insertion`. ``d_l1`` is found by the bounded compass
+   search :func:`pattern_search` (the thesis uses MATLAB pattern search on both parameters); for
+   each ``d_l1`` the optimal ``F_lc`` within its bounds is exact, because R is a quadratic in
+   ``F_lc`` (the model is linear in its loads), fixed by three runs. Deviation from the thesis: a
+   2-D compass search stalls in the curved valley of R (a later ``d_l1`` needs a larger
+   ``|F_lc|``; at steps below the insertion step the ``d_l1`` moves only change the bin), and
+   stopped at R = 54 to 64 mm^2 (optimum 41 mm^2) in the thesis setup; profiling ``F_lc`` out
+   removes the valley.
    The optimal run's tip trajectory is the reference for phase 2.
 
 2. On-line adjustment (Section 7.1.2). At each step the controller's model is set to the
@@ -113,22 +119,21 @@ def pattern_search(fun: Callable[[np.ndarray], float], x0, step, bounds, tol=1e-
     if np.any(x < lower) or np.any(x > upper):
         raise ValueError(f"x0 must lie within bounds, got {x.tolist()}")
 
+    directions = np.concatenate((np.eye(n), -np.eye(n)))
     best = float(fun(x.copy()))
     evaluations = 1
     while np.any(steps > tols):
         candidate, candidate_f = None, best
-        for i in range(n):
-            for sign in (1.0, -1.0):
-                if evaluations >= max_evals:
-                    return PatternSearchResult(x, best, evaluations, False)
-                trial = x.copy()
-                trial[i] = min(max(x[i] + sign * steps[i], lower[i]), upper[i])
-                if trial[i] == x[i]:
-                    continue
-                value = float(fun(trial.copy()))
-                evaluations += 1
-                if value < candidate_f:
-                    candidate, candidate_f = trial, value
+        for direction in directions:
+            if evaluations >= max_evals:
+                return PatternSearchResult(x, best, evaluations, False)
+            trial = np.clip(x + direction * steps, lower, upper)
+            if np.array_equal(trial, x):
+                continue
+            value = float(fun(trial.copy()))
+            evaluations += 1
+            if value < candidate_f:
+                candidate, candidate_f = trial, value
         if candidate is None:
             steps = steps / 2.0
         else:
@@ -190,62 +195,108 @@ def _section_mask(z_mm: np.ndarray, tissue_mm: float, line_start_mm: float) -> n
     return z_mm >= tissue_mm + line_start_mm - 1e-9
 
 
+class _Planner:
+    """The planning problem: fixed model, depths and target section; runs and scores pulses."""
+
+    def __init__(self, tissue_mm, guide_mm, layers, tip_force_N, depth_mm, step_mm,
+                 pre_insertion_mm, release_depth_mm, line_start_mm, residual_spacing_mm, EI_Nm2,
+                 n_modes):
+        self.tissue = float(validation.positive("tissue_mm", tissue_mm))
+        self.tip_force = float(validation.finite("tip_force_N", tip_force_N))
+        final = float(validation.positive("depth_mm", depth_mm))
+        self.release = float(validation.positive("release_depth_mm", release_depth_mm))
+        self.line_start = float(validation.nonnegative("line_start_mm", line_start_mm))
+        validation.at_most("line_start_mm", self.line_start, final, "depth_mm")
+        spacing = float(validation.positive("residual_spacing_mm", residual_spacing_mm))
+        self.depths = insertion_depths(final, step_mm, pre_insertion_mm)
+        self.model = dict(tissue_mm=self.tissue, guide_mm=float(guide_mm), layers=layers,
+                          EI_Nm2=float(EI_Nm2), n_modes=n_modes,
+                          pre_insertion_mm=float(pre_insertion_mm))
+        self.spacing = spacing
+
+    def run(self, force: float, start: float):
+        return simulate_insertion(self.depths, pulse_profile(start, self.release, force),
+                                  self.tip_force, shape_spacing_mm=self.spacing, **self.model)
+
+    def residual(self, result) -> float:
+        inside = _section_mask(result.shape_z_mm, self.tissue, self.line_start)
+        return float(np.sum(result.shape_u_mm[inside] ** 2))
+
+    def plan(self, force: float, start: float, evaluations: int) -> Plan:
+        best = self.run(force, start)
+        acting = self.depths[best.lateral_force_N != 0]
+        return Plan(force, start, self.release, float(acting[0]) if acting.size else math.nan,
+                    self.residual(best), self.residual(self.run(0.0, start)), evaluations,
+                    best.depth_mm, best.tip_mm, best.lateral_force_N, best.shape_z_mm,
+                    best.shape_u_mm, tip_force_N=self.tip_force, **self.model)
+
+
+def evaluate_plan(tissue_mm: float, guide_mm: float, layers, tip_force_N: float,
+                  lateral_force_N: float, start_depth_mm: float, depth_mm: float = 140.0,
+                  step_mm: float = 1.0, pre_insertion_mm: float = 0.0,
+                  release_depth_mm: float = 100.0, line_start_mm: float = 0.0, *,
+                  residual_spacing_mm: float = 1.0, EI_Nm2: float = EI_18G_NM2,
+                  n_modes: int = DEFAULT_N_MODES) -> Plan:
+    """The :class:`Plan` of a given pulse (7.1) ``F_lc = lateral_force_N`` from ``d_l1 =
+    start_depth_mm`` (e.g. the thesis's published one), without searching; arguments as in
+    :func:`plan_trajectory`."""
+    planner = _Planner(tissue_mm, guide_mm, layers, tip_force_N, depth_mm, step_mm,
+                       pre_insertion_mm, release_depth_mm, line_start_mm, residual_spacing_mm,
+                       EI_Nm2, n_modes)
+    force = float(validation.finite("lateral_force_N", lateral_force_N))
+    start = float(validation.nonnegative("start_depth_mm", start_depth_mm))
+    return planner.plan(force, start, 0)
+
+
 def plan_trajectory(tissue_mm: float, guide_mm: float, layers, tip_force_N: float,
                     depth_mm: float = 140.0, step_mm: float = 1.0, pre_insertion_mm: float = 0.0,
                     release_depth_mm: float = 100.0, line_start_mm: float = 0.0,
                     force_bounds_N: Sequence[float] = (-10.0, 0.0),
                     start_bounds_mm: Sequence[float] = (0.0, 60.0), *,
-                    initial_force_N: float | None = None, initial_start_mm: float | None = None,
-                    force_tol_N: float = 1e-3, start_tol_mm: float = 0.05,
+                    initial_start_mm: float | None = None, start_tol_mm: float = 0.05,
                     residual_spacing_mm: float = 1.0, max_evals: int = 1000,
                     EI_Nm2: float = EI_18G_NM2, n_modes: int = DEFAULT_N_MODES) -> Plan:
     """Plan the pulse (7.1) that minimises the residual (7.2) to the line ``tau = 0`` (Section 7.1.1).
 
     Model: ``tissue_mm`` (c), ``guide_mm`` (c2), ``layers``, ``EI_Nm2``, ``n_modes`` as in
     :class:`~needlesim.models.energy.InsertionModel`; signed tip force ``tip_force_N``. Insertion:
-    steps of ``step_mm`` from ``pre_insertion_mm`` to ``depth_mm``. Target section: depths
-    ``line_start_mm`` to ``depth_mm`` below the surface, sampled ``residual_spacing_mm`` apart.
-    Search: ``F_lc`` in ``force_bounds_N``, ``d_l1`` in ``start_bounds_mm`` (mm), starting at
-    ``initial_*`` (default: mid-bounds), initial steps a quarter of each bound's width, final steps
-    ``force_tol_N`` and ``start_tol_mm``.
+    steps of ``step_mm`` from ``pre_insertion_mm`` to ``depth_mm``; the force acts up to
+    ``release_depth_mm`` (d_l2). Target section: depths ``line_start_mm`` to ``depth_mm`` below the
+    surface, sampled ``residual_spacing_mm`` apart. Search: ``d_l1`` in ``start_bounds_mm`` by
+    :func:`pattern_search` from ``initial_start_mm`` (default mid-bounds; initial step a quarter of
+    the width, final step ``start_tol_mm``); for each ``d_l1`` the best ``F_lc`` in
+    ``force_bounds_N`` is exact (R is quadratic in ``F_lc``: three runs fix it). ``evaluations``
+    counts the insertions simulated.
     """
-    tissue = float(validation.positive("tissue_mm", tissue_mm))
-    tip_force = float(validation.finite("tip_force_N", tip_force_N))
-    final = float(validation.positive("depth_mm", depth_mm))
-    release = float(validation.positive("release_depth_mm", release_depth_mm))
-    line_start = float(validation.nonnegative("line_start_mm", line_start_mm))
-    validation.at_most("line_start_mm", line_start, final, "depth_mm")
-    spacing = float(validation.positive("residual_spacing_mm", residual_spacing_mm))
+    planner = _Planner(tissue_mm, guide_mm, layers, tip_force_N, depth_mm, step_mm,
+                       pre_insertion_mm, release_depth_mm, line_start_mm, residual_spacing_mm,
+                       EI_Nm2, n_modes)
     force_lo, force_hi = _pair("force_bounds_N", force_bounds_N)
     start_lo, start_hi = _pair("start_bounds_mm", start_bounds_mm)
     validation.nonnegative("start_bounds_mm", start_lo)
-    validation.at_most("start_bounds_mm", start_hi, release, "release_depth_mm")
-    depths = insertion_depths(final, step_mm, pre_insertion_mm)
-    x0 = [0.5 * (force_lo + force_hi) if initial_force_N is None else initial_force_N,
-          0.5 * (start_lo + start_hi) if initial_start_mm is None else initial_start_mm]
-    model = dict(tissue_mm=tissue, guide_mm=guide_mm, layers=layers, EI_Nm2=EI_Nm2,
-                 n_modes=n_modes, pre_insertion_mm=pre_insertion_mm, shape_spacing_mm=spacing)
+    validation.at_most("start_bounds_mm", start_hi, planner.release, "release_depth_mm")
+    forces = np.array([force_lo, 0.5 * (force_lo + force_hi), force_hi])
 
-    def run(force, start):
-        return simulate_insertion(depths, pulse_profile(start, release, force), tip_force, **model)
+    def best_force(start: float) -> tuple[float, float]:
+        # R is an exact quadratic in F_lc (the model is linear in its loads): fit it through three
+        # forces and take its minimum within the bounds
+        values = [planner.residual(planner.run(f, start)) for f in forces]
+        if force_hi == force_lo:
+            return force_lo, values[0]
+        quadratic = np.polynomial.Polynomial.fit(forces, values, 2).convert()
+        curvature = quadratic.coef[2] if quadratic.coef.size > 2 else 0.0
+        vertex = -quadratic.coef[1] / (2 * curvature) if curvature > 0 else force_lo
+        candidates = np.array([force_lo, force_hi, min(max(vertex, force_lo), force_hi)])
+        force = float(candidates[np.argmin(quadratic(candidates))])
+        return force, float(quadratic(force))
 
-    def residual(result) -> float:
-        inside = _section_mask(result.shape_z_mm, tissue, line_start)
-        return float(np.sum(result.shape_u_mm[inside] ** 2))
-
-    search = pattern_search(lambda x: residual(run(x[0], x[1])), x0,
-                            step=[max(force_hi - force_lo, 1e-9) / 4, max(start_hi - start_lo, 1e-9) / 4],
-                            bounds=[(force_lo, force_hi), (start_lo, start_hi)],
-                            tol=[validation.positive("force_tol_N", force_tol_N),
-                                 validation.positive("start_tol_mm", start_tol_mm)],
+    x0 = 0.5 * (start_lo + start_hi) if initial_start_mm is None else initial_start_mm
+    search = pattern_search(lambda x: best_force(float(x[0]))[1], [x0],
+                            step=max(start_hi - start_lo, 1e-9) / 4, bounds=[(start_lo, start_hi)],
+                            tol=validation.positive("start_tol_mm", start_tol_mm),
                             max_evals=max_evals)
-    force, start = (float(v) for v in search.x)
-    best = run(force, start)
-    acting = depths[best.lateral_force_N != 0]
-    return Plan(force, start, release, float(acting[0]) if acting.size else math.nan,
-                residual(best), residual(run(0.0, start)), search.evaluations, best.depth_mm,
-                best.tip_mm, best.lateral_force_N, best.shape_z_mm, best.shape_u_mm, tissue,
-                float(guide_mm), layers, tip_force, float(pre_insertion_mm), float(EI_Nm2), n_modes)
+    start = float(search.x[0])
+    return planner.plan(best_force(start)[0], start, 3 * (search.evaluations + 1))
 
 
 def _pair(name: str, value) -> tuple[float, float]:

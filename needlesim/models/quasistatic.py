@@ -19,7 +19,8 @@ with ``EI u'' = M``, ``EI u''' = -V``, ``F_b = V(0)``, ``M_b = M(0)``, and ``I_k
 integral of the load starting at the clamp. For the singularity term ``f_i(s) = <s-a>^i / b^i``
 (eq. 3.13, 3.15)::
 
-    I_k = <z-a>^(i+k) / (b^i (i+1)...(i+k)),  force b/(i+1),  moment about clamp b^2/(i+2) + a b/(i+1).
+    I_k = <z-a>^(i+k) / (b^i (i+1)...(i+k)),
+    force b/(i+1),  moment about the clamp b^2/(i+2) + a b/(i+1).
 
 A point load ``P`` at ``p`` has ``I_k = P <z-p>^(k-1) / (k-1)!``; the tip load ``F_t`` (eq. 3.16)
 sits at ``p = L`` and so enters only through ``F_b`` and ``M_b``. Expanding ``d_1``, ``d_2`` of eq.
@@ -202,7 +203,7 @@ def _fast_scalar_inputs(F_b_N, M_b_Nm, inserted_mm, free_length_mm, EI_Nm2, mode
     return F, M, b * MM, L * MM, EI, _MODELS[model]
 
 
-def _checked_samples(F_b_N, M_b_Nm, inserted_mm, free_length_mm, EI_Nm2, model):
+def _checked_samples(F_b_N, M_b_Nm, inserted_mm, free_length_mm, model, EI_Nm2=EI_18G_NM2):
     """Validated samples as SI arrays (raises ValueError naming the argument)."""
     F = validation.finite("F_b_N", F_b_N)
     M = validation.finite("M_b_Nm", M_b_Nm)
@@ -229,7 +230,7 @@ def estimate_tip(F_b_N, M_b_Nm, inserted_mm, free_length_mm, model=5, EI_Nm2=EI_
     """
     fast = _fast_scalar_inputs(F_b_N, M_b_Nm, inserted_mm, free_length_mm, EI_Nm2, model)
     if fast is None:
-        fast = _checked_samples(F_b_N, M_b_Nm, inserted_mm, free_length_mm, EI_Nm2, model)
+        fast = _checked_samples(F_b_N, M_b_Nm, inserted_mm, free_length_mm, model, EI_Nm2)
     F, M, b, L, EI, spec = fast
     return _output(spec.deflection_EI(F, M, L - b, b, L, L) / EI / MM)
 
@@ -243,7 +244,7 @@ def estimate_shape(F_b_N, M_b_Nm, inserted_mm, free_length_mm, z_mm, model=5, EI
     load for Model 4); Models 1 to 3 the point-load Green's function of Section 3.2.
     """
     F, M, b, L, EI, spec = _checked_samples(
-        F_b_N, M_b_Nm, inserted_mm, free_length_mm, EI_Nm2, model
+        F_b_N, M_b_Nm, inserted_mm, free_length_mm, model, EI_Nm2
     )
     z = validation.nonnegative("z_mm", z_mm)
     validation.at_most("z_mm", z, np.min(L) / MM, "free_length_mm")
@@ -367,7 +368,7 @@ def estimate_load(F_b_N, M_b_Nm, inserted_mm, free_length_mm, model=5):
     :class:`SingularityLoad` (e.g. ``q_0, q_1`` for Model 5, ``q_0, F_t`` for Model 4); for
     Models 1 to 3 it is the distributed load whose point-load reduction the model deflects with.
     """
-    F, M, b, L, _, spec = _checked_samples(F_b_N, M_b_Nm, inserted_mm, free_length_mm, 1.0, model)
+    F, M, b, L, _, spec = _checked_samples(F_b_N, M_b_Nm, inserted_mm, free_length_mm, model)
     F, M, b, L = (_scalar(n, v) for n, v in (("F_b_N", F), ("M_b_Nm", M), ("inserted_mm", b),
                                              ("free_length_mm", L)))
     amplitudes, _ = spec.amplitudes(F, M, L - b, b, L)
@@ -423,7 +424,10 @@ def identify_load_shape(
     GlobalSearch with fmincon. An order with more parameters than shape points is underdetermined
     (every such fit interpolates the points with R = 0, and its parameters are arbitrary), so
     ``max_order`` above ``len(z_mm) - 1 - with_tip_force`` raises ValueError, as do points that do
-    not determine the parameters (rank-deficient design, e.g. points at the clamp only).
+    not determine the parameters (rank-deficient design, e.g. points at the clamp only). (Table
+    3.2 lists orders up to 4 with ``F_t`` from four points; with four points an exact fit of order
+    2 with ``F_t`` already interpolates them, so the thesis's nonzero errors for m >= 2 cannot be
+    least-squares residuals at those points.)
     """
     z = validation.nonnegative("z_mm", z_mm)
     u = validation.finite("u_mm", u_mm)
