@@ -10,3 +10,8 @@ try:
     __version__ = version("needlesim")
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0+unknown"
+
+from needlesim.runner import run
+from needlesim.scenario import load_scenario
+
+__all__ = ["load_scenario", "run", "__version__"]

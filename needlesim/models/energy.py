@@ -237,7 +237,8 @@ class _Setup:
     def points(self, node_s: np.ndarray, first_segment: int = 0) -> _Points:
         """Gauss points of the path segments between the nodes ``node_s`` (depths [m])."""
         starts = self.layer_start
-        edges = np.union1d(node_s, starts[(starts > node_s[0]) & (starts < node_s[-1])])
+        inner = starts[(starts > node_s[0]) & (starts < node_s[-1])]
+        edges = np.union1d(node_s, inner) if inner.size else node_s
         seg = np.searchsorted(node_s, edges[:-1], side="right") - 1
         lengths = np.diff(edges)
         longest = (self.tissue + node_s[seg + 1]) / self.modes.beta[-1]

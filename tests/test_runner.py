@@ -1,0 +1,68 @@
+"""Scenario runner on the model engine: result layout, files, and the thesis figures it reproduces."""
+
+import json
+
+import numpy as np
+import pytest
+
+import needlesim
+from needlesim.experiments import EXPERIMENTS
+from needlesim.runner import write_run
+from needlesim.scenario import ScenarioError, bundled_scenarios, load_scenario
+from needlesim.sweep import is_sweep_file, load_sweep, run_sweep
+
+RUNNABLE = [n for n in bundled_scenarios()
+            if not is_sweep_file(n) and load_scenario(n).experiment in EXPERIMENTS]
+
+
+@pytest.mark.parametrize("name", RUNNABLE)
+def test_every_runnable_scenario_gives_a_complete_result(name):
+    result = needlesim.run(name, engine="model")
+    lengths = {len(result.series[k]) for k in ("depth_mm", "tip_mm", "lateral_force_N", "bevel_sign")}
+    assert len(lengths) == 1
+    assert len(result.final_shape["z_mm"]) == len(result.final_shape["u_mm"]) > 1
+    for key in ("tip_final_mm", "max_abs_shape_mm", "area_mm2"):
+        assert np.isfinite(result.metrics[key])
+    assert result.comparison, "each bundled scenario lists published numbers"
+
+
+def test_result_directory_holds_json_and_figure(tmp_path):
+    scenario = load_scenario("ch6/scenario3")
+    result = needlesim.run(scenario)
+    out = write_run(result, tmp_path / "run", scenario.published)
+    data = json.loads((out / "result.json").read_text())
+    assert data["scenario"] == "ch6/scenario3" and data["engine"] == "model"
+    assert data["series"]["tip_mm"] == pytest.approx(list(result.series["tip_mm"]))
+    assert (out / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "no staging directory left behind"
+
+
+def test_area_metric_matches_trapezoid_of_final_shape():
+    result = needlesim.run("ch6/scenario1")
+    z, u = np.array(result.final_shape["z_mm"]), np.array(result.final_shape["u_mm"])
+    inside = z >= 36.0
+    assert result.metrics["area_mm2"] == pytest.approx(np.trapezoid(np.abs(u[inside]), z[inside]))
+    assert result.metrics["tip_final_mm"] == pytest.approx(result.series["tip_mm"][-1], abs=1e-9)
+
+
+def test_sensitivity_sweep_reproduces_fig_6_7b():
+    """Section 6.5: about 90 % reduction for -3.5 N from 10 mm, about 40 % for -1.5 N, none from 60 mm."""
+    result = run_sweep(load_sweep("ch6/sensitivity"), workers=1)
+    reduction = {row["label"]: row["reduction_pct"] for row in result.rows}
+    assert reduction["force_N=-3.5, start_mm=10"] == pytest.approx(90.0, abs=5.0)
+    assert reduction["force_N=-1.5, start_mm=10"] == pytest.approx(40.0, abs=5.0)
+    for force in (-1.5, -2.5, -3.5):
+        assert abs(reduction[f"force_N={force:g}, start_mm=60"]) < 5.0
+
+
+def test_control_scenarios_reproduce_section_6_4_rotation_counts():
+    assert needlesim.run("ch6/control2").metrics["rotations"] == 4
+    assert needlesim.run("ch6/control4").metrics["rotations"] == 3
+    assert needlesim.run("ch6/control3").metrics["peak_abs_force_N"] == pytest.approx(10.0)
+
+
+def test_sim_engine_and_unknown_engine_are_clear_errors():
+    with pytest.raises(ScenarioError, match="not available"):
+        needlesim.run("ch6/scenario1", engine="sim")
+    with pytest.raises(ScenarioError, match="engine must be one of"):
+        needlesim.run("ch6/scenario1", engine="fast")
