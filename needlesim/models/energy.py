@@ -213,14 +213,15 @@ class _Points(NamedTuple):
     seg: np.ndarray      # segment: between path nodes seg and seg + 1
     t: np.ndarray        # position along the segment, 0 to 1
 
-    def __add__(self, other):  # concatenation
+    def extended(self, other: _Points) -> _Points:
+        """These points followed by ``other``."""
         return _Points(*(np.concatenate(pair) for pair in zip(self, other)))
 
 
 class _Setup:
     """Geometry, tissue and needle of one model, in SI (immutable)."""
 
-    __slots__ = ("tissue", "guide", "layer_start", "layer_k", "EI", "modes", "key")
+    __slots__ = ("tissue", "guide", "layer_start", "layer_k", "EI", "modes")
 
     def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes):
         tissue = float(validation.nonnegative("tissue_mm", tissue_mm))
@@ -231,8 +232,6 @@ class _Setup:
         self.layer_start, self.layer_k = _parse_layers(layers)
         self.EI = float(validation.positive("EI_Nm2", EI_Nm2))
         self.modes = _modes(_validated_n_modes(n_modes))
-        self.key = (self.tissue, self.guide, tuple(self.layer_start), tuple(self.layer_k), self.EI,
-                    self.modes.beta.size)
 
     def points(self, node_s: np.ndarray, first_segment: int = 0) -> _Points:
         """Gauss points of the path segments between the nodes ``node_s`` (depths [m])."""
@@ -472,7 +471,7 @@ class InsertionModel:
         setup, k = self._setup, self._node_s.size
         node_s = np.append(self._node_s, s_new)
         new = setup.points(node_s[-2:], first_segment=k - 1)
-        systems = _assemble(setup, self._points + new, node_s, np.array([k]))
+        systems = _assemble(setup, self._points.extended(new), node_s, np.array([k]))
         path = np.concatenate((self._path, (1.0 - new.t) * self._node_u[-1]))
         qw = systems.qw
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
@@ -482,7 +481,7 @@ class InsertionModel:
         tip = float(g.sum())
         new = step.points
         self._path = np.concatenate((self._path, (1.0 - new.t) * self._node_u[-1] + new.t * tip))
-        self._points = self._points + new
+        self._points = self._points.extended(new)
         self._node_s = np.append(self._node_s, step.depth)
         self._node_u = np.append(self._node_u, tip)
         self._g = g
