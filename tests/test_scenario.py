@@ -116,3 +116,11 @@ def test_fuzzed_input_either_loads_or_raises_scenario_error(section, key, value)
         assert str(error) and "\n" not in str(error)
     else:
         assert s.insertion.depth_mm > 0
+
+
+def test_readme_documents_every_schema_key():
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    missing = [row[0] for row in schema_rows() if f"`{row[0]}`" not in readme]
+    assert not missing, f"README schema table lacks {missing}"

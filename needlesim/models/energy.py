@@ -335,8 +335,8 @@ def _assemble_all(setup: _Setup, points: _Points, node_s: np.ndarray,
 
 
 def _path_at(points: _Points, node_u: np.ndarray) -> np.ndarray:
-    """The piecewise-linear path at the Gauss points."""
-    return (1.0 - points.t) * node_u[points.seg] + points.t * node_u[points.seg + 1]
+    """The piecewise-linear path at the Gauss points (``node_u`` may have leading dimensions)."""
+    return (1.0 - points.t) * node_u[..., points.seg] + points.t * node_u[..., points.seg + 1]
 
 
 # ---------------------------------------------------------------------------- stepping model
@@ -576,16 +576,22 @@ def insertion_depths(final_depth_mm: float, step_mm: float = 1.0, start_mm: floa
     return np.minimum(start + step * np.arange(1, count + 1), final)
 
 
-def _load(name: str, load, depth: np.ndarray) -> np.ndarray:
+def _load(name: str, load, depth: np.ndarray, batch: bool = False) -> np.ndarray:
+    """A load per depth from a scalar, an array or a callable of the depth array; with ``batch``
+    the array may have leading dimensions (one insertion per leading index)."""
     values = validation.finite(name, load(depth) if callable(load) else load)
-    validation.same_shape(**{"depth_mm": depth, name: values})
-    return np.broadcast_to(values, depth.shape).astype(float)
+    shape = validation.same_shape(**{"depth_mm": depth, name: values})
+    if shape[-1:] != depth.shape or (len(shape) > 1 and not batch):
+        raise ValueError(f"{name} must be a scalar or an array like depth_mm {depth.shape}"
+                         f"{' (with leading batch dimensions)' if batch else ''}, got {values.shape}")
+    return np.array(np.broadcast_to(values, shape), dtype=float)
 
 
 def _step_depths(depth_mm) -> np.ndarray:
-    depth = np.atleast_1d(validation.finite("depth_mm", depth_mm))
+    depth = np.array(validation.finite("depth_mm", depth_mm), dtype=float, ndmin=1)
     if depth.ndim != 1 or depth.size == 0 or np.any(np.diff(depth) <= 0):
         raise ValueError("depth_mm must be a non-empty, strictly increasing 1-d sequence")
+    depth.setflags(write=False)
     return depth
 
 
@@ -632,25 +638,31 @@ class InsertionResponse:
         self._last = _last_step(last)
 
     def simulate(self, lateral_force_N, tip_force_N, shape_spacing_mm: float = 1.0) -> InsertionResult:
-        """Run the insertion with the guide force and signed tip force [N] at each step depth
-        (scalars, arrays like ``depth_mm`` or callables of the depth array)."""
+        """Run the insertion with the guide force and signed tip force [N] at each step depth.
+
+        The loads are scalars, arrays like ``depth_mm`` or callables of the depth array; arrays
+        may carry leading batch dimensions (e.g. ``(B, S)`` for ``B`` insertions at once), which
+        the result's ``tip_mm``, force and ``shape_u_mm`` arrays then carry too.
+        """
         depth = self.depth_mm
-        lateral = _load("lateral_force_N", lateral_force_N, depth)
-        tip_force = _load("tip_force_N", tip_force_N, depth)
+        lateral = _load("lateral_force_N", lateral_force_N, depth, batch=True)
+        tip_force = _load("tip_force_N", tip_force_N, depth, batch=True)
+        lateral, tip_force = np.broadcast_arrays(lateral, tip_force)
         spacing = float(validation.positive("shape_spacing_mm", shape_spacing_mm))
-        node_u = np.zeros(self._node_s.size)
+        node_u = np.zeros(lateral.shape[:-1] + self._node_s.shape)
         first = int(self._node[0])
         drive = self._lateral * lateral + self._tip * tip_force
-        for k, (history, load) in enumerate(zip(self._history, drive), start=first):
-            node_u[k] = (load + history[:k] @ node_u[:k]) / (1.0 - history[k])
+        for j, history in enumerate(self._history):
+            k = first + j
+            node_u[..., k] = (drive[..., j] + node_u[..., :k] @ history[:k]) / (1.0 - history[k])
         last = self._last
-        path = _path_at(self._points, node_u)
-        omega = last.omega(path)[0]
-        g = np.linalg.solve(last.phi[0], lateral[-1] * last.guide[0] + tip_force[-1] + omega)
+        omega = _path_at(self._points, node_u)[..., last.row] @ last.qw
+        rhs = lateral[..., -1:] * last.guide[0] + tip_force[..., -1:] + omega
+        g = np.linalg.solve(last.phi[0], rhs[..., None])[..., 0]
         length_mm = last.length[0] / MM
         z = np.linspace(0.0, length_mm, max(2, math.ceil(length_mm / spacing) + 1))
-        shape = _mode_values(z / length_mm, self._setup.modes) @ g / MM
-        return InsertionResult(depth, node_u[first:] / MM, lateral, tip_force, z, shape)
+        shape = g @ _mode_values(z / length_mm, self._setup.modes).T / MM
+        return InsertionResult(depth, node_u[..., first:] / MM, lateral, tip_force, z, shape)
 
 
 def _last_step(systems: _Systems) -> _Systems:
