@@ -50,11 +50,19 @@ Implementation notes and deviations from the printed thesis:
   ``w_j = int K t(z) q_j`` over that segment (``t`` the linear ramp from 0 to 1 along it). The
   spring force acts on the needle only (the path is the tissue's anchor, it is not varied with
   ``g``), so the matrix is not symmetric. The springs at the tip are thus unstretched, as for
-  tissue just cut. Halving the 1 mm step changes the final tip of a 140 mm insertion by about
-  0.05 mm (see tests/test_energy.py).
+  tissue just cut. The stepping is first order in the step: halving 1 mm steps moves the final
+  tip of an unsteered 140 mm insertion by 0.007 mm; each jump of a load (guide force switched on
+  or off, an instant rotation) adds an O(step) error because the path ramps over the step in
+  which the tip jumps (Table 6.1 scenario 3: 0.1 mm, halving with the step; tests/test_energy.py).
 * Integrals: Gauss-Legendre (2 points, exact for cubics) on every piece of the path cut by the
   layer boundaries, where the integrand is smooth; a piece is further split so that none is longer
-  than ``l / b_n`` at the depth where it enters the model (1 mm steps are never split).
+  than ``l / b_n`` at the depth where it enters the model (1 mm steps in the thesis geometries,
+  with the default modes, are not split).
+* Checks (tests/test_energy.py): against an independent finite-element beam the Table 6.1
+  scenario 1, 3 and 5 trajectories agree within 0.015 mm (8 modes); the Section 6.5 sensitivity
+  study is reproduced with c2 = c - c1 = 27 mm: F_l = -3.5 N from 10 mm reduces the final tip by
+  90.6 % (thesis ~90 %), -1.5 N from 10 mm by 38.8 % (~40 %), and from 60 mm by -1.4 to -3.2 %
+  (thesis: almost no reduction; here the tip even moves slightly further out).
 * Speed: a whole insertion's systems are assembled in one vectorised pass
   (:class:`InsertionResponse`). The tip is affine in the loads and in the earlier path, so with
   ``r_k = Phi_k^{-T} 1`` the tip at step ``k`` is
@@ -580,7 +588,10 @@ def _load(name: str, load, depth: np.ndarray, batch: bool = False) -> np.ndarray
     """A load per depth from a scalar, an array or a callable of the depth array; with ``batch``
     the array may have leading dimensions (one insertion per leading index)."""
     values = validation.finite(name, load(depth) if callable(load) else load)
-    shape = validation.same_shape(**{"depth_mm": depth, name: values})
+    try:
+        shape = np.broadcast_shapes(values.shape, depth.shape)
+    except ValueError:
+        shape = ()
     if shape[-1:] != depth.shape or (len(shape) > 1 and not batch):
         raise ValueError(f"{name} must be a scalar or an array like depth_mm {depth.shape}"
                          f"{' (with leading batch dimensions)' if batch else ''}, got {values.shape}")

@@ -1,0 +1,342 @@
+"""Sensor models of the simulated testbed: the base force/torque sensor and the guide force sensor.
+
+Both testbeds of the thesis carry a six-axis JR3 50M31A3-I25 force/torque sensor:
+
+* Section 2.1 (automatic insertion, Chapters 3 and 4): between the needle clamp and the rotation
+  motor. It reads the lateral shear forces and bending moments at the needle base. "The
+  force/torque sensor's data is filtered by a fourth order Butterworth low-pass filter with a
+  cut-off frequency of roughly 30 Hz."
+* Section 2.2 (semi-automated insertion, Chapters 5 to 8): at the base of the actuated needle
+  guide 2, where it measures the lateral force the guide exerts on the needle (the PID force
+  controller's feedback). The thesis names no filter for it.
+
+Sensor model
+------------
+Per sample ``k`` and channel ``i``: ``raw_i[k] = true_i[k] + sigma_i n_i[k]`` with independent
+standard normal ``n_i[k]`` (white, zero mean: a tared sensor has no bias), then
+``reading_i = H(raw_i)`` with the causal filter ``H`` (:class:`StreamingButterworth`) or no filter.
+
+Base sensor (Section 2.1). The true inputs are the tissue-load resultants about the clamp
+``F_b, M_b`` of :mod:`needlesim.conventions`, in both lateral planes. The sensor measures moments
+about its own centre, which sits ``c = 52.75 mm`` behind the clamp tip (Section 3.2.1), so its
+"true" moment channels are ``M_R = M_b + F_b c`` (the inverse of the thesis's correction
+``M_b = M_R - F_b c``). The reading therefore still needs that clamp-offset correction downstream
+(:func:`needlesim.models.quasistatic.clamp_moment`), exactly as on the real testbed. The noise is
+added to the sensor's own channels ``F`` and ``M_R``.
+
+Moment axes. Index ``x`` or ``y`` names the lateral plane of a pair ``(F, M)``: ``F_y, M_y`` lie in
+the ``y``-``z`` steering plane, ``F_x, M_x`` in the ``x``-``z`` plane, and each pair follows the
+sign rule of :mod:`needlesim.conventions` in its own plane: a lone point load ``P`` toward ``+y``
+(``+x``) at ``z`` gives ``F_y = P, M_y = P z`` (``F_x = P, M_x = P z``). For the right-handed frame
+of the conventions the physical torque vector about the reference point is therefore
+``tau = (-M_y, +M_x, .)``: ``M_x`` is the torque about the ``+y`` axis, ``M_y`` minus the torque
+about the ``+x`` axis. Using the plane-wise sign keeps ``M_R = M_b + F_b c`` identical in both
+planes and lets a planar model use either pair unchanged.
+
+Noise defaults. The thesis gives no sensor noise. The JR3 model code ``I25`` denotes a 25 lbf
+lateral force rating (about 111 N) with 25 lbf in (about 2.8 N m) moment rating; taking a raw,
+per-sample white-noise standard deviation of about 0.5 % of those ratings gives the defaults
+:data:`DEFAULT_NOISE_FORCE_N` = 0.55 N and :data:`DEFAULT_NOISE_MOMENT_NM` = 0.014 N m (ratings not
+stated in the thesis: an assumption from the vendor's model code). At 1 kHz the 30 Hz filter
+passes about 6 % of the white-noise power (noise bandwidth about 31 Hz of the 500 Hz Nyquist
+band), so the filtered reading's noise is about a quarter of the raw one (0.14 N, 0.0035 N m).
+
+Guide sensor (Section 2.2). Two lateral force channels ``(F_x, F_y)``, the force the guide exerts
+on the needle with the load sign of the conventions (the thesis's ``F_l = -2.5 N`` pushes toward
+``-y``); same noise model, optional filter.
+
+Filter. ``scipy.signal.butter(order, cutoff_hz, fs=sample_rate_hz, output="sos")`` (bilinear
+transform with pre-warping, so the digital response is exactly -3 dB at the cut-off) realised as
+a cascade of second-order sections in transposed direct form II, the form ``scipy.signal.sosfilt``
+uses; per section with input ``x`` and state ``(z0, z1)``::
+
+    y  = b0 x + z0
+    z0 = b1 x - a1 y + z1
+    z1 = b2 x - a2 y
+
+The per-sample path evaluates this recursion on Python floats (a few microseconds per call,
+about ten times faster than one ``sosfilt`` call per sample); the block path calls ``sosfilt``
+with the carried state and gives the same numbers as the per-sample path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import signal
+
+from needlesim import validation
+from needlesim.conventions import MM
+from needlesim.models.quasistatic import CLAMP_OFFSET_MM
+
+DEFAULT_NOISE_FORCE_N = 0.55
+"""Raw per-sample force noise (std), about 0.5 % of the JR3 50M31A3-I25's ~111 N rating."""
+
+DEFAULT_NOISE_MOMENT_NM = 0.014
+"""Raw per-sample moment noise (std), about 0.5 % of the JR3 50M31A3-I25's ~2.8 N m rating."""
+
+THESIS_FILTER = "thesis"
+"""``filter`` value selecting the Section 2.1 filter: 4th-order Butterworth, 30 Hz, at 1 kHz."""
+
+_SCALAR_TYPES = (float, int, np.floating, np.integer)
+
+
+def _check_finite_floats(name: str, values) -> list[float]:
+    out = [float(v) for v in values]
+    for v in out:
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {out}")
+    return out
+
+
+class StreamingButterworth:
+    """Causal Butterworth low-pass filter that keeps its state between calls.
+
+    ``order``: filter order (positive integer; the thesis uses 4). ``cutoff_hz``: -3 dB frequency
+    in Hz, below the Nyquist frequency ``sample_rate_hz / 2``. ``sample_rate_hz``: Hz.
+    ``channels``: number of independent signals filtered in parallel with the same coefficients.
+    The filter starts at rest (zero state); see :meth:`reset`.
+    """
+
+    def __init__(self, order=4, cutoff_hz=30.0, sample_rate_hz=1000.0, channels=1):
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1:
+            raise ValueError(f"order must be a positive integer, got {order!r}")
+        if isinstance(channels, bool) or not isinstance(channels, (int, np.integer)) or channels < 1:
+            raise ValueError(f"channels must be a positive integer, got {channels!r}")
+        fs = float(validation.positive("sample_rate_hz", sample_rate_hz))
+        fc = float(validation.positive("cutoff_hz", cutoff_hz))
+        if not fc < 0.5 * fs:
+            raise ValueError(f"cutoff_hz must be < sample_rate_hz / 2 = {0.5 * fs!r} Hz, got {fc!r}")
+        self.order = int(order)
+        self.cutoff_hz = fc
+        self.sample_rate_hz = fs
+        self.channels = int(channels)
+        self._sos = signal.butter(self.order, fc, fs=fs, output="sos")
+        self._coefficients = tuple(
+            (float(b0), float(b1), float(b2), float(a1), float(a2))
+            for b0, b1, b2, _, a1, a2 in self._sos
+        )
+        self._zi_unit = signal.sosfilt_zi(self._sos)  # steady state for a unit constant input
+        self.reset()
+
+    @property
+    def sos(self) -> np.ndarray:
+        """Second-order sections ``(n_sections, 6)``, rows ``[b0, b1, b2, 1, a1, a2]`` (a copy)."""
+        return self._sos.copy()
+
+    @property
+    def state(self) -> np.ndarray:
+        """Current filter state ``(n_sections, 2, channels)`` (the ``sosfilt`` ``zi`` layout, a copy)."""
+        return np.array(self._state, dtype=float).transpose(1, 2, 0)
+
+    def reset(self, initial_value=None) -> None:
+        """Restart the filter.
+
+        ``initial_value=None``: zero state (the filter has seen only zeros). A scalar or one value
+        per channel: the steady state for that constant input (``scipy.signal.sosfilt_zi``), so a
+        constant input equal to it passes without a start-up transient. Same unit as the signal.
+        """
+        if initial_value is None:
+            level = np.zeros(self.channels)
+        else:
+            level = validation.finite("initial_value", initial_value)
+            if level.shape not in ((), (self.channels,)):
+                raise ValueError(
+                    f"initial_value must be a scalar or have shape ({self.channels},), got shape {level.shape}")
+            level = np.broadcast_to(level, (self.channels,))
+        self._state = [
+            [[float(z0 * v), float(z1 * v)] for z0, z1 in self._zi_unit] for v in level
+        ]
+
+    def update(self, sample):
+        """Filter one sample of every channel and return the filtered sample.
+
+        ``sample``: a scalar (only when ``channels == 1``; a float comes back) or a sequence of
+        ``channels`` values (an array of shape ``(channels,)`` comes back).
+        """
+        scalar = isinstance(sample, _SCALAR_TYPES) or np.ndim(sample) == 0
+        if scalar:
+            if self.channels != 1:
+                raise ValueError(f"sample must have {self.channels} values, got a scalar")
+            values = _check_finite_floats("sample", (sample,))
+        else:
+            if (isinstance(sample, np.ndarray) and sample.ndim != 1) or len(sample) != self.channels:
+                raise ValueError(
+                    f"sample must have shape ({self.channels},), got shape {np.shape(sample)}")
+            try:
+                values = _check_finite_floats("sample", sample)
+            except TypeError:
+                raise ValueError(
+                    f"sample must have shape ({self.channels},), got {sample!r}") from None
+        coefficients = self._coefficients
+        out = []
+        for x, sections in zip(values, self._state):
+            for z, (b0, b1, b2, a1, a2) in zip(sections, coefficients):
+                y = b0 * x + z[0]
+                z[0] = b1 * x - a1 * y + z[1]
+                z[1] = b2 * x - a2 * y
+                x = y
+            out.append(x)
+        return out[0] if scalar else np.array(out)
+
+    def process(self, block):
+        """Filter a block of consecutive samples; the same result as :meth:`update` on each row.
+
+        ``block``: shape ``(n,)`` when ``channels == 1``, or ``(n, channels)``. Returns an array of
+        the same shape; the state carries over to the next call.
+        """
+        x = validation.finite("block", block)
+        if x.ndim == 1 and self.channels == 1:
+            zi = self.state[:, :, 0]
+        elif x.ndim == 2 and x.shape[1] == self.channels:
+            zi = self.state
+        else:
+            expected = "(n,) or (n, 1)" if self.channels == 1 else f"(n, {self.channels})"
+            raise ValueError(f"block must have shape {expected}, got shape {x.shape}")
+        y, zf = signal.sosfilt(self._sos, x, axis=0, zi=zi)
+        if zf.ndim == 2:
+            zf = zf[:, :, None]
+        self._state = zf.transpose(2, 0, 1).tolist()
+        return y
+
+
+class _NoisySensor:
+    """Shared core: seeded white Gaussian noise of per-channel std, then an optional filter."""
+
+    def __init__(self, noise_std, filter, seed, default_filter_channels):
+        if isinstance(filter, str) and filter == THESIS_FILTER:
+            filter = StreamingButterworth(channels=default_filter_channels)
+        elif filter is not None:
+            if not isinstance(filter, StreamingButterworth):
+                raise ValueError(
+                    f"filter must be None, {THESIS_FILTER!r} or a StreamingButterworth, got {filter!r}")
+            if filter.channels != len(noise_std):
+                raise ValueError(
+                    f"filter must have channels={len(noise_std)}, got channels={filter.channels}")
+        self.filter = filter
+        self._noise_std = np.array(noise_std, dtype=float)
+        self._seed_sequence = self._seed_sequence_for(seed)
+        self.reset()
+
+    @staticmethod
+    def _seed_sequence_for(seed) -> np.random.SeedSequence:
+        if seed is not None and (
+                isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}")
+        return np.random.SeedSequence(seed)
+
+    def reset(self, seed=None) -> None:
+        """Restart the noise stream and put the filter at rest (zero load, as after taring).
+
+        ``seed=None`` replays the stream of the current seed (the constructor's, or the last one
+        given here; with no seed ever given, the entropy drawn at construction); an integer
+        ``>= 0`` starts the stream of that seed.
+        """
+        if seed is not None:
+            self._seed_sequence = self._seed_sequence_for(seed)
+        self._rng = np.random.default_rng(self._seed_sequence)
+        if self.filter is not None:
+            self.filter.reset()
+        self._raw = None
+
+    def _sense(self, true: np.ndarray) -> np.ndarray:
+        """``true`` of shape ``(channels,)`` or ``(n, channels)``: add noise, store raw, filter."""
+        raw = true + self._noise_std * self._rng.standard_normal(true.shape)
+        self._raw = raw
+        if self.filter is None:
+            return raw.copy()
+        if raw.ndim == 1:
+            return self.filter.update(raw)
+        return self.filter.process(raw)
+
+
+def _lateral_pair(name: str, value) -> np.ndarray:
+    array = validation.finite(name, value)
+    if array.ndim not in (1, 2) or array.shape[-1] != 2:
+        raise ValueError(f"{name} must have shape (2,) or (n, 2) for the (x, y) axes, got shape {array.shape}")
+    return array
+
+
+class ForceTorqueSensor:
+    """The base force/torque sensor of Section 2.1 (lateral channels), as the real one reports.
+
+    ``noise_force_N`` / ``noise_moment_Nm``: raw per-sample noise std of the force (N) and moment
+    (N m) channels (>= 0; defaults in the module docstring). ``offset_mm``: sensor centre to clamp
+    tip, ``c`` (mm, Section 3.2.1). ``filter``: ``"thesis"`` (a fresh 4-channel 4th-order 30 Hz
+    Butterworth at 1 kHz, Section 2.1), ``None`` (no filter) or a 4-channel
+    :class:`StreamingButterworth` (channel order ``F_x, F_y, M_x, M_y``). ``seed``: noise seed
+    (non-negative integer) or ``None``. One :meth:`measure` call per sample period of the filter.
+    """
+
+    def __init__(self, noise_force_N=DEFAULT_NOISE_FORCE_N, noise_moment_Nm=DEFAULT_NOISE_MOMENT_NM,
+                 offset_mm=CLAMP_OFFSET_MM, filter=THESIS_FILTER, seed=None):
+        force_std = float(validation.nonnegative("noise_force_N", noise_force_N))
+        moment_std = float(validation.nonnegative("noise_moment_Nm", noise_moment_Nm))
+        self.offset_mm = float(validation.nonnegative("offset_mm", offset_mm))
+        self._offset_m = self.offset_mm * MM
+        self._core = _NoisySensor((force_std, force_std, moment_std, moment_std), filter, seed, 4)
+
+    @property
+    def filter(self) -> StreamingButterworth | None:
+        """The filter in use (``None``: unfiltered)."""
+        return self._core.filter
+
+    def reset(self, seed=None) -> None:
+        """Restart noise and filter; ``seed`` as in the constructor (``None``: replay the current one)."""
+        self._core.reset(seed)
+
+    def measure(self, force_N, moment_Nm):
+        """Return the filtered reading ``(F, M_R)`` for the true clamp resultants ``(F_b, M_b)``.
+
+        ``force_N``: ``F_b = (F_x, F_y)`` in N; ``moment_Nm``: ``M_b = (M_x, M_y)`` about the clamp
+        in N m (plane-wise signs, module docstring). Shape ``(2,)`` for one sample or ``(n, 2)``
+        for ``n`` consecutive samples. Returns the force (N) and the moment about the sensor
+        centre (N m), each of the input's shape; apply ``M_b = M_R - F c`` to recover clamp
+        moments.
+        """
+        F = _lateral_pair("force_N", force_N)
+        M = _lateral_pair("moment_Nm", moment_Nm)
+        if F.shape != M.shape:
+            raise ValueError(f"force_N and moment_Nm must have the same shape, got {F.shape} and {M.shape}")
+        reading = self._core._sense(np.concatenate((F, M + F * self._offset_m), axis=-1))
+        return reading[..., :2], reading[..., 2:]
+
+    @property
+    def raw(self):
+        """The last noisy reading before the filter, ``(F, M_R)`` as :meth:`measure` returns it
+        (``None`` before the first measurement)."""
+        raw = self._core._raw
+        return None if raw is None else (raw[..., :2].copy(), raw[..., 2:].copy())
+
+
+class GuideForceSensor:
+    """The force sensor at the actuated needle guide of Section 2.2: lateral force ``(F_x, F_y)``.
+
+    ``noise_N``: raw per-sample noise std (N, >= 0). ``filter``: ``None`` (default; the thesis
+    names none), ``"thesis"`` (the 30 Hz Butterworth of Section 2.1 on both axes) or a 2-channel
+    :class:`StreamingButterworth`. ``seed``: as for :class:`ForceTorqueSensor`.
+    """
+
+    def __init__(self, noise_N=DEFAULT_NOISE_FORCE_N, filter=None, seed=None):
+        std = float(validation.nonnegative("noise_N", noise_N))
+        self._core = _NoisySensor((std, std), filter, seed, 2)
+
+    @property
+    def filter(self) -> StreamingButterworth | None:
+        """The filter in use (``None``: unfiltered)."""
+        return self._core.filter
+
+    def reset(self, seed=None) -> None:
+        """Restart noise and filter; ``seed`` as in the constructor (``None``: replay the current one)."""
+        self._core.reset(seed)
+
+    def measure(self, force_N) -> np.ndarray:
+        """Reading for the true guide force ``force_N`` (N, shape ``(2,)`` or ``(n, 2)``); same shape."""
+        return self._core._sense(_lateral_pair("force_N", force_N))
+
+    @property
+    def raw(self) -> np.ndarray | None:
+        """The last noisy reading before the filter (``None`` before the first measurement)."""
+        raw = self._core._raw
+        return None if raw is None else raw.copy()

@@ -1,0 +1,502 @@
+"""Tests of needlesim.models.energy (thesis Chapter 6, Section 6.2, and Section 7.1.2).
+
+References, none produced by the code under test:
+
+* an independent Euler-Bernoulli finite-element beam written here (Hermite cubic elements of at
+  most 1 mm, clamped at the template, springs over the inserted part tied to the same piecewise-
+  linear tip path with the same newest-segment rule, point loads at the guide and the tip); its
+  mesh convergence is checked below;
+* the textbook cantilever with point loads, ``P a^2 (3z - a) / 6EI`` (K = 0, one step);
+* the clamped-free modes as printed in thesis (6.9)/(6.10), with the textbook eigenvalues, and
+  numerical quadrature of their products;
+* the Section 6.5 sensitivity figures published in the thesis text (Fig. 6.7b discussion).
+"""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from needlesim.models.energy import (DEFAULT_N_MODES, InsertionModel, InsertionResponse,
+                                     bordered_solve, cantilever_eigenvalues, cantilever_modes,
+                                     identify_tip_force, insertion_depths, simulate_insertion,
+                                     strain_integrals)
+from needlesim.models.profiles import bevel_sign, lateral_force_profile
+
+EI = 0.01572  # N m^2, 18G needle (thesis Section 3.2.2)
+
+# Thesis Section 6.3.1 / Table 6.1: c = 36 mm (scenarios 1-4) or 42 mm (5-6), c1 = 9 mm, so the
+# guide sits at c2 = c - c1; K = 16.24 kPa and F_t = 0.29 N (single layer, Fig. 6.2c / 6.3a);
+# K1 = 21.59 kPa to 50 mm, K2 = 13.36 kPa beyond, F_t = 0.33 N (two layers, Fig. 6.3b).
+SINGLE = dict(tissue_mm=36.0, guide_mm=27.0, layers=16.24)
+TWO_LAYER = dict(tissue_mm=42.0, guide_mm=33.0, layers=[(0.0, 21.59), (50.0, 13.36)])
+FT_SINGLE, FT_TWO = 0.29, 0.33
+DEPTH = insertion_depths(140.0)  # 1 mm steps to 140 mm
+
+
+def scenario_3_loads(depth):
+    """Table 6.1 scenario 3: F_l = -2.5 N from 20 mm, removed at 100 mm, rotation at 100 mm."""
+    return lateral_force_profile(depth, [(20.0, 100.0, -2.5)]), FT_SINGLE * bevel_sign(depth, [100.0])
+
+
+# ------------------------------------------------------------------- finite-element reference
+
+_GP, _GW = np.polynomial.legendre.leggauss(4)
+_GP, _GW = 0.5 * (_GP + 1.0), 0.5 * _GW
+
+
+def _hermite(xi, h):
+    """Hermite cubic shape functions (w1, theta1, w2, theta2) at xi in [0, 1], element length h."""
+    xi, h = np.broadcast_arrays(xi, h)
+    return np.stack([1 - 3 * xi**2 + 2 * xi**3, h * (xi - 2 * xi**2 + xi**3),
+                     3 * xi**2 - 2 * xi**3, h * (-xi**2 + xi**3)], axis=-1)
+
+
+def _banded_solve(matrix, rhs):
+    rows, cols = np.nonzero(matrix)
+    lower, upper = int(np.max(rows - cols)), int(np.max(cols - rows))
+    n = matrix.shape[0]
+    banded = np.zeros((lower + upper + 1, n))
+    for k in range(-lower, upper + 1):
+        if k >= 0:
+            banded[upper - k, k:] = np.diagonal(matrix, k)
+        else:
+            banded[upper - k, :n + k] = np.diagonal(matrix, k)
+    return scipy.linalg.solve_banded((lower, upper), banded, rhs)
+
+
+class FEBeam:
+    """Euler-Bernoulli FE beam in SI, clamped at z = 0, tissue springs tied to the tip path."""
+
+    def __init__(self, tissue_mm, guide_mm, layers, pre_insertion_mm=0.0, element_mm=1.0):
+        layers = [(0.0, layers)] if np.ndim(layers) == 0 else layers
+        self.c, self.c2 = tissue_mm * 1e-3, guide_mm * 1e-3
+        self.starts = np.array([a for a, _ in layers]) * 1e-3
+        self.K = np.array([b for _, b in layers]) * 1e3
+        self.h = element_mm * 1e-3
+        self.path_s, self.path_u = [0.0], [0.0]
+        if pre_insertion_mm > 0:
+            self.path_s.append(pre_insertion_mm * 1e-3)
+            self.path_u.append(0.0)
+
+    def _mesh(self, s_new):
+        s_nodes = np.array(self.path_s + [s_new])
+        tissue = np.union1d(s_nodes, self.starts[(self.starts > 0) & (self.starts < s_new)])
+        breaks = np.concatenate(([0.0, self.c2], self.c + tissue))
+        pieces = [np.linspace(a, b, max(1, math.ceil((b - a) / self.h - 1e-9)) + 1)
+                  for a, b in zip(breaks[:-1], breaks[1:]) if b > a]
+        return np.unique(np.concatenate(pieces)), s_nodes
+
+    def _system(self, s_new, tip_force):
+        z, s_nodes = self._mesh(s_new)
+        nodes, ndof = z.size, 2 * z.size
+        za, h = z[:-1], np.diff(z)
+        element = np.arange(nodes - 1)
+        dofs = np.stack([2 * element, 2 * element + 1, 2 * element + 2, 2 * element + 3], axis=1)
+        base = np.array([[12, 6, -12, 6], [6, 4, -6, 2], [-12, -6, 12, -6], [6, 2, -6, 4]], float)
+        powers = np.array([[0, 1, 0, 1], [1, 2, 1, 2], [0, 1, 0, 1], [1, 2, 1, 2]])
+        stiffness = (EI / h**3)[:, None, None] * base * h[:, None, None] ** powers
+        mid = za + 0.5 * h - self.c
+        layer = np.clip(np.searchsorted(self.starts, mid, side="right") - 1, 0, None)
+        k_el = np.where(mid > 0, self.K[layer], 0.0)
+        shape = _hermite(_GP[None, :], h[:, None])
+        stiffness += (k_el * h)[:, None, None] * np.einsum("g,ega,egb->eab", _GW, shape, shape)
+        seg = np.clip(np.searchsorted(s_nodes, mid, side="right") - 1, 0, s_nodes.size - 2)
+        tau = (za[:, None] + h[:, None] * _GP - self.c - s_nodes[seg][:, None]) \
+            / (s_nodes[seg + 1] - s_nodes[seg])[:, None]
+        u_nodes = np.array(self.path_u + [0.0])  # the new tip enters through the coupling below
+        newest = seg == s_nodes.size - 2
+        path = (1 - tau) * u_nodes[seg][:, None] + tau * u_nodes[seg + 1][:, None]
+        force = (k_el * h)[:, None] * np.einsum("g,ega,eg->ea", _GW, shape, path)
+        coupling = (k_el * h * newest)[:, None] * np.einsum("g,ega,eg->ea", _GW, shape, tau)
+        matrix, rhs = np.zeros((ndof, ndof)), np.zeros(ndof)
+        np.add.at(matrix, (dofs[:, :, None], dofs[:, None, :]), stiffness)
+        np.add.at(rhs, dofs, force)
+        tip_dof = ndof - 2
+        np.add.at(matrix, (dofs, np.full_like(dofs, tip_dof)), -coupling)
+        rhs[tip_dof] += tip_force
+        guide_dof = 2 * int(np.argmin(np.abs(z - self.c2)))
+        free = np.arange(2, ndof)  # clamped: w(0) = w'(0) = 0
+        return matrix[np.ix_(free, free)], rhs[free], guide_dof - 2, tip_dof - 2
+
+    def solve(self, s_new, lateral, tip_force):
+        """Tip deflection [m] at the new depth s_new [m]."""
+        matrix, rhs, guide, tip = self._system(s_new, tip_force)
+        rhs[guide] += lateral
+        return _banded_solve(matrix, rhs)[tip]
+
+    def lateral_force_for_tip(self, s_new, tip_force, tip):
+        """The FE beam's own guide force [N] giving the tip ``tip`` [m] at s_new."""
+        matrix, rhs, guide, tip_dof = self._system(s_new, tip_force)
+        n = rhs.size
+        bordered = np.zeros((n + 1, n + 1))
+        bordered[:n, :n] = matrix
+        bordered[guide, n] = -1.0
+        bordered[n, tip_dof] = 1.0
+        return np.linalg.solve(bordered, np.append(rhs, tip))[n]
+
+    def step(self, s_new, lateral, tip_force):
+        tip = self.solve(s_new, lateral, tip_force)
+        self.path_s.append(s_new)
+        self.path_u.append(tip)
+        return tip
+
+
+def fe_insertion(depth_mm, lateral, tip_force, tissue_mm, guide_mm, layers, **options):
+    beam = FEBeam(tissue_mm, guide_mm, layers, **options)
+    lateral, tip_force = np.broadcast_to(lateral, depth_mm.shape), np.broadcast_to(tip_force, depth_mm.shape)
+    return np.array([beam.step(d * 1e-3, f, t) for d, f, t in zip(depth_mm, lateral, tip_force)]) * 1e3
+
+
+@pytest.fixture(scope="module")
+def fe_scenario_1():
+    return fe_insertion(DEPTH, 0.0, FT_SINGLE, **SINGLE)
+
+
+@pytest.fixture(scope="module")
+def fe_scenario_3():
+    return fe_insertion(DEPTH, *scenario_3_loads(DEPTH), **SINGLE)
+
+
+def test_fe_reference_is_mesh_converged():
+    depth = insertion_depths(60.0)
+    coarse = fe_insertion(depth, -1.0, FT_SINGLE, **SINGLE)
+    fine = fe_insertion(depth, -1.0, FT_SINGLE, **SINGLE, element_mm=0.25)
+    assert np.max(np.abs(coarse - fine)) < 1e-4
+
+
+# ------------------------------------------------------------------------ against the FE beam
+
+
+def test_scenario_1_matches_fe(fe_scenario_1):
+    result = simulate_insertion(DEPTH, 0.0, FT_SINGLE, **SINGLE)
+    assert np.max(np.abs(result.tip_mm - fe_scenario_1)) < 0.1
+    assert result.tip_mm[-1] > 5.0  # the bevel alone deflects the needle toward +y by ~12 mm
+
+
+def test_scenario_3_matches_fe_with_both_apis(fe_scenario_3):
+    lateral, tip_force = scenario_3_loads(DEPTH)
+    result = simulate_insertion(DEPTH, lateral, tip_force, **SINGLE)
+    assert np.max(np.abs(result.tip_mm - fe_scenario_3)) < 0.1
+    model = InsertionModel(**SINGLE)
+    stepped = [model.step(d, f, t) for d, f, t in zip(DEPTH, lateral, tip_force)]
+    assert np.max(np.abs(np.array(stepped) - fe_scenario_3)) < 0.1
+
+
+def test_scenario_5_two_layers_matches_fe():
+    fe = fe_insertion(DEPTH, 0.0, FT_TWO, **TWO_LAYER)
+    result = simulate_insertion(DEPTH, 0.0, FT_TWO, **TWO_LAYER)
+    assert np.max(np.abs(result.tip_mm - fe)) < 0.1
+
+
+def test_layer_boundary_inside_coarse_steps_and_pre_insertion_match_fe():
+    depth = insertion_depths(140.0, 3.0, start_mm=10.0)  # nodes 13, 16, ..., 49, 52: 50 inside
+    lateral = lateral_force_profile(depth, [(20.0, 80.0, -2.0)])
+    fe = fe_insertion(depth, lateral, FT_TWO, **TWO_LAYER, pre_insertion_mm=10.0)
+    result = simulate_insertion(depth, lateral, FT_TWO, **TWO_LAYER, pre_insertion_mm=10.0)
+    assert np.max(np.abs(result.tip_mm - fe)) < 0.1
+
+
+def test_final_shape_matches_fe_beam_shape(fe_scenario_1):
+    # The final shape's tip is the last trajectory point, and a clamp at the template: u(0) = 0.
+    result = simulate_insertion(DEPTH, 0.0, FT_SINGLE, **SINGLE)
+    assert result.shape_z_mm[-1] == pytest.approx(36.0 + 140.0)
+    assert result.shape_u_mm[-1] == pytest.approx(fe_scenario_1[-1], abs=0.1)
+    assert result.shape_u_mm[0] == pytest.approx(0.0, abs=1e-12)
+
+
+# ---------------------------------------------------------------------------- closed form
+
+
+def test_without_tissue_one_step_is_a_cantilever_with_point_loads():
+    model = InsertionModel(36.0, 27.0, 0.0)
+    model.step(50.0, -1.0, 0.3)
+    z = np.linspace(0.0, 86.0, 12)
+
+    def cantilever(force, at_mm):
+        a, zz = at_mm * 1e-3, z * 1e-3
+        u = np.where(zz >= a, force * a**2 * (3 * zz - a), force * zz**2 * (3 * a - zz)) / (6 * EI)
+        return u * 1e3
+
+    reference = cantilever(-1.0, 27.0) + cantilever(0.3, 86.0)
+    assert np.max(np.abs(model.shape(z) - reference)) < 1e-3 * np.max(np.abs(reference))
+    assert model.tip_mm == pytest.approx(reference[-1], rel=1e-3)
+
+
+# ------------------------------------------------------------------------------ convergence
+
+
+@pytest.mark.parametrize("steered", [False, True])
+def test_default_mode_count_is_converged(steered):
+    """Adding two modes moves the final tip by <= 0.05 mm. Measured (final tip, mm): unsteered
+    n = 4, 6, 8, 10: 11.760, 11.828, 11.844, 11.850; scenario 3: 0.446, 0.395, 0.396, 0.397."""
+    loads = scenario_3_loads(DEPTH) if steered else (0.0, FT_SINGLE)
+    tips = {n: simulate_insertion(DEPTH, *loads, **SINGLE, n_modes=n).tip_mm[-1]
+            for n in (DEFAULT_N_MODES, DEFAULT_N_MODES + 2)}
+    assert abs(tips[DEFAULT_N_MODES + 2] - tips[DEFAULT_N_MODES]) <= 0.05
+
+
+def test_too_few_modes_fail_the_convergence_criterion():
+    tips = [simulate_insertion(DEPTH, 0.0, FT_SINGLE, **SINGLE, n_modes=n).tip_mm[-1] for n in (2, 4)]
+    assert abs(tips[1] - tips[0]) > 0.05
+
+
+def test_halving_the_step_changes_the_final_tip_little():
+    """First order in the step. Unsteered, 1 -> 0.5 mm moves the final tip by ~0.007 mm; with the
+    scenario 3 load jumps (F_l on and off, an instant rotation) by ~0.1 mm of the 11.8 mm that
+    steering removes, and the change halves with the step."""
+    finals = {}
+    for step in (1.0, 0.5, 0.25):
+        depth = insertion_depths(140.0, step)
+        finals[step] = (simulate_insertion(depth, 0.0, FT_SINGLE, **SINGLE).tip_mm[-1],
+                        simulate_insertion(depth, *scenario_3_loads(depth), **SINGLE).tip_mm[-1])
+    unsteered = [finals[s][0] for s in (1.0, 0.5, 0.25)]
+    steered = [finals[s][1] for s in (1.0, 0.5, 0.25)]
+    assert abs(unsteered[1] - unsteered[0]) < 0.02
+    assert abs(steered[1] - steered[0]) < 0.15
+    assert abs(steered[2] - steered[1]) < 0.7 * abs(steered[1] - steered[0])
+
+
+# --------------------------------------------------------------------- thesis Section 6.5
+
+
+def test_section_6_5_sensitivity_reductions():
+    """Thesis Section 6.5 / Fig. 6.7b: with F_l held from d_l to 140 mm, the final tip falls by
+    ~90 % for -3.5 N from 10 mm, ~40 % for -1.5 N from 10 mm, and almost not at all from 60 mm,
+    versus the unsteered insertion. Measured: 90.6 %, 38.8 %, and -1.4 to -3.2 % from 60 mm."""
+    response = InsertionResponse(DEPTH, **SINGLE)
+    unsteered = response.simulate(0.0, FT_SINGLE).tip_mm[-1]
+    forces, starts = (-1.5, -2.5, -3.5), (10.0, 15.0, 20.0, 30.0, 40.0, 50.0, 60.0)
+    lateral = np.array([[lateral_force_profile(DEPTH, [(d, None, f)]) for d in starts] for f in forces])
+    final = response.simulate(lateral, FT_SINGLE).tip_mm[..., -1]
+    reduction = 100.0 * (1.0 - final / unsteered)
+    assert reduction[2, 0] == pytest.approx(90.0, abs=5.0)
+    assert reduction[0, 0] == pytest.approx(40.0, abs=5.0)
+    assert np.all(np.abs(reduction[:, -1]) < 5.0)
+    assert np.all(np.diff(reduction, axis=1) < 0)  # the reduction declines with d_l
+    assert np.all(np.diff(reduction[:, :-1], axis=0) > 0)  # and grows with |F_l| (d_l <= 50 mm)
+
+
+# ------------------------------------------------------------ identification and inverse model
+
+
+def test_tip_force_identified_from_fe_trajectory(fe_scenario_1, fe_scenario_3):
+    estimate = identify_tip_force(DEPTH, fe_scenario_1, **SINGLE)
+    assert estimate.mean_N == pytest.approx(FT_SINGLE, rel=0.01)
+    beyond = DEPTH >= 30.0
+    assert np.allclose(estimate.tip_force_N[beyond], FT_SINGLE, rtol=0.01)
+
+    lateral, tip_force = scenario_3_loads(DEPTH)
+    signs = bevel_sign(DEPTH, [100.0])
+    steered = identify_tip_force(DEPTH, fe_scenario_3, **SINGLE, lateral_force_N=lateral,
+                                 bevel_sign=signs, from_depth_mm=50.0, to_depth_mm=120.0)
+    assert steered.mean_N == pytest.approx(FT_SINGLE, rel=0.01)
+    assert np.allclose(steered.tip_force_N, FT_SINGLE, rtol=0.01)
+    assert (steered.from_depth_mm, steered.to_depth_mm) == (50.0, 120.0)
+
+
+def test_tip_force_identification_with_surface_sample_and_wrong_force_is_detected(fe_scenario_1):
+    depth = np.concatenate(([0.0], DEPTH))
+    tip = np.concatenate(([0.0], fe_scenario_1))
+    estimate = identify_tip_force(depth, tip, **SINGLE)
+    assert math.isnan(estimate.tip_force_N[0])
+    assert estimate.mean_N == pytest.approx(FT_SINGLE, rel=0.01)
+    # a trajectory made with a larger tip force identifies as a larger force
+    stronger = fe_insertion(DEPTH[:60], 0.0, 0.4, **SINGLE)
+    assert identify_tip_force(DEPTH[:60], stronger, **SINGLE).mean_N == pytest.approx(0.4, rel=0.01)
+
+
+def test_inverse_model_gives_the_force_the_fe_beam_needs():
+    beam = FEBeam(**SINGLE)
+    for d in DEPTH[:40]:
+        beam.step(d * 1e-3, 0.0, FT_SINGLE)
+    model = InsertionModel(**SINGLE)
+    model.reset(path_depth_mm=np.array(beam.path_s) * 1e3, path_tip_mm=np.array(beam.path_u) * 1e3)
+    for depth, desired in ((41.0, 0.0), (45.0, -0.5)):
+        force = float(model.lateral_force_for_tip(depth, desired, FT_SINGLE))
+        fe_force = beam.lateral_force_for_tip(depth * 1e-3, FT_SINGLE, desired * 1e-3)
+        assert force == pytest.approx(fe_force, rel=0.005)
+        reached = beam.solve(depth * 1e-3, force, FT_SINGLE) * 1e3
+        assert reached == pytest.approx(desired, abs=0.01)
+    assert model.depth_mm == 40.0  # nothing committed
+    forces = model.lateral_force_for_tip(41.0, np.array([0.0, 0.5]), FT_SINGLE)
+    assert forces.shape == (2,) and forces[1] > forces[0]
+
+
+def test_one_step_tip_force_identification_inverts_the_fe_step():
+    beam = FEBeam(**SINGLE)
+    for d in DEPTH[:30]:
+        beam.step(d * 1e-3, -1.0, 0.25)
+    tip = beam.solve(31e-3, -1.0, 0.25) * 1e3
+    model = InsertionModel(**SINGLE)
+    model.reset(path_depth_mm=np.array(beam.path_s) * 1e3, path_tip_mm=np.array(beam.path_u) * 1e3)
+    assert float(model.tip_force_for_tip(31.0, tip, -1.0)) == pytest.approx(0.25, rel=0.01)
+
+
+def test_bordered_solve_against_dense_elimination():
+    rng = np.random.default_rng(1)
+    matrix = rng.normal(size=(5, 5)) + 5 * np.eye(5)
+    rhs, direction, tip = rng.normal(size=5), rng.normal(size=5), 0.7
+    g, load = bordered_solve(matrix, rhs, direction, tip)
+    # closed form: g = A^-1 (rhs + load b), 1^T g = tip
+    a_rhs, a_b = np.linalg.solve(matrix, rhs), np.linalg.solve(matrix, direction)
+    expected = (tip - a_rhs.sum()) / a_b.sum()
+    assert load == pytest.approx(expected)
+    assert g == pytest.approx(a_rhs + expected * a_b)
+
+
+# ------------------------------------------------------------------------------------ modes
+
+# Textbook clamped-free eigenvalues (Blevins, Formulas for Natural Frequency, Table 8-1).
+TEXTBOOK_BETA = [1.87510407, 4.69409113, 7.85475744, 10.99554073, 14.13716839, 17.27875953]
+
+
+def printed_mode(x, beta, derivative=0):
+    """Thesis (6.9)/(6.10), with the printed gamma and kappa, differentiated analytically."""
+    gamma = (np.sin(beta) + np.sinh(beta)) / (np.cos(beta) + np.cosh(beta))
+    kappa = np.sin(beta) - np.sinh(beta) - gamma * (np.cos(beta) - np.cosh(beta))
+    b = beta * x
+    terms = [(np.sin(b), np.sinh(b), np.cos(b), np.cosh(b)),
+             (np.cos(b), np.cosh(b), -np.sin(b), np.sinh(b)),
+             (-np.sin(b), np.sinh(b), -np.cos(b), np.cosh(b))][derivative]
+    return beta**derivative * (terms[0] - terms[1] - gamma * (terms[2] - terms[3])) / kappa
+
+
+def test_eigenvalues_are_the_roots_not_the_printed_1_857():
+    beta = cantilever_eigenvalues(6)
+    assert beta == pytest.approx(TEXTBOOK_BETA, abs=1e-7)
+    assert abs(beta[0] - 1.857) > 0.01  # the thesis's printed beta_1 is a typo
+    many = cantilever_eigenvalues(40)  # cos b cosh b = -1, in its well-conditioned form
+    assert np.all(np.abs(np.cos(many) + 1.0 / np.cosh(many)) < 1e-13)
+    assert np.all(np.abs(many - (np.arange(1, 41) - 0.5) * np.pi) < 0.31)
+    assert np.all(np.diff(many) > 2.5)  # one root per interval, none skipped
+
+
+def test_modes_equal_the_printed_form_and_are_orthogonal():
+    x_gauss, w_gauss = np.polynomial.legendre.leggauss(80)
+    x, w = 0.5 * (x_gauss + 1.0), 0.5 * w_gauss
+    for derivative in (0, 1, 2):
+        printed = np.stack([printed_mode(x, b, derivative) for b in TEXTBOOK_BETA], axis=-1)
+        assert np.allclose(cantilever_modes(x, 6, derivative), printed, atol=1e-6)
+    second = np.stack([printed_mode(x, b, 2) for b in TEXTBOOK_BETA], axis=-1)
+    quadrature = (second * w[:, None]).T @ second
+    assert np.allclose(strain_integrals(6), quadrature, rtol=1e-6, atol=1e-6 * quadrature.max())
+    assert np.max(np.abs(quadrature - np.diag(np.diag(quadrature)))) < 1e-6 * quadrature.max()
+
+
+def test_modes_are_normalised_and_stable_for_many_modes():
+    n = 60
+    ends = cantilever_modes(np.array([0.0, 1.0]), n)
+    assert np.allclose(ends[1], 1.0) and np.allclose(ends[0], 0.0, atol=1e-12)
+    assert np.allclose(cantilever_modes(np.array([0.0]), n, 1), 0.0, atol=1e-10)
+    # free end: no moment, no shear (relative to the mode's scale b^2, b^3)
+    beta = cantilever_eigenvalues(n)
+    assert np.all(np.abs(cantilever_modes(np.array([1.0]), n, 2)[0]) < 1e-8 * beta**2)
+    assert np.all(np.abs(cantilever_modes(np.array([1.0]), n, 3)[0]) < 1e-8 * beta**3)
+    x = np.linspace(0.0, 1.0, 2001)
+    values = cantilever_modes(x, n)
+    assert np.all(np.isfinite(values)) and np.max(np.abs(values)) < 1.5
+    # orthogonality of the high modes, by quadrature on a fine grid (trapezoid on the curvature)
+    curvature = cantilever_modes(x, n, 2)[:, -3:]
+    weights = np.full(x.size, x[1] - x[0])
+    weights[[0, -1]] *= 0.5
+    gram = (curvature * weights[:, None]).T @ curvature
+    assert np.allclose(np.diag(gram), np.diag(strain_integrals(n))[-3:], rtol=1e-3)
+    assert np.max(np.abs(gram - np.diag(np.diag(gram)))) < 1e-3 * gram.max()
+
+
+# ------------------------------------------------------------------------- stepping behaviour
+
+
+def test_predict_copy_and_state():
+    model = InsertionModel(**SINGLE)
+    model.reset(pre_insertion_mm=5.0)
+    assert model.tip_path.depth_mm.tolist() == [0.0, 5.0]
+    assert np.all(model.shape(np.array([0.0, 41.0])) == 0.0)
+    predicted = model.predict(6.0, np.array([0.0, -1.0]), FT_SINGLE)
+    assert model.depth_mm == 5.0 and predicted.shape == (2,)
+    twin = model.copy()
+    tip = model.step(6.0, -1.0, FT_SINGLE)
+    assert tip == pytest.approx(predicted[1])
+    assert twin.depth_mm == 5.0 and model.depth_mm == 6.0 and model.length_mm == 42.0
+    assert twin.step(6.0, 0.0, FT_SINGLE) == pytest.approx(predicted[0])
+    assert model.tip_path.tip_mm[-1] == model.tip_mm == pytest.approx(model.shape(42.0))
+
+
+def test_path_reset_needs_a_step_before_the_shape():
+    model = InsertionModel(**SINGLE)
+    model.reset(path_depth_mm=[0.0, 1.0, 2.0], path_tip_mm=[0.0, 0.01, 0.03])
+    with pytest.raises(RuntimeError):
+        model.shape(1.0)
+    model.step(3.0, 0.0, FT_SINGLE)
+    assert np.isfinite(model.shape(39.0))
+
+
+# ---------------------------------------------------------------------------- invalid input
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    (dict(tissue_mm=-1.0, guide_mm=0.0, layers=16.0), "tissue_mm"),
+    (dict(tissue_mm=36.0, guide_mm=40.0, layers=16.0), "guide_mm"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=-1.0), "layers"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=[(5.0, 16.0)]), "layers"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=[(0.0, 16.0), (0.0, 10.0)]), "layers"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=[(0.0, 16.0, 1.0)]), "layers"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, EI_Nm2=0.0), "EI_Nm2"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, n_modes=0), "n_modes"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, n_modes=4.0), "n_modes"),
+])
+def test_invalid_model_arguments(kwargs, name):
+    with pytest.raises(ValueError, match=f"^{name}"):
+        InsertionModel(**kwargs)
+    with pytest.raises(ValueError, match=f"^{name}"):
+        simulate_insertion(DEPTH, 0.0, 0.29, **kwargs)
+
+
+def test_invalid_step_and_simulation_arguments():
+    model = InsertionModel(**SINGLE)
+    model.step(5.0, 0.0, 0.29)
+    with pytest.raises(ValueError, match="^depth_mm"):
+        model.step(5.0, 0.0, 0.29)
+    with pytest.raises(ValueError, match="^lateral_force_N"):
+        model.step(6.0, math.nan, 0.29)
+    with pytest.raises(ValueError, match="^z_mm"):
+        model.shape(42.0)
+    with pytest.raises(ValueError, match="^pre_insertion_mm"):
+        model.reset(-1.0)
+    with pytest.raises(ValueError, match="^path_depth_mm"):
+        model.reset(path_depth_mm=[1.0, 2.0], path_tip_mm=[0.0, 0.0])
+    with pytest.raises(ValueError, match="^depth_mm"):
+        simulate_insertion([1.0, 3.0, 2.0], 0.0, 0.29, **SINGLE)
+    with pytest.raises(ValueError, match="^depth_mm"):
+        simulate_insertion([1.0, 2.0], 0.0, 0.29, **SINGLE, pre_insertion_mm=1.0)
+    with pytest.raises(ValueError, match="^tip_force_N"):
+        simulate_insertion([1.0, 2.0], 0.0, [0.29, 0.29, 0.29], **SINGLE)
+    with pytest.raises(ValueError, match="^step_mm"):
+        insertion_depths(140.0, 0.0)
+    with pytest.raises(ValueError, match="^x"):
+        cantilever_modes(1.5, 4)
+
+
+def test_invalid_identification_arguments():
+    with pytest.raises(ValueError, match="^depth_mm"):
+        identify_tip_force([1.0, 2.0], [0.0], **SINGLE)
+    with pytest.raises(ValueError, match="^bevel_sign"):
+        identify_tip_force([1.0, 2.0], [0.0, 0.1], **SINGLE, bevel_sign=[1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="^to_depth_mm"):
+        identify_tip_force([1.0, 2.0], [0.0, 0.1], **SINGLE, from_depth_mm=1.0, to_depth_mm=0.5)
+    with pytest.raises(ValueError, match="^from_depth_mm"):
+        identify_tip_force([1.0, 2.0], [0.0, 0.1], **SINGLE)  # default window starts at 30 mm
+
+
+def test_agreement_with_fe_tightens_with_more_modes(fe_scenario_3):
+    """The 0.1 mm tolerance above is loose; with 14 modes the trajectories agree within 5 um, so
+    small assembly errors (a layer, a segment, a sign) do not hide under the truncation error."""
+    lateral, tip_force = scenario_3_loads(DEPTH)
+    steered = simulate_insertion(DEPTH, lateral, tip_force, **SINGLE, n_modes=14)
+    assert np.max(np.abs(steered.tip_mm - fe_scenario_3)) < 0.005
+    depth = insertion_depths(140.0, 3.0, start_mm=10.0)
+    fe = fe_insertion(depth, 0.0, FT_TWO, **TWO_LAYER, pre_insertion_mm=10.0)
+    layered = simulate_insertion(depth, 0.0, FT_TWO, **TWO_LAYER, pre_insertion_mm=10.0, n_modes=14)
+    assert np.max(np.abs(layered.tip_mm - fe)) < 0.005
