@@ -54,9 +54,10 @@ uses; per section with input ``x`` and state ``(z0, z1)``::
     z0 = b1 x - a1 y + z1
     z1 = b2 x - a2 y
 
-The per-sample path evaluates this recursion on Python floats (a few microseconds per call,
-about ten times faster than one ``sosfilt`` call per sample); the block path calls ``sosfilt``
-with the carried state and gives the same numbers as the per-sample path.
+The per-sample path evaluates this recursion on Python floats (about 1 us for one channel and
+4 us for four per call, 7 to 25 times faster than one ``sosfilt`` call per sample; see
+``benchmarks/bench_sensors.py``); the block path calls ``sosfilt`` with the carried state and gives
+the same numbers as the per-sample path (same operations in the same order).
 """
 
 from __future__ import annotations
@@ -82,8 +83,12 @@ THESIS_FILTER = "thesis"
 _SCALAR_TYPES = (float, int, np.floating, np.integer)
 
 
-def _check_finite_floats(name: str, values) -> list[float]:
-    out = [float(v) for v in values]
+def _finite_floats(name: str, values) -> list[float]:
+    """``values`` (a flat sequence of numbers) as Python floats; ValueError naming ``name``."""
+    try:
+        out = [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a flat sequence of real numbers, got {values!r}") from None
     for v in out:
         if not math.isfinite(v):
             raise ValueError(f"{name} must be finite, got {out}")
@@ -143,7 +148,8 @@ class StreamingButterworth:
             level = validation.finite("initial_value", initial_value)
             if level.shape not in ((), (self.channels,)):
                 raise ValueError(
-                    f"initial_value must be a scalar or have shape ({self.channels},), got shape {level.shape}")
+                    f"initial_value must be a scalar or have shape ({self.channels},), "
+                    f"got shape {level.shape}")
             level = np.broadcast_to(level, (self.channels,))
         self._state = [
             [[float(z0 * v), float(z1 * v)] for z0, z1 in self._zi_unit] for v in level
@@ -155,20 +161,16 @@ class StreamingButterworth:
         ``sample``: a scalar (only when ``channels == 1``; a float comes back) or a sequence of
         ``channels`` values (an array of shape ``(channels,)`` comes back).
         """
-        scalar = isinstance(sample, _SCALAR_TYPES) or np.ndim(sample) == 0
-        if scalar:
+        if isinstance(sample, _SCALAR_TYPES) or np.ndim(sample) == 0:
             if self.channels != 1:
-                raise ValueError(f"sample must have {self.channels} values, got a scalar")
-            values = _check_finite_floats("sample", (sample,))
-        else:
-            if (isinstance(sample, np.ndarray) and sample.ndim != 1) or len(sample) != self.channels:
-                raise ValueError(
-                    f"sample must have shape ({self.channels},), got shape {np.shape(sample)}")
-            try:
-                values = _check_finite_floats("sample", sample)
-            except TypeError:
-                raise ValueError(
-                    f"sample must have shape ({self.channels},), got {sample!r}") from None
+                raise ValueError(f"sample must have shape ({self.channels},), got a scalar")
+            return self._step(_finite_floats("sample", (sample,)))[0]
+        if (isinstance(sample, np.ndarray) and sample.ndim != 1) or len(sample) != self.channels:
+            raise ValueError(f"sample must have shape ({self.channels},), got shape {np.shape(sample)}")
+        return np.array(self._step(_finite_floats("sample", sample)))
+
+    def _step(self, values: list[float]) -> list[float]:
+        """The per-sample recursion on already checked floats, one per channel."""
         coefficients = self._coefficients
         out = []
         for x, sections in zip(values, self._state):
@@ -178,7 +180,7 @@ class StreamingButterworth:
                 z[1] = b2 * x - a2 * y
                 x = y
             out.append(x)
-        return out[0] if scalar else np.array(out)
+        return out
 
     def process(self, block):
         """Filter a block of consecutive samples; the same result as :meth:`update` on each row.
@@ -215,7 +217,7 @@ class _NoisySensor:
                 raise ValueError(
                     f"filter must have channels={len(noise_std)}, got channels={filter.channels}")
         self.filter = filter
-        self._noise_std = np.array(noise_std, dtype=float)
+        self._noise_std = [float(sd) for sd in noise_std]
         self._seed_sequence = self._seed_sequence_for(seed)
         self.reset()
 
@@ -238,23 +240,35 @@ class _NoisySensor:
         self._rng = np.random.default_rng(self._seed_sequence)
         if self.filter is not None:
             self.filter.reset()
-        self._raw = None
+        self.raw = None
 
-    def _sense(self, true: np.ndarray) -> np.ndarray:
-        """``true`` of shape ``(channels,)`` or ``(n, channels)``: add noise, store raw, filter."""
-        raw = true + self._noise_std * self._rng.standard_normal(true.shape)
-        self._raw = raw
-        if self.filter is None:
-            return raw.copy()
-        if raw.ndim == 1:
-            return self.filter.update(raw)
-        return self.filter.process(raw)
+    def sense_sample(self, true: list[float]) -> list[float]:
+        """One sample (checked floats, one per channel): add noise, keep the raw, filter."""
+        noise = self._rng.standard_normal(len(true)).tolist()
+        raw = [t + sd * n for t, sd, n in zip(true, self._noise_std, noise)]
+        self.raw = raw
+        return raw if self.filter is None else self.filter._step(raw)
+
+    def sense_block(self, true: np.ndarray) -> np.ndarray:
+        """``(n, channels)`` consecutive samples: the same numbers as ``n`` :meth:`sense_sample` calls."""
+        raw = true + np.asarray(self._noise_std) * self._rng.standard_normal(true.shape)
+        self.raw = raw
+        return raw.copy() if self.filter is None else self.filter.process(raw)
 
 
-def _lateral_pair(name: str, value) -> np.ndarray:
+def _is_pair(value) -> bool:
+    """True for one lateral sample: a length-2 flat list, tuple or array."""
+    if isinstance(value, np.ndarray):
+        return value.shape == (2,)
+    return isinstance(value, (list, tuple)) and len(value) == 2 and isinstance(value[0], _SCALAR_TYPES)
+
+
+def _lateral_block(name: str, value) -> np.ndarray:
+    """``value`` as an ``(n, 2)`` float array of consecutive ``(x, y)`` samples."""
     array = validation.finite(name, value)
-    if array.ndim not in (1, 2) or array.shape[-1] != 2:
-        raise ValueError(f"{name} must have shape (2,) or (n, 2) for the (x, y) axes, got shape {array.shape}")
+    if array.ndim != 2 or array.shape[1] != 2:
+        raise ValueError(
+            f"{name} must have shape (2,) or (n, 2) for the (x, y) axes, got shape {array.shape}")
     return array
 
 
@@ -295,19 +309,32 @@ class ForceTorqueSensor:
         centre (N m), each of the input's shape; apply ``M_b = M_R - F c`` to recover clamp
         moments.
         """
-        F = _lateral_pair("force_N", force_N)
-        M = _lateral_pair("moment_Nm", moment_Nm)
+        c = self._offset_m
+        single = _is_pair(force_N)
+        if single != _is_pair(moment_Nm):
+            raise ValueError(f"moment_Nm must have the shape of force_N {np.shape(force_N)}, "
+                             f"got {np.shape(moment_Nm)}")
+        if single:
+            fx, fy = _finite_floats("force_N", force_N)
+            mx, my = _finite_floats("moment_Nm", moment_Nm)
+            out = self._core.sense_sample([fx, fy, mx + fx * c, my + fy * c])
+            return np.array(out[:2]), np.array(out[2:])
+        F = _lateral_block("force_N", force_N)
+        M = _lateral_block("moment_Nm", moment_Nm)
         if F.shape != M.shape:
-            raise ValueError(f"force_N and moment_Nm must have the same shape, got {F.shape} and {M.shape}")
-        reading = self._core._sense(np.concatenate((F, M + F * self._offset_m), axis=-1))
-        return reading[..., :2], reading[..., 2:]
+            raise ValueError(f"moment_Nm must have the shape of force_N {F.shape}, got {M.shape}")
+        out = self._core.sense_block(np.concatenate((F, M + F * c), axis=1))
+        return out[:, :2], out[:, 2:]
 
     @property
     def raw(self):
-        """The last noisy reading before the filter, ``(F, M_R)`` as :meth:`measure` returns it
-        (``None`` before the first measurement)."""
-        raw = self._core._raw
-        return None if raw is None else (raw[..., :2].copy(), raw[..., 2:].copy())
+        """The last noisy reading before the filter, ``(F, M_R)`` shaped as :meth:`measure`
+        returned it (``None`` before the first measurement or after :meth:`reset`)."""
+        raw = self._core.raw
+        if raw is None:
+            return None
+        raw = np.array(raw)
+        return raw[..., :2], raw[..., 2:]
 
 
 class GuideForceSensor:
@@ -333,10 +360,13 @@ class GuideForceSensor:
 
     def measure(self, force_N) -> np.ndarray:
         """Reading for the true guide force ``force_N`` (N, shape ``(2,)`` or ``(n, 2)``); same shape."""
-        return self._core._sense(_lateral_pair("force_N", force_N))
+        if _is_pair(force_N):
+            return np.array(self._core.sense_sample(_finite_floats("force_N", force_N)))
+        return self._core.sense_block(_lateral_block("force_N", force_N))
 
     @property
     def raw(self) -> np.ndarray | None:
-        """The last noisy reading before the filter (``None`` before the first measurement)."""
-        raw = self._core._raw
-        return None if raw is None else raw.copy()
+        """The last noisy reading before the filter (``None`` before the first measurement or
+        after :meth:`reset`)."""
+        raw = self._core.raw
+        return None if raw is None else np.array(raw)

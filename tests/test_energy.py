@@ -500,3 +500,67 @@ def test_agreement_with_fe_tightens_with_more_modes(fe_scenario_3):
     fe = fe_insertion(depth, 0.0, FT_TWO, **TWO_LAYER, pre_insertion_mm=10.0)
     layered = simulate_insertion(depth, 0.0, FT_TWO, **TWO_LAYER, pre_insertion_mm=10.0, n_modes=14)
     assert np.max(np.abs(layered.tip_mm - fe)) < 0.005
+
+
+# ------------------------------------------------------------------ base-clamped bench (Ch. 3, 4)
+
+
+def fe_base_clamped(free_mm, layers, tip_force, depths, pre_mm):
+    """The FE beam with its clamp moving with the needle base: tissue surface at z = L - d."""
+    beam = FEBeam(0.0, 0.0, layers, pre_insertion_mm=pre_mm)
+    tips = []
+    for d in depths:
+        beam.c = (free_mm - d) * 1e-3
+        tips.append(beam.step(d * 1e-3, 0.0, tip_force) * 1e3)
+    return np.array(tips)
+
+
+@pytest.mark.parametrize("stiffness, tip_force", [(45.0, 0.42), (10.0, 0.3)])
+def test_base_clamped_insertion_matches_fe(stiffness, tip_force):
+    depths = insertion_depths(140.0, 1.0, 10.0)
+    model = InsertionModel.base_clamped(190.0, stiffness)
+    model.reset(10.0)
+    tips = np.array([model.step(d, 0.0, tip_force) for d in depths])
+    reference = fe_base_clamped(190.0, stiffness, tip_force, depths, 10.0)
+    assert np.max(np.abs(tips - reference)) < 0.05
+
+
+def test_base_resultants_without_tissue_are_the_tip_load():
+    model = InsertionModel.base_clamped(190.0, 0.0)
+    model.step(50.0, 0.0, 0.3)
+    force, moment = model.base_resultants()
+    assert force == pytest.approx(0.3, rel=1e-12)
+    assert moment == pytest.approx(0.3 * 0.190, rel=1e-12)
+
+
+def test_base_resultants_equal_the_fe_clamp_reaction():
+    """Against the FE beam's clamp reaction: the resultant of springs and tip load about the clamp."""
+    depths = insertion_depths(100.0, 1.0, 10.0)
+    model = InsertionModel.base_clamped(190.0, 45.0)
+    model.reset(10.0)
+    for d in depths:
+        model.step(d, 0.0, 0.42)
+    force, moment = model.base_resultants()
+    beam = FEBeam(0.0, 0.0, 45.0, pre_insertion_mm=10.0, element_mm=0.5)
+    for d in depths:
+        beam.c = (190.0 - d) * 1e-3
+        beam.step(d * 1e-3, 0.0, 0.42)
+    # reaction of the clamped dofs of the last FE solve: full stiffness times the solution minus the loads
+    beam.path_s.pop(), beam.path_u.pop()
+    beam.c = (190.0 - depths[-1]) * 1e-3
+    matrix, rhs, _, _ = beam._system(depths[-1] * 1e-3, 0.42)
+    solution = np.linalg.solve(matrix, rhs)
+    z, _ = beam._mesh(depths[-1] * 1e-3)
+    w = np.concatenate(([0.0, 0.0], solution))
+    h = z[1] - z[0]
+    # EI w''(0) and EI w'''(0) of the first Hermite element: the clamp moment and (minus) the shear
+    bending = EI * (-6 * w[0] - 4 * w[1] * h + 6 * w[2] - 2 * w[3] * h) / h**2
+    shear = EI * (12 * w[0] + 6 * w[1] * h - 12 * w[2] + 6 * w[3] * h) / h**3
+    assert moment == pytest.approx(bending, rel=0.02)
+    assert force == pytest.approx(-shear, rel=0.05)
+
+
+def test_base_clamped_depth_must_stay_inside_the_free_length():
+    model = InsertionModel.base_clamped(190.0, 16.0)
+    with pytest.raises(ValueError, match="free_length_mm"):
+        model.step(190.0, 0.0, 0.3)

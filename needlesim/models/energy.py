@@ -92,6 +92,11 @@ DEFAULT_N_MODES = 8
 """Default number of modes: the final tip of the Table 6.1 test insertions moves by less than
 0.05 mm when two modes are added (convergence study in tests/test_energy.py)."""
 
+DEFAULT_N_MODES_BASE_CLAMPED = 20
+"""Default for the base-clamped bench, where up to 140 of the 190 mm lie in tissue: the final tip
+of a 140 mm insertion into 10 to 60 kPa moves by less than 0.01 mm when two modes are added, and
+stays within 0.05 mm of a finite-element beam (tests/test_energy.py); 8 modes are 0.17 mm short."""
+
 MAX_N_MODES = 100
 """Largest accepted number of modes."""
 
@@ -229,17 +234,30 @@ class _Points(NamedTuple):
 class _Setup:
     """Geometry, tissue and needle of one model, in SI (immutable)."""
 
-    __slots__ = ("tissue", "guide", "layer_start", "layer_k", "EI", "modes")
+    __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes")
 
-    def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes):
+    def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None):
         tissue = float(validation.nonnegative("tissue_mm", tissue_mm))
         guide = float(validation.nonnegative("guide_mm", guide_mm))
         validation.at_most("guide_mm", guide, tissue, "tissue_mm")
         self.tissue = tissue * MM
         self.guide = guide * MM
+        self.free_length = (None if free_length_mm is None
+                            else float(validation.positive("free_length_mm", free_length_mm)) * MM)
         self.layer_start, self.layer_k = _parse_layers(layers)
         self.EI = float(validation.positive("EI_Nm2", EI_Nm2))
         self.modes = _modes(_validated_n_modes(n_modes))
+
+    def entry(self, depth):
+        """Clamp-to-tissue-surface distance [m] at insertion depth ``depth`` [m]: ``c`` for the
+        template setup; ``L - d`` for the base-clamped setup, whose clamp moves with the needle base."""
+        if self.free_length is None:
+            return np.full(np.shape(depth), self.tissue)
+        return self.free_length - np.asarray(depth, dtype=float)
+
+    def length(self, depth):
+        """Modelled beam length [m] at depth ``depth`` [m]: ``c + d`` (template) or ``L``."""
+        return self.entry(depth) + depth
 
     def points(self, node_s: np.ndarray, first_segment: int = 0) -> _Points:
         """Gauss points of the path segments between the nodes ``node_s`` (depths [m])."""
@@ -248,7 +266,7 @@ class _Setup:
         edges = np.union1d(node_s, inner) if inner.size else node_s
         seg = np.searchsorted(node_s, edges[:-1], side="right") - 1
         lengths = np.diff(edges)
-        longest = (self.tissue + node_s[seg + 1]) / self.modes.beta[-1]
+        longest = self.length(node_s[seg + 1]) / self.modes.beta[-1]
         counts = np.maximum(1, np.ceil(lengths / longest - 1e-9).astype(int))
         if np.all(counts == 1):
             begin = edges[:-1]
@@ -311,8 +329,9 @@ def _assemble(setup: _Setup, points: _Points, node_s: np.ndarray, node: np.ndarr
     block = np.concatenate(([0], np.cumsum(counts)))
     step = np.repeat(np.arange(node.size), counts)
     row = np.arange(block[-1]) - np.repeat(block[:-1], counts)
-    length = setup.tissue + node_s[node]
-    x = np.concatenate(((setup.tissue + points.s[row]) / length[step], setup.guide / length))
+    length = setup.length(node_s[node])
+    entry = setup.entry(node_s[node])
+    x = np.concatenate(((entry[step] + points.s[row]) / length[step], setup.guide / length))
     values = _mode_values(x, setup.modes)
     q, guide = values[:row.size], values[row.size:]
     qw = q * points.weight[row][:, None]
@@ -399,9 +418,21 @@ class InsertionModel:
     """
 
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
-                 n_modes: int = DEFAULT_N_MODES):
-        self._setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
+                 n_modes: int = DEFAULT_N_MODES, *, free_length_mm: float | None = None):
+        self._setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm)
         self.reset()
+
+    @classmethod
+    def base_clamped(cls, free_length_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
+                     n_modes: int = DEFAULT_N_MODES_BASE_CLAMPED) -> InsertionModel:
+        """The base-clamped bench (thesis Section 2.1, Chapters 3 and 4; see conventions).
+
+        The clamp at the needle base moves with the insertion stage: the beam keeps the free length
+        ``L`` and the tissue surface sits at ``z = L - d``. There is no guide (pass 0 as the lateral
+        force). The physics is otherwise that of the template model: springs tied to the tip path
+        in fixed tissue coordinates and the bevel force at the tip.
+        """
+        return cls(0.0, 0.0, layers, EI_Nm2, n_modes, free_length_mm=free_length_mm)
 
     # state ---------------------------------------------------------------------------------
     def reset(self, pre_insertion_mm: float = 0.0, *, path_depth_mm=None, path_tip_mm=None) -> None:
@@ -432,6 +463,7 @@ class InsertionModel:
             self._g = None
         self._node_s = depths * MM
         self._node_u = tips * MM
+        self._loads = None
         if depths.size > 1:
             self._points = self._setup.points(self._node_s)
             self._path = _path_at(self._points, self._node_u)
@@ -451,7 +483,7 @@ class InsertionModel:
     @property
     def length_mm(self) -> float:
         """Current modelled beam length ``l = c + d`` [mm]."""
-        return float((self._setup.tissue + self._node_s[-1]) / MM)
+        return float(self._setup.length(self._node_s[-1]) / MM)
 
     @property
     def tip_mm(self) -> float:
@@ -473,6 +505,9 @@ class InsertionModel:
         depth = float(validation.finite("depth_mm", depth_mm))
         if not depth > self.depth_mm:
             raise ValueError(f"depth_mm must be > the current depth {self.depth_mm}, got {depth}")
+        free = self._setup.free_length
+        if free is not None and not depth * MM < free:
+            raise ValueError(f"depth_mm must be < free_length_mm {free / MM:g}, got {depth}")
         return self._step_at(depth * MM)
 
     def _step_at(self, s_new: float) -> _Step:
@@ -501,7 +536,25 @@ class InsertionModel:
         lateral = float(validation.finite("lateral_force_N", lateral_force_N))
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
         step = self._next(depth_mm)
-        return self._commit(step, step.forward() @ np.array([lateral, tip_force, 1.0]))
+        tip = self._commit(step, step.forward() @ np.array([lateral, tip_force, 1.0]))
+        self._loads = (lateral, tip_force)
+        return tip
+
+    def base_resultants(self) -> tuple[float, float]:
+        """``(F_b [N], M_b [N m])``: resultant force and moment about the clamp of every load on the
+        needle after the last :meth:`step` (springs, tip force, guide force), as the base
+        force/torque sensor measures them (sign convention of :mod:`needlesim.conventions`)."""
+        if self._loads is None:
+            raise RuntimeError("no step has been taken since the last reset")
+        setup, depth = self._setup, self._node_s[-1]
+        length, entry = float(setup.length(depth)), float(setup.entry(depth))
+        z = entry + self._points.s
+        u = _mode_values(z / length, setup.modes) @ self._g
+        spring = self._points.weight * (self._path - u)  # force on the needle at each Gauss point
+        lateral, tip_force = self._loads
+        force = float(spring.sum()) + tip_force + lateral
+        moment = float(spring @ z) + tip_force * length + lateral * setup.guide
+        return force, moment
 
     def predict(self, depth_mm: float, lateral_force_N, tip_force_N) -> np.ndarray:
         """Tip deflection [mm] the next step to ``depth_mm`` would give, without committing it.
