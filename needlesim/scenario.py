@@ -144,7 +144,8 @@ class BicycleOptions:
     target_depth_mm: float = field(default=160.0, metadata=_key("mm", "depth at which the target lies", positive=True))
     target_offset_mm: float = field(default=0.0, metadata=_key("mm", "lateral target offset"))
     grid_mm: float = field(default=2.0, metadata=_key("mm", "rotation-depth search resolution (Alg. 4.1)", positive=True))
-    smoothing_window_mm: float = field(default=11.0, metadata=_key("mm", "Savitzky-Golay window before the fit", positive=True))
+    smoothing_window_mm: float = field(default=10.0, metadata=_key("mm", "Savitzky-Golay window before the fit", positive=True))
+    estimator_model: int = field(default=3, metadata=_key("", "force/torque estimator feeding the fit (Ch. 4 uses Model 3)", choices=(1, 2, 3, 4, 5)))
 
 
 @dataclass(frozen=True)

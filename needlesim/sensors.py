@@ -83,12 +83,20 @@ THESIS_FILTER = "thesis"
 _SCALAR_TYPES = (float, int, np.floating, np.integer)
 
 
+def _integer(name: str, value, minimum: int) -> int:
+    """``value`` as an ``int`` if it is an integer ``>= minimum``; ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def _finite_floats(name: str, values) -> list[float]:
     """``values`` (a flat sequence of numbers) as Python floats; ValueError naming ``name``."""
     try:
         out = [float(v) for v in values]
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a flat sequence of real numbers, got {values!r}") from None
+        raise ValueError(
+            f"{name} must be a flat sequence of real numbers, got {values!r}") from None
     for v in out:
         if not math.isfinite(v):
             raise ValueError(f"{name} must be finite, got {out}")
@@ -105,18 +113,15 @@ class StreamingButterworth:
     """
 
     def __init__(self, order=4, cutoff_hz=30.0, sample_rate_hz=1000.0, channels=1):
-        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1:
-            raise ValueError(f"order must be a positive integer, got {order!r}")
-        if isinstance(channels, bool) or not isinstance(channels, (int, np.integer)) or channels < 1:
-            raise ValueError(f"channels must be a positive integer, got {channels!r}")
         fs = float(validation.positive("sample_rate_hz", sample_rate_hz))
         fc = float(validation.positive("cutoff_hz", cutoff_hz))
         if not fc < 0.5 * fs:
-            raise ValueError(f"cutoff_hz must be < sample_rate_hz / 2 = {0.5 * fs!r} Hz, got {fc!r}")
-        self.order = int(order)
+            raise ValueError(
+                f"cutoff_hz must be < sample_rate_hz / 2 = {0.5 * fs!r} Hz, got {fc!r}")
+        self.order = _integer("order", order, 1)
         self.cutoff_hz = fc
         self.sample_rate_hz = fs
-        self.channels = int(channels)
+        self.channels = _integer("channels", channels, 1)
         self._sos = signal.butter(self.order, fc, fs=fs, output="sos")
         self._coefficients = tuple(
             (float(b0), float(b1), float(b2), float(a1), float(a2))
@@ -132,7 +137,7 @@ class StreamingButterworth:
 
     @property
     def state(self) -> np.ndarray:
-        """Current filter state ``(n_sections, 2, channels)`` (the ``sosfilt`` ``zi`` layout, a copy)."""
+        """Current state ``(n_sections, 2, channels)``: the ``sosfilt`` ``zi`` layout (a copy)."""
         return np.array(self._state, dtype=float).transpose(1, 2, 0)
 
     def reset(self, initial_value=None) -> None:
@@ -166,7 +171,8 @@ class StreamingButterworth:
                 raise ValueError(f"sample must have shape ({self.channels},), got a scalar")
             return self._step(_finite_floats("sample", (sample,)))[0]
         if (isinstance(sample, np.ndarray) and sample.ndim != 1) or len(sample) != self.channels:
-            raise ValueError(f"sample must have shape ({self.channels},), got shape {np.shape(sample)}")
+            raise ValueError(
+                f"sample must have shape ({self.channels},), got shape {np.shape(sample)}")
         return np.array(self._step(_finite_floats("sample", sample)))
 
     def _step(self, values: list[float]) -> list[float]:
@@ -212,7 +218,8 @@ class _NoisySensor:
         elif filter is not None:
             if not isinstance(filter, StreamingButterworth):
                 raise ValueError(
-                    f"filter must be None, {THESIS_FILTER!r} or a StreamingButterworth, got {filter!r}")
+                    f"filter must be None, {THESIS_FILTER!r} or a StreamingButterworth, "
+                    f"got {filter!r}")
             if filter.channels != len(noise_std):
                 raise ValueError(
                     f"filter must have channels={len(noise_std)}, got channels={filter.channels}")
@@ -223,10 +230,7 @@ class _NoisySensor:
 
     @staticmethod
     def _seed_sequence_for(seed) -> np.random.SeedSequence:
-        if seed is not None and (
-                isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}")
-        return np.random.SeedSequence(seed)
+        return np.random.SeedSequence(None if seed is None else _integer("seed", seed, 0))
 
     def reset(self, seed=None) -> None:
         """Restart the noise stream and put the filter at rest (zero load, as after taring).
@@ -250,7 +254,7 @@ class _NoisySensor:
         return raw if self.filter is None else self.filter._step(raw)
 
     def sense_block(self, true: np.ndarray) -> np.ndarray:
-        """``(n, channels)`` consecutive samples: the same numbers as ``n`` :meth:`sense_sample` calls."""
+        """``(n, channels)`` samples in a row: the numbers of ``n`` :meth:`sense_sample` calls."""
         raw = true + np.asarray(self._noise_std) * self._rng.standard_normal(true.shape)
         self.raw = raw
         return raw.copy() if self.filter is None else self.filter.process(raw)
@@ -260,7 +264,8 @@ def _is_pair(value) -> bool:
     """True for one lateral sample: a length-2 flat list, tuple or array."""
     if isinstance(value, np.ndarray):
         return value.shape == (2,)
-    return isinstance(value, (list, tuple)) and len(value) == 2 and isinstance(value[0], _SCALAR_TYPES)
+    return (isinstance(value, (list, tuple)) and len(value) == 2
+            and isinstance(value[0], _SCALAR_TYPES))
 
 
 def _lateral_block(name: str, value) -> np.ndarray:
@@ -297,7 +302,7 @@ class ForceTorqueSensor:
         return self._core.filter
 
     def reset(self, seed=None) -> None:
-        """Restart noise and filter; ``seed`` as in the constructor (``None``: replay the current one)."""
+        """Restart noise and filter; ``seed`` as in the constructor (``None``: replay the last)."""
         self._core.reset(seed)
 
     def measure(self, force_N, moment_Nm):
@@ -355,11 +360,11 @@ class GuideForceSensor:
         return self._core.filter
 
     def reset(self, seed=None) -> None:
-        """Restart noise and filter; ``seed`` as in the constructor (``None``: replay the current one)."""
+        """Restart noise and filter; ``seed`` as in the constructor (``None``: replay the last)."""
         self._core.reset(seed)
 
     def measure(self, force_N) -> np.ndarray:
-        """Reading for the true guide force ``force_N`` (N, shape ``(2,)`` or ``(n, 2)``); same shape."""
+        """Reading (N) for the true guide force ``force_N`` (N, shape ``(2,)`` or ``(n, 2)``)."""
         if _is_pair(force_N):
             return np.array(self._core.sense_sample(_finite_floats("force_N", force_N)))
         return self._core.sense_block(_lateral_block("force_N", force_N))

@@ -53,7 +53,9 @@ computed as ``I >= I_min + (I_max - I_min) threshold^(1/gamma)``, which is the s
 The comet tail makes the bright region longer below the needle, so a centroid (or the median of a
 low threshold blob) lands below the centre. With the defaults the threshold (0.71 of the ROI
 range) lies above the tail's start level (0.35 plus background) and below the saturated disc, so the
-blob is the disc's core, symmetric about the centre. The median is the *area* median: each pixel
+blob is the disc's core. What remains is the tail's blurred onset adding to the disc's lower edge:
+on clean images the centre lands 0.29 px (0.019 mm) below the true centre on average (0.003 px
+with the tail switched off), against about 5 px for an intensity centroid of the image. The median is the *area* median: each pixel
 is a unit square and the median row (column) is where the cumulative blob area reaches one half,
 interpolated inside the pixel, which gives sub-pixel positions instead of the half-pixel steps of
 the median of integer indices.
@@ -318,7 +320,10 @@ class NeedleTracker:
         self.lost = False
 
     def update(self, image) -> tuple[float, float] | None:
-        """Detect the needle in ``image`` (rows, cols); ``(x_mm, y_mm)`` or ``None`` when lost.
+        """Detect the needle in ``image``; ``(x_mm, y_mm)`` or ``None`` when lost.
+
+        ``image``: (rows, cols) of :attr:`geometry`, on the 0..1 scale of
+        :meth:`UltrasoundProbe.image` (``min_peak`` is on that scale).
 
         On a detection the ROI moves there; when lost it stays at the last detection.
         """

@@ -27,7 +27,10 @@ def reference_sos(order=ORDER, fc=FC_HZ, fs=FS_HZ):
 
 
 def bilinear_butterworth_gain(f_hz, order=ORDER, fc=FC_HZ, fs=FS_HZ):
-    """|H| of the pre-warped bilinear Butterworth low-pass: 1/sqrt(1 + (tan(pi f/fs)/tan(pi fc/fs))^2N)."""
+    """|H| of the pre-warped bilinear Butterworth low-pass.
+
+    |H(f)| = 1 / sqrt(1 + (tan(pi f / fs) / tan(pi fc / fs))^(2 N)).
+    """
     ratio = np.tan(np.pi * f_hz / fs) / np.tan(np.pi * fc / fs)
     return 1.0 / np.sqrt(1.0 + ratio ** (2 * order))
 
@@ -54,15 +57,17 @@ def test_process_random_blocks_equals_sosfilt_and_update(channels):
     x = rng.standard_normal((3000, channels))
     reference = signal.sosfilt(reference_sos(), x, axis=0)
     filt = StreamingButterworth(channels=channels)
-    edges = np.concatenate(([0], np.sort(rng.choice(np.arange(1, 3000), 25, replace=False)), [3000]))
+    cuts = np.sort(rng.choice(np.arange(1, 3000), 25, replace=False))
+    edges = np.concatenate(([0], cuts, [3000]))
     pieces = []
     for start, stop in zip(edges[:-1], edges[1:]):
         block = x[start:stop, 0] if channels == 1 else x[start:stop]
         if stop - start > 40:
             pieces.append(np.asarray(filt.process(block)).reshape(-1, channels))
         else:  # mix in per-sample updates: the state must carry across both paths
-            pieces.extend(np.atleast_1d(filt.update(v if channels > 1 else float(v))).reshape(1, channels)
-                          for v in block)
+            for v in block:
+                y = filt.update(v if channels > 1 else float(v))
+                pieces.append(np.atleast_1d(y).reshape(1, channels))
     np.testing.assert_allclose(np.vstack(pieces), reference, rtol=0, atol=1e-12)
 
 
@@ -82,7 +87,8 @@ def test_streamed_sinusoid_amplitude_matches_closed_form_gain(f_hz):
     t = np.arange(3000) / FS_HZ
     out = np.array([filt.update(v) for v in np.sin(2 * np.pi * f_hz * t)])
     steady = slice(1000, None)  # transient (~0.1 s) long gone
-    basis = np.column_stack((np.sin(2 * np.pi * f_hz * t[steady]), np.cos(2 * np.pi * f_hz * t[steady])))
+    phase = 2 * np.pi * f_hz * t[steady]
+    basis = np.column_stack((np.sin(phase), np.cos(phase)))
     coefficients, *_ = np.linalg.lstsq(basis, out[steady], rcond=None)
     assert np.hypot(*coefficients) == pytest.approx(bilinear_butterworth_gain(f_hz), rel=1e-6)
 
