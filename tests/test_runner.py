@@ -66,3 +66,29 @@ def test_sim_engine_and_unknown_engine_are_clear_errors():
         needlesim.run("ch6/scenario1", engine="sim")
     with pytest.raises(ScenarioError, match="engine must be one of"):
         needlesim.run("ch6/scenario1", engine="fast")
+
+
+def test_chapter_3_estimators_rank_as_in_table_3_4():
+    """Section 3.3.3: Model 5 tracks the tip best, Model 3 worst; Model 5 stays below 1 mm MAE."""
+    mae = needlesim.run("ch3/sec333-tissue1").metrics["estimate_mae_mm"]
+    assert mae["model5"] < mae["model4"] < mae["model3"]
+    assert mae["model5"] < 1.0
+
+
+def test_chapter_4_bicycle_fit_and_rotation():
+    """The fitted bicycle follows the unrotated insertion, and the chosen rotation depth is the
+    candidate on the grid that brings the bicycle prediction closest to the target."""
+    from needlesim.models.bicycle import tip_trajectory
+
+    result = needlesim.run("ch4/sec42-tissue1")
+    metrics = result.metrics
+    assert metrics["bicycle"]["fit_rms_mm"] < 0.2
+    assert metrics["prediction_mae_mm"]["before_rotation"] < 0.5
+    b = metrics["bicycle"]
+    offsets = [abs(tip_trajectory(160.0, b["l_mm"], b["phi_rad"], b["theta0_rad"], rotations_mm=(d,)))
+               for d in np.arange(0.0, 161.0, 2.0)]
+    assert metrics["rotation_depth_mm"] == pytest.approx(2.0 * int(np.argmin(offsets)))
+    bevel = np.asarray(result.series["bevel_sign"])
+    depth = np.asarray(result.series["depth_mm"])
+    assert np.all(bevel[depth < metrics["rotation_depth_mm"]] == 1.0)
+    assert np.all(bevel[depth >= metrics["rotation_depth_mm"]] == -1.0)
