@@ -1,0 +1,43 @@
+"""End-to-end timings of the model engine: one scenario run, and the Section 6.5 sweep.
+
+Prints medians over repeats. Targets (issue: model engine): a 140 mm insertion at 1 mm steps under
+20 ms; the Section 6.5 sweep (21 points + baseline) end to end under 5 s on 2 cores.
+"""
+
+from __future__ import annotations
+
+import statistics
+import subprocess
+import sys
+import time
+
+import needlesim
+from needlesim.sweep import load_sweep, run_sweep
+
+
+def median_seconds(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    scenario = needlesim.load_scenario("ch6/scenario3")
+    run_s = median_seconds(lambda: needlesim.run(scenario), 21)
+    print(f"needlesim.run(ch6/scenario3), 140 mm at 1 mm steps  median {run_s * 1e3:8.2f} ms   (target < 20 ms)")
+    sweep = load_sweep("ch6/sensitivity")
+    serial_s = median_seconds(lambda: run_sweep(sweep, workers=1), 5)
+    parallel_s = median_seconds(lambda: run_sweep(sweep, workers=2), 5)
+    print(f"ch6/sensitivity sweep in-process, 1 worker            median {serial_s:8.3f} s")
+    print(f"ch6/sensitivity sweep in-process, 2 workers           median {parallel_s:8.3f} s   "
+          f"(ratio to 1 worker {parallel_s / serial_s:.2f})")
+    command = [sys.executable, "-m", "needlesim", "sweep", "ch6/sensitivity", "--out", "/tmp/needlesim-bench-sweep"]
+    cli_s = median_seconds(lambda: subprocess.run(command, check=True, capture_output=True), 3)
+    print(f"`needlesim sweep ch6/sensitivity` end to end (CLI)    median {cli_s:8.3f} s   (target < 5 s)")
+
+
+if __name__ == "__main__":
+    main()

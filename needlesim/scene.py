@@ -1,0 +1,289 @@
+"""The MuJoCo scene of the insertion testbed: ``sim/testbed.xml`` specialised to one scenario.
+
+:func:`build_scene` reads the bundled MJCF, regenerates the needle's ``<flexcomp>`` (a flexcomp is
+expanded when the XML is parsed, so it is rewritten in the XML text before
+:meth:`mujoco.MjSpec.from_string`), then edits the spec: body positions, tissue layer geoms, the
+insertion and rotation actuators, the guide's position servos and coupling tendons. The Python side
+of the physics (springs updated each step, tip force, controllers) is :mod:`needlesim.testbed`.
+
+World frame (axes and signs of :mod:`needlesim.conventions`):
+
+* ``setup.kind = "template"`` (Section 2.2): ``z = 0`` is the tissue-side face of the fixed template
+  (20 mm thick, ``-20 mm <= z <= 0``), the guide sits at ``z = c2``, the tissue surface at ``z = c``.
+  The 200 mm needle starts straight with its tip at ``z = c + pre_insertion``.
+* ``setup.kind = "base_clamped"`` (Section 2.1): ``z = 0`` is the initial position of the base
+  clamp's tip; the tissue surface is fixed at ``z = L - pre_insertion`` (``L``: free length) and
+  the clamp moves with the insertion stage. There is no template and no guide.
+
+Needle model: a 1-D flexcomp, i.e. a discrete elastic rod (DER) of bending and torsion, with the
+18G section: the rod's solid circular section of radius ``r = D/2`` gets
+``young = EI / (pi r^4 / 4)`` so that its bending stiffness is the hollow needle's ``EI``
+(:attr:`needlesim.scenario.Needle.EI_Nm2`); ``poisson = 0.3`` then gives the torsion stiffness of the
+hollow steel tube to within 1 % (``G J = E I / (1 + nu)`` for both). The edges are inextensible
+(flex edge equality). No vertex is pinned: every vertex is a body with three slide joints along the
+world axes, so that the implicit joint springs of :mod:`needlesim.testbed` can hold it, and the
+first edge's twist joint is the rotation input.
+
+Discretisation of the clamp (the one subtle point): the DER stores the bending of the interior
+vertex ``i`` over its Voronoi length ``(l_{i-1} + l_i) / 2``. When vertices ``0..j`` are held on the
+axis, the rod behaves like a continuous beam clamped at ``z_j - l_{j-1} / 2``: checked to four digits
+against the discrete sum ``sum phi_i (L - z_i)`` with ``phi_i = M_i h / EI``. The base-clamped rod
+therefore starts half a segment behind the clamp tip with its second vertex half a segment in front
+of it (``h = L / (N - 1/2)``), so that the held first edge is centred on the clamp tip and the free
+length is exactly ``L``. In the template setup the material slides through the template and the
+effective clamp moves within half a segment of the face (see :mod:`needlesim.testbed`).
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from importlib import resources
+
+import mujoco
+import numpy as np
+
+from needlesim import validation
+from needlesim.conventions import KPA, MM
+from needlesim.scenario import Scenario
+
+TEMPLATE_THICKNESS_MM = 20.0
+"""Thickness of the fixed grid template along the needle (thesis Section 2.2)."""
+
+STEEL_DENSITY_KG_M3 = 7850.0
+"""Density of the needle's stainless steel, for its mass (the hollow section's area)."""
+
+DEFAULT_SEGMENTS = 40
+"""Default number of needle segments (rod edges)."""
+
+DEFAULT_TIMESTEP_S = 0.004
+"""Default physics time step; the convergence tests in tests/test_testbed.py bound its effect."""
+
+CARRIAGE_MASS_KG = 0.2
+"""Mass of the insertion stage's carriage (the first needle vertex's body carries it)."""
+
+GUIDE_MAX_DISPLACEMENT_MM = 10.0
+"""Travel of the actuated guide on each lateral axis (joint range and servo command range)."""
+
+GUIDE_MAX_FORCE_N = 10.0
+"""Force limit of each guide axis' actuator (its ``forcerange``)."""
+
+GUIDE_SERVO_KP_N_M = 1e6
+"""Stiffness of the guide's position servo; with ``discrete`` it is integrated implicitly."""
+
+GUIDE_COUPLING_N_M = 1e6
+"""Stiffness of the guide's contact with the needle (fixed tendon between the guide and the needle
+point at ``z = c2``, in each lateral axis): the needle point lags the guide by ``F / 1e6`` m."""
+
+INSERTION_SERVO_KP_N_M = 1e6
+"""Stiffness of the carriage's position servo on the insertion axis."""
+
+ROTATION_SERVO_KP_NM_RAD = 10.0
+"""Stiffness of the rotation servo on the first edge's twist angle (the rod's torsion is
+``G J / l`` of about 0.06 N m/rad, so the needle base follows the command closely)."""
+
+_SIM_PACKAGE = "needlesim.sim"
+_SCENE_FILE = "testbed.xml"
+
+
+def scene_path():
+    """The bundled MJCF file (an importlib resource; ``str()`` of it is a path in a normal install)."""
+    return resources.files(_SIM_PACKAGE) / _SCENE_FILE
+
+
+@dataclass(frozen=True)
+class SceneGeometry:
+    """Where things are, in metres in the world frame (module docstring), and the tissue layers."""
+
+    kind: str
+    n_segments: int
+    segment_m: float           # reference edge length h
+    rod_length_m: float        # length of the simulated rod (N h)
+    tip_z0_m: float            # initial tip position
+    surface_z_m: float         # tissue surface (fixed in the world)
+    tissue_end_z_m: float      # far end of the tissue block
+    clamp_z0_m: float          # initial clamp tip (the zero of the needle-attached z of conventions)
+    template_z_m: tuple[float, float] | None  # (back face, tissue-side face); None without template
+    guide_z_m: float | None    # guide plane; None without guide
+    layer_start_m: np.ndarray  # layer start depths below the surface
+    layer_K_Pa: np.ndarray     # spring-bed stiffness of each layer (eq. 6.3)
+    tip_force_N: float         # bevel force magnitude F_t
+    EI_Nm2: float
+    mass_kg: float             # simulated needle mass (after mass scaling)
+
+
+@dataclass
+class Scene:
+    """A compiled testbed model and the indices the stepping code needs (see :func:`build_scene`)."""
+
+    model: mujoco.MjModel
+    geometry: SceneGeometry
+    xml: str                    # the generated MJCF (``spec.to_xml()``)
+    vertex_body: np.ndarray     # (N+1,) body of each vertex (vertex 0 is the carriage)
+    vertex_jnt: np.ndarray      # (N+1, 3) x, y, z slide joints of each vertex
+    vertex_qadr: np.ndarray     # (N+1, 3) their qpos addresses
+    vertex_z0: np.ndarray       # (N+1,) initial z of each vertex (body position)
+    twist_qadr: np.ndarray      # (N,) qpos address of each edge's twist angle
+    insertion_actuator: int
+    rotation_actuator: int
+    guide_actuators: np.ndarray | None   # (2,) x, y servo actuators
+    guide_qadr: np.ndarray | None        # (2,) qpos of the guide's x, y joints
+    guide_tendons: np.ndarray | None     # (2,) coupling tendons (x, y)
+    guide_wrap_adr: np.ndarray | None    # (2, N+1) wrap_prm index of each vertex's coefficient
+
+
+def needle_vertices_z(scenario: Scenario, n_segments: int) -> tuple[np.ndarray, float]:
+    """Initial vertex positions along z [m] and the segment length [m] (module docstring)."""
+    needle, setup, insertion = scenario.needle, scenario.setup, scenario.insertion
+    pre = insertion.pre_insertion_mm * MM
+    if setup.kind == "template":
+        h = needle.length_mm * MM / n_segments
+        tip = setup.template_to_tissue_mm * MM + pre
+    else:
+        h = setup.free_length_mm * MM / (n_segments - 0.5)
+        tip = setup.free_length_mm * MM
+    return tip - h * np.arange(n_segments, -1, -1), h
+
+
+def geometry(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, mass_scale: float = 1.0) -> SceneGeometry:
+    """The :class:`SceneGeometry` of a scenario (no MuJoCo involved)."""
+    n = _segments(n_segments)
+    scale = float(validation.positive("mass_scale", mass_scale))
+    needle, setup, insertion, tissue = scenario.needle, scenario.setup, scenario.insertion, scenario.tissue
+    z, h = needle_vertices_z(scenario, n)
+    pre = insertion.pre_insertion_mm * MM
+    if setup.kind == "template":
+        surface = setup.template_to_tissue_mm * MM
+        template = (-TEMPLATE_THICKNESS_MM * MM, 0.0)
+        guide = setup.guide_mm * MM
+    else:
+        surface = setup.free_length_mm * MM - pre
+        template, guide = None, None
+    area = math.pi / 4 * ((needle.outer_diameter_mm * MM) ** 2 - (needle.inner_diameter_mm * MM) ** 2)
+    rod_length = n * h
+    return SceneGeometry(
+        kind=setup.kind, n_segments=n, segment_m=h, rod_length_m=rod_length, tip_z0_m=float(z[-1]),
+        surface_z_m=surface, tissue_end_z_m=surface + (insertion.depth_mm + 20.0) * MM,
+        clamp_z0_m=0.0, template_z_m=template, guide_z_m=guide,
+        layer_start_m=np.array([layer.start_mm * MM for layer in tissue.layers]),
+        layer_K_Pa=np.array([layer.stiffness_kPa * KPA for layer in tissue.layers]),
+        tip_force_N=tissue.tip_force_N, EI_Nm2=needle.EI_Nm2,
+        mass_kg=STEEL_DENSITY_KG_M3 * area * rod_length * scale,
+    )
+
+
+def _segments(n_segments) -> int:
+    if isinstance(n_segments, bool) or not isinstance(n_segments, (int, np.integer)) or n_segments < 4:
+        raise ValueError(f"n_segments must be an integer >= 4, got {n_segments!r}")
+    return int(n_segments)
+
+
+def _flexcomp_xml(root: ET.Element, scenario: Scenario, geo: SceneGeometry) -> None:
+    """Rewrite the needle flexcomp in the parsed scene file for this scenario."""
+    flexcomp = root.find("./worldbody/flexcomp[@name='needle']")
+    if flexcomp is None:
+        raise ValueError(f"{_SCENE_FILE} must hold <flexcomp name='needle'> directly in <worldbody>")
+    z, _ = needle_vertices_z(scenario, geo.n_segments)
+    radius = scenario.needle.outer_diameter_mm * MM / 2
+    flexcomp.set("point", " ".join(f"0 0 {value:.12g}" for value in z))
+    flexcomp.set("element", " ".join(f"{i} {i + 1}" for i in range(geo.n_segments)))
+    flexcomp.set("radius", f"{radius:.12g}")
+    flexcomp.set("mass", f"{geo.mass_kg:.12g}")
+    elasticity = flexcomp.find("elasticity")
+    elasticity.set("young", f"{geo.EI_Nm2 / (math.pi * radius**4 / 4):.12g}")
+
+
+def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep_s: float = DEFAULT_TIMESTEP_S,
+                mass_scale: float = 1.0, elastic_damping_s: float | None = None) -> Scene:
+    """Compile the testbed model of ``scenario``.
+
+    ``n_segments``: rod edges (>= 4). ``timestep_s``: physics time step [s]. ``mass_scale``: factor on
+    the needle's mass (1: the real 18G needle). ``elastic_damping_s``: Rayleigh damping of the rod's
+    elasticity [s] (None: the value in the MJCF file).
+    """
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")
+    dt = float(validation.positive("timestep_s", timestep_s))
+    geo = geometry(scenario, n_segments, mass_scale)
+    n = geo.n_segments
+    root = ET.fromstring(scene_path().read_text(encoding="utf-8"))
+    _flexcomp_xml(root, scenario, geo)
+    if elastic_damping_s is not None:
+        damping = float(validation.nonnegative("elastic_damping_s", elastic_damping_s))
+        root.find("./worldbody/flexcomp[@name='needle']/elasticity").set("damping", f"{damping:.12g}")
+    spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
+    spec.option.timestep = dt
+
+    for i in range(n + 1):
+        for axis, joint in zip("xyz", spec.body(f"needle_{i}").joints):
+            joint.name = f"needle_{i}_{axis}"
+    carriage = spec.body("needle_0")
+    carriage.mass = CARRIAGE_MASS_KG
+    carriage.inertia = [1e-4, 1e-4, 1e-4]
+    carriage.add_geom(name="carriage", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, 0.01],
+                      pos=[0, 0, -0.01], rgba=[0.3, 0.3, 0.3, 1], contype=0, conaffinity=0)
+    if geo.kind == "base_clamped":
+        carriage.add_geom(name="clamp", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.004, geo.segment_m / 2],
+                          pos=[0, 0, geo.segment_m / 2], rgba=[0.5, 0.5, 0.5, 1], contype=0, conaffinity=0)
+
+    insertion = spec.add_actuator(name="insertion", target="needle_0_z", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+    insertion.set_to_position(kp=INSERTION_SERVO_KP_N_M, kv=2 * math.sqrt(INSERTION_SERVO_KP_N_M * CARRIAGE_MASS_KG))
+    rotation = spec.add_actuator(name="rotation", target="needle_twist_0", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+    rotation.set_to_position(kp=ROTATION_SERVO_KP_NM_RAD, kv=0.01)
+
+    tissue = spec.body("tissue")
+    length = geo.tissue_end_z_m - geo.surface_z_m
+    tissue.pos = [0, 0, geo.surface_z_m + length / 2]
+    tissue.first_geom().size = [0.04, 0.04, length / 2]
+    bounds = np.append(geo.layer_start_m, length)
+    for k in range(geo.layer_K_Pa.size):
+        lo, hi = min(bounds[k], length), min(bounds[k + 1], length)
+        shade = 0.55 + 0.35 * (k % 2)
+        tissue.add_geom(name=f"layer_{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                        size=[0.035, 0.035, max((hi - lo) / 2, 1e-4)], pos=[0, 0, (lo + hi) / 2 - length / 2],
+                        rgba=[0.9, shade, 0.5, 0.25], contype=0, conaffinity=0)
+
+    if geo.kind == "template":
+        spec.body("template").pos = [0, 0, -TEMPLATE_THICKNESS_MM * MM / 2]
+        spec.body("template").first_geom().size = [0.03, 0.03, TEMPLATE_THICKNESS_MM * MM / 2]
+        spec.body("guide").pos = [0, 0, geo.guide_z_m]
+        travel = GUIDE_MAX_DISPLACEMENT_MM * MM
+        for axis in "xy":
+            spec.joint(f"guide_{axis}").range = [-travel, travel]
+            servo = spec.add_actuator(name=f"guide_{axis}", target=f"guide_{axis}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            servo.set_to_position(kp=GUIDE_SERVO_KP_N_M, kv=2 * math.sqrt(GUIDE_SERVO_KP_N_M * 0.05))
+            servo.ctrlrange = [-travel, travel]
+            servo.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+            servo.forcerange = [-GUIDE_MAX_FORCE_N, GUIDE_MAX_FORCE_N]
+            servo.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+            tendon = spec.add_tendon(name=f"guide_coupling_{axis}", stiffness=[GUIDE_COUPLING_N_M, 0, 0],
+                                     springlength=[0, 0])
+            tendon.wrap_joint(f"guide_{axis}", 1.0)
+            for i in range(n + 1):
+                tendon.wrap_joint(f"needle_{i}_{axis}", 0.0)
+    else:
+        spec.delete(spec.body("guide"))
+        spec.delete(spec.body("template"))
+
+    model = spec.compile()
+    name = lambda kind, label: mujoco.mj_name2id(model, kind, label)  # noqa: E731
+    J, A, T, B = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_TENDON, mujoco.mjtObj.mjOBJ_BODY
+    vertex_jnt = np.array([[name(J, f"needle_{i}_{a}") for a in "xyz"] for i in range(n + 1)])
+    twist = [name(J, f"needle_twist_{e}") for e in range(n - 1)] + [name(J, "needle_twist")]
+    vertex_body = np.array([name(B, f"needle_{i}") for i in range(n + 1)])
+    guide = dict(guide_actuators=None, guide_qadr=None, guide_tendons=None, guide_wrap_adr=None)
+    if geo.kind == "template":
+        tendons = np.array([name(T, f"guide_coupling_{a}") for a in "xy"])
+        guide = dict(
+            guide_actuators=np.array([name(A, f"guide_{a}") for a in "xy"]),
+            guide_qadr=model.jnt_qposadr[[name(J, f"guide_{a}") for a in "xy"]],
+            guide_tendons=tendons,
+            guide_wrap_adr=np.array([model.tendon_adr[t] + 1 + np.arange(n + 1) for t in tendons]),
+        )
+    return Scene(
+        model=model, geometry=geo, xml=spec.to_xml(), vertex_body=vertex_body, vertex_jnt=vertex_jnt,
+        vertex_qadr=model.jnt_qposadr[vertex_jnt], vertex_z0=model.body_pos[vertex_body, 2].copy(),
+        twist_qadr=model.jnt_qposadr[twist], insertion_actuator=name(A, "insertion"),
+        rotation_actuator=name(A, "rotation"), **guide,
+    )
