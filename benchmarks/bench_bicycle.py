@@ -3,22 +3,14 @@
 Run: python benchmarks/bench_bicycle.py
 """
 
-import time
 
 import numpy as np
 
 from needlesim.models.bicycle import fit_bicycle, optimal_rotation_depth, tip_trajectory
+from timing import median_seconds
 
 L_MM, PHI_RAD, THETA0_RAD = 33.33, 0.03, 0.04  # Table 4.1, Tissue 1
 
-
-def median_seconds(call, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def main():

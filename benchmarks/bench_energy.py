@@ -8,25 +8,17 @@ planners use, and what simulate_insertion does on a cache hit), one InsertionMod
 an insertion, predict / lateral_force_for_tip there, and identify_tip_force on 140 samples.
 """
 
-import time
 
 import numpy as np
 
 from needlesim.models.energy import (InsertionModel, InsertionResponse, identify_tip_force,
                                      insertion_depths, simulate_insertion)
 from needlesim.models.profiles import bevel_sign, lateral_force_profile
+from timing import median_seconds
 
 SETUP = dict(tissue_mm=36.0, guide_mm=27.0, layers=16.24)  # Table 6.1, scenarios 1-4
 TARGET_S = 20e-3
 
-
-def median_seconds(call, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def main():

@@ -6,22 +6,13 @@ Prints medians over repeats. Targets (issue: model engine): a 140 mm insertion a
 
 from __future__ import annotations
 
-import statistics
 import subprocess
 import sys
-import time
 
 import needlesim
 from needlesim.sweep import load_sweep, run_sweep
+from timing import median_seconds
 
-
-def median_seconds(function, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def main() -> None:

@@ -1,6 +1,5 @@
 """The ``needlesim`` console command, run as a user would (a subprocess of the installed script)."""
 
-import json
 import shutil
 import subprocess
 import sys

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlesim.experiments.common import energy_model, layers_of, step_depths, values_at
+from needlesim.experiments.common import energy_model, step_depths, values_at
 from needlesim.models.energy import identify_tip_force
 from needlesim.models.identification import identify_stiffness
 from needlesim.results import RunResult, shape_metrics
