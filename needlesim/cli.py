@@ -59,6 +59,12 @@ def print_result_table(result) -> None:
                   f"{_format_value(row['ours']):>9} {_format_value(row['difference']):>9}")
 
 
+def _default_out(scenario: str) -> Path:
+    """``out/<name>``: the file's stem for a path, the bundled name with ``-`` for ``/`` otherwise."""
+    path = Path(scenario)
+    return Path("out") / (path.stem if path.suffix == ".toml" else scenario.replace("/", "-"))
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from needlesim.runner import run, write_run
     from needlesim.scenario import load_scenario, parse_overrides
@@ -68,8 +74,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return _cmd_sweep(args)
     scenario = load_scenario(args.scenario, parse_overrides(args.set))
     result = run(scenario, engine=args.engine)
-    out = args.out or Path("out") / args.scenario.replace("/", "-").removesuffix(".toml")
-    written = write_run(result, out, scenario.published)
+    written = write_run(result, args.out or _default_out(args.scenario), scenario.published)
     print_result_table(result)
     print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
     return 0
@@ -81,8 +86,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     sweep = load_sweep(args.scenario, parse_overrides(args.set))
     result = run_sweep(sweep, workers=getattr(args, "workers", None), engine=args.engine, progress=True)
-    out = args.out or Path("out") / args.scenario.replace("/", "-").removesuffix(".toml")
-    written = write_sweep(result, out)
+    written = write_sweep(result, args.out or _default_out(args.scenario))
     print_sweep_table(result)
     print(f"wrote {written / 'sweep.json'}")
     return 0
@@ -128,3 +132,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"needlesim: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("needlesim: interrupted", file=sys.stderr)
+        return 130
