@@ -71,13 +71,51 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from needlesim.sweep import is_sweep_file
 
     if is_sweep_file(args.scenario):
+        if args.record:
+            raise ValueError("--record: records one scenario run, not a sweep file")
         return _cmd_sweep(args)
+    if args.record and args.record.suffix != ".rrd":
+        raise ValueError(f"--record: the recording file must end in .rrd, got {args.record}")
     scenario = load_scenario(args.scenario, parse_overrides(args.set))
     result = run(scenario, engine=args.engine)
     written = write_run(result, args.out or _default_out(args.scenario), scenario.published)
     print_result_table(result)
     print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
+    if args.record:
+        from needlesim.recording import record_run
+
+        record_run(result, scenario, args.record)
+        print(f"wrote {args.record} (open it with: needlesim view {args.record})")
     return 0
+
+
+def _has_display() -> bool:
+    """Whether a viewer window can open: always on macOS and Windows, with X11/Wayland elsewhere."""
+    import os
+
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    import subprocess
+
+    from rerun.chunk import RrdReader
+
+    path = args.file
+    if not path.is_file():
+        raise ValueError(f"FILE: no such recording: {path}")
+    try:
+        RrdReader(path).recordings()
+    except Exception as error:  # the reader raises its own error types for a damaged file
+        raise ValueError(f"FILE: {path} is not a readable Rerun recording ({error})") from error
+    if not _has_display():
+        print(f"needlesim: no display here; open the recording where there is one: rerun {path} "
+              "(rerun-sdk's viewer), or drop the file on the web viewer at https://rerun.io/viewer",
+              file=sys.stderr)
+        return 2
+    return subprocess.call([sys.executable, "-m", "rerun_cli", str(path)])
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
@@ -113,11 +151,16 @@ def build_parser() -> argparse.ArgumentParser:
     listing.set_defaults(handler=_cmd_list)
     run = commands.add_parser("run", help="run one scenario and write result.json and figure.png")
     _add_common(run)
+    run.add_argument("--record", type=Path, metavar="FILE.rrd",
+                     help="also write a Rerun recording of the run (headless; open it with needlesim view)")
     run.set_defaults(handler=_cmd_run)
     sweep = commands.add_parser("sweep", help="run a sweep file in parallel processes and print one summary table")
     _add_common(sweep)
     sweep.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
-    sweep.set_defaults(handler=_cmd_sweep)
+    sweep.set_defaults(handler=_cmd_sweep, record=None)
+    view = commands.add_parser("view", help="open a Rerun recording (needlesim run --record) in the Rerun viewer")
+    view.add_argument("file", type=Path, metavar="FILE.rrd", help="the recording")
+    view.set_defaults(handler=_cmd_view)
     return parser
 
 

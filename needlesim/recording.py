@@ -1,0 +1,525 @@
+"""Rerun recordings of a needle insertion: :class:`NeedleRecorder` (plain numpy arrays in, ``.rrd`` out).
+
+The recorder writes a Rerun (``rerun-sdk`` 0.41) recording straight to a file: no viewer, no display,
+no network. It knows nothing about scenarios or the command line; an engine (the model engine via
+:func:`record_run`, the MuJoCo testbed or a Gymnasium env later) feeds it arrays every step.
+
+Frames and units: world coordinates are those of :mod:`needlesim.conventions` in mm (``z`` the
+insertion axis from the clamp, ``y`` the steering plane); the base-clamped bench's clamp moves with
+the needle, so there the world origin is the clamp's position at the final depth (the tissue is
+fixed in the world). Values in plots carry their unit in the quantity name (``tip_mm``).
+
+Timelines: ``sim_time`` (a duration, seconds of simulated time) and ``depth_um`` (a sequence: the
+insertion depth in integer micrometres, because Rerun sequences are integers; 140 mm is 140000).
+
+Entity paths (outside scripts rely on them):
+
+* ``world/needle`` (line strip), ``world/tip_path`` (the path the tip has cut), ``world/models/<name>``
+  (each lockstep model's shape), ``world/tissue/layer_<i>`` (transparent boxes), ``world/template``
+  (or ``world/clamp`` on the base-clamped bench), ``world/guide``, ``world/probe`` (imaging plane),
+  ``world/bevel`` and ``world/lateral_force`` (arrows), ``world/axes`` (labelled axes);
+* ``ultrasound/image``, ``ultrasound/detected``, ``ultrasound/true`` (points in image pixels);
+* ``plots/<quantity>/<source>``: scalars, e.g. ``plots/tip_mm/truth``, ``plots/tip_mm/model5``,
+  ``plots/tip_error_mm/model5``, ``plots/lateral_force_N/commanded``, ``plots/bevel_sign/commanded``.
+
+Cost: the 3D scene is logged at most ``scene_rate_hz`` times per simulated second (a call in between
+returns at once; the newest skipped frame is written on :meth:`NeedleRecorder.close`, so the final
+state is always there); frames and scalars are buffered and sent as columns. The tip path keeps the
+frames' tips, one per ``tip_path_spacing_mm`` of tip travel at most. :meth:`close` runs in ``__exit__``, so a run interrupted with
+Ctrl-C inside ``with NeedleRecorder(...)`` leaves a readable file of what was logged so far.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Self
+
+import numpy as np
+
+from needlesim import validation
+
+TIME = "sim_time"
+DEPTH = "depth_um"
+PLOT_VIEWS = (("tip_mm",), ("tip_error_mm",), ("lateral_force_N",), ("base_force_N",),
+              ("base_moment_Nm", "sensor_moment_Nm"), ("bevel_sign",))
+"""The blueprint's plots, top to bottom, by the quantities each shows (any other quantity is still
+recorded under ``plots/`` and can be added in the viewer)."""
+
+_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+_MODEL_COLOURS = ((230, 120, 20), (40, 160, 60), (150, 60, 200), (20, 150, 200), (200, 40, 120),
+                  (120, 120, 20))
+_NEEDLE_COLOUR = (220, 220, 230)
+_LAYER_COLOURS = ((230, 140, 140, 45), (140, 200, 140, 45), (140, 160, 230, 45), (220, 200, 120, 45))
+_SCALAR_FLUSH_ROWS = 2048
+_FRAME_FLUSH_COUNT = 64
+_BEVEL_ARROW_MM = 10.0
+_FORCE_ARROW_MM_PER_N = 5.0
+
+
+def _rerun():
+    import rerun
+
+    return rerun
+
+
+def _points_mm(name: str, points) -> np.ndarray:
+    array = validation.finite(name, points)
+    if array.ndim != 2 or array.shape[1] != 3 or array.shape[0] < 1:
+        raise ValueError(f"{name} must be an (N, 3) array of x, y, z in mm, got shape {array.shape}")
+    return array
+
+
+def _plot_path(key: str) -> str:
+    parts = key.split("/")
+    if len(parts) != 2 or not all(_NAME.match(p) for p in parts):
+        raise ValueError(f"values keys must read 'quantity/source' (letters, digits, _ . -), got {key!r}")
+    return f"plots/{key}"
+
+
+def default_blueprint():
+    """The one-screen layout sent with every recording: the 3D scene over the ultrasound image on the
+    left, the plots of :data:`PLOT_VIEWS` on the right, the depth timeline selected."""
+    import rerun.blueprint as rrb
+
+    plots = [rrb.TimeSeriesView(origin=f"plots/{group[0]}", name=group[0]) if len(group) == 1 else
+             rrb.TimeSeriesView(origin="plots", contents=[f"+ plots/{q}/**" for q in group], name=" / ".join(group))
+             for group in PLOT_VIEWS]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial3DView(origin="world", name="world (mm)"),
+                         rrb.Spatial2DView(origin="ultrasound", name="ultrasound"), row_shares=[3, 1]),
+            rrb.Vertical(*plots),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=DEPTH),
+        collapse_panels=False,
+    )
+
+
+class NeedleRecorder:
+    """Writes one insertion to a ``.rrd`` file (see the module docstring for paths and timelines).
+
+    ``path``: the file (parent folders are created); ``scene_rate_hz``: most 3D frames per second of
+    simulated time; ``tip_path_spacing_mm``: tip travel between tip-path points;
+    ``probe_half_size_mm``: half the drawn imaging plane (default: half a 128-pixel image); ``name``: the
+    recording's name shown in the viewer. Use as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, path: str | Path, *, scene_rate_hz: float = 20.0, tip_path_spacing_mm: float = 0.5,
+                 probe_half_size_mm: float = 4.1, name: str = "needlesim"):
+        rr = _rerun()
+        self.path = Path(path)
+        self.scene_period_s = 1.0 / float(validation.positive("scene_rate_hz", scene_rate_hz))
+        self.tip_path_spacing_mm = float(validation.positive("tip_path_spacing_mm", tip_path_spacing_mm))
+        self.probe_half_size_mm = float(validation.positive("probe_half_size_mm", probe_half_size_mm))
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._rec = rr.RecordingStream("needlesim", send_properties=True)
+        self._rec.set_log_time_enabled(False)
+        self._rec.set_log_tick_enabled(False)
+        self._rec.save(self.path, default_blueprint=default_blueprint())
+        self._rec.send_recording_name(name)
+        self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
+        self._rec.log("world/axes", rr.Arrows3D(
+            vectors=[[20, 0, 0], [0, 20, 0], [0, 0, 40]],
+            colors=[(200, 60, 60), (60, 200, 60), (60, 100, 230)],
+            labels=["x (mm)", "y: steering plane (mm)", "z: insertion axis (mm)"], show_labels=True), static=True)
+        self._rows: list[tuple[float, float, dict]] = []
+        self._plot_keys: set[str] = set()
+        self._last_frame_s = -math.inf
+        self._pending: tuple | None = None
+        self._tip_path: list[np.ndarray] = []
+        self._styled: set[str] = set()
+        self._frames: dict[str, tuple] = {}
+        self._queued_rows = 0
+        self._closed = False
+
+    # ------------------------------------------------------------------ time and static scene
+
+    def log_scene(self, *, tissue_z_mm: tuple[float, float], layer_starts_mm=(0.0,), layer_labels=None,
+                  template_z_mm: float | None = None, half_width_mm: float = 30.0) -> None:
+        """The static scene: the tissue block from ``tissue_z_mm = (surface, far end)`` [mm], cut into
+        layers at ``layer_starts_mm`` (depths below the surface, the first 0; layers starting beyond
+        the far end are not drawn), labelled with ``layer_labels``; the fixed template's tissue-side
+        face at ``template_z_mm`` (``None``: no template, as on the base-clamped bench, whose moving
+        clamp :meth:`log_frame` draws). ``half_width_mm``: half the block's lateral size (drawn size)."""
+        rr = _rerun()
+        surface, far = (float(v) for v in validation.finite("tissue_z_mm", tissue_z_mm))
+        if not far > surface:
+            raise ValueError(f"tissue_z_mm must be (surface, far end) with far end > surface, got {tissue_z_mm}")
+        starts = np.atleast_1d(validation.nonnegative("layer_starts_mm", layer_starts_mm))
+        half = float(validation.positive("half_width_mm", half_width_mm))
+        ends = np.append(starts[1:], far - surface)
+        labels = layer_labels or [f"layer {i}" for i in range(starts.size)]
+        for i, (start, end) in enumerate(zip(starts, ends)):
+            z0, z1 = surface + start, min(surface + end, far)
+            if z1 <= z0:
+                continue
+            self._rec.log(f"world/tissue/layer_{i}", rr.Boxes3D(
+                centers=[[0.0, 0.0, 0.5 * (z0 + z1)]], half_sizes=[[half, half, 0.5 * (z1 - z0)]],
+                colors=[_LAYER_COLOURS[i % len(_LAYER_COLOURS)]], fill_mode="solid", labels=[labels[i]]),
+                static=True)
+        if template_z_mm is not None:
+            z = float(validation.finite("template_z_mm", template_z_mm))
+            self._rec.log("world/template", rr.Boxes3D(centers=[[0.0, 0.0, z - 5.0]], half_sizes=[[25.0, 25.0, 5.0]],
+                                                       colors=[(150, 150, 160, 160)], fill_mode="solid",
+                                                       labels=["fixed template"]), static=True)
+
+    # ------------------------------------------------------------------ 3D frames
+
+    def frame_due(self, time_s: float) -> bool:
+        """Whether a 3D frame at ``time_s`` [s] would be logged now (``scene_rate_hz`` decimation), so a
+        caller can skip computing a shape nobody records."""
+        return time_s - self._last_frame_s >= self.scene_period_s - 1e-12
+
+    def log_frame(self, time_s: float, depth_mm: float, needle_mm, *, guide_mm=None, lateral_force_N=None,
+                  bevel_sign=None, probe_z_mm=None, clamp_mm=None,
+                  model_shapes_mm: dict | None = None, force: bool = False) -> bool:
+        """One 3D frame at ``time_s`` [s], ``depth_mm`` [mm]: the needle centreline ``needle_mm``
+        ((N, 3) x, y, z in mm, base to tip); the guide's contact point ``guide_mm`` (x, y, z) with the
+        guide force ``lateral_force_N`` drawn there; the bevel direction ``bevel_sign`` at the tip; the
+        imaging plane at ``probe_z_mm``; the moving base clamp at ``clamp_mm`` (x, y, z of its face);
+        ``model_shapes_mm``: ``{name: (M, 3)}`` lockstep model shapes.
+
+        Logged only when ``scene_rate_hz`` allows (or ``force``); returns whether it was logged. A
+        skipped call only keeps its arguments (not copied: the newest is written on :meth:`close`), so
+        a simulation may call this every step at almost no cost.
+        """
+        args = (float(time_s), float(depth_mm), needle_mm, guide_mm, lateral_force_N, bevel_sign, probe_z_mm,
+                clamp_mm, model_shapes_mm)
+        if not force and not self.frame_due(time_s):
+            self._pending = args
+            return False
+        self._write_frame(*args)
+        return True
+
+    def _style(self, entity: str, archetype) -> None:
+        # ``archetype`` is a callable so that an entity already styled costs nothing
+        """Log an entity's look (colours, sizes, labels) once, as static data; frames then carry only
+        positions, which keeps a frame cheap (static components apply at every time)."""
+        if entity not in self._styled:
+            self._styled.add(entity)
+            self._rec.log(entity, archetype(), static=True)
+
+    def _queue(self, entity: str, archetype, time_depth: tuple[float, float], instances: bool = False,
+               **fields) -> None:
+        """Buffer one row of ``entity`` at ``time_depth = (time_s, depth_mm)``; :meth:`_flush_frames`
+        sends each entity's rows as columns (one ``send_columns`` per entity instead of one ``log``
+        per row). A row holds one instance of each field, or with ``instances`` an array of them."""
+        times, depths, columns, _, _ = self._frames.setdefault(entity, ([], [], {}, archetype, instances))
+        times.append(time_depth[0])
+        depths.append(time_depth[1])
+        for name, value in fields.items():
+            columns.setdefault(name, []).append(value)
+
+    def _flush_frames(self) -> None:
+        for entity, (times, depths, columns, archetype, instances) in self._frames.items():
+            if not times:
+                continue
+            if instances:
+                lengths = [len(v) for v in next(iter(columns.values()))]
+                batch = archetype.columns(**{k: np.concatenate(v) for k, v in columns.items()}).partition(lengths)
+            else:
+                batch = archetype.columns(**columns)
+            self._rec.send_columns(entity, indexes=self._time_columns(np.array(times), np.array(depths)), columns=batch)
+            times.clear(), depths.clear()
+            for values in columns.values():
+                values.clear()
+        self._queued_rows = 0
+
+    def _write_frame(self, time_s, depth_mm, needle, guide_mm, lateral_force_N, bevel_sign, probe_z_mm,
+                     clamp_mm, model_shapes_mm) -> None:
+        rr = _rerun()
+        self._pending = None
+        self._last_frame_s = time_s
+        when = (time_s, depth_mm)
+        needle = _points_mm("needle_mm", needle)
+        tip = needle[-1]
+        if not self._tip_path or np.linalg.norm(tip - self._tip_path[-1]) >= self.tip_path_spacing_mm:
+            self._tip_path.append(tip.copy())
+        self._style("world/needle", lambda: rr.LineStrips3D.from_fields(colors=[_NEEDLE_COLOUR], radii=[0.635]))
+        self._queue("world/needle", rr.LineStrips3D, when, strips=needle)
+        path = np.array(self._tip_path if np.array_equal(self._tip_path[-1], tip) else [*self._tip_path, tip])
+        self._style("world/tip_path", lambda: rr.LineStrips3D.from_fields(colors=[(230, 50, 50)], radii=[0.3]))
+        self._queue("world/tip_path", rr.LineStrips3D, when, strips=path)
+        if bevel_sign is not None:
+            sign = float(validation.finite("bevel_sign", bevel_sign))
+            self._style("world/bevel", lambda: rr.Arrows3D.from_fields(colors=[(250, 200, 30)], labels=["bevel"]))
+            self._queue("world/bevel", rr.Arrows3D, when, origins=tip, vectors=[0.0, _BEVEL_ARROW_MM * sign, 0.0])
+        if guide_mm is not None:
+            guide = validation.finite("guide_mm", guide_mm)
+            self._style("world/guide", lambda: rr.Boxes3D.from_fields(half_sizes=[[6.0, 3.0, 1.5]], colors=[(90, 90, 220, 200)],
+                                                                      fill_mode="solid", labels=["actuated guide"]))
+            self._queue("world/guide", rr.Boxes3D, when, centers=guide)
+            if lateral_force_N is not None:
+                force_N = float(validation.finite("lateral_force_N", lateral_force_N))
+                self._style("world/lateral_force", lambda: rr.Arrows3D.from_fields(colors=[(60, 200, 230)]))
+                self._queue("world/lateral_force", rr.Arrows3D, when, origins=guide,
+                            vectors=[0.0, _FORCE_ARROW_MM_PER_N * force_N, 0.0], labels=f"F_l {force_N:+.2f} N")
+        if clamp_mm is not None:
+            clamp = validation.finite("clamp_mm", clamp_mm)
+            self._style("world/clamp", lambda: rr.Boxes3D.from_fields(half_sizes=[[12.0, 12.0, 7.5]], colors=[(150, 150, 160, 160)],
+                                                                      fill_mode="solid", labels=["base clamp"]))
+            self._queue("world/clamp", rr.Boxes3D, when, centers=clamp - [0.0, 0.0, 7.5])
+        if probe_z_mm is not None:
+            z = float(validation.finite("probe_z_mm", probe_z_mm))
+            half = self.probe_half_size_mm
+            self._style("world/probe", lambda: rr.Boxes3D.from_fields(half_sizes=[[half, half, 0.05]], colors=[(255, 255, 255, 90)],
+                                                                      fill_mode="solid", labels=["ultrasound plane"]))
+            self._queue("world/probe", rr.Boxes3D, when, centers=[0.0, 0.0, z])
+        for name, shape in (model_shapes_mm or {}).items():
+            if not _NAME.match(name):
+                raise ValueError(f"model_shapes_mm names must be letters, digits, _ . -, got {name!r}")
+            entity = f"world/models/{name}"
+            colour = _MODEL_COLOURS[sum(e.startswith("world/models/") for e in self._styled) % len(_MODEL_COLOURS)]
+            self._style(entity, lambda c=colour, n=name: rr.LineStrips3D.from_fields(colors=[c], radii=[0.3], labels=[n]))
+            self._queue(entity, rr.LineStrips3D, when, strips=_points_mm(f"model_shapes_mm[{name}]", shape))
+        self._queued_rows += 1
+        if self._queued_rows >= _FRAME_FLUSH_COUNT:
+            self._flush_frames()
+
+    # ------------------------------------------------------------------ 2D ultrasound
+
+    def log_ultrasound(self, time_s: float, image, detected_xy_mm, true_xy_mm, *, depth_mm: float,
+                       pixel_mm: float | None = None, centre_mm=(0.0, 0.0)) -> None:
+        """One ultrasound frame: ``image`` (rows along x, columns along y, float in [0, 1] or uint8; see
+        :mod:`needlesim.ultrasound`), the tracker's detected and the true needle centre ``(x, y)`` [mm]
+        (``None``: not found / not in the plane), drawn on the image in pixel coordinates of the
+        grid ``pixel_mm`` (default :data:`needlesim.ultrasound.PIXEL_MM`) centred on ``centre_mm``.
+        The detected ``y`` is also plotted as ``plots/tip_mm/ultrasound`` (the imaging plane follows
+        just behind the tip)."""
+        rr = _rerun()
+        from needlesim.ultrasound import PIXEL_MM, ImageGeometry
+
+        pixels = np.asarray(image)
+        if pixels.ndim != 2 or min(pixels.shape) < 1:
+            raise ValueError(f"image must be a 2D array (rows, cols), got shape {pixels.shape}")
+        if pixels.dtype != np.uint8:
+            pixels = np.round(np.clip(validation.finite("image", pixels), 0.0, 1.0) * 255.0).astype(np.uint8)
+        geometry = ImageGeometry(pixels.shape, float(validation.positive(
+            "pixel_mm", PIXEL_MM if pixel_mm is None else pixel_mm)), tuple(validation.finite("centre_mm", centre_mm)))
+        when = (float(time_s), float(depth_mm))
+        rows, cols = pixels.shape
+        self._queue("ultrasound/image", rr.Image, when, buffer=pixels.tobytes(),
+                    format=rr.components.ImageFormat(cols, rows, color_model="L", channel_datatype="U8"))
+        for name, point, colour in (("detected", detected_xy_mm, (40, 220, 40)), ("true", true_xy_mm, (230, 40, 40))):
+            entity = f"ultrasound/{name}"
+            self._style(entity, lambda c=colour, n=name: rr.Points2D.from_fields(colors=[c], radii=[1.5], labels=[n]))
+            if point is None:
+                self._queue(entity, rr.Points2D, when, instances=True, positions=np.zeros((0, 2)))
+                continue
+            x_mm, y_mm = validation.finite(f"{name}_xy_mm", point)
+            row, col = geometry.pixel_of(x_mm, y_mm)
+            self._queue(entity, rr.Points2D, when, instances=True, positions=np.array([[col, row]]))
+        self._queued_rows += 1
+        if self._queued_rows >= _FRAME_FLUSH_COUNT:
+            self._flush_frames()
+        if detected_xy_mm is not None:
+            self.log_scalars(time_s, depth_mm, {"tip_mm/ultrasound": float(detected_xy_mm[1])})
+
+    # ------------------------------------------------------------------ plots
+
+    def log_scalars(self, time_s: float, depth_mm: float, values: dict) -> None:
+        """One sample of several plots: ``values`` maps ``"quantity/source"`` to a number; non-finite
+        values (NaN: not available at this sample) are skipped. Buffered, sent as columns."""
+        if not self._plot_keys.issuperset(values):
+            for key in values:
+                _plot_path(key)
+            self._plot_keys.update(values)
+        self._rows.append((time_s, depth_mm, dict(values)))
+        if len(self._rows) >= _SCALAR_FLUSH_ROWS:
+            self._flush_scalars()
+
+    def log_series(self, time_s, depth_mm, values: dict) -> None:
+        """Whole curves at once: ``time_s`` [s] and ``depth_mm`` [mm] are equal-length arrays and
+        ``values`` maps ``"quantity/source"`` to an array of the same length (NaN entries skipped)."""
+        t = validation.finite("time_s", time_s).ravel()
+        d = validation.finite("depth_mm", depth_mm).ravel()
+        if t.shape != d.shape:
+            raise ValueError(f"depth_mm must have the length of time_s ({t.size}), got {d.size}")
+        for key, column in values.items():
+            path = _plot_path(key)
+            v = np.asarray(column, dtype=float).ravel()
+            if v.shape != t.shape:
+                raise ValueError(f"values[{key!r}] must have the length of time_s ({t.size}), got {v.size}")
+            keep = np.isfinite(v)
+            self._send_columns(path, t[keep], d[keep], v[keep])
+
+    @staticmethod
+    def _time_columns(t: np.ndarray, d: np.ndarray) -> list:
+        rr = _rerun()
+        return [rr.TimeColumn(TIME, duration=t), rr.TimeColumn(DEPTH, sequence=np.round(d * 1000.0).astype(np.int64))]
+
+    def _send_columns(self, path: str, t: np.ndarray, d: np.ndarray, v: np.ndarray) -> None:
+        if v.size:
+            self._rec.send_columns(path, indexes=self._time_columns(t, d), columns=_rerun().Scalars.columns(scalars=v))
+
+    def _flush_scalars(self) -> None:
+        if not self._rows:
+            return
+        t = np.array([row[0] for row in self._rows], dtype=float)
+        d = np.array([row[1] for row in self._rows], dtype=float)
+        for key in sorted(self._plot_keys):
+            v = np.array([row[2].get(key, math.nan) for row in self._rows], dtype=float)
+            keep = np.isfinite(v)
+            self._send_columns(_plot_path(key), t[keep], d[keep], v[keep])
+        self._rows.clear()
+
+    # ------------------------------------------------------------------ closing
+
+    def close(self) -> None:
+        """Write the newest skipped frame and the buffered scalars, flush and close the file
+        (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._pending is not None:
+                self._write_frame(*self._pending)
+            self._flush_frames()
+            self._flush_scalars()
+        finally:
+            self._rec.flush()
+            self._rec.disconnect()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- the model engine
+
+
+def _plot_keys(series: dict) -> dict[str, str]:
+    """``{series key: "quantity/source"}`` for the run's series (see :func:`record_run`)."""
+    fixed = {"tip_mm": "tip_mm/truth", "lateral_force_N": "lateral_force_N/commanded",
+             "bevel_sign": "bevel_sign/commanded", "base_force_N": "base_force_N/measured",
+             "sensor_moment_Nm": "sensor_moment_Nm/measured"}
+    keys = {}
+    for key in series:
+        if key == "depth_mm":
+            continue
+        if key in fixed:
+            keys[key] = fixed[key]
+        elif key.endswith("_tip_mm"):
+            keys[key] = f"tip_mm/{key[:-len('_tip_mm')].removesuffix('_estimate')}"
+        else:
+            keys[key] = f"{key}/run"
+    return keys
+
+
+def _world(z_mm, u_mm, shift_mm: float) -> np.ndarray:
+    """World points (x = 0, y = u, z + shift) [mm] of a planar shape; ``shift_mm`` moves the
+    base-clamped bench's clamp frame into the tissue-fixed world (see the module docstring)."""
+    return np.column_stack([np.zeros_like(z_mm), u_mm, np.asarray(z_mm, dtype=float) + shift_mm])
+
+
+def _replayed_frames(scenario, series, values, estimators, time, surface, final_depth, recorder, spacing_mm):
+    """``[(args, kwargs) for NeedleRecorder.log_frame]`` from the replayed truth at the frames the
+    recorder's rate allows (and the last step), or ``None`` when the replay is unavailable or its
+    tips do not reproduce ``series["tip_mm"]``.
+
+    The replay re-runs the ground-truth insertion (the Chapter 6 energy model of the template bench,
+    or its base-clamped variant) from the pre-insertion with the series' loads: guide force
+    ``lateral_force_N`` and tip force ``bevel_sign * tissue.tip_force_N``.
+    """
+    from needlesim.experiments.common import energy_model, layers_of
+    from needlesim.models.energy import InsertionModel
+    from needlesim.models.quasistatic import estimate_shape
+
+    depth, truth = series["depth_mm"], series["tip_mm"]
+    if depth.size < 2:
+        return None
+    base_clamped = scenario.setup.kind == "base_clamped"
+    model = (InsertionModel.base_clamped(scenario.setup.free_length_mm, layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2)
+             if base_clamped else energy_model(scenario))
+    model.reset(scenario.insertion.pre_insertion_mm)
+    tip_force = series["bevel_sign"] * scenario.tissue.tip_force_N
+    tolerance = 1e-6 * max(1.0, float(np.max(np.abs(truth))))
+    frames, last_frame_s = [], -math.inf
+    for k in range(depth.size):
+        if abs(model.step(depth[k], series["lateral_force_N"][k], tip_force[k]) - truth[k]) > tolerance:
+            return None
+        if k < depth.size - 1 and time[k] - last_frame_s < recorder.scene_period_s - 1e-12:
+            continue
+        last_frame_s = time[k]
+        d = float(depth[k])
+        shift = d - final_depth if base_clamped else 0.0
+        z, u = model.sampled_shape(spacing_mm)
+        shapes = {}
+        for name, number in estimators.items():
+            estimate = estimate_shape(float(series["base_force_N"][k]), float(values["base_moment_Nm/measured"][k]), d,
+                                      scenario.setup.free_length_mm, z, model=number, EI_Nm2=scenario.needle.EI_Nm2)
+            shapes[name] = _world(z, estimate, shift)
+        kwargs = {"lateral_force_N": series["lateral_force_N"][k], "bevel_sign": series["bevel_sign"][k],
+                  "probe_z_mm": max(z[-1] + shift - 1.0, surface), "model_shapes_mm": shapes}
+        if base_clamped:
+            kwargs["clamp_mm"] = [0.0, 0.0, shift]
+        else:
+            guide_z = scenario.setup.guide_mm
+            kwargs["guide_mm"] = [0.0, float(model.shape(guide_z)), guide_z]
+        frames.append(((time[k], d, _world(z, u, shift)), kwargs))
+    return frames
+
+
+def record_run(result, scenario, path: str | Path, *, scene_rate_hz: float = 20.0,
+               shape_spacing_mm: float = 1.0) -> dict:
+    """Record a model-engine :class:`~needlesim.results.RunResult` of ``scenario`` to ``path``.
+
+    Plots: every series at every sample against ``sim_time = depth / insertion.speed_mm_s`` and
+    depth (tip truth and each model's tip, their error to the truth, commanded lateral force, bevel
+    sign, base force/moment where the experiment has them). 3D: the ground-truth insertion is
+    replayed step by step with the recorded loads (the energy model is cheap) to draw the needle
+    shape, guide, force and bevel at ``scene_rate_hz``; if a replayed tip differs from the series
+    (or the experiment has no stepped truth) only the final shape is drawn, at the last sample.
+    Estimation runs also draw each estimator's shape (Models 1-5, from the base force/moment).
+
+    Returns ``{"frames": 3D frames written, "replayed": bool, "path": Path}``.
+    """
+    from needlesim.models.quasistatic import clamp_moment
+
+    series = {k: np.asarray(v, dtype=float) for k, v in result.series.items()}
+    depth = series["depth_mm"]
+    truth = series["tip_mm"]
+    time = depth / scenario.insertion.speed_mm_s
+    base_clamped = scenario.setup.kind == "base_clamped"
+    final_depth = float(depth[-1])
+    surface = scenario.setup.free_length_mm - final_depth if base_clamped else scenario.setup.template_to_tissue_mm
+    values = {plot: series[key] for key, plot in _plot_keys(series).items()}
+    for key, plot in _plot_keys(series).items():
+        if plot.startswith("tip_mm/") and plot != "tip_mm/truth":
+            values[f"tip_error_mm/{plot.split('/')[1]}"] = series[key] - truth
+    if "base_force_N" in series and "sensor_moment_Nm" in series and base_clamped:
+        values["base_moment_Nm/measured"] = clamp_moment(series["sensor_moment_Nm"], series["base_force_N"],
+                                                         scenario.setup.sensor_offset_mm)
+    estimators = {plot.split("/")[1]: int(plot.split("/")[1][5:]) for plot in values
+                  if re.fullmatch(r"tip_mm/model[1-5]", plot)} if "base_force_N" in series else {}
+
+    layers = scenario.tissue.layers
+    frames = 0
+    with NeedleRecorder(path, scene_rate_hz=scene_rate_hz, name=str(result.scenario)) as recorder:
+        recorder.log_scene(tissue_z_mm=(surface, surface + final_depth + 20.0),
+                           layer_starts_mm=[layer.start_mm for layer in layers],
+                           layer_labels=[f"K = {layer.stiffness_kPa:g} kPa" for layer in layers],
+                           template_z_mm=None if base_clamped else 0.0)
+        recorder.log_series(time, depth, values)
+        frame_args = _replayed_frames(scenario, series, values, estimators, time, surface, final_depth,
+                                      recorder, shape_spacing_mm)
+        replayed = frame_args is not None
+        for args, kwargs in frame_args or ():
+            recorder.log_frame(*args, **kwargs, force=True)
+            frames += 1
+        if not replayed:
+            z = np.asarray(result.final_shape["z_mm"], dtype=float)
+            u = np.asarray(result.final_shape["u_mm"], dtype=float)
+            guide = None if base_clamped else [0.0, float(np.interp(scenario.setup.guide_mm, z, u)),
+                                               scenario.setup.guide_mm]
+            recorder.log_frame(time[-1], final_depth, _world(z, u, 0.0), guide_mm=guide,
+                               lateral_force_N=series["lateral_force_N"][-1], bevel_sign=series["bevel_sign"][-1],
+                               probe_z_mm=max(z[-1] - 1.0, surface), force=True,
+                               clamp_mm=[0.0, 0.0, 0.0] if base_clamped else None)
+            frames += 1
+    return {"frames": frames, "replayed": replayed, "path": Path(path)}

@@ -1,0 +1,251 @@
+"""Rerun recordings (needlesim.recording), read back through Rerun's own reader (rerun.chunk.RrdReader).
+
+References: the run's result.json (written by the runner, not by the recorder) for every logged
+series and the final shape; the conventions (time = depth / speed, M_b = M_R - F_b c, image pixel
+centres) written out here; a synthetic ultrasound frame with a known centre.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+import needlesim
+from needlesim.recording import NeedleRecorder, record_run
+from needlesim.runner import write_run
+
+NS = 1e-9
+
+
+def read_back(path):
+    """{entity: {"static": bool, "sim_time_s": array, "depth_um": array, component: [row values]}}, the
+    temporal rows sorted by time (a component missing from a row reads None)."""
+    rows, static = {}, set()
+    for chunk in RrdReader(path).stream():
+        entity = chunk.entity_path.lstrip("/")
+        rows.setdefault(entity, [])
+        if chunk.is_static:
+            static.add(entity)
+            continue
+        assert set(chunk.timeline_names) == {"sim_time", "depth_um"}, entity
+        record = chunk.to_record_batch()
+        times_ns = record.column("sim_time").cast("int64").to_pylist()
+        depths = record.column("depth_um").to_pylist()
+        components = {name: record.column(name).to_pylist() for name in record.schema.names if ":" in name}
+        for i, (t, d) in enumerate(zip(times_ns, depths)):
+            rows[entity].append((t * NS, d, {c: values[i] for c, values in components.items()}))
+    entities = {}
+    for entity, entries in rows.items():
+        entries.sort(key=lambda row: row[0])
+        entry = {"static": entity in static, "sim_time_s": np.array([r[0] for r in entries]),
+                 "depth_um": np.array([r[1] for r in entries], dtype=int)}
+        for component in {c for r in entries for c in r[2]}:
+            entry[component] = [r[2].get(component) for r in entries]
+        entities[entity] = entry
+    return entities
+
+
+def scalars(entry):
+    return np.array([row[0] for row in entry["Scalars:scalars"]])
+
+
+@pytest.fixture(scope="module")
+def insertion(tmp_path_factory):
+    """Table 6.1 scenario 3 (lateral force and a rotation at 100 mm), shortened to 110 mm."""
+    folder = tmp_path_factory.mktemp("insertion")
+    scenario = needlesim.load_scenario("ch6/scenario3", {"insertion.depth_mm": 110.0})
+    result = needlesim.run(scenario)
+    written = write_run(result, folder / "out", scenario.published)
+    info = record_run(result, scenario, folder / "run.rrd")
+    return scenario, json.loads((written / "result.json").read_text()), info, read_back(folder / "run.rrd"), \
+        folder / "run.rrd"
+
+
+def test_model_run_entity_paths_timelines_and_tip_values(insertion):
+    scenario, saved, info, entities, _ = insertion
+    for path in ("world/needle", "world/tip_path", "world/tissue/layer_0", "world/template", "world/guide",
+                 "world/probe", "world/bevel", "world/lateral_force", "plots/tip_mm/truth",
+                 "plots/lateral_force_N/commanded", "plots/bevel_sign/commanded"):
+        assert path in entities, path
+    assert entities["world/template"]["static"] and entities["world/tissue/layer_0"]["static"]
+    series = saved["series"]
+    depth = np.array(series["depth_mm"])
+    truth = entities["plots/tip_mm/truth"]
+    assert len(truth["sim_time_s"]) == len(truth["depth_um"]) == depth.size
+    np.testing.assert_array_equal(scalars(truth), series["tip_mm"])
+    np.testing.assert_allclose(truth["sim_time_s"], depth / scenario.insertion.speed_mm_s, atol=1e-9)
+    np.testing.assert_array_equal(truth["depth_um"], np.round(depth * 1000).astype(int))
+    np.testing.assert_array_equal(scalars(entities["plots/lateral_force_N/commanded"]), series["lateral_force_N"])
+    np.testing.assert_array_equal(scalars(entities["plots/bevel_sign/commanded"]), series["bevel_sign"])
+    # 1 mm steps at 5 mm/s are 5 Hz, below the 20 Hz scene rate: one 3D frame per step
+    assert info["replayed"] and info["frames"] == depth.size
+    assert len(entities["world/needle"]["sim_time_s"]) == depth.size
+
+
+def test_model_run_needle_shape_and_tip_path(insertion):
+    scenario, saved, _, entities, _ = insertion
+    strips = entities["world/needle"]["LineStrips3D:strips"]
+    last = np.array(strips[-1][0])
+    shape = saved["final_shape"]
+    np.testing.assert_allclose(last[:, 2], shape["z_mm"], atol=1e-4)   # float32 in the file
+    np.testing.assert_allclose(last[:, 1], shape["u_mm"], atol=1e-4)
+    np.testing.assert_array_equal(last[:, 0], 0.0)
+    path = np.array(entities["world/tip_path"]["LineStrips3D:strips"][-1][0])
+    c = scenario.setup.template_to_tissue_mm
+    np.testing.assert_allclose(path[:, 2], c + np.array(saved["series"]["depth_mm"]), atol=1e-4)
+    np.testing.assert_allclose(path[:, 1], saved["series"]["tip_mm"], atol=1e-4)
+    # the guide rides on the needle at c2 = c - c1, the lateral-force arrow starts there
+    guide = np.array(entities["world/guide"]["Boxes3D:centers"][-1][0])
+    c2 = scenario.setup.template_to_tissue_mm - scenario.setup.guide_to_tissue_mm
+    assert guide[2] == pytest.approx(c2)
+    assert guide[1] == pytest.approx(np.interp(c2, shape["z_mm"], shape["u_mm"]), abs=1e-3)
+    force = np.array(entities["world/lateral_force"]["Arrows3D:vectors"][-1][0])
+    assert np.sign(force[1]) == np.sign(saved["series"]["lateral_force_N"][-1])
+
+
+def test_recording_carries_a_blueprint_with_the_3d_image_and_plot_views(insertion):
+    path = insertion[-1]
+    reader = RrdReader(path)
+    (blueprint,) = reader.blueprints()
+    origins = set()
+    for chunk in reader.stream(store=blueprint):
+        record = chunk.to_record_batch()
+        if "ViewBlueprint:space_origin" in record.schema.names:
+            origins.update(value[0] for value in record.column("ViewBlueprint:space_origin").to_pylist() if value)
+    assert {"/world", "/ultrasound", "/plots/tip_mm", "/plots/tip_error_mm", "/plots/lateral_force_N",
+            "/plots/base_force_N", "/plots/bevel_sign"} <= {"/" + o.lstrip("/") for o in origins}
+
+
+def test_estimation_models_shapes_errors_and_base_moment(tmp_path):
+    scenario = needlesim.load_scenario("ch3/sec333-tissue1", {"insertion.depth_mm": 60.0})
+    result = needlesim.run(scenario)
+    series = {k: np.asarray(v, dtype=float) for k, v in result.to_json()["series"].items()}
+    info = record_run(result, scenario, tmp_path / "est.rrd")
+    entities = read_back(tmp_path / "est.rrd")
+    assert info["replayed"] and "world/clamp" in entities and "world/template" not in entities
+    for number in scenario.options.models:
+        name = f"model{number}"
+        assert f"world/models/{name}" in entities
+        np.testing.assert_array_equal(scalars(entities[f"plots/tip_mm/{name}"]), series[f"{name}_estimate_tip_mm"])
+        np.testing.assert_allclose(scalars(entities[f"plots/tip_error_mm/{name}"]),
+                                   series[f"{name}_estimate_tip_mm"] - series["tip_mm"], atol=1e-12)
+        # the estimated shape's tip is the estimated tip (float32 in the file)
+        tips = [np.array(row[0])[-1, 1] for row in entities[f"world/models/{name}"]["LineStrips3D:strips"]]
+        np.testing.assert_allclose(tips, series[f"{name}_estimate_tip_mm"], atol=1e-4)
+    # conventions: M_b = M_R - F_b c with c the sensor offset
+    expected = series["sensor_moment_Nm"] - series["base_force_N"] * scenario.setup.sensor_offset_mm * 1e-3
+    np.testing.assert_allclose(scalars(entities["plots/base_moment_Nm/measured"]), expected, rtol=1e-12, atol=1e-15)
+    # the clamp is the world origin at the final depth: the final needle runs from z = 0 to L
+    last = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
+    assert last[0, 2] == pytest.approx(0.0, abs=1e-4)
+    assert last[-1, 2] == pytest.approx(scenario.setup.free_length_mm, abs=1e-4)
+
+
+def test_single_sample_experiment_records_its_final_shape(tmp_path):
+    scenario = needlesim.load_scenario("ch8/identification-20mm")
+    result = needlesim.run(scenario)
+    info = record_run(result, scenario, tmp_path / "id.rrd")
+    entities = read_back(tmp_path / "id.rrd")
+    assert not info["replayed"] and info["frames"] == 1
+    last = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
+    np.testing.assert_allclose(last[:, 1], result.final_shape["u_mm"], atol=1e-4)
+
+
+def test_scene_rate_decimates_frames_but_not_plots(tmp_path):
+    samples = 101
+    time = np.arange(samples) * 0.01                          # 100 Hz of simulated time
+    with NeedleRecorder(tmp_path / "rate.rrd", scene_rate_hz=20.0) as recorder:
+        logged = [recorder.log_frame(t, 10 * t, [[0, 0, 0], [0, t, 10 + t]]) for t in time]
+        for t in time:
+            recorder.log_scalars(t, 10 * t, {"tip_mm/truth": t, "other_quantity/probe": np.nan})
+    entities = read_back(tmp_path / "rate.rrd")
+    # 20 Hz out of 100 Hz: every fifth sample, the last one included
+    assert np.flatnonzero(logged).tolist() == list(range(0, samples, 5))
+    assert len(entities["world/needle"]["sim_time_s"]) == 21
+    assert len(entities["plots/tip_mm/truth"]["sim_time_s"]) == samples
+    assert "plots/other_quantity/probe" not in entities          # only NaN: nothing logged
+
+
+def test_ctrl_c_mid_run_leaves_a_readable_recording(tmp_path):
+    path = tmp_path / "interrupted.rrd"
+    with pytest.raises(KeyboardInterrupt), NeedleRecorder(path, scene_rate_hz=20.0) as recorder:
+        for k in range(1000):
+            t = 0.01 * k
+            recorder.log_scalars(t, t * 5.0, {"tip_mm/truth": 0.1 * k})
+            recorder.log_frame(t, t * 5.0, [[0.0, 0.0, 0.0], [0.0, 0.1 * k, 36.0 + 5.0 * t]])
+            if k == 42:
+                raise KeyboardInterrupt
+    entities = read_back(path)
+    np.testing.assert_allclose(scalars(entities["plots/tip_mm/truth"]), 0.1 * np.arange(43))
+    needle = entities["world/needle"]
+    # frames at k = 0, 5, ..., 40 and the newest skipped one (k = 42), written on close
+    assert len(needle["sim_time_s"]) == 10
+    assert needle["sim_time_s"][-1] == pytest.approx(0.42)
+    assert np.array(needle["LineStrips3D:strips"][-1][0])[-1, 1] == pytest.approx(4.2)
+
+
+def test_ultrasound_frame_with_detected_and_true_centre(tmp_path):
+    rows, cols, pixel = 64, 80, 0.064
+    image = np.zeros((rows, cols))
+    image[20:24, 50:54] = 1.0
+    true_xy = (-0.5, 1.2)           # mm: row = x / p + (R - 1) / 2, col = y / p + (C - 1) / 2
+    with NeedleRecorder(tmp_path / "us.rrd") as recorder:
+        recorder.log_ultrasound(1.0, image, (-0.45, 1.25), true_xy, depth_mm=5.0, pixel_mm=pixel)
+        recorder.log_ultrasound(1.1, image, None, true_xy, depth_mm=5.5, pixel_mm=pixel)
+    entities = read_back(tmp_path / "us.rrd")
+    assert len(entities["ultrasound/image"]["sim_time_s"]) == 2
+    image_format = entities["ultrasound/image"]["Image:format"][0][0]
+    assert (image_format["width"], image_format["height"]) == (cols, rows)
+    blob = np.frombuffer(bytes(entities["ultrasound/image"]["Image:buffer"][0][0]), dtype=np.uint8).reshape(rows, cols)
+    np.testing.assert_array_equal(blob, (image * 255).astype(np.uint8))
+    true_point = entities["ultrasound/true"]["Points2D:positions"][0][0]
+    assert true_point == pytest.approx([1.2 / pixel + (cols - 1) / 2, -0.5 / pixel + (rows - 1) / 2], abs=1e-3)
+    detected = entities["ultrasound/detected"]["Points2D:positions"]
+    assert detected[0][0] == pytest.approx([1.25 / pixel + (cols - 1) / 2, -0.45 / pixel + (rows - 1) / 2], abs=1e-3)
+    assert detected[1] == []                                    # not found in the second frame
+    assert scalars(entities["plots/tip_mm/ultrasound"]).tolist() == [1.25]
+
+
+def test_invalid_arguments_name_the_argument(tmp_path):
+    with pytest.raises(ValueError, match="^scene_rate_hz"):
+        NeedleRecorder(tmp_path / "a.rrd", scene_rate_hz=0.0)
+    with NeedleRecorder(tmp_path / "b.rrd") as recorder:
+        with pytest.raises(ValueError, match="^needle_mm"):
+            recorder.log_frame(0.0, 0.0, [1.0, 2.0, 3.0])
+        with pytest.raises(ValueError, match="^values"):
+            recorder.log_scalars(0.0, 0.0, {"tip_mm": 1.0})
+        with pytest.raises(ValueError, match="^values"):
+            recorder.log_series([0.0, 1.0], [0.0, 1.0], {"tip_mm/truth": [1.0]})
+        with pytest.raises(ValueError, match="^depth_mm"):
+            recorder.log_series([0.0, 1.0], [0.0], {})
+        with pytest.raises(ValueError, match="^image"):
+            recorder.log_ultrasound(0.0, np.zeros((2, 2, 2)), None, None, depth_mm=0.0)
+        with pytest.raises(ValueError, match="^tissue_z_mm"):
+            recorder.log_scene(tissue_z_mm=(36.0, 10.0))
+
+
+def needlesim_cmd(*args, cwd):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    return subprocess.run([sys.executable, "-m", "needlesim", *args], capture_output=True, text=True,
+                          check=False, cwd=cwd, env=env, timeout=120)
+
+
+def test_cli_record_then_view_without_a_display(tmp_path):
+    ran = needlesim_cmd("run", "ch6/control1", "--set", "insertion.depth_mm=30", "--out", "res",
+                        "--record", "rec/run.rrd", cwd=tmp_path)
+    assert ran.returncode == 0, ran.stderr
+    saved = json.loads((tmp_path / "res" / "result.json").read_text())
+    entities = read_back(tmp_path / "rec" / "run.rrd")
+    np.testing.assert_array_equal(scalars(entities["plots/tip_mm/truth"]), saved["series"]["tip_mm"])
+    viewed = needlesim_cmd("view", "rec/run.rrd", cwd=tmp_path)
+    assert viewed.returncode == 2
+    lines = viewed.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no display" in lines[0] and "rerun rec/run.rrd" in lines[0]
+    missing = needlesim_cmd("view", "nothing.rrd", cwd=tmp_path)
+    assert missing.returncode == 2 and missing.stderr.startswith("needlesim: error: FILE")
+    sweep = needlesim_cmd("run", "ch6/sensitivity", "--record", "x.rrd", cwd=tmp_path)
+    assert sweep.returncode == 2 and "--record" in sweep.stderr
