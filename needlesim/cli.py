@@ -118,6 +118,14 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return subprocess.call([sys.executable, "-m", "rerun_cli", str(path)])
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from needlesim.evaluate import evaluate
+
+    env_kwargs = {"scenario": args.scenario} if args.scenario else {}
+    evaluate(args.controller, episodes=args.episodes, seed=args.seed, workers=args.workers, **env_kwargs)
+    return 0
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from needlesim.scenario import parse_overrides
     from needlesim.sweep import load_sweep, print_sweep_table, run_sweep, write_sweep
@@ -161,6 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     view = commands.add_parser("view", help="open a Rerun recording (needlesim run --record) in the Rerun viewer")
     view.add_argument("file", type=Path, metavar="FILE.rrd", help="the recording")
     view.set_defaults(handler=_cmd_view)
+    evaluation = commands.add_parser(
+        "evaluate", help="run a baseline controller on the steering env over a fixed seed set; print a table")
+    evaluation.add_argument("controller", metavar="CONTROLLER", help="none, bangbang, planned or mpc")
+    evaluation.add_argument("--episodes", type=int, default=10, help="episodes (seeds SEED, SEED+1, ...)")
+    evaluation.add_argument("--seed", type=int, default=0, help="first seed")
+    evaluation.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    evaluation.add_argument("--scenario", default=None, help="scenario configuring the env (default: the controller's)")
+    evaluation.set_defaults(handler=_cmd_evaluate)
     return parser
 
 

@@ -20,7 +20,7 @@ def test_version_and_help():
     assert version.returncode == 0 and needlesim.__version__ in version.stdout
     helptext = needlesim_cmd("--help")
     assert helptext.returncode == 0
-    for command in ("demo", "list", "run", "sweep"):
+    for command in ("demo", "list", "run", "sweep", "view", "evaluate"):
         assert command in helptext.stdout
 
 
@@ -53,3 +53,12 @@ def test_bad_input_exits_2_with_one_line(args, fragment, tmp_path):
     assert result.stderr.strip().count("\n") == 0, result.stderr
     assert "Traceback" not in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_evaluate_prints_the_baseline_table():
+    result = needlesim_cmd("evaluate", "bangbang", "--episodes", "2", "--workers", "1")
+    assert result.returncode == 0, result.stderr
+    for metric in ("abs_tip_final_mm", "area_mm2", "max_abs_shape_mm", "rotations", "peak_abs_force_N"):
+        assert metric in result.stdout
+    bad = needlesim_cmd("evaluate", "magic")
+    assert bad.returncode == 2 and "controller_name must be one of" in bad.stderr

@@ -1,0 +1,76 @@
+"""Benchmark of the steering environments (needlesim.envs) and the baseline controllers.
+
+Run: python benchmarks/bench_envs.py
+
+Target (task brief): the model-engine env at >= 2000 env steps per second on one core (default
+0.1 s control period: 270 steps per 140 mm episode of ch6/control4). Also timed: whole episodes
+with random actions, gymnasium.vector with 1 worker (sync) and 2 workers (async processes), and one
+episode of each baseline controller (per-step cost included).
+"""
+
+import gymnasium
+import numpy as np
+from timing import median_seconds
+
+import needlesim.envs  # noqa: F401
+from needlesim.controllers import DEFAULT_ENV, make_controller
+
+ENV_ID = "needlesim/NeedleSteering-v0"
+TARGET_STEPS_S = 2000.0
+
+
+def episode(env, action_for):
+    env.reset(seed=0)
+    done, steps = False, 0
+    while not done:
+        _, _, done, _, _ = env.step(action_for())
+        steps += 1
+    return steps
+
+
+def vector_steps_per_s(num_envs, mode, steps=540):
+    envs = gymnasium.make_vec(ENV_ID, num_envs=num_envs, vectorization_mode=mode)
+    envs.reset(seed=0)
+    zero = np.zeros((num_envs, 2), np.float32)
+    seconds = median_seconds(lambda: [envs.step(zero) for _ in range(steps)], 3)
+    envs.close()
+    return num_envs * steps / seconds
+
+
+def controller_episode(name):
+    env = gymnasium.make(DEFAULT_ENV[name], randomize=True).unwrapped
+    controller = make_controller(name)
+
+    def run():
+        obs, info = env.reset(seed=0)
+        controller.reset(obs, info)
+        done = False
+        while not done:
+            obs, _, done, _, _ = env.step(controller.act(obs))
+    run()  # warm caches (plans, responses)
+    return median_seconds(run, 5)
+
+
+def main():
+    env = gymnasium.make(ENV_ID).unwrapped
+    zero = np.zeros(2, np.float32)
+    steps = episode(env, lambda: zero)
+    seconds = median_seconds(lambda: episode(env, lambda: zero), 15)
+    rate = steps / seconds
+    print(f"env, zero actions: {steps} steps per episode, {seconds * 1e3:.1f} ms median per episode, "
+          f"{rate:.0f} steps/s (target >= {TARGET_STEPS_S:.0f}; {rate / TARGET_STEPS_S:.2f}x)")
+    env.action_space.seed(0)
+    seconds = median_seconds(lambda: episode(env, env.action_space.sample), 15)
+    print(f"env, random actions: {steps / seconds:.0f} steps/s")
+    print(f"env reset: {median_seconds(lambda: env.reset(seed=0), 50) * 1e6:.0f} us median")
+    for num_envs, mode in ((1, "sync"), (2, "async")):
+        print(f"gymnasium.vector, {num_envs} worker(s) ({mode}): "
+              f"{vector_steps_per_s(num_envs, mode):.0f} env steps/s in total")
+    for name in ("none", "bangbang", "planned", "mpc"):
+        seconds = controller_episode(name)
+        print(f"controller {name:<9} one episode (warm): {seconds * 1e3:.0f} ms median, "
+              f"{seconds / steps * 1e3:.2f} ms per step")
+
+
+if __name__ == "__main__":
+    main()

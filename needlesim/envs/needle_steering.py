@@ -1,0 +1,339 @@
+"""Gymnasium environment: steer a bevel-tip needle along a straight line with the guide and rotations.
+
+One episode is one insertion of the template bench (thesis Section 2.2, Chapters 5 to 7) from the
+scenario's pre-insertion to its final depth at its speed; each step is one control period
+(``control_period_s``, default 0.1 s of simulated time, 0.5 mm at 5 mm/s; the last step ends
+exactly at the final depth, then ``terminated`` is True). The engine (:mod:`needlesim.envs.backends`)
+is the Chapter 6 energy model (``engine="model"``, the default for now; the MuJoCo testbed,
+``engine="sim"``, will become the default once it is wired in). Axes, signs and units:
+:mod:`needlesim.conventions` (+y: where the bevel first pushes; a force toward -y, as the thesis's
+F_l < 0, corrects an unsteered needle).
+
+Variants (``inputs``): ``NeedleSteering-v0`` both inputs, ``NeedleSteeringLateral-v0`` lateral
+force only, ``NeedleSteeringRotation-v0`` rotation only (Table 6.3 control scenarios 4, 3, 2).
+
+Action space (``Box``, float32; the variants keep the rows of their inputs, in this order)
+
+===  ==============================================  =========  ======  ======  ====
+row  action                                          ctrl       min     max     unit
+===  ==============================================  =========  ======  ======  ====
+0    guide force command F_l, held for the period    lateral    -F_max  F_max   N
+1    180-degree rotation request (>= 0.5 = request)  rotation   0       1       -
+===  ==============================================  =========  ======  ======  ====
+
+``F_max`` is ``max_force_N`` (default: the scenario's ``options.saturation_N``, else 10 N,
+Section 6.4). The rotation is edge-triggered: a rotation happens when the request rises to >= 0.5
+from < 0.5 at the previous step (a request held high rotates once). Out-of-bounds actions are
+clipped to the box (``info["action_clipped"]``); NaN, infinite or wrongly shaped actions raise
+``ValueError``, and the state is left untouched.
+
+Observation space (``Box`` of 8, float64, unbounded; measured, with sensor noise,
+:mod:`needlesim.envs.backends`)
+
+===  =============================================================  =====
+row  observation                                                    unit
+===  =============================================================  =====
+0    insertion depth (stage encoder)                                mm
+1    ultrasound tip deflection, newest frame (20 Hz, held)          mm
+2    age of that frame                                              s
+3    base force F_b: resultant about the template (template bench)  N
+4    base moment M_b about the template                             N m
+5    measured guide force                                           N
+6    bevel orientation (commanded, rotation encoder): +1 / -1       -
+7    rotations used                                                 -
+===  =============================================================  =====
+
+Reward (the thesis's objective: the needle on the straight line ``y = 0``; Sections 6.4, 7.1.1),
+each term in ``info`` and ``reward == reward_deflection + reward_area + reward_rotation +
+reward_force`` (summed in that order):
+
+* ``reward_deflection = -deflection_weight * |u_tip| * dd``: true tip deflection [mm] times the
+  depth advanced [mm] (the episode sums to about the area under ``|u_tip(d)|``, mm^2);
+* ``reward_area = -area_weight * A`` at the last step only: ``A`` [mm^2] the area between the final
+  needle shape and the line over the inserted part (``needlesim.results.shape_metrics``);
+* ``reward_rotation = -rotation_weight`` per rotation (tissue trauma);
+* ``reward_force = -force_weight * F_l^2 * dd`` [N^2 mm].
+
+``info`` (ground truth lives only here): the reward terms; ``tip_mm``, ``bevel_sign`` (applied,
+ramped), ``lateral_force_N`` (applied), ``time_s``; ``rotated``, ``action_clipped``; at reset
+``tissue`` (the episode's :class:`~needlesim.envs.randomization.EpisodeParams`) and the bench
+facts a controller may use (``control_period_s``, ``speed_mm_s``, ``pre_insertion_mm``,
+``final_depth_mm``, ``step_depths_mm``, ``max_force_N``, ``inputs``, ``rotation_ramp_mm``,
+``scenario``, the nominal :class:`~needlesim.scenario.Scenario`); at the last step ``final``:
+``tip_final_mm``, ``area_mm2``, ``max_abs_shape_mm``, ``rotations``, ``peak_abs_force_N``.
+
+Domain randomization: ``randomize=True`` (or ``reset(options={"randomize": True})``) draws the
+tissue per episode from ``randomization`` (:mod:`needlesim.envs.randomization`); ``options`` may
+also fix values. Same seed, same episode, bit for bit (parameters and noise come from the seeded
+``np_random``).
+
+Rendering: ``"rgb_array"`` returns a side view (uint8, 240 x 480 x 3; lateral scale exaggerated):
+template, guide, tissue layers, the line, the true shape, the true tip (red) and the measured tip
+(green). ``"rerun"`` writes every step to a Rerun file (``rerun_path``; default a new file in a
+temporary folder, ``env.unwrapped.rerun_path``) with :class:`needlesim.recording.NeedleRecorder`;
+``render()`` then returns None.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from needlesim import validation
+from needlesim.envs.backends import (
+    DEFAULT_ENGINE,
+    IDEAL_SENSORS,
+    SensorNoise,
+    make_backend,
+)
+from needlesim.envs.randomization import Randomization, draw_episode
+from needlesim.results import shape_metrics
+from needlesim.scenario import Scenario, load_scenario
+
+DEFAULT_SCENARIO = "ch6/control4"
+"""Section 6.4's case: single-layer phantom (16.24 kPa, F_t 0.29 N), 5 mm pre-insertion, 140 mm at
+5 mm/s, 15 mm bevel-sign ramp, 10 N guide limit."""
+
+INPUTS = {"both": ("lateral", "rotation"), "lateral": ("lateral",), "rotation": ("rotation",)}
+"""The variants' inputs, in action-row order."""
+
+OBSERVATIONS = ("depth_mm", "tip_mm", "tip_age_s", "base_force_N", "base_moment_Nm",
+                "guide_force_N", "bevel_sign", "rotations")
+"""Observation rows (module docstring)."""
+
+REWARD_TERMS = ("reward_deflection", "reward_area", "reward_rotation", "reward_force")
+
+ROTATION_THRESHOLD = 0.5
+"""A rotation row at or above this value is a request."""
+
+_IMAGE_SHAPE = (240, 480)
+
+
+class NeedleSteeringEnv(gym.Env):
+    """Needle steering on the template bench (module docstring for spaces, reward and info).
+
+    Keyword arguments: ``scenario`` (bundled name, TOML path or :class:`Scenario`; default
+    :data:`DEFAULT_SCENARIO`), ``inputs`` (``"both"``, ``"lateral"``, ``"rotation"``), ``engine``
+    (``"model"``), ``control_period_s`` (> 0), ``max_force_N`` (> 0), the reward weights
+    ``deflection_weight`` [1/mm^2], ``area_weight`` [1/mm^2], ``rotation_weight`` [per rotation],
+    ``force_weight`` [1/(N^2 mm)] (>= 0), ``randomize``, ``randomization`` (a
+    :class:`Randomization` or a dict of its fields), ``sensor_noise`` (True, False or a
+    :class:`SensorNoise`), ``render_mode`` and ``rerun_path``.
+    """
+
+    metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 10}
+
+    def __init__(self, scenario: str | Path | Scenario = DEFAULT_SCENARIO, *, inputs: str = "both",
+                 engine: str = DEFAULT_ENGINE, control_period_s: float = 0.1,
+                 max_force_N: float | None = None, deflection_weight: float = 1.0,
+                 area_weight: float = 1.0, rotation_weight: float = 10.0,
+                 force_weight: float = 0.01, randomize: bool = False, randomization=None,
+                 sensor_noise: bool | SensorNoise = True, render_mode: str | None = None,
+                 rerun_path: str | Path | None = None):
+        self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        self.inputs = INPUTS[validation.one_of("inputs", inputs, set(INPUTS))]
+        if max_force_N is None:
+            max_force_N = getattr(self.scenario.options, "saturation_N", 10.0)
+        self.max_force_N = float(validation.positive("max_force_N", max_force_N))
+        self.weights = {name: float(validation.nonnegative(name, value)) for name, value in (
+            ("deflection_weight", deflection_weight), ("area_weight", area_weight),
+            ("rotation_weight", rotation_weight), ("force_weight", force_weight))}
+        validation.one_of("randomize", randomize, {False, True})
+        self.randomize = randomize
+        self.randomization = Randomization.from_value(randomization)
+        if isinstance(sensor_noise, SensorNoise):
+            noise = sensor_noise
+        else:
+            noise = SensorNoise() if validation.one_of("sensor_noise", sensor_noise, {False, True}) \
+                else IDEAL_SENSORS
+        if render_mode is not None:
+            validation.one_of("render_mode", render_mode, set(self.metadata["render_modes"]))
+        self.render_mode = render_mode
+        self.engine = engine
+        self._backend = make_backend(engine, self.scenario, control_period_s, noise)
+        self.control_period_s = self._backend.period_s
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.control_period_s}
+
+        low = np.array([-self.max_force_N, 0.0], dtype=np.float32)
+        high = np.array([self.max_force_N, 1.0], dtype=np.float32)
+        rows = [("lateral", "rotation").index(name) for name in self.inputs]
+        self.action_space = spaces.Box(low[rows], high[rows], dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (len(OBSERVATIONS),), dtype=np.float64)
+
+        self._recorder = None
+        if render_mode == "rerun":
+            try:
+                from needlesim.recording import NeedleRecorder
+            except ImportError as error:
+                raise NotImplementedError("render_mode='rerun' needs needlesim.recording "
+                                          f"(not importable: {error})") from None
+            self._recorder_class = NeedleRecorder
+            self.rerun_path = Path(rerun_path) if rerun_path is not None else Path(
+                tempfile.mkdtemp(prefix="needlesim-env-")) / "episode.rrd"
+        self._started = False
+
+    # ------------------------------------------------------------------------------- API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        params = draw_episode(self.scenario, self.randomization, self.randomize, self.np_random,
+                              options)
+        self._backend.reset(params, int(self.np_random.integers(2**63)))
+        self._previous_request = False
+        self._peak_force = 0.0
+        self._started = True
+        self._episode = params
+        info = {
+            "tissue": params.to_info(), "control_period_s": self.control_period_s,
+            "speed_mm_s": self._backend.speed_mm_s, "pre_insertion_mm": self._backend.pre_insertion_mm,
+            "final_depth_mm": float(self._backend.step_depths_mm[-1]),
+            "step_depths_mm": self._backend.step_depths_mm.copy(), "max_force_N": self.max_force_N,
+            "inputs": self.inputs, "rotation_ramp_mm": self._backend.ramp_mm, "scenario": self.scenario,
+            **self._truth_info(),
+        }
+        if self.render_mode == "rerun":
+            self._start_recording()
+            self._record()
+        return self._observation(), info
+
+    def step(self, action):
+        if not self._started or self._backend.done:
+            raise RuntimeError("the episode is over (or was never started); call reset()")
+        force, request, clipped = self._decode(action)
+        rotate = request and not self._previous_request
+        self._previous_request = request
+        start = self._backend.measurement().depth_mm
+        self._backend.step(force, rotate)
+        self._peak_force = max(self._peak_force, abs(force))
+        truth = self._backend.truth()
+        advanced = self._backend.measurement().depth_mm - start
+        w = self.weights
+        terms = {
+            "reward_deflection": -w["deflection_weight"] * abs(truth.tip_mm) * advanced,
+            "reward_area": 0.0,
+            "reward_rotation": -w["rotation_weight"] if rotate else 0.0,
+            "reward_force": -w["force_weight"] * force * force * advanced,
+        }
+        terminated = self._backend.done
+        info = {"rotated": rotate, "action_clipped": clipped, **self._truth_info()}
+        if terminated:
+            final = self.final_metrics()
+            terms["reward_area"] = -w["area_weight"] * final["area_mm2"]
+            info["final"] = final
+        reward = (terms["reward_deflection"] + terms["reward_area"] + terms["reward_rotation"]
+                  + terms["reward_force"])
+        info.update(terms)
+        if self.render_mode == "rerun":
+            self._record()
+            if terminated:
+                self._recorder.close()
+        return self._observation(), float(reward), terminated, False, info
+
+    def final_metrics(self) -> dict:
+        """Metrics of the needle now (meant for the final depth): ``tip_final_mm``, ``area_mm2``,
+        ``max_abs_shape_mm`` (true shape over the inserted part), ``rotations``, ``peak_abs_force_N``."""
+        z, u = self._backend.shape()
+        metrics = shape_metrics(z, u, entry_mm=self._episode.template_to_tissue_mm)
+        metrics["rotations"] = self._backend.measurement().rotations
+        metrics["peak_abs_force_N"] = self._peak_force
+        return metrics
+
+    def action_from_command(self, lateral_force_N: float, rotate: bool) -> np.ndarray:
+        """The action of this variant for a guide force [N] and a rotation request (inputs the
+        variant lacks are dropped)."""
+        command = {"lateral": float(lateral_force_N), "rotation": 1.0 if rotate else 0.0}
+        return np.array([command[name] for name in self.inputs], dtype=np.float32)
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._image()
+        return None
+
+    def close(self):
+        if self._recorder is not None:
+            self._recorder.close()
+            self._recorder = None
+
+    # ------------------------------------------------------------------------------- helpers
+    def _decode(self, action) -> tuple[float, bool, bool]:
+        try:
+            values = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be an array of shape {self.action_space.shape}, "
+                             f"got {action!r}") from None
+        if values.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape} "
+                             f"({', '.join(self.inputs)}), got shape {values.shape}")
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"action must be finite, got {values.tolist()}")
+        low = self.action_space.low.astype(np.float64)
+        high = self.action_space.high.astype(np.float64)
+        clipped_values = np.clip(values, low, high)
+        clipped = bool(np.any(clipped_values != values))
+        command = dict(zip(self.inputs, clipped_values.tolist()))
+        return (command.get("lateral", 0.0), command.get("rotation", 0.0) >= ROTATION_THRESHOLD,
+                clipped)
+
+    def _observation(self) -> np.ndarray:
+        return np.array(self._backend.measurement(), dtype=np.float64)
+
+    def _truth_info(self) -> dict:
+        truth = self._backend.truth()
+        return {"tip_mm": truth.tip_mm, "bevel_sign": truth.bevel_sign,
+                "lateral_force_N": truth.lateral_force_N, "time_s": truth.time_s}
+
+    # ------------------------------------------------------------------------------- rendering
+    def _image(self) -> np.ndarray:
+        rows, cols = _IMAGE_SHAPE
+        image = np.full((rows, cols, 3), 255, dtype=np.uint8)
+        c = self._episode.template_to_tissue_mm
+        z, u = self._backend.shape(0.5)
+        z_span = c + self.scenario.insertion.depth_mm
+        u_span = max(10.0, 1.2 * float(np.max(np.abs(u))))
+        col_of = lambda z_mm: np.clip(np.round(10 + (cols - 20) * np.asarray(z_mm) / z_span).astype(int), 0, cols - 1)
+        row_of = lambda u_mm: np.clip(np.round((rows - 1) / 2 - (rows / 2 - 10) * np.asarray(u_mm) / u_span).astype(int), 0, rows - 1)
+        shades = ((250, 225, 225), (225, 245, 225), (225, 230, 250))
+        layers = self._episode.layers
+        for i, (start, _) in enumerate(layers):
+            end = layers[i + 1][0] if i + 1 < len(layers) else self.scenario.insertion.depth_mm
+            image[:, col_of(c + start):col_of(c + end) + 1] = shades[i % len(shades)]
+        image[:, :col_of(0.0) + 1] = (150, 150, 160)                      # fixed template
+        image[row_of(0.0), :] = (120, 120, 120)                            # the straight line
+        guide = col_of(self._episode.guide_mm)
+        image[:, max(guide - 1, 0):guide + 2] = (90, 90, 220)              # actuated guide
+        cz = col_of(z)
+        for offset in (-1, 0, 1):
+            image[np.clip(row_of(u) + offset, 0, rows - 1), cz] = (30, 30, 30)
+        measured = self._backend.measurement()
+        for value, colour in ((self._backend.truth().tip_mm, (220, 30, 30)), (measured.tip_mm, (30, 170, 30))):
+            r, q = int(row_of(value)), int(col_of(c + measured.depth_mm))
+            image[max(r - 3, 0):r + 4, max(q - 3, 0):q + 4] = colour
+        return image
+
+    def _start_recording(self) -> None:
+        if self._recorder is not None:
+            self._recorder.close()
+        self._recorder = self._recorder_class(self.rerun_path, scene_rate_hz=self.metadata["render_fps"])
+        c = self._episode.template_to_tissue_mm
+        self._recorder.log_scene(tissue_z_mm=(c, c + self.scenario.insertion.depth_mm + 10.0),
+                                 layer_starts_mm=[start for start, _ in self._episode.layers],
+                                 template_z_mm=0.0)
+
+    def _record(self) -> None:
+        measured, truth = self._backend.measurement(), self._backend.truth()
+        z, u = self._backend.shape(1.0)
+        needle = np.column_stack((np.zeros_like(z), u, z))
+        guide = (0.0, float(np.interp(self._episode.guide_mm, z, u)), self._episode.guide_mm)
+        time_s = truth.time_s
+        self._recorder.log_frame(time_s, measured.depth_mm, needle, guide_mm=guide,
+                                 lateral_force_N=truth.lateral_force_N, bevel_sign=measured.bevel_sign,
+                                 force=self._backend.done)
+        self._recorder.log_scalars(time_s, measured.depth_mm, {
+            "tip_mm/truth": truth.tip_mm, "tip_mm/ultrasound": measured.tip_mm,
+            "lateral_force_N/commanded": truth.lateral_force_N,
+            "base_force_N/measured": measured.base_force_N,
+            "base_moment_Nm/measured": measured.base_moment_Nm,
+            "bevel_sign/commanded": measured.bevel_sign, "bevel_sign/applied": truth.bevel_sign})

@@ -1,0 +1,111 @@
+"""Evaluate a baseline controller on the steering env over a fixed seed set (a table of metrics).
+
+``evaluate("mpc", episodes=10, seed=0)`` runs episodes with seeds ``seed, seed + 1, ...`` of the
+controller's default env variant (:data:`needlesim.controllers.DEFAULT_ENV`, or ``env_id``), with
+domain randomization on unless ``randomize=False`` is passed among the env keyword arguments, in
+local processes (:mod:`concurrent.futures`; ``workers=1`` runs in this process). Per episode, from
+the env's ground truth at the final depth: ``tip_final_mm`` (signed), ``abs_tip_final_mm``,
+``area_mm2``, ``max_abs_shape_mm``, ``rotations``, ``peak_abs_force_N`` and the episode ``return``.
+The result holds the rows and their mean and standard deviation (population, ``ddof = 0``);
+:meth:`Evaluation.table` formats them.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+
+import needlesim.envs  # noqa: F401  (registers the env ids)
+from needlesim.controllers import CONTROLLERS, DEFAULT_ENV, make_controller
+
+METRICS = ("abs_tip_final_mm", "tip_final_mm", "area_mm2", "max_abs_shape_mm", "rotations",
+           "peak_abs_force_N", "return")
+"""Per-episode metrics, in table order."""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Rows (one dict per episode, with its ``seed``), their ``mean`` and ``std`` per metric."""
+
+    controller: str
+    env_id: str
+    seeds: tuple[int, ...]
+    rows: tuple[dict, ...]
+    mean: dict
+    std: dict
+
+    def table(self) -> str:
+        """A plain-text table: one line per metric, mean +- std over the episodes."""
+        lines = [(f"{self.controller} on {self.env_id}, {len(self.seeds)} episodes "
+                  f"(seeds {self.seeds[0]}..{self.seeds[-1]})"),
+                 f"{'metric':<20} {'mean':>10} {'std':>10}"]
+        lines += [f"{name:<20} {self.mean[name]:>10.3f} {self.std[name]:>10.3f}" for name in METRICS]
+        return "\n".join(lines)
+
+
+def run_episode(controller: str, seed: int, env_id: str, env_kwargs: dict,
+                controller_kwargs: dict) -> dict:
+    """One episode of ``controller`` on ``env_id`` with ``seed``; the metrics of :data:`METRICS`."""
+    env = gymnasium.make(env_id, **env_kwargs)
+    agent = make_controller(controller, **controller_kwargs)
+    observation, info = env.reset(seed=seed)
+    agent.reset(observation, info)
+    total, done = 0.0, False
+    while not done:
+        observation, reward, terminated, truncated, info = env.step(agent.act(observation))
+        total += reward
+        done = terminated or truncated
+    env.close()
+    final = info["final"]
+    row = {name: float(final[name]) for name in ("tip_final_mm", "area_mm2", "max_abs_shape_mm",
+                                                 "rotations", "peak_abs_force_N")}
+    row.update(seed=seed, abs_tip_final_mm=abs(row["tip_final_mm"]), **{"return": total})
+    return row
+
+
+def _run_many(args) -> list[dict]:
+    controller, seeds, env_id, env_kwargs, controller_kwargs = args
+    return [run_episode(controller, s, env_id, env_kwargs, controller_kwargs) for s in seeds]
+
+
+def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id: str | None = None,
+             workers: int | None = None, controller_kwargs: dict | None = None, verbose: bool = True,
+             **env_kwargs) -> Evaluation:
+    """Run ``controller_name`` (:data:`needlesim.controllers.CONTROLLERS`) for ``episodes`` seeds
+    from ``seed``; print the table when ``verbose``; return the :class:`Evaluation`.
+
+    ``env_kwargs`` go to ``gymnasium.make`` (``scenario=...``, ``sensor_noise=...``; ``randomize``
+    defaults to True here). ``workers``: processes (default ``min(episodes, cpu count)``).
+    """
+    if controller_name not in CONTROLLERS:
+        raise ValueError(f"controller_name must be one of {sorted(CONTROLLERS)}, got {controller_name!r}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    workers = min(episodes, os.cpu_count() or 1) if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    env_id = env_id or DEFAULT_ENV[controller_name]
+    env_kwargs = {"randomize": True, **env_kwargs}
+    controller_kwargs = dict(controller_kwargs or {})
+    seeds = tuple(range(seed, seed + episodes))
+    chunks = [seeds[i::workers] for i in range(workers)]
+    jobs = [(controller_name, chunk, env_id, env_kwargs, controller_kwargs) for chunk in chunks if chunk]
+    if workers == 1:
+        rows = _run_many(jobs[0])
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            rows = [row for part in pool.map(_run_many, jobs) for row in part]
+    rows.sort(key=lambda row: row["seed"])
+    values = {name: np.array([row[name] for row in rows]) for name in METRICS}
+    result = Evaluation(controller_name, env_id, seeds, tuple(rows),
+                        {name: float(v.mean()) for name, v in values.items()},
+                        {name: float(v.std()) for name, v in values.items()})
+    if verbose:
+        print(result.table())
+    return result

@@ -1,0 +1,111 @@
+"""Baseline controllers on the steering env (needlesim.controllers) and the evaluation loop.
+
+References: the open-loop Section 6.4 simulation ``needlesim.models.control.simulate_control`` (the
+env's bang-bang + PI must reproduce its rotation count within +-1) and the thesis's published
+numbers (Section 6.4: 4 rotations with rotation only, 3 with both inputs; Section 7.2: about 80 %
+deflection reduction with the planned lateral force). The MPC bound was set after measuring: on
+seeds 0..3 (randomized, noisy) it ends within 0.9 mm with 2 rotations each, against 2 to 5 for
+the bang-bang baseline.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import needlesim.envs  # noqa: F401
+from needlesim import load_scenario
+from needlesim.controllers import BangBangPI, ModelPredictive, make_controller
+from needlesim.evaluate import METRICS, evaluate, run_episode
+from needlesim.experiments.common import layers_of
+from needlesim.models.control import SCENARIOS, simulate_control
+
+GROUND_TRUTH_KEYS = ("tissue", "tip_mm", "bevel_sign", "lateral_force_N")
+
+
+def episode(env, controller, seed=0, info_filter=None):
+    obs, info = env.reset(seed=seed)
+    if info_filter:
+        info = {k: v for k, v in info.items() if k not in GROUND_TRUTH_KEYS}
+    controller.reset(obs, info)
+    actions, done = [], False
+    while not done:
+        action = controller.act(obs)
+        actions.append(action)
+        obs, _, done, _, info = env.step(action)
+    return info["final"], np.array(actions)
+
+
+@pytest.mark.parametrize("env_id, scenario, table_row, thesis_rotations", [
+    ("needlesim/NeedleSteeringRotation-v0", "ch6/control2", 2, 4),
+    ("needlesim/NeedleSteering-v0", "ch6/control4", 4, 3),
+])
+def test_bang_bang_pi_reproduces_section_6_4(env_id, scenario, table_row, thesis_rotations):
+    env = gymnasium.make(env_id, scenario=scenario, sensor_noise=False).unwrapped
+    final, _ = episode(env, BangBangPI())
+    s = load_scenario(scenario)
+    reference = simulate_control(
+        s.setup.template_to_tissue_mm, s.setup.guide_mm, layers_of(s), s.tissue.tip_force_N,
+        depth_mm=s.insertion.depth_mm, speed_mm_s=s.insertion.speed_mm_s,
+        pre_insertion_mm=s.insertion.pre_insertion_mm,
+        rotation_ramp_s=s.steering.rotation_ramp_mm / s.insertion.speed_mm_s, **SCENARIOS[table_row])
+    assert abs(final["rotations"] - reference.rotations) <= 1
+    assert abs(final["rotations"] - thesis_rotations) <= 1
+    if table_row == 4:
+        assert abs(final["tip_final_mm"]) < 1.0 and final["peak_abs_force_N"] < 10.0
+
+
+def test_controllers_use_observations_only():
+    env = gymnasium.make("needlesim/NeedleSteering-v0", randomize=True).unwrapped
+    for name in ("bangbang", "mpc"):
+        _, with_truth = episode(env, make_controller(name), seed=2)
+        _, without = episode(env, make_controller(name), seed=2, info_filter=True)
+        assert np.array_equal(with_truth, without)
+
+
+def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
+    env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", scenario="ch6/scenario1",
+                         sensor_noise=False).unwrapped
+    steered, actions = episode(env, make_controller("planned"))
+    free, _ = episode(env, make_controller("none"))
+    reduction = 1.0 - abs(steered["tip_final_mm"]) / abs(free["tip_final_mm"])
+    assert reduction > 0.7                       # thesis Section 7.2: about 80 %
+    assert np.all(actions[:, 0] <= 1e-9) and steered["rotations"] == 0
+
+
+def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():
+    env = gymnasium.make("needlesim/NeedleSteering-v0", randomize=True).unwrapped
+    mpc_rotations, bang_rotations = 0, 0
+    for seed in range(4):
+        mpc, _ = episode(env, ModelPredictive(), seed)
+        bang, _ = episode(env, BangBangPI(), seed)
+        assert abs(mpc["tip_final_mm"]) < 1.0    # the Section 6.4 threshold tau
+        assert mpc["rotations"] <= bang["rotations"]
+        assert mpc["peak_abs_force_N"] <= 10.0
+        mpc_rotations += mpc["rotations"]
+        bang_rotations += bang["rotations"]
+    assert mpc_rotations < bang_rotations
+
+
+def test_mpc_respects_its_rotation_budget():
+    env = gymnasium.make("needlesim/NeedleSteeringRotation-v0").unwrapped
+    final, _ = episode(env, ModelPredictive(rotation_budget=1), seed=0)
+    assert final["rotations"] <= 1
+
+
+def test_evaluate_table_is_reproducible_and_checks_its_arguments():
+    first = evaluate("bangbang", episodes=2, seed=5, workers=1, verbose=False)
+    again = run_episode("bangbang", 6, "needlesim/NeedleSteering-v0", {"randomize": True}, {})
+    assert first.rows[1] == again
+    assert set(METRICS) <= set(first.mean) and "rotations" in first.table()
+    assert first.mean["rotations"] == np.mean([row["rotations"] for row in first.rows])
+    for kwargs, name in (({"controller_name": "pid"}, "controller_name"),
+                         ({"controller_name": "mpc", "episodes": 0}, "episodes"),
+                         ({"controller_name": "mpc", "workers": 0}, "workers")):
+        with pytest.raises(ValueError, match=name):
+            evaluate(**kwargs, verbose=False)
+    with pytest.raises(ValueError, match="controller"):
+        make_controller("pid")
+    with pytest.raises(ValueError, match="rotation_budget"):
+        ModelPredictive(rotation_budget=-1)
