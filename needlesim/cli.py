@@ -126,6 +126,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from needlesim.report import write_report
+
+    write_report(args.out, workers=args.workers)
+    return 0
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from needlesim.scenario import parse_overrides
     from needlesim.sweep import load_sweep, print_sweep_table, run_sweep, write_sweep
@@ -169,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     view = commands.add_parser("view", help="open a Rerun recording (needlesim run --record) in the Rerun viewer")
     view.add_argument("file", type=Path, metavar="FILE.rrd", help="the recording")
     view.set_defaults(handler=_cmd_view)
+    report = commands.add_parser("report", help="run every bundled scenario; write a Markdown page with figures")
+    report.add_argument("--out", type=Path, default=Path("report"), help="output folder (default: report/)")
+    report.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    report.set_defaults(handler=_cmd_report)
     evaluation = commands.add_parser(
         "evaluate", help="run a baseline controller on the steering env over a fixed seed set; print a table")
     evaluation.add_argument("controller", metavar="CONTROLLER", help="none, bangbang, planned or mpc")

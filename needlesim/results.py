@@ -125,12 +125,13 @@ def shape_metrics(z_mm, u_mm, entry_mm: float) -> dict[str, float]:
     }
 
 
-def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "result.json", figure=None) -> Path:
-    """Write ``payload`` as ``json_name`` (and ``figure.png`` when ``figure``, a callable taking a
-    path, is given) into ``out_dir``, atomically.
+def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "result.json",
+                     write_files=None) -> Path:
+    """Write ``payload`` as ``json_name`` into ``out_dir``, atomically; ``write_files``, a callable
+    taking the (staging) directory, may add more files (figures, pages).
 
-    The files are written into a temporary directory beside ``out_dir`` which replaces ``out_dir``
-    only once everything is written; on any error the temporary directory is removed.
+    Everything is written into a temporary directory beside ``out_dir`` which replaces ``out_dir``
+    only once complete; on any error (or Ctrl-C) the temporary directory is removed.
     """
     out = Path(out_dir).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -138,8 +139,8 @@ def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "resul
     try:
         with open(staging / json_name, "w", encoding="utf-8") as handle:
             json.dump(_plain(payload), handle, indent=1)
-        if figure is not None:
-            figure(staging / "figure.png")
+        if write_files is not None:
+            write_files(staging)
         if out.exists():
             shutil.rmtree(out)
         os.replace(staging, out)

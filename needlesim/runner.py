@@ -51,4 +51,5 @@ def write_run(result: RunResult, out_dir: str | Path, published: dict | None = N
     """Write ``result.json`` and ``figure.png`` into ``out_dir`` (atomically, see results.py)."""
     from needlesim.figures import save_run_figure
 
-    return write_result_dir(result.to_json(), out_dir, figure=lambda path: save_run_figure(result, path, published))
+    return write_result_dir(result.to_json(), out_dir,
+                            write_files=lambda folder: save_run_figure(result, folder / "figure.png", published))

@@ -1,0 +1,111 @@
+"""``needlesim report``: run every bundled scenario and write one Markdown page with figures.
+
+For every thesis table and figure a bundled scenario reproduces, the page lists the published
+numbers beside ours, with the difference, one column per engine, and links each run's figure.
+Scenarios run in parallel processes with a progress bar; the page is written atomically (into a
+temporary folder renamed into place), so an interrupted report never looks complete.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from needlesim.results import write_result_dir
+from needlesim.scenario import bundled_scenarios, load_scenario
+from needlesim.sweep import _progress, is_sweep_file, load_sweep, run_sweep
+
+REPORT_ENGINES = ("model",)
+"""Engines the report runs; the MuJoCo engine joins once it exists."""
+
+
+def _run_scenario(job):
+    from needlesim.figures import save_run_figure
+    from needlesim.runner import run
+
+    name, engine, figure_dir = job
+    if is_sweep_file(name):
+        result = run_sweep(load_sweep(name), workers=1, engine=engine)
+        return name, engine, "sweep", result.sweep.reference, result.comparison, None
+    scenario = load_scenario(name)
+    result = run(scenario, engine=engine)
+    figure = Path(figure_dir) / f"{name.replace('/', '-')}-{engine}.png"
+    save_run_figure(result, figure, scenario.published)
+    return name, engine, scenario.experiment, scenario.reference, result.comparison, figure.name
+
+
+def _number(value) -> str:
+    return "-" if value is None else f"{value:.3g}"
+
+
+def build_page(entries: list[tuple]) -> str:
+    """The Markdown page from ``(name, engine, kind, reference, comparison, figure)`` entries."""
+    by_name: dict[str, dict] = {}
+    for name, engine, kind, reference, comparison, figure in entries:
+        item = by_name.setdefault(name, {"kind": kind, "reference": reference, "engines": {}})
+        item["engines"][engine] = (comparison, figure)
+    engines = [e for e in REPORT_ENGINES if any(e in item["engines"] for item in by_name.values())]
+    lines = [
+        "# needlesim reproduction report",
+        "",
+        "Every bundled scenario, run on " + ", ".join(f"the {e} engine" for e in engines) + ". For each, the numbers",
+        "the thesis publishes (scenario `[published]` tables) beside ours and the difference (ours - thesis).",
+        "Numbers the thesis gives as model-vs-experiment errors can only be filled by the simulation engine;",
+        "they show `-` until then.",
+        "",
+        "| scenario | experiment | thesis reference | published numbers | reproduced |",
+        "|---|---|---|---|---|",
+    ]
+    for name, item in sorted(by_name.items()):
+        rows = next(iter(item["engines"].values()))[0]
+        done = sum(row["ours"] is not None for row in rows)
+        lines.append(f"| [{name}](#{name.replace('/', '')}) | {item['kind']} | "
+                     f"{item['reference']} | {len(rows)} | {done} |")
+    for name, item in sorted(by_name.items()):
+        lines += ["", f"## {name}", "", f"{item['reference']} ({item['kind']})", ""]
+        header = "| quantity | thesis | " + " | ".join(f"{e} engine | difference" for e in engines) + " |"
+        lines += [header, "|---|---|" + "---|---|" * len(engines)]
+        rows = {}
+        for engine in engines:
+            for row in item["engines"].get(engine, ([], None))[0]:
+                rows.setdefault(row["quantity"], {"published": row["published"]})[engine] = row
+        for quantity, values in rows.items():
+            cells = []
+            for engine in engines:
+                row = values.get(engine, {})
+                cells += [_number(row.get("ours")), _number(row.get("difference"))]
+            lines.append(f"| `{quantity}` | {_number(values['published'])} | " + " | ".join(cells) + " |")
+        for engine in engines:
+            figure = item["engines"].get(engine, (None, None))[1]
+            if figure:
+                lines += ["", f"![{name} on the {engine} engine](figures/{figure})"]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(out_dir: str | Path = "report", workers: int | None = None, progress: bool = True,
+                 scenarios: list[str] | None = None) -> Path:
+    """Run the bundled scenarios (all, or the names in ``scenarios``) on :data:`REPORT_ENGINES` and
+    write ``out_dir/README.md``, ``out_dir/report.json`` and ``out_dir/figures/``."""
+    out = Path(out_dir)
+    names = list(bundled_scenarios()) if scenarios is None else list(scenarios)
+    workers = workers or os.cpu_count() or 1
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+
+    def figures_and_page(folder: Path) -> None:
+        figure_dir = folder / "figures"
+        figure_dir.mkdir()
+        jobs = [(name, engine, str(figure_dir)) for name in names for engine in REPORT_ENGINES]
+        entries = []
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+            for i, entry in enumerate(pool.map(_run_scenario, jobs)):
+                entries.append(entry)
+                if progress:
+                    _progress(i + 1, len(jobs))
+        (folder / "README.md").write_text(build_page(entries), encoding="utf-8")
+
+    summary = {"scenarios": names, "engines": list(REPORT_ENGINES)}
+    written = write_result_dir(summary, out, json_name="report.json", write_files=figures_and_page)
+    print(f"wrote {written / 'README.md'}")
+    return written

@@ -1,0 +1,25 @@
+"""The reproduction report: one Markdown page, published numbers beside ours, figures linked."""
+
+from needlesim.report import build_page, write_report
+
+
+def test_page_lists_published_beside_ours_with_difference():
+    entries = [("ch6/control2", "model", "control", "Section 6.4",
+                [{"quantity": "rotations", "published": 4.0, "ours": 5.0, "difference": 1.0},
+                 {"quantity": "model_error_mm_at.30", "published": 0.19, "ours": None, "difference": None}],
+                "ch6-control2-model.png")]
+    page = build_page(entries)
+    assert "| `rotations` | 4 | 5 | 1 |" in page
+    assert "| `model_error_mm_at.30` | 0.19 | - | - |" in page
+    assert "![ch6/control2 on the model engine](figures/ch6-control2-model.png)" in page
+    assert "| [ch6/control2](#ch6control2) | control | Section 6.4 | 2 | 1 |" in page
+
+
+def test_report_runs_scenarios_and_sweeps_into_one_page(tmp_path):
+    out = write_report(tmp_path / "report", workers=2, progress=False,
+                       scenarios=["ch6/control4", "ch6/sensitivity"])
+    page = (out / "README.md").read_text()
+    assert "## ch6/control4" in page and "## ch6/sensitivity" in page
+    assert "`reduction_pct.force_N=-3.5, start_mm=10`" in page
+    assert (out / "figures" / "ch6-control4-model.png").is_file()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
