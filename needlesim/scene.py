@@ -3,7 +3,7 @@
 :func:`build_scene` reads the bundled MJCF, regenerates the needle's ``<flexcomp>`` (a flexcomp is
 expanded when the XML is parsed, so it is rewritten in the XML text before
 :meth:`mujoco.MjSpec.from_string`), then edits the spec: body positions, tissue layer geoms, the
-insertion and rotation actuators, the guide's position servos and coupling tendons. The Python side
+servo joints' damping. The Python side
 of the physics (springs updated each step, tip force, controllers) is :mod:`needlesim.testbed`.
 
 World frame (axes and signs of :mod:`needlesim.conventions`):
@@ -57,31 +57,40 @@ STEEL_DENSITY_KG_M3 = 7850.0
 DEFAULT_SEGMENTS = 40
 """Default number of needle segments (rod edges)."""
 
-DEFAULT_TIMESTEP_S = 0.004
+DEFAULT_TIMESTEP_S = 0.01
 """Default physics time step; the convergence tests in tests/test_testbed.py bound its effect."""
 
 CARRIAGE_MASS_KG = 0.2
 """Mass of the insertion stage's carriage (the first needle vertex's body carries it)."""
 
 GUIDE_MAX_DISPLACEMENT_MM = 10.0
-"""Travel of the actuated guide on each lateral axis (joint range and servo command range)."""
+"""Travel of the actuated guide stage on each lateral axis (its maximum displacement)."""
 
 GUIDE_MAX_FORCE_N = 10.0
-"""Force limit of each guide axis' actuator (its ``forcerange``)."""
+"""Force limit of the guide on each axis: force set-points are clipped to it and the stage stops
+rather than push harder."""
 
-GUIDE_SERVO_KP_N_M = 1e6
-"""Stiffness of the guide's position servo; with ``discrete`` it is integrated implicitly."""
+GUIDE_CONTACT_N_M = 2e4
+"""Lateral stiffness of the guide's contact with the needle [N/m] (its bushing): the needle point at
+the guide lags the guide by ``F / 2e4`` m (0.125 mm at 2.5 N)."""
 
-GUIDE_COUPLING_N_M = 1e6
-"""Stiffness of the guide's contact with the needle (fixed tendon between the guide and the needle
-point at ``z = c2``, in each lateral axis): the needle point lags the guide by ``F / 1e6`` m."""
+GUIDE_MAX_SPEED_MM_S = 20.0
+"""Speed limit of the guide stage on each axis."""
 
 INSERTION_SERVO_KP_N_M = 1e6
-"""Stiffness of the carriage's position servo on the insertion axis."""
+"""Stiffness of the carriage's position servo on the insertion axis.
+
+The servos (insertion, rotation) are joint springs whose set-point
+``qpos_spring`` :mod:`needlesim.testbed` moves each step, plus joint damping: an ideal PD servo that
+the ``discrete`` integrator treats implicitly on the joint diagonal (MuJoCo actuators and tendons
+add matrix-free coupling terms to every Newton iteration: twice the step time here)."""
 
 ROTATION_SERVO_KP_NM_RAD = 10.0
 """Stiffness of the rotation servo on the first edge's twist angle (the rod's torsion is
 ``G J / l`` of about 0.06 N m/rad, so the needle base follows the command closely)."""
+
+ROTATION_SERVO_DAMPING_NMS = 0.01
+"""Damping of the rotation servo [N m s/rad]."""
 
 _SIM_PACKAGE = "needlesim.sim"
 _SCENE_FILE = "testbed.xml"
@@ -125,12 +134,9 @@ class Scene:
     vertex_qadr: np.ndarray     # (N+1, 3) their qpos addresses
     vertex_z0: np.ndarray       # (N+1,) initial z of each vertex (body position)
     twist_qadr: np.ndarray      # (N,) qpos address of each edge's twist angle
-    insertion_actuator: int
-    rotation_actuator: int
-    guide_actuators: np.ndarray | None   # (2,) x, y servo actuators
-    guide_qadr: np.ndarray | None        # (2,) qpos of the guide's x, y joints
-    guide_tendons: np.ndarray | None     # (2,) coupling tendons (x, y)
-    guide_wrap_adr: np.ndarray | None    # (2, N+1) wrap_prm index of each vertex's coefficient
+    carriage_dof: int            # dof of the carriage's (first vertex's) z slide
+    rotation_jnt: int            # twist joint of the first edge (the rotation input)
+    guide_mocap: int             # mocap index of the guide (-1: no guide)
 
 
 def needle_vertices_z(scenario: Scenario, n_segments: int) -> tuple[np.ndarray, float]:
@@ -203,7 +209,7 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
     elasticity [s] (None: the value in the MJCF file).
     """
     if not isinstance(scenario, Scenario):
-        raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")
+        raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")  # noqa: TRY004
     dt = float(validation.positive("timestep_s", timestep_s))
     geo = geometry(scenario, n_segments, mass_scale)
     n = geo.n_segments
@@ -218,6 +224,8 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
     for i in range(n + 1):
         for axis, joint in zip("xyz", spec.body(f"needle_{i}").joints):
             joint.name = f"needle_{i}_{axis}"
+    spec.joint("needle_0_z").damping = [2 * math.sqrt(INSERTION_SERVO_KP_N_M * CARRIAGE_MASS_KG), 0, 0]
+    spec.joint("needle_twist_0").damping = [ROTATION_SERVO_DAMPING_NMS, 0, 0]
     carriage = spec.body("needle_0")
     carriage.mass = CARRIAGE_MASS_KG
     carriage.inertia = [1e-4, 1e-4, 1e-4]
@@ -226,11 +234,6 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
     if geo.kind == "base_clamped":
         carriage.add_geom(name="clamp", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.004, geo.segment_m / 2],
                           pos=[0, 0, geo.segment_m / 2], rgba=[0.5, 0.5, 0.5, 1], contype=0, conaffinity=0)
-
-    insertion = spec.add_actuator(name="insertion", target="needle_0_z", trntype=mujoco.mjtTrn.mjTRN_JOINT)
-    insertion.set_to_position(kp=INSERTION_SERVO_KP_N_M, kv=2 * math.sqrt(INSERTION_SERVO_KP_N_M * CARRIAGE_MASS_KG))
-    rotation = spec.add_actuator(name="rotation", target="needle_twist_0", trntype=mujoco.mjtTrn.mjTRN_JOINT)
-    rotation.set_to_position(kp=ROTATION_SERVO_KP_NM_RAD, kv=0.01)
 
     tissue = spec.body("tissue")
     length = geo.tissue_end_z_m - geo.surface_z_m
@@ -248,42 +251,23 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
         spec.body("template").pos = [0, 0, -TEMPLATE_THICKNESS_MM * MM / 2]
         spec.body("template").first_geom().size = [0.03, 0.03, TEMPLATE_THICKNESS_MM * MM / 2]
         spec.body("guide").pos = [0, 0, geo.guide_z_m]
-        travel = GUIDE_MAX_DISPLACEMENT_MM * MM
-        for axis in "xy":
-            spec.joint(f"guide_{axis}").range = [-travel, travel]
-            servo = spec.add_actuator(name=f"guide_{axis}", target=f"guide_{axis}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
-            servo.set_to_position(kp=GUIDE_SERVO_KP_N_M, kv=2 * math.sqrt(GUIDE_SERVO_KP_N_M * 0.05))
-            servo.ctrlrange = [-travel, travel]
-            servo.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-            servo.forcerange = [-GUIDE_MAX_FORCE_N, GUIDE_MAX_FORCE_N]
-            servo.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-            tendon = spec.add_tendon(name=f"guide_coupling_{axis}", stiffness=[GUIDE_COUPLING_N_M, 0, 0],
-                                     springlength=[0, 0])
-            tendon.wrap_joint(f"guide_{axis}", 1.0)
-            for i in range(n + 1):
-                tendon.wrap_joint(f"needle_{i}_{axis}", 0.0)
     else:
         spec.delete(spec.body("guide"))
         spec.delete(spec.body("template"))
 
     model = spec.compile()
-    name = lambda kind, label: mujoco.mj_name2id(model, kind, label)  # noqa: E731
-    J, A, T, B = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_TENDON, mujoco.mjtObj.mjOBJ_BODY
+
+    def name(kind, label):
+        return mujoco.mj_name2id(model, kind, label)
+
+    J, B = mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_BODY
     vertex_jnt = np.array([[name(J, f"needle_{i}_{a}") for a in "xyz"] for i in range(n + 1)])
     twist = [name(J, f"needle_twist_{e}") for e in range(n - 1)] + [name(J, "needle_twist")]
     vertex_body = np.array([name(B, f"needle_{i}") for i in range(n + 1)])
-    guide = dict(guide_actuators=None, guide_qadr=None, guide_tendons=None, guide_wrap_adr=None)
-    if geo.kind == "template":
-        tendons = np.array([name(T, f"guide_coupling_{a}") for a in "xy"])
-        guide = dict(
-            guide_actuators=np.array([name(A, f"guide_{a}") for a in "xy"]),
-            guide_qadr=model.jnt_qposadr[[name(J, f"guide_{a}") for a in "xy"]],
-            guide_tendons=tendons,
-            guide_wrap_adr=np.array([model.tendon_adr[t] + 1 + np.arange(n + 1) for t in tendons]),
-        )
+    guide_mocap = int(model.body_mocapid[name(B, "guide")]) if geo.kind == "template" else -1
     return Scene(
         model=model, geometry=geo, xml=spec.to_xml(), vertex_body=vertex_body, vertex_jnt=vertex_jnt,
         vertex_qadr=model.jnt_qposadr[vertex_jnt], vertex_z0=model.body_pos[vertex_body, 2].copy(),
-        twist_qadr=model.jnt_qposadr[twist], insertion_actuator=name(A, "insertion"),
-        rotation_actuator=name(A, "rotation"), **guide,
+        twist_qadr=model.jnt_qposadr[twist], carriage_dof=int(model.jnt_dofadr[vertex_jnt[0, 2]]),
+        rotation_jnt=int(twist[0]), guide_mocap=guide_mocap,
     )

@@ -5,17 +5,17 @@
 
   This file is a complete scene on its own (default geometry: c = 36 mm, c1 = 9 mm, 5 mm
   pre-insertion, 40 needle segments). needlesim.scene regenerates the needle's flexcomp for each
-  scenario (segment count, length, section, mass), moves the bodies, adds the tissue layers, the
-  guide coupling tendons and the actuators, and removes the template and guide for the
-  base-clamped setup. The spring-bed tissue, template and clamp forces are joint springs on the
-  needle vertices that needlesim.testbed updates every step; every geom here is visual only.
+  scenario (segment count, length, section, mass), moves the bodies, adds the tissue layers and
+  the carriage, and removes the template and guide for the base-clamped setup. The spring-bed
+  tissue, template, guide contact, clamp and servo forces are joint springs on the needle's
+  vertices that needlesim.testbed updates every step; every geom here is visual only.
 
   Needle: 18G (EI = 0.01572 N m^2) as a discrete elastic rod of solid radius 0.635 mm, so
   young = EI / (pi r^4 / 4) = 1.2308e11 Pa; inextensible through the edge equality.
 -->
 <mujoco model="needle_testbed">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.004" integrator="discrete" solver="Newton" tolerance="1e-6" iterations="400"
+  <option timestep="0.01" integrator="discrete" solver="Newton" tolerance="1e-6" iterations="400"
           gravity="0 0 0"/>
   <visual>
     <global offwidth="640" offheight="480"/>
@@ -30,11 +30,10 @@
     <body name="template" pos="0 0 -0.01">
       <geom name="template" type="box" size="0.03 0.03 0.01" rgba="0.6 0.6 0.65 0.5"/>
     </body>
-    <!-- Actuated guide at z = c2 = c - c1 on two lateral slide axes (range: max displacement). -->
-    <body name="guide" pos="0 0 0.027">
-      <joint name="guide_x" type="slide" axis="1 0 0" range="-0.01 0.01" damping="1"/>
-      <joint name="guide_y" type="slide" axis="0 1 0" range="-0.01 0.01" damping="1"/>
-      <geom name="guide" type="box" size="0.015 0.015 0.0015" mass="0.05" rgba="0.2 0.4 0.8 0.6"/>
+    <!-- Actuated guide at z = c2 = c - c1: a position-controlled two-axis lateral stage, moved by
+         needlesim.testbed (mocap); its contact with the needle is a spring set there. -->
+    <body name="guide" pos="0 0 0.027" mocap="true">
+      <geom name="guide" type="box" size="0.015 0.015 0.0015" rgba="0.2 0.4 0.8 0.6"/>
     </body>
     <!-- Spring-bed tissue block; its surface is z = c. Layers are added per scenario. -->
     <body name="tissue" pos="0 0 0.116">

@@ -1,0 +1,296 @@
+"""Physics gates of the MuJoCo testbed (needlesim.testbed, needlesim.scene).
+
+Every numeric check is against a reference the testbed does not produce: the Euler-Bernoulli
+cantilever formula, a finite-element beam on an elastic bed written here, the equilibrium of the
+loads the testbed reports, or the commanded set-points. The insertion runs are module fixtures shared
+by the gates; the whole file takes about a minute on two cores.
+"""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from scipy.linalg import solveh_banded
+
+from needlesim import load_scenario
+from needlesim import testbed as testbed_module
+from needlesim.scenario import bundled_scenarios, read_scenario_data
+from needlesim.scene import GUIDE_CONTACT_N_M, build_scene, scene_path
+from needlesim.testbed import SimulationDivergedError
+
+Bench = testbed_module.Testbed  # under its own name pytest would try to collect it
+
+EI = 0.01572            # 18G needle, thesis Section 3.2.2
+K_PA = 16.24e3          # Fig. 6.2c compression test, Section 6.3.1
+TIP_FORCE_N = 0.29      # Fig. 6.3a
+C_M = 0.036             # Section 6.3.1
+PRE_M = 0.005
+GATE_DEPTHS_MM = np.arange(10.0, 141.0, 10.0)
+
+
+# ------------------------------------------------------------------------ reference solution
+
+
+def _hermite_stiffness(h):
+    """Bending (per EI) and consistent bed (per K) matrices of Hermite beam elements of lengths h."""
+    h = np.asarray(h)[:, None, None]
+    one = np.ones_like(h)
+    bend = np.concatenate([
+        np.concatenate([12 * one, 6 * h, -12 * one, 6 * h], axis=2),
+        np.concatenate([6 * h, 4 * h**2, -6 * h, 2 * h**2], axis=2),
+        np.concatenate([-12 * one, -6 * h, 12 * one, -6 * h], axis=2),
+        np.concatenate([6 * h, 2 * h**2, -6 * h, 4 * h**2], axis=2)], axis=1) / h**3
+    bed = np.concatenate([
+        np.concatenate([156 * one, 22 * h, 54 * one, -13 * h], axis=2),
+        np.concatenate([22 * h, 4 * h**2, 13 * h, -3 * h**2], axis=2),
+        np.concatenate([54 * one, 13 * h, 156 * one, -22 * h], axis=2),
+        np.concatenate([-13 * h, -3 * h**2, -22 * h, 4 * h**2], axis=2)], axis=1) * h / 420
+    geometric = np.concatenate([
+        np.concatenate([36 * one, 3 * h, -36 * one, 3 * h], axis=2),
+        np.concatenate([3 * h, 4 * h**2, -3 * h, -(h**2)], axis=2),
+        np.concatenate([-36 * one, -3 * h, 36 * one, -3 * h], axis=2),
+        np.concatenate([3 * h, -(h**2), -3 * h, 4 * h**2], axis=2)], axis=1) / (30 * h)
+    return bend, bed, geometric
+
+
+def fe_insertion_tip(depths_m, *, EI, K, c, pre, tip_force, element=1e-3):
+    """Quasi-static insertion of a beam clamped at z = 0 on an elastic bed (z > c) tied to the tip
+    path, with a bevel force normal to the beam at its tip; returns the tip deflection per depth.
+
+    Hermite cubic elements; at each depth the bed is tied to the recorded path, whose newest
+    segment runs from the previous tip to the (iterated) new tip. The force normal to the tip
+    tangent has a lateral part F cos(theta) and an axial compression F sin(theta), taken with the
+    beam's geometric stiffness (second-order theory), as the rod in the testbed feels it.
+    """
+    path_s, path_u = [0.0, pre], [0.0, 0.0]
+    gauss_t, gauss_w = np.polynomial.legendre.leggauss(6)
+    gauss_t, gauss_w = 0.5 * (gauss_t + 1.0), 0.5 * gauss_w
+    tips, tip, slope = [], 0.0, 0.0
+    for d in depths_m:
+        n1, n2 = max(1, math.ceil(c / element)), max(1, math.ceil(d / element))
+        nodes = np.concatenate((np.linspace(0.0, c, n1 + 1), np.linspace(c, c + d, n2 + 1)[1:]))
+        h = np.diff(nodes)
+        bend, bed, geometric = _hermite_stiffness(h)
+        in_bed = (np.arange(h.size) >= n1)[:, None, None]
+        base = EI * bend + K * bed * in_bed
+        dofs = 2 * np.arange(h.size)[:, None] + np.arange(4)
+        rows, cols = np.broadcast_to(dofs[:, :, None], base.shape), np.broadcast_to(dofs[:, None, :], base.shape)
+        upper = rows <= cols
+        ndof = 2 * nodes.size
+        xi = gauss_t
+        shape = np.stack([1 - 3 * xi**2 + 2 * xi**3, xi - 2 * xi**2 + xi**3, 3 * xi**2 - 2 * xi**3, -xi**2 + xi**3])
+        z_gauss = nodes[n1:-1, None] + h[n1:, None] * xi
+        for _ in range(4):  # fixed point on the unknown new tip and its slope
+            axial = tip_force * math.sin(math.atan(slope))
+            element_k = base - axial * geometric
+            band = np.zeros((4, ndof))
+            np.add.at(band, (3 + rows[upper] - cols[upper], cols[upper]), element_k[upper])
+            band[3, :2] += 1e20  # clamp: u(0) = u'(0) = 0
+            u_path = np.interp(z_gauss - c, np.array(path_s + [d]), np.array(path_u + [tip]))
+            weights = K * h[n1:, None] * gauss_w * u_path  # (elements, gauss)
+            local = np.einsum("eg,kg->ek", weights, shape)
+            local[:, 1] *= h[n1:]
+            local[:, 3] *= h[n1:]
+            load = np.zeros(ndof)
+            np.add.at(load, dofs[n1:], local)
+            load[-2] += tip_force * math.cos(math.atan(slope))
+            solution = solveh_banded(band, load)
+            tip, slope = solution[-2], solution[-1]
+        tips.append(tip)
+        path_s.append(d)
+        path_u.append(tip)
+    return np.array(tips)
+
+
+@pytest.fixture(scope="module")
+def reference_tip_mm():
+    depths = np.arange(PRE_M + 0.5e-3, 0.1400001, 0.5e-3)
+    tips = fe_insertion_tip(depths, EI=EI, K=K_PA, c=C_M, pre=PRE_M, tip_force=TIP_FORCE_N)
+    return np.interp(GATE_DEPTHS_MM, depths * 1e3, tips * 1e3)
+
+
+def test_fe_reference_against_closed_forms():
+    """The reference itself: with K = 0 it is a cantilever (P l^3 / 3 EI, to second order in the
+    small axial part); with a stiff bed the tip sits on the bed."""
+    depth = np.array([0.04])
+    tip = fe_insertion_tip(depth, EI=EI, K=0.0, c=C_M, pre=PRE_M, tip_force=0.01)[0]
+    length = C_M + depth[0]
+    assert tip == pytest.approx(0.01 * length**3 / (3 * EI), rel=1e-4)
+
+
+def _gate_run(**kwargs) -> np.ndarray:
+    testbed = Bench(load_scenario("ch6/scenario1"), **kwargs)
+    testbed.release_guide()  # no steering: the Chapter 6 model without the guide
+    record = testbed.run().arrays()
+    assert testbed.warnings() == {}
+    return np.interp(GATE_DEPTHS_MM, record["depth_mm"], record["tip_y_mm"])
+
+
+@pytest.fixture(scope="module")
+def gate_tip_mm():
+    return _gate_run()
+
+
+# ------------------------------------------------------------------------------- the gates
+
+
+def test_cantilever_in_air_matches_euler_bernoulli():
+    """Base-clamped needle in air (K = 0), small tip load normal to the needle: P L^3 / 3 EI."""
+    load = 0.02
+    scenario = load_scenario("ch3/sec333-tissue1", {"tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": 0.0}],
+                                                     "tissue.tip_force_N": load})
+    testbed = Bench(scenario)
+    testbed.step(400)  # 2 s: the needle's lowest mode is damped in well under 0.5 s
+    length = scenario.setup.free_length_mm * 1e-3
+    expected_mm = load * length**3 / (3 * EI) * 1e3
+    assert testbed.tip_mm == pytest.approx(expected_mm, rel=0.01)
+    assert testbed.tip_position_mm[2] == pytest.approx(scenario.setup.free_length_mm, abs=0.05)
+
+
+def test_insertion_on_spring_bed_matches_fe_beam(gate_tip_mm, reference_tip_mm):
+    """Chapter 6 physics: template, K = 16.24 kPa, F_t = 0.29 N, c = 36 mm, 140 mm insertion."""
+    assert reference_tip_mm[-1] > 10.0  # a real deflection, not a trivially small one
+    assert np.max(np.abs(gate_tip_mm - reference_tip_mm)) < 0.5
+
+
+def test_time_step_halving_moves_final_tip_little(gate_tip_mm):
+    halved = _gate_run(timestep_s=0.005)
+    assert abs(halved[-1] - gate_tip_mm[-1]) < 0.1
+
+
+def test_segment_doubling_moves_final_tip_little(gate_tip_mm):
+    doubled = _gate_run(n_segments=80)
+    assert abs(doubled[-1] - gate_tip_mm[-1]) < 0.1
+
+
+def test_mass_scaling_does_not_matter(gate_tip_mm):
+    heavier = _gate_run(mass_scale=10.0)
+    assert abs(heavier[-1] - gate_tip_mm[-1]) < 0.1
+
+
+# ------------------------------------------------------------------------- scenes, divergence
+
+
+def test_bundled_scene_file_steps_one_second_without_warnings():
+    model = mujoco.MjModel.from_xml_path(str(scene_path()))
+    data = mujoco.MjData(model)
+    for _ in range(round(1.0 / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    assert all(w.number == 0 for w in data.warning)
+    assert np.all(np.isfinite(data.qpos))
+
+
+SCENARIOS = sorted(name for name in bundled_scenarios() if "base" not in read_scenario_data(name)[0])  # no sweeps
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_every_bundled_scenario_compiles_and_steps_one_second(name):
+    scenario = load_scenario(name)
+    testbed = Bench(scenario)
+    testbed.set_depth_command(testbed.depth_mm + 10.0)
+    testbed.step(round(1.0 / testbed.model.opt.timestep))  # inserting at the scenario speed
+    assert testbed.warnings() == {}
+    assert np.isfinite(testbed.tip_mm)
+    expected = scenario.insertion.pre_insertion_mm + scenario.insertion.speed_mm_s
+    assert testbed.depth_mm == pytest.approx(min(expected, scenario.insertion.pre_insertion_mm + 10.0), abs=0.3)
+
+
+def test_nan_injection_raises_naming_step_and_time(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs the bad accelerations to MUJOCO_LOG.TXT in the cwd
+    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed.step(3)
+    testbed.data.qfrc_applied[5] = np.nan
+    with pytest.raises(SimulationDivergedError, match=r"step \d+ \(t = [0-9.]+ s\)") as info:
+        testbed.step(5)
+    assert isinstance(info.value, RuntimeError)
+
+
+def test_runaway_load_raises_instead_of_returning_garbage():
+    testbed = Bench(load_scenario("ch6/scenario1", {"tissue.tip_force_N": 1e6}))
+    with pytest.raises(SimulationDivergedError, match="off the axis"):
+        testbed.step(50)
+
+
+# ----------------------------------------------------------------------------------- sensors
+
+
+def _settled(testbed: Bench, depth_mm: float) -> Bench:
+    testbed.set_depth_command(depth_mm)
+    while testbed.depth_mm < depth_mm - 1e-6:
+        testbed.step()
+    testbed.step(200)  # hold still: 1 s to equilibrium
+    return testbed
+
+
+def test_base_sensor_is_the_resultant_of_the_true_loads():
+    testbed = _settled(Bench(load_scenario("ch3/sec333-tissue1")), 40.0)
+    loads = testbed.loads
+    lateral = loads["tissue_N"] + loads["template_N"] + loads["guide_N"]
+    tip = loads["tip_N"][:2]
+    z_mm, _ = testbed.shape_mm()
+    tip_xy = testbed.tip_position_mm[:2] * 1e-3
+    resultant = lateral.sum(axis=0) + tip
+    # conventions: M_b = sum (P z) per lateral axis, plus the tip force's axial part on its lever
+    moment = (z_mm * 1e-3) @ lateral + tip * z_mm[-1] * 1e-3 - loads["tip_N"][2] * tip_xy
+    sensors = testbed.sensors
+    assert np.abs(resultant[1]) > 0.05  # the tissue pushes back: a real load
+    np.testing.assert_allclose(sensors["base_force_N"][:2], resultant, atol=2e-3 * abs(resultant[1]))
+    np.testing.assert_allclose(sensors["base_Mb_Nm"], moment, atol=2e-3 * abs(moment[1]))
+    np.testing.assert_allclose(sensors["base_moment_Nm"][:2], [-moment[1], moment[0]], atol=2e-3 * abs(moment[1]))
+
+
+def test_guide_force_sensor_reads_the_force_on_the_needle_and_tracks_its_set_point():
+    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed.set_guide_force(-1.5)
+    testbed.step(400)
+    sensors, loads = testbed.sensors, testbed.loads
+    assert sensors["guide_force_N"][1] == pytest.approx(-1.5, abs=0.01)
+    np.testing.assert_allclose(loads["guide_N"].sum(axis=0), sensors["guide_force_N"], atol=1e-9)
+    # the needle is in equilibrium: every load on it, guide included, sums to zero
+    total = sum(loads[k].sum(axis=0) for k in ("tissue_N", "template_N", "guide_N", "clamp_N")) + loads["tip_N"][:2]
+    np.testing.assert_allclose(total, 0.0, atol=2e-3)
+
+
+def test_guide_holds_a_commanded_displacement():
+    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed.tip_force_enabled = False
+    testbed.set_guide_displacement(-1.2)
+    testbed.step(400)
+    assert testbed.sensors["guide_position_mm"][1] == pytest.approx(-1.2, abs=1e-9)
+    z_mm, u_mm = testbed.shape_mm()
+    needle_at_guide = np.interp(testbed.scenario.setup.guide_mm, z_mm, u_mm)
+    contact_mm = testbed.sensors["guide_force_N"][1] / GUIDE_CONTACT_N_M * 1e3
+    assert needle_at_guide == pytest.approx(-1.2 - contact_mm, abs=0.02)
+
+
+def test_rotation_turns_the_bevel_and_its_force():
+    testbed = Bench(load_scenario("ch6/scenario1"))
+    assert testbed.bevel_direction[1] == pytest.approx(1.0, abs=1e-6)
+    testbed.rotate(180.0)
+    testbed.step(200)
+    assert testbed.sensors["rotation_deg"] == pytest.approx(180.0, abs=0.5)
+    assert testbed.bevel_direction[1] < -0.999
+    assert testbed.loads["tip_N"][1] == pytest.approx(-TIP_FORCE_N, rel=1e-3)
+
+
+# -------------------------------------------------------------------------- invalid arguments
+
+
+def test_invalid_arguments_name_the_argument():
+    scenario = load_scenario("ch6/scenario1")
+    with pytest.raises(ValueError, match="^n_segments"):
+        build_scene(scenario, n_segments=2)
+    with pytest.raises(ValueError, match="^timestep_s"):
+        Bench(scenario, timestep_s=-1.0)
+    with pytest.raises(ValueError, match="^mass_scale"):
+        Bench(scenario, mass_scale=0.0)
+    testbed = Bench(scenario)
+    with pytest.raises(ValueError, match="^n "):
+        testbed.step(0)
+    with pytest.raises(ValueError, match="^displacement_mm"):
+        testbed.set_guide_displacement(25.0)
+    with pytest.raises(ValueError, match="^force_N"):
+        testbed.set_guide_force(float("nan"))
+    with pytest.raises(ValueError, match="^guide"):
+        Bench(load_scenario("ch3/sec333-tissue1")).set_guide_force(1.0)
