@@ -122,6 +122,23 @@ class Steering:
 
 
 @dataclass(frozen=True)
+class Sensors:
+    """Sensor models of the simulated bench (sim engine; Sections 2.1 to 2.3)."""
+
+    force_noise_N: float = field(default=0.02, metadata=_key("N", "base F/T sensor force noise (std per sample)", minimum=0.0))
+    moment_noise_Nm: float = field(default=0.0005, metadata=_key("N m", "base F/T sensor moment noise (std per sample)", minimum=0.0))
+    filter_cutoff_Hz: float = field(default=30.0, metadata=_key("Hz", "4th-order Butterworth low-pass of the F/T sensor (Sec. 2.1)", positive=True))
+    guide_noise_N: float = field(default=0.02, metadata=_key("N", "guide force sensor noise (std per sample)", minimum=0.0))
+    ultrasound_rate_Hz: float = field(default=20.0, metadata=_key("Hz", "ultrasound frame rate", positive=True))
+    ultrasound_pixel_mm: float = field(default=0.064, metadata=_key("mm", "ultrasound pixel size (Sec. 2.3.2)", positive=True))
+    ultrasound_speckle: bool = field(default=True, metadata=_key("", "speckle in the ultrasound images"))
+    probe_mode: str = field(default="follow_tip", metadata=_key(
+        "", '"follow_tip" during insertion, or "scan_back" along the shaft at the end (Sec. 5.4.1)',
+        choices=("follow_tip", "scan_back")))
+    probe_speed_mm_s: float = field(default=15.0, metadata=_key("mm/s", "probe speed when scanning (Sec. 5.4.1)", positive=True))
+
+
+@dataclass(frozen=True)
 class NoOptions:
     """Plain insertions take no ``[options]``."""
 
@@ -215,6 +232,7 @@ class Scenario:
     tissue: Tissue = field(default_factory=Tissue)
     insertion: Insertion = field(default_factory=Insertion)
     steering: Steering = field(default_factory=Steering)
+    sensors: Sensors = field(default_factory=Sensors)
     options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see README)"))
     published: dict = field(default_factory=dict, metadata=_key("", "[published]: the thesis's numbers for comparison"))
     source: str = field(default="", metadata=_key("", "where the scenario was loaded from (set by the loader)"))
