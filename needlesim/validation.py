@@ -66,3 +66,18 @@ def same_shape(**arrays: np.ndarray) -> tuple[int, ...]:
     except ValueError:
         shapes = ", ".join(f"{k} {np.shape(v)}" for k, v in arrays.items())
         raise ValueError(f"arguments must be scalars or equal-length arrays, got {shapes}") from None
+
+
+def curve(x_name: str, x, y_name: str, y, *, min_samples: int = 1, increasing: bool = False,
+          x_check=finite) -> tuple[np.ndarray, np.ndarray]:
+    """A sampled curve ``y(x)``: both 1-D of equal length (at least ``min_samples``), finite,
+    ``x`` also passing ``x_check`` and, with ``increasing``, strictly increasing."""
+    x = x_check(x_name, x)
+    y = finite(y_name, y)
+    if x.ndim != 1 or x.size < min_samples:
+        raise ValueError(f"{x_name} must be a 1-D array of at least {min_samples} samples, got shape {x.shape}")
+    if y.shape != x.shape:
+        raise ValueError(f"{y_name} must have the shape of {x_name} {x.shape}, got {y.shape}")
+    if increasing and np.any(np.diff(x) <= 0):
+        raise ValueError(f"{x_name} must be strictly increasing")
+    return x, y

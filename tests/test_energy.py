@@ -480,7 +480,7 @@ def test_invalid_step_and_simulation_arguments():
 
 
 def test_invalid_identification_arguments():
-    with pytest.raises(ValueError, match="^depth_mm"):
+    with pytest.raises(ValueError, match="^tip_mm must have the shape of depth_mm"):
         identify_tip_force([1.0, 2.0], [0.0], **SINGLE)
     with pytest.raises(ValueError, match="^bevel_sign"):
         identify_tip_force([1.0, 2.0], [0.0, 0.1], **SINGLE, bevel_sign=[1.0, 1.0, 1.0])

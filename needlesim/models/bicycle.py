@@ -339,14 +339,8 @@ def fit_bicycle(
     -------
     BicycleFit
     """
-    depth = validation.nonnegative("depth_mm", depth_mm)
-    tip = validation.finite("tip_mm", tip_mm)
-    if depth.ndim != 1 or depth.size < 3:
-        raise ValueError(f"depth_mm must be a 1-D array of at least 3 samples, got shape {depth.shape}")
-    if tip.shape != depth.shape:
-        raise ValueError(f"tip_mm must have the shape of depth_mm {depth.shape}, got {tip.shape}")
-    if np.any(np.diff(depth) <= 0):
-        raise ValueError("depth_mm must be strictly increasing")
+    depth, tip = validation.curve("depth_mm", depth_mm, "tip_mm", tip_mm, min_samples=3, increasing=True,
+                                  x_check=validation.nonnegative)
     if phi_rad is not None and l_mm is not None:
         raise ValueError(
             "phi_rad and l_mm: give at most one of them to hold (kappa = tan(phi)/l is what is fitted)"

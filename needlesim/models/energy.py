@@ -453,13 +453,11 @@ class InsertionModel:
                 raise ValueError("path_depth_mm and path_tip_mm must be given together")
             if pre_insertion_mm != 0.0:
                 raise ValueError("pre_insertion_mm must be 0 when a path is given")
-            depths = np.atleast_1d(validation.nonnegative("path_depth_mm", path_depth_mm))
-            tips = np.atleast_1d(validation.finite("path_tip_mm", path_tip_mm))
-            if depths.ndim != 1 or depths.shape != tips.shape:
-                raise ValueError(f"path_depth_mm and path_tip_mm must be 1-d of equal length, "
-                                 f"got {depths.shape} and {tips.shape}")
-            if depths[0] != 0.0 or np.any(np.diff(depths) <= 0):
-                raise ValueError("path_depth_mm must start at 0 and be strictly increasing")
+            depths, tips = validation.curve("path_depth_mm", np.atleast_1d(path_depth_mm), "path_tip_mm",
+                                            np.atleast_1d(path_tip_mm), increasing=True,
+                                            x_check=validation.nonnegative)
+            if depths[0] != 0.0:
+                raise ValueError(f"path_depth_mm must start at 0 (the tissue surface), got {depths[0]}")
             self._g = None
         self._node_s = depths * MM
         self._node_u = tips * MM
@@ -808,13 +806,8 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     (``to_depth_mm`` None: to the end); Section 6.3.1 averages beyond 30 mm, Chapter 8 from d_K
     to d_s.
     """
-    depth = np.atleast_1d(validation.nonnegative("depth_mm", depth_mm))
-    tip = np.atleast_1d(validation.finite("tip_mm", tip_mm))
-    if depth.ndim != 1 or depth.shape != tip.shape or depth.size == 0:
-        raise ValueError(f"depth_mm and tip_mm must be 1-d of equal, non-zero length, "
-                         f"got {depth.shape} and {tip.shape}")
-    if np.any(np.diff(depth) <= 0):
-        raise ValueError("depth_mm must be strictly increasing")
+    depth, tip = validation.curve("depth_mm", np.atleast_1d(depth_mm), "tip_mm", np.atleast_1d(tip_mm),
+                                  increasing=True, x_check=validation.nonnegative)
     lateral = _load("lateral_force_N", 0.0 if lateral_force_N is None else lateral_force_N, depth)
     sign = _load("bevel_sign", 1.0 if bevel_sign is None else bevel_sign, depth)
     lower = float(validation.nonnegative("from_depth_mm", from_depth_mm))

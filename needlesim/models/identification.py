@@ -245,12 +245,7 @@ def identify_stiffness_detailed(z_mm, u_mm, force_N, guide_displacement_mm, guid
         ``F_l u(c2)`` does not exceed the needle's bending energy term (K would be <= 0).
     """
     shape_model = validation.one_of("shape_model", shape_model, SHAPE_MODELS)
-    z_mm = validation.finite("z_mm", z_mm)
-    u_mm = validation.finite("u_mm", u_mm)
-    if z_mm.ndim != 1:
-        raise ValueError(f"z_mm must be a 1-D array, got shape {z_mm.shape}")
-    if u_mm.shape != z_mm.shape:
-        raise ValueError(f"u_mm must have the shape of z_mm {z_mm.shape}, got {u_mm.shape}")
+    z_mm, u_mm = validation.curve("z_mm", z_mm, "u_mm", u_mm)
     force = _scalar("force_N", force_N)
     displacement_mm = _scalar("guide_displacement_mm", guide_displacement_mm)
     guide_mm = _scalar("guide_mm", guide_mm, validation.positive)

@@ -429,12 +429,7 @@ def identify_load_shape(
     2 with ``F_t`` already interpolates them, so the thesis's nonzero errors for m >= 2 cannot be
     least-squares residuals at those points.)
     """
-    z = validation.nonnegative("z_mm", z_mm)
-    u = validation.finite("u_mm", u_mm)
-    if z.ndim != 1 or z.size < 2:
-        raise ValueError(f"z_mm must be a 1-D array of at least 2 points, got shape {z.shape}")
-    if u.shape != z.shape:
-        raise ValueError(f"u_mm must have the shape of z_mm {z.shape}, got {u.shape}")
+    z, u = validation.curve("z_mm", z_mm, "u_mm", u_mm, min_samples=2, x_check=validation.nonnegative)
     L = _scalar("free_length_mm", validation.positive("free_length_mm", free_length_mm)) * MM
     b = _scalar("inserted_mm", validation.positive("inserted_mm", inserted_mm)) * MM
     validation.at_most("inserted_mm", b, L, "free_length_mm")
