@@ -3,7 +3,7 @@
 :func:`build_scene` reads the bundled MJCF, regenerates the needle's ``<flexcomp>`` (a flexcomp is
 expanded when the XML is parsed, so it is rewritten in the XML text before
 :meth:`mujoco.MjSpec.from_string`), then edits the spec: body positions, tissue layer geoms, the
-servo joints' damping. The Python side
+servo joints' damping, the ultrasound probe's start. The Python side
 of the physics (springs updated each step, tip force, controllers) is :mod:`needlesim.testbed`.
 
 World frame (axes and signs of :mod:`needlesim.conventions`):
@@ -14,6 +14,10 @@ World frame (axes and signs of :mod:`needlesim.conventions`):
 * ``setup.kind = "base_clamped"`` (Section 2.1): ``z = 0`` is the initial position of the base
   clamp's tip; the tissue surface is fixed at ``z = L - pre_insertion`` (``L``: free length) and
   the clamp moves with the insertion stage. There is no template and no guide.
+
+Ultrasound probe (Section 2.3.2): a mocap body on the tissue's ``-x`` face, on a linear stage along
+``z`` (:mod:`needlesim.testbed` moves it to the imaging plane), with a camera ``"probe"`` looking along
+the beam (``+x``); the camera ``"side"`` views the whole bench.
 
 Needle model: a 1-D flexcomp, i.e. a discrete elastic rod (DER) of bending and torsion, with the
 18G section: the rod's solid circular section of radius ``r = D/2`` gets
@@ -92,6 +96,12 @@ ROTATION_SERVO_KP_NM_RAD = 10.0
 ROTATION_SERVO_DAMPING_NMS = 0.01
 """Damping of the rotation servo [N m s/rad]."""
 
+TISSUE_HALF_WIDTH_MM = 40.0
+"""Half the lateral width of the (visual) tissue block, on x and y."""
+
+PROBE_HALF_THICKNESS_MM = 4.0
+"""Half the probe body's extent along x (the beam direction); its face touches the tissue's -x face."""
+
 _SIM_PACKAGE = "needlesim.sim"
 _SCENE_FILE = "testbed.xml"
 
@@ -137,6 +147,7 @@ class Scene:
     carriage_dof: int            # dof of the carriage's (first vertex's) z slide
     rotation_jnt: int            # twist joint of the first edge (the rotation input)
     guide_mocap: int             # mocap index of the guide (-1: no guide)
+    probe_mocap: int = -1        # mocap index of the ultrasound probe (its stage moves it along z)
 
 
 def needle_vertices_z(scenario: Scenario, n_segments: int) -> tuple[np.ndarray, float]:
@@ -238,7 +249,9 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
     tissue = spec.body("tissue")
     length = geo.tissue_end_z_m - geo.surface_z_m
     tissue.pos = [0, 0, geo.surface_z_m + length / 2]
-    tissue.first_geom().size = [0.04, 0.04, length / 2]
+    tissue.first_geom().size = [TISSUE_HALF_WIDTH_MM * MM, TISSUE_HALF_WIDTH_MM * MM, length / 2]
+    # the probe starts imaging the entry plane, lying on the tissue's -x face
+    spec.body("probe").pos = [-(TISSUE_HALF_WIDTH_MM + PROBE_HALF_THICKNESS_MM) * MM, 0, geo.surface_z_m]
     bounds = np.append(geo.layer_start_m, length)
     for k in range(geo.layer_K_Pa.size):
         lo, hi = min(bounds[k], length), min(bounds[k + 1], length)
@@ -265,9 +278,10 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
     twist = [name(J, f"needle_twist_{e}") for e in range(n - 1)] + [name(J, "needle_twist")]
     vertex_body = np.array([name(B, f"needle_{i}") for i in range(n + 1)])
     guide_mocap = int(model.body_mocapid[name(B, "guide")]) if geo.kind == "template" else -1
+    probe_mocap = int(model.body_mocapid[name(B, "probe")])
     return Scene(
         model=model, geometry=geo, xml=spec.to_xml(), vertex_body=vertex_body, vertex_jnt=vertex_jnt,
         vertex_qadr=model.jnt_qposadr[vertex_jnt], vertex_z0=model.body_pos[vertex_body, 2].copy(),
         twist_qadr=model.jnt_qposadr[twist], carriage_dof=int(model.jnt_dofadr[vertex_jnt[0, 2]]),
-        rotation_jnt=int(twist[0]), guide_mocap=guide_mocap,
+        rotation_jnt=int(twist[0]), guide_mocap=guide_mocap, probe_mocap=probe_mocap,
     )

@@ -56,15 +56,51 @@ convergence tests (time step, segment count, mass scaling) bound what remains, s
 tests/test_testbed.py. Gravity is off (the Chapter 6 model has none). A diverging step raises
 :class:`SimulationDivergedError` naming the step and time.
 
-Hooks for the ultrasound and sensor layers: :meth:`Testbed.polyline_m` (vertex positions),
-:attr:`Testbed.sensors` (true resultants, before noise), :attr:`Testbed.loads`,
-:attr:`Testbed.rng` (seeded by :meth:`Testbed.reset`) and :attr:`Testbed.guide_force_feedback`
-(lets the PID use a noisy, filtered reading).
+Sensor chain (all seeded by :meth:`Testbed.reset`; same seed, same numbers and images):
+
+* Base force/torque sensor: :class:`needlesim.sensors.ForceTorqueSensor` on the true clamp
+  resultants ``F_b, M_b`` of :attr:`Testbed.sensors` (noise ``sensors.force_noise_N`` /
+  ``moment_noise_Nm``, offset ``setup.sensor_offset_mm``, a 4th-order Butterworth at
+  ``sensors.filter_cutoff_Hz`` sampled at the physics rate ``1 / timestep_s``), one sample per step.
+  It reports ``F`` and ``M_R = M_b + F_b c`` (conventions). In the template setup it sits on the
+  insertion stage's chuck, ``c`` behind the midpoint of the two held vertices.
+* Guide force sensor: :class:`needlesim.sensors.GuideForceSensor` (noise ``sensors.guide_noise_N``,
+  unfiltered as in the thesis), one sample per step. The guide PID uses the *true* contact force by
+  default (``guide_feedback="true"``), so that force control is exact in the physics gates;
+  ``guide_feedback="measured"`` feeds it the previous step's reading, as on the bench (through
+  :attr:`Testbed.guide_force_feedback`): the sensor noise then passes into the true guide force at
+  about its own level (the loop gain ``kp k_contact`` is 0.4 per step; 0.02 N std by default).
+* Ultrasound (Sections 2.3.2, 5.4.1): a transverse probe on a linear stage along ``z`` (the mocap body
+  ``probe`` of the scene). At ``sensors.ultrasound_rate_Hz`` (frame ``k`` at ``t = k / rate``, frame
+  0 at reset) the stage moves to :func:`needlesim.ultrasound.probe_z_mm` of its mode (follow the tip
+  :data:`PROBE_OFFSET_MM` behind it, or scan back along the shaft at a set speed, the tip frozen at
+  the scan's start), the needle's cross-section in that plane is imaged by one
+  :class:`~needlesim.ultrasound.UltrasoundProbe` built per Testbed (field :data:`ULTRASOUND_FIELD_MM`,
+  pixel ``sensors.ultrasound_pixel_mm``, speckle ``sensors.ultrasound_speckle``; the speckle tile is
+  drawn once, the reset seed picks its sequence of windows) and tracked by a
+  :class:`~needlesim.ultrasound.NeedleTracker` started at the needle's true position at reset (the
+  user's initial ROI). The stage moves at the frame rate (between frames it holds; :meth:`render`
+  shows the current plane). See :attr:`Testbed.ultrasound`.
+
+Rendering: :meth:`Testbed.render` draws the ``"side"`` or ``"probe"`` camera with
+:class:`mujoco.Renderer` (needs an OpenGL backend: ``MUJOCO_GL=egl``, or ``osmesa``).
+
+Speed: the per-step Python works on views of MuJoCo's arrays (the scene's joints are laid out at a
+fixed stride, so the vertex coordinates, stiffnesses and spring anchors are strided slices), in
+preallocated buffers, with the guide, template and sensors on Python floats; see
+benchmarks/bench_testbed.py for the figures.
+
+Hooks for other layers: :meth:`Testbed.polyline_m` (vertex positions), :attr:`Testbed.sensors` (true
+resultants, before noise), :attr:`Testbed.measurements` (the sensor readings), :attr:`Testbed.loads`,
+:attr:`Testbed.rng` (seeded by :meth:`Testbed.reset`, free for the caller),
+:attr:`Testbed.guide_force_feedback` (what the guide PID sees) and :attr:`Testbed.on_frame` (called
+with every new ultrasound frame).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -86,12 +122,22 @@ from needlesim.scene import (
     Scene,
     build_scene,
 )
+from needlesim.sensors import ForceTorqueSensor, GuideForceSensor, StreamingButterworth
+from needlesim.ultrasound import (
+    PROBE_MODES,
+    NeedleTracker,
+    UltrasoundProbe,
+    needle_cross_section_m,
+    probe_z_mm,
+    scan_duration_s,
+)
 
-TEMPLATE_STIFFNESS_N_M = 1e8
-"""Lateral stiffness holding each needle vertex inside the template (1 N moves it 10 nm; the cost of
-MuJoCo's Newton step grows with the stiffness contrast, and 1e10 changed no result by 1 um)."""
+TEMPLATE_STIFFNESS_N_M = 1e7
+"""Lateral stiffness holding each needle vertex inside the template (1 N moves it 0.1 um). The cost of
+MuJoCo's step grows with the stiffness contrast: 1e8 costs 20 % more per ``mj_step`` and moved the
+Chapter 6 tip at 140 mm by 0.008 mm; 1e6 would move it by 0.055 mm."""
 
-CLAMP_STIFFNESS_N_M = 1e8
+CLAMP_STIFFNESS_N_M = 1e7
 """Lateral stiffness holding each of the two clamped vertices (as the template's)."""
 
 PATH_RESOLUTION_MM = 0.05
@@ -108,6 +154,21 @@ The loop sees the needle's lateral stiffness at the guide in series with the con
 
 GUIDE_MODES = ("force", "displacement", "off")
 
+GUIDE_FEEDBACK = ("true", "measured")
+"""What the guide's force PID uses: the true contact force or the guide sensor's reading."""
+
+FILTER_ORDER = 4
+"""Order of the base F/T sensor's Butterworth low-pass (Section 2.1)."""
+
+PROBE_OFFSET_MM = 1.0
+"""How far behind the tip the imaging plane follows it (the plane "just behind the tip")."""
+
+ULTRASOUND_FIELD_MM = (8.0, 32.0)
+"""Field of view of the transverse image, (x: along the beam, y: across), centred on the insertion
+axis; wide in y for the steering plane's deflections (the thesis's 0.064 mm pixels give 125 x 500)."""
+
+_TINY = 1e-300  # stands in for a zero stiffness when dividing out the spring anchors
+
 
 class SimulationDivergedError(RuntimeError):
     """The simulation produced non-finite or runaway values; the message names the step and time."""
@@ -115,7 +176,13 @@ class SimulationDivergedError(RuntimeError):
 
 @dataclass
 class RunRecord:
-    """What :meth:`Testbed.run` recorded, one entry per physics step (mm, N, s, degrees)."""
+    """What :meth:`Testbed.run` recorded, one entry per physics step (mm, N, N m, s, degrees).
+
+    ``base_force_N``, ``base_moment_about_sensor_Nm``, ``measured_guide_force_N``: the sensor
+    readings' y components (steering plane; the guide's is NaN without a guide);
+    ``probe_z_mm``/``tracked_y_mm``: the latest ultrasound frame's plane (world z) and tracked needle
+    y (NaN when lost or without ultrasound).
+    """
 
     time_s: list = field(default_factory=list)
     depth_mm: list = field(default_factory=list)
@@ -124,10 +191,45 @@ class RunRecord:
     guide_force_N: list = field(default_factory=list)   # y component (steering plane)
     guide_setpoint_N: list = field(default_factory=list)
     rotation_deg: list = field(default_factory=list)
+    base_force_N: list = field(default_factory=list)
+    base_moment_about_sensor_Nm: list = field(default_factory=list)
+    measured_guide_force_N: list = field(default_factory=list)
+    probe_z_mm: list = field(default_factory=list)
+    tracked_y_mm: list = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The record as numpy arrays."""
         return {key: np.asarray(value, dtype=float) for key, value in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
+class UltrasoundFrame:
+    """One transverse ultrasound frame (mm, s; world frame of :mod:`needlesim.scene`).
+
+    ``frame``: frame counter since reset (0 at reset); ``time_s``; ``probe_z_mm``: the imaging plane's
+    world z; ``probe_depth_mm``: its depth below the tissue surface; ``mode``: the probe mode;
+    ``image``: float32 (rows along x, columns along y) in [0, 1] (:mod:`needlesim.ultrasound`);
+    ``detected_xy_mm``: the tracker's needle centre (None: lost); ``true_xy_mm``: the needle's true
+    centre in the plane (None: the plane misses the needle).
+    """
+
+    frame: int
+    time_s: float
+    probe_z_mm: float
+    probe_depth_mm: float
+    mode: str
+    image: np.ndarray
+    detected_xy_mm: tuple[float, float] | None
+    true_xy_mm: tuple[float, float] | None
+
+
+def _strided(name: str, indices) -> slice:
+    """``indices`` (an arithmetic progression) as a slice, so that indexing gives a view."""
+    idx = np.asarray(indices, dtype=int)
+    step = int(idx[1] - idx[0]) if idx.size > 1 else 1
+    if step <= 0 or np.any(np.diff(idx) != step):
+        raise RuntimeError(f"scene layout: {name} must be equally spaced, got {idx}")
+    return slice(int(idx[0]), int(idx[-1]) + 1, step)
 
 
 class Testbed:
@@ -138,12 +240,16 @@ class Testbed:
     ``guide_gains``: the force PID, see :data:`DEFAULT_GUIDE_GAINS`.
     ``rotation_speed_deg_s``: speed of the rotation servo's command; None: 180 degrees over
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0.
+    ``guide_feedback``: ``"true"`` (default) or ``"measured"``, see :data:`GUIDE_FEEDBACK`.
+    ``ultrasound``: False skips the probe (no frames; saves its ~0.1 s build and ~5 % of a run).
+    ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
     """
 
     def __init__(self, scenario: Scenario, *, n_segments: int = DEFAULT_SEGMENTS,
                  timestep_s: float = DEFAULT_TIMESTEP_S, mass_scale: float = 1.0,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
-                 rotation_speed_deg_s: float | None = None):
+                 rotation_speed_deg_s: float | None = None, guide_feedback: str = "true",
+                 ultrasound: bool = True):
         self.scenario = scenario
         self.scene: Scene = build_scene(scenario, n_segments, timestep_s, mass_scale)
         self.model = self.scene.model
@@ -158,75 +264,138 @@ class Testbed:
             rotation_speed_deg_s = 180.0 * speed / ramp if ramp > 0 else 720.0
         self.rotation_speed_deg_s = float(validation.positive("rotation_speed_deg_s", rotation_speed_deg_s))
         self.insertion_speed_mm_s = speed
-        self.guide_force_feedback: Callable[[Testbed], np.ndarray] | None = None
+        validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK)
+        self.guide_force_feedback: Callable[[Testbed], np.ndarray] | None = \
+            (lambda testbed: testbed._guide_reading) if guide_feedback == "measured" else None
         """Optional hook: returns the (x, y) guide force [N] the PID uses (e.g. a filtered, noisy
         reading); None: the true guide force."""
+        self.on_frame: Callable[[UltrasoundFrame], None] | None = None
+        """Optional hook, called with every new :class:`UltrasoundFrame`."""
+        self.probe_offset_mm = PROBE_OFFSET_MM
+        self._build_sensors(scenario, bool(ultrasound))
         self._prepare_indices()
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.reset()
 
     # ------------------------------------------------------------------ setup and state
 
+    def _build_sensors(self, scenario: Scenario, ultrasound: bool) -> None:
+        sensors, dt = scenario.sensors, self.model.opt.timestep
+        nyquist = 0.5 / dt
+        if not sensors.filter_cutoff_Hz < nyquist:
+            raise ValueError(
+                f"sensors.filter_cutoff_Hz must be below the physics Nyquist frequency 1 / (2 timestep_s) = "
+                f"{nyquist:g} Hz, got {sensors.filter_cutoff_Hz:g} Hz (lower it or shorten timestep_s)")
+        self._ft_sensor = ForceTorqueSensor(
+            sensors.force_noise_N, sensors.moment_noise_Nm, scenario.setup.sensor_offset_mm,
+            StreamingButterworth(FILTER_ORDER, sensors.filter_cutoff_Hz, 1.0 / dt, channels=4), seed=0)
+        self._guide_sensor = GuideForceSensor(sensors.guide_noise_N, filter=None, seed=0)
+        self._frame_period = 1.0 / sensors.ultrasound_rate_Hz
+        self._probe = None
+        if ultrasound:
+            field_mm = np.asarray(ULTRASOUND_FIELD_MM)
+            shape = tuple(int(v) for v in np.maximum(np.round(field_mm / sensors.ultrasound_pixel_mm), 8))
+            self._probe = UltrasoundProbe(shape_px=shape, pixel_mm=sensors.ultrasound_pixel_mm,
+                                          speckle=sensors.ultrasound_speckle, seed=0)
+
     def _prepare_indices(self) -> None:
-        s, m = self.scene, self.model
+        s, m, d = self.scene, self.model, self.data
         g = s.geometry
+        n = g.n_segments
+        self._n = n
+        self._dt = float(m.opt.timestep)
         self._xq, self._yq, self._zq = (s.vertex_qadr[:, k].copy() for k in range(3))
-        self._xj, self._yj = s.vertex_jnt[:, 0].copy(), s.vertex_jnt[:, 1].copy()
-        self._zv = m.jnt_dofadr[s.vertex_jnt[:, 2]].copy()
         self._z0 = s.vertex_z0
-        self._n = g.n_segments
+        self._z0_tip = float(s.vertex_z0[-1])
+        self._surface = float(g.surface_z_m)
         self._tip_body = int(s.vertex_body[-1])
-        self._clamp_k = np.zeros(self._n + 1)
+        self._clamp_k = np.zeros(n + 1)
         self._clamp_k[:2] = CLAMP_STIFFNESS_N_M
-        self._layer_lo = g.surface_z_m + g.layer_start_m
-        self._layer_hi = np.append(self._layer_lo[1:], np.inf)
-        self._layer_K = g.layer_K_Pa
-        self._plastic_tip = int(m.flex_plasticadr[0]) + 6 * (self._n - 1)
+        layer_lo = g.surface_z_m + g.layer_start_m
+        layer_hi = np.append(layer_lo[1:], np.inf)
+        self._layers = [(float(a), float(b), float(K)) for a, b, K in zip(layer_lo, layer_hi, g.layer_K_Pa)]
+        plastic_tip = int(m.flex_plasticadr[0]) + 6 * (n - 1)
         self._twist_tip = int(s.twist_qadr[-1])
         self._rot_qadr = int(s.twist_qadr[0])
         self._rot_dof = int(m.jnt_dofadr[s.rotation_jnt])
         self._has_guide = s.guide_mocap >= 0
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
-        self._lo = np.empty(self._n + 1)
-        self._hi = np.empty(self._n + 1)
+        # live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout)
+        xs, ys, zs = (_strided(f"vertex_qadr[:, {k}]", s.vertex_qadr[:, k]) for k in range(3))
+        self._qpos, self._qpos_spring = d.qpos, m.qpos_spring
+        self._qx, self._qy, self._qz = d.qpos[xs], d.qpos[ys], d.qpos[zs]
+        self._vz = d.qvel[_strided("z dofs", m.jnt_dofadr[s.vertex_jnt[:, 2]])]
+        self._kx = m.jnt_stiffness[_strided("x joints", s.vertex_jnt[:, 0])]
+        self._ky = m.jnt_stiffness[_strided("y joints", s.vertex_jnt[:, 1])]
+        self._spring_x, self._spring_y = m.qpos_spring[xs], m.qpos_spring[ys]
+        self._plastic_tip = d.plastic[plastic_tip:plastic_tip + 6]
+        self._xfrc_tip = d.xfrc_applied[self._tip_body]
+        self._guide_mocap_pos = d.mocap_pos[s.guide_mocap] if self._has_guide else None
+        self._probe_mocap_pos = d.mocap_pos[s.probe_mocap]
+        self._x0q, self._x1q = int(self._xq[0]), int(self._xq[1])
+        self._y0q, self._y1q = int(self._yq[0]), int(self._yq[1])
+        self._z0q, self._z1q, self._ztq = int(self._zq[0]), int(self._zq[1]), int(self._zq[-1])
+        buffers = ("_z_next", "_lo", "_hi", "_top", "_tmp", "_tmp2", "_k_tissue", "_k_total", "_ax", "_ay",
+                   "_s_vertex")
+        for name in buffers:
+            setattr(self, name, np.zeros(n + 1))
+        self._tip_force = np.zeros(3)
+        self._polyline = np.zeros((n + 1, 3))
+        self._abs = np.zeros((n + 1, 2))
         m.jnt_stiffness[s.vertex_jnt[0, 2]] = INSERTION_SERVO_KP_N_M
         m.jnt_stiffness[s.rotation_jnt] = ROTATION_SERVO_KP_NM_RAD
 
     def reset(self, seed: int | None = None) -> None:
         """Back to the start: straight needle at the pre-insertion depth, guide centred (force mode,
-        0 N), no rotation, bevel force on.
+        0 N), no rotation, bevel force on, probe following the tip, sensors and filter at rest.
 
-        ``seed`` seeds :attr:`rng`, the generator the sensor-noise layer should draw from (the physics
-        itself is deterministic).
+        ``seed`` (None: fresh entropy) seeds the sensor noise, the ultrasound speckle sequence and
+        :attr:`rng` (a generator left to the caller); the physics itself is deterministic.
         """
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         self.rng = np.random.default_rng(seed)
+        ft_seed, guide_seed, speckle_seed = (int(c.generate_state(1, np.uint64)[0] >> np.uint64(1))
+                                             for c in np.random.SeedSequence(seed).spawn(3))
+        self._ft_sensor.reset(ft_seed)
+        self._guide_sensor.reset(guide_seed)
+        self._speckle_base = speckle_seed % 4096
         self._step_count = 0
         g = self.scene.geometry
-        self._path_s, self._path_x, self._path_y = np.zeros(1024), np.zeros(1024), np.zeros(1024)
+        self._path_s, self._path_c = np.zeros(1024), np.zeros(1024, dtype=complex)
         pre = self.scenario.insertion.pre_insertion_mm * MM
         self._path_s[1] = pre
         self._path_n = 2 if pre > 0 else 1
+        self._path_used = (self._path_n, None)
         self._depth_target = g.tip_z0_m - g.surface_z_m
         self._stage = 0.0
         self._rotation_target = 0.0
         self._rotation_cmd = 0.0
         self._tip_force_on = True
         self._guide_mode = "force" if self._has_guide else "off"
-        self._guide_setpoint = np.zeros(2)
-        self._guide_displacement = np.zeros(2)
-        self._guide_pos = np.zeros(2)
-        self._guide_force = np.zeros(2)
+        self._guide_active = self._has_guide
+        self._setpoint = (0.0, 0.0)
+        self._displacement = (0.0, 0.0)
+        self._gx = self._gy = 0.0
+        self._fx = self._fy = 0.0
         self._guide_index = 0
         self._guide_weight = (0.0, 0.0)
-        self._guide_anchor = np.zeros((2, 2))
-        self._pid_e1 = np.zeros(2)
-        self._pid_e2 = np.zeros(2)
+        self._guide_anchor = ((0.0, 0.0), (0.0, 0.0))
+        self._e1 = self._e2 = (0.0, 0.0)
         self._warnings0 = self._warning_counts()
+        self._probe_mode = "follow_tip"
+        self._probe_speed = self.scenario.sensors.probe_speed_mm_s
+        self._scan_start = 0.0
+        self._scan_tip_z_mm = 0.0
+        self._frame = None
+        self._frame_count = 0
         mujoco.mj_forward(m, d)
-        x, y, z = self._vertices()
-        self._update_springs(x, y, z)
-        self._measure_guide(x, y)
+        self._update_springs()
+        self._measure_guide()
+        self._measure_sensors()
+        if self._probe is not None:
+            self._tracker = None
+            self._ultrasound_frame()
 
     def _warning_counts(self) -> np.ndarray:
         return np.array([w.number for w in self.data.warning])
@@ -234,10 +403,9 @@ class Testbed:
     # ------------------------------------------------------------------ the step
 
     def _vertices(self):
-        q = self.data.qpos
-        return q[self._xq], q[self._yq], self._z0 + q[self._zq]
+        return self._qx.copy(), self._qy.copy(), self._z0 + self._qz
 
-    def _update_springs(self, x, y, z) -> None:
+    def _update_springs(self) -> None:
         """Set every vertex's lateral spring (tissue + template + guide contact + clamp) and the tip
         force for the coming step.
 
@@ -246,96 +414,125 @@ class Testbed:
         at the start-of-step depth would lag the sliding needle by ``v h`` and act as a drag
         ``K h v`` (an O(h) bias of the tip path).
         """
-        m, g = self.model, self.scene.geometry
-        z = z + m.opt.timestep * self.data.qvel[self._zv]
+        g = self.scene.geometry
+        x, y, z = self._qx, self._qy, self._z_next
+        np.multiply(self._vz, self._dt, out=z)
+        z += self._qz
+        z += self._z0
         lo, hi = self._lo, self._hi
         np.add(z[1:], z[:-1], out=hi[:-1])
         hi[:-1] *= 0.5
         hi[-1] = z[-1]
         lo[1:] = hi[:-1]
         lo[0] = z[0]
-        z_tip = z[-1]
-        surface = g.surface_z_m
+        z_tip = float(z[-1])
+        surface = self._surface
         depth = z_tip - surface
         # tissue: each tributary's overlap with each layer, up to the tip (eq. 6.3, lumped)
-        top = np.minimum(hi, z_tip)
-        k_tissue = np.zeros(self._n + 1)
-        for start, end, K in zip(self._layer_lo, self._layer_hi, self._layer_K):
-            k_tissue += K * np.maximum(np.minimum(top, end) - np.maximum(lo, start), 0.0)
-        k_total = k_tissue + self._clamp_k
+        top, tmp, tmp2, k_tissue, k_total = self._top, self._tmp, self._tmp2, self._k_tissue, self._k_total
+        np.minimum(hi, z_tip, out=top)
+        k_tissue.fill(0.0)
+        for start, end, K in self._layers:
+            if start >= z_tip:
+                continue
+            np.minimum(top, end, out=tmp)
+            np.maximum(lo, start, out=tmp2)
+            tmp -= tmp2
+            np.maximum(tmp, 0.0, out=tmp)
+            tmp *= K
+            k_tissue += tmp
+        np.copyto(k_total, k_tissue)
+        k_total[:2] += CLAMP_STIFFNESS_N_M
         if g.template_z_m is not None:
-            k_total += self._template_stiffness(z)
+            self._add_template_stiffness(z, k_total)
         # anchors: the tip path at each vertex's depth, the newest segment ending at the current tip
         n = self._path_n
-        s_path, x_path, y_path = self._path_s[:n], self._path_x[:n], self._path_y[:n]
-        if depth > s_path[-1]:
-            s_path, x_path, y_path = np.append(s_path, depth), np.append(x_path, x[-1]), np.append(y_path, y[-1])
-        s_vertex = z - surface
-        ax = k_tissue * np.interp(s_vertex, s_path, x_path)
-        ay = k_tissue * np.interp(s_vertex, s_path, y_path)
+        s_buf, c_buf = self._path_s, self._path_c
+        used, tentative = n, None
+        if depth > s_buf[n - 1]:
+            tentative = (depth, complex(x[-1], y[-1]))
+            s_buf[n], c_buf[n] = tentative
+            used = n + 1
+        self._path_used = (n, tentative)
+        s_vertex = self._s_vertex
+        np.subtract(z, surface, out=s_vertex)
+        anchor = np.interp(s_vertex, s_buf[:used], c_buf[:used])
+        ax, ay = self._ax, self._ay
+        np.multiply(k_tissue, anchor.real, out=ax)
+        np.multiply(k_tissue, anchor.imag, out=ay)
         # guide contact: a spring on the needle point at z = c2, shared by the two vertices around it
         # with their interpolation weights; each vertex is anchored at the guide plus its offset from
         # that point, so the pair carries the point force k (g - u(c2)) and no moment
-        if self._has_guide and self._guide_mode != "off":
-            i = int(np.searchsorted(z, g.guide_z_m)) - 1
+        if self._guide_active:
+            gz = g.guide_z_m
+            i = int(np.searchsorted(z, gz)) - 1
             if 0 <= i < self._n:
-                w = (g.guide_z_m - z[i]) / (z[i + 1] - z[i])
-                weights = (1.0 - w, w)
-                px, py = (1.0 - w) * x[i] + w * x[i + 1], (1.0 - w) * y[i] + w * y[i + 1]
-                gx, gy = self._guide_pos
-                anchors = ((gx + x[i] - px, gy + y[i] - py), (gx + x[i + 1] - px, gy + y[i + 1] - py))
-                for j, wj, (anchor_x, anchor_y) in zip((i, i + 1), weights, anchors):
-                    k = GUIDE_CONTACT_N_M * wj
-                    k_total[j] += k
-                    ax[j] += k * anchor_x
-                    ay[j] += k * anchor_y
-                self._guide_index, self._guide_weight, self._guide_anchor = i, weights, np.array(anchors)
+                zi, zj = float(z[i]), float(z[i + 1])
+                w = (gz - zi) / (zj - zi)
+                w0 = 1.0 - w
+                xi, xj, yi, yj = float(x[i]), float(x[i + 1]), float(y[i]), float(y[i + 1])
+                px, py = w0 * xi + w * xj, w0 * yi + w * yj
+                a0 = (self._gx + xi - px, self._gy + yi - py)
+                a1 = (self._gx + xj - px, self._gy + yj - py)
+                k0, k1 = GUIDE_CONTACT_N_M * w0, GUIDE_CONTACT_N_M * w
+                k_total[i] += k0
+                k_total[i + 1] += k1
+                ax[i] += k0 * a0[0]
+                ay[i] += k0 * a0[1]
+                ax[i + 1] += k1 * a1[0]
+                ay[i + 1] += k1 * a1[1]
+                self._guide_index, self._guide_weight, self._guide_anchor = i, (w0, w), (a0, a1)
             else:
                 self._guide_weight = (0.0, 0.0)
-        m.jnt_stiffness[self._xj] = k_total
-        m.jnt_stiffness[self._yj] = k_total
-        held = k_total > 0
-        m.qpos_spring[self._xq] = np.divide(ax, k_total, out=np.zeros_like(ax), where=held)
-        m.qpos_spring[self._yq] = np.divide(ay, k_total, out=np.zeros_like(ay), where=held)
-        self._k_tissue, self._k_total, self._s_vertex = k_tissue, k_total, s_vertex
-        self._path_now = (s_path, x_path, y_path)
+        self._kx[:] = k_total
+        self._ky[:] = k_total
+        np.maximum(k_total, _TINY, out=tmp)
+        np.divide(ax, tmp, out=self._spring_x)
+        np.divide(ay, tmp, out=self._spring_y)
         # bevel tip force, normal to the last edge along the tip's material director
+        force = self._tip_force
         if self._tip_force_on and depth > 0 and g.tip_force_N > 0:
-            self._tip_force = g.tip_force_N * self._bevel_direction(x, y, z)
+            dx, dy, dz = self._bevel_xyz(x, y, z)
+            F = g.tip_force_N
+            force[0], force[1], force[2] = F * dx, F * dy, F * dz
         else:
-            self._tip_force = np.zeros(3)
-        self.data.xfrc_applied[self._tip_body, :3] = self._tip_force
+            force[:] = 0.0
+        self._xfrc_tip[:3] = force
 
-    def _template_stiffness(self, z) -> np.ndarray:
-        """Lateral stiffness of the template on each vertex [N/m] (module docstring).
+    def _add_template_stiffness(self, z, k) -> None:
+        """Add the template's lateral stiffness on each vertex [N/m] to ``k`` (module docstring).
 
         Vertices from the back face to half a segment beyond the tissue-side face are held; the
         next vertex, at ``zeta`` in (h/2, 3h/2) from the face, gets ``EI/h^3 (h / (zeta - h/2) - 1)``,
         which puts the rod's effective clamp on the face whatever the phase of the vertex grid:
         with vertex ``j`` held and ``j+1`` on that spring, the turning angle at ``j`` is
         ``M h / (EI + k h^3)``, equal to the continuous beam's ``M (zeta - h/2) / EI`` clamped at
-        the face; the spring vanishes at ``zeta = 3h/2`` and is unbounded at ``h/2``.
+        the face; the spring vanishes at ``zeta = 3h/2`` and is unbounded at ``h/2``. The vertices'
+        z increase base to tip, so the held ones are one index range.
         """
         g = self.scene.geometry
         back, face = g.template_z_m
         h = g.segment_m
-        zeta = z - face
-        k = np.zeros_like(z)
-        k[(z >= back) & (zeta <= 0.5 * h)] = TEMPLATE_STIFFNESS_N_M
-        partial = (zeta > 0.5 * h) & (zeta < 1.5 * h)
-        if np.any(partial):
-            spring = g.EI_Nm2 / h**3 * (h / (zeta[partial] - 0.5 * h) - 1.0)
-            k[partial] = np.minimum(spring, TEMPLATE_STIFFNESS_N_M)
-        return k
+        first = int(np.searchsorted(z, back))                      # first z >= back
+        beyond = int(np.searchsorted(z, face + 0.5 * h, side="right"))  # first zeta > h/2
+        if beyond > first:
+            k[first:beyond] += TEMPLATE_STIFFNESS_N_M
+        j = beyond
+        while j <= self._n:
+            zeta = float(z[j]) - face
+            if zeta >= 1.5 * h:
+                break
+            k[j] += min(g.EI_Nm2 / h**3 * (h / (zeta - 0.5 * h) - 1.0), TEMPLATE_STIFFNESS_N_M)
+            j += 1
 
-    def _bevel_direction(self, x, y, z) -> np.ndarray:
-        tx, ty, tz = x[-1] - x[-2], y[-1] - y[-2], z[-1] - z[-2]
+    def _bevel_xyz(self, x, y, z) -> tuple[float, float, float]:
+        tx, ty, tz = float(x[-1] - x[-2]), float(y[-1] - y[-2]), float(z[-1] - z[-2])
         norm = math.sqrt(tx * tx + ty * ty + tz * tz)
         tx, ty, tz = tx / norm, ty / norm, tz / norm
-        a, b, c, ux, uy, uz = self.data.plastic[self._plastic_tip:self._plastic_tip + 6]
+        a, b, c, ux, uy, uz = self._plastic_tip.tolist()
         if ux == uy == uz == 0.0:  # before the first step the frame is the straight rod's
             a, b, c, ux, uy, uz = 0.0, 0.0, 1.0, 0.0, 1.0, 0.0
-        theta = self.data.qpos[self._twist_tip]
+        theta = float(self._qpos[self._twist_tip])
         cos, sin = math.cos(theta), math.sin(theta)
         # d1 = u cos(theta) + (t x u) sin(theta), then made normal to the current tangent
         dx = ux * cos + (b * uz - c * uy) * sin
@@ -344,69 +541,93 @@ class Testbed:
         along = dx * tx + dy * ty + dz * tz
         dx, dy, dz = dx - along * tx, dy - along * ty, dz - along * tz
         norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-        return np.array([dx / norm, dy / norm, dz / norm])
+        return dx / norm, dy / norm, dz / norm
 
     def _controls(self) -> None:
         """Advance the stage, rotation and guide commands by one time step (the insertion and
         rotation servos are joint springs with moving set-points, see :mod:`needlesim.scene`)."""
-        m = self.model
-        dt = m.opt.timestep
+        dt = self._dt
+        q = self._qpos
         # insertion stage: at the insertion speed until the tip reaches the depth target
-        error = 0.5 * (self._depth_target - self.depth_mm * MM)  # half the gap per step: no hunting
+        depth = self._z0_tip + q[self._ztq] - self._surface
+        error = 0.5 * (self._depth_target - depth)  # half the gap per step: no hunting
         move = self.insertion_speed_mm_s * MM * dt
         self._stage += min(max(error, -move), move)
-        m.qpos_spring[self._zq[0]] = self._stage
+        self._qpos_spring[self._z0q] = self._stage
         # rotation: toward the target angle at the rotation speed
         turn = math.radians(self.rotation_speed_deg_s) * dt
         self._rotation_cmd += min(max(self._rotation_target - self._rotation_cmd, -turn), turn)
-        m.qpos_spring[self._rot_qadr] = self._rotation_cmd
-        if not self._has_guide or self._guide_mode == "off":
+        self._qpos_spring[self._rot_qadr] = self._rotation_cmd
+        if not self._guide_active:
             return
-        measured = self._guide_force
+        mx, my = self._fx, self._fy
         if self._guide_mode == "force":
             if self.guide_force_feedback is not None:
-                measured = np.asarray(self.guide_force_feedback(self), dtype=float)
+                mx, my = (float(v) for v in self.guide_force_feedback(self))
             kp, ki, kd = self.guide_gains
-            e = self._guide_setpoint - measured
-            delta = kp * (e - self._pid_e1) + ki * e * dt + kd * (e - 2 * self._pid_e1 + self._pid_e2) / dt
-            self._pid_e2, self._pid_e1 = self._pid_e1, e
+            (e1x, e1y), (e2x, e2y) = self._e1, self._e2
+            ex, ey = self._setpoint[0] - mx, self._setpoint[1] - my
+            dx = kp * (ex - e1x) + ki * ex * dt + kd * (ex - 2 * e1x + e2x) / dt
+            dy = kp * (ey - e1y) + ki * ey * dt + kd * (ey - 2 * e1y + e2y) / dt
+            self._e2, self._e1 = self._e1, (ex, ey)
         else:
-            delta = self._guide_displacement - self._guide_pos
+            dx, dy = self._displacement[0] - self._gx, self._displacement[1] - self._gy
             # the force limit: the stage stops rather than push harder
-            delta = np.where((np.abs(measured) >= GUIDE_MAX_FORCE_N) & (delta * measured > 0), 0.0, delta)
+            if abs(mx) >= GUIDE_MAX_FORCE_N and dx * mx > 0:
+                dx = 0.0
+            if abs(my) >= GUIDE_MAX_FORCE_N and dy * my > 0:
+                dy = 0.0
         step = GUIDE_MAX_SPEED_MM_S * MM * dt
         travel = GUIDE_MAX_DISPLACEMENT_MM * MM
-        self._guide_pos = np.clip(self._guide_pos + np.clip(delta, -step, step), -travel, travel)
-        self.data.mocap_pos[self.scene.guide_mocap, :2] = self._guide_pos
+        self._gx = min(max(self._gx + min(max(dx, -step), step), -travel), travel)
+        self._gy = min(max(self._gy + min(max(dy, -step), step), -travel), travel)
+        self._guide_mocap_pos[0] = self._gx
+        self._guide_mocap_pos[1] = self._gy
 
-    def _measure_guide(self, x, y) -> None:
-        """The guide's contact force on the needle after the step (its force sensor)."""
-        if not self._has_guide or self._guide_mode == "off":
-            self._guide_force = np.zeros(2)
-            return
+    def _measure_guide(self) -> None:
+        """The guide's contact force on the needle after the step (its true value)."""
         i, (w0, w1) = self._guide_index, self._guide_weight
-        if w0 == w1 == 0.0:
-            self._guide_force = np.zeros(2)
+        if not self._guide_active or w0 == w1 == 0.0:
+            self._fx = self._fy = 0.0
             return
-        needle = np.array([w0 * x[i] + w1 * x[i + 1], w0 * y[i] + w1 * y[i + 1]])
-        self._guide_force = GUIDE_CONTACT_N_M * (self._guide_pos - needle)
+        x, y = self._qx, self._qy
+        self._fx = GUIDE_CONTACT_N_M * (self._gx - float(w0 * x[i] + w1 * x[i + 1]))
+        self._fy = GUIDE_CONTACT_N_M * (self._gy - float(w0 * y[i] + w1 * y[i + 1]))
 
-    def _record_path(self, x, y, z) -> None:
-        depth = z[-1] - self.scene.geometry.surface_z_m
+    def _clamp_resultants(self) -> tuple[float, float, float, float]:
+        """True ``F_b`` (x, y) and ``M_b`` (x, y) of the two clamp springs (see :attr:`sensors`)."""
+        q = self._qpos
+        x0, x1, y0, y1 = q[self._x0q], q[self._x1q], q[self._y0q], q[self._y1q]
+        half = 0.5 * CLAMP_STIFFNESS_N_M * ((self._z0[1] + q[self._z1q]) - (self._z0[0] + q[self._z0q]))
+        return (float(CLAMP_STIFFNESS_N_M * (x0 + x1)), float(CLAMP_STIFFNESS_N_M * (y0 + y1)),
+                float(half * (x1 - x0)), float(half * (y1 - y0)))
+
+    def _measure_sensors(self) -> None:
+        """One sample of the base F/T sensor and the guide sensor (module docstring)."""
+        fx, fy, mx, my = self._clamp_resultants()
+        self._ft_force, self._ft_moment = self._ft_sensor.measure((fx, fy), (mx, my))
+        self._guide_reading = self._guide_sensor.measure((self._fx, self._fy)) if self._has_guide else None
+
+    def _record_path(self) -> None:
+        depth = self._z0_tip + self._qpos[self._ztq] - self._surface
         n = self._path_n
         if depth >= self._path_s[n - 1] + PATH_RESOLUTION_MM * MM:
-            if n == self._path_s.size:
-                self._path_s, self._path_x, self._path_y = (np.concatenate((a, np.zeros(a.size)))
-                                                            for a in (self._path_s, self._path_x, self._path_y))
-            self._path_s[n], self._path_x[n], self._path_y[n] = depth, x[-1], y[-1]
+            if n + 1 == self._path_s.size:  # keep a free slot for the newest segment's end
+                self._path_s = np.concatenate((self._path_s, np.zeros(n + 1)))
+                self._path_c = np.concatenate((self._path_c, np.zeros(n + 1, dtype=complex)))
+            self._path_s[n], self._path_c[n] = depth, complex(self._qx[-1], self._qy[-1])
             self._path_n = n + 1
 
-    def _check(self, x, y, z) -> None:
+    def _check(self) -> None:
         d = self.data
-        worst = max(np.max(np.abs(x)), np.max(np.abs(y)))
+        lateral = self._abs
+        np.abs(self._qx, out=lateral[:, 0])
+        np.abs(self._qy, out=lateral[:, 1])
+        worst = float(lateral.max())
         if d.warning[self._badqacc].number > self._warnings0[self._badqacc]:
             reason = "MuJoCo reported bad accelerations and reset the state"
-        elif not (math.isfinite(worst) and math.isfinite(z[-1]) and math.isfinite(d.qpos[self._twist_tip])):
+        elif not (math.isfinite(worst) and math.isfinite(self._qpos[self._ztq])
+                  and math.isfinite(self._qpos[self._twist_tip])):
             reason = "non-finite positions"
         elif worst > DIVERGENCE_LIMIT_MM * MM:
             reason = f"a needle vertex is {worst / MM:.1f} mm off the axis (limit {DIVERGENCE_LIMIT_MM} mm)"
@@ -415,25 +636,31 @@ class Testbed:
         raise SimulationDivergedError(f"simulation diverged at step {self._step_count} (t = {d.time:.4f} s): {reason}")
 
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` physics steps (each ``timestep_s``)."""
+        """Advance ``n`` physics steps (each ``timestep_s``): controls, springs, ``mj_step``, then
+        one sample of each force sensor and, when due, an ultrasound frame."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         m, d = self.model, self.data
-        x, y, z = self._vertices()
+        imaging = self._probe is not None
         for _ in range(int(n)):
             self._controls()
-            self._update_springs(x, y, z)
+            self._update_springs()
             mujoco.mj_step(m, d)
             self._step_count += 1
-            x, y, z = self._vertices()
-            self._check(x, y, z)
-            self._record_path(x, y, z)
-            self._measure_guide(x, y)
+            self._check()
+            self._record_path()
+            self._measure_guide()
+            self._measure_sensors()
+            if imaging and d.time >= self._frame_count * self._frame_period - 1e-9:
+                self._ultrasound_frame()
 
     def run(self, until_depth_mm: float | None = None) -> RunRecord:
         """Insert at the scenario speed with the scenario's own steering (lateral guide force
         segments, 180-degree rotations) until ``until_depth_mm`` (None: the scenario's final
-        depth); returns what was recorded at each step."""
+        depth); returns what was recorded at each step. With ``sensors.probe_mode = "scan_back"``
+        and the scenario's final depth, the probe then scans back to the entry point at
+        ``sensors.probe_speed_mm_s`` (Section 5.4.1) with the needle held, and those steps are
+        recorded too."""
         final = self.scenario.insertion.depth_mm if until_depth_mm is None else \
             float(validation.positive("until_depth_mm", until_depth_mm))
         steering = self.scenario.steering
@@ -442,31 +669,160 @@ class Testbed:
         done = sum(1 for r in rotations if r <= self.depth_mm)
         self.set_depth_command(final)
         record = RunRecord()
-        dt = self.model.opt.timestep
+        dt = self._dt
         limit = self._step_count + int(10 * (abs(final - self.depth_mm) + 1) / (self.insertion_speed_mm_s * dt))
-        yq = self._yq[-1]
-        xq = self._xq[-1]
-        q = self.data.qpos
+        force = None
         while self.depth_mm < final - 1e-9:
             depth = self.depth_mm
             if self._has_guide and segments:
-                self.set_guide_force(sum(f for lo, hi, f in segments if lo <= depth < hi))
+                wanted = sum(f for lo, hi, f in segments if lo <= depth < hi)
+                if wanted != force or self._guide_mode != "force":
+                    self.set_guide_force(wanted)
+                    force = wanted
             while done < len(rotations) and depth >= rotations[done]:
                 self.rotate(180.0)
                 done += 1
             self.step()
-            record.time_s.append(self.data.time)
-            record.depth_mm.append(self.depth_mm)
-            record.tip_x_mm.append(q[xq] / MM)
-            record.tip_y_mm.append(q[yq] / MM)
-            record.guide_force_N.append(self._guide_force[1])
-            record.guide_setpoint_N.append(self._guide_setpoint[1])
-            record.rotation_deg.append(math.degrees(q[self._rot_qadr]))
+            self._append(record)
             if self._step_count > limit:
                 raise SimulationDivergedError(
                     f"insertion stalled at step {self._step_count} (t = {self.data.time:.4f} s): "
                     f"depth {self.depth_mm:.2f} mm, target {final} mm")
+        if until_depth_mm is None and self.scenario.sensors.probe_mode == "scan_back" and self._probe is not None:
+            self.start_scan_back()
+            for _ in range(self._scan_steps()):
+                self.step()
+                self._append(record)
         return record
+
+    def _append(self, record: RunRecord) -> None:
+        q = self._qpos
+        record.time_s.append(self.data.time)
+        record.depth_mm.append(self.depth_mm)
+        record.tip_x_mm.append(q[self._xq[-1]] / MM)
+        record.tip_y_mm.append(q[self._yq[-1]] / MM)
+        record.guide_force_N.append(self._fy)
+        record.guide_setpoint_N.append(self._setpoint[1])
+        record.rotation_deg.append(math.degrees(q[self._rot_qadr]))
+        record.base_force_N.append(self._ft_force[1])
+        record.base_moment_about_sensor_Nm.append(self._ft_moment[1])
+        record.measured_guide_force_N.append(math.nan if self._guide_reading is None else self._guide_reading[1])
+        frame = self._frame
+        record.probe_z_mm.append(math.nan if frame is None else frame.probe_z_mm)
+        record.tracked_y_mm.append(math.nan if frame is None or frame.detected_xy_mm is None
+                                   else frame.detected_xy_mm[1])
+
+    # ------------------------------------------------------------------ ultrasound
+
+    def _ultrasound_frame(self) -> None:
+        """Move the probe stage to this frame's plane, image the needle there and track it."""
+        t = float(self.data.time)
+        surface_mm = self._surface / MM
+        tip_mm = (self._z0_tip + self._qpos[self._ztq]) / MM
+        scanning = self._probe_mode != "follow_tip"
+        z_mm = float(probe_z_mm(t, self._scan_tip_z_mm if scanning else tip_mm, mode=self._probe_mode,
+                                entry_z_mm=surface_mm, offset_mm=self.probe_offset_mm,
+                                speed_mm_s=self._probe_speed, scan_start_s=self._scan_start))
+        self._probe_mocap_pos[2] = z_mm * MM
+        polyline = self._polyline
+        polyline[:, 0], polyline[:, 1] = self._qx, self._qy
+        np.add(self._z0, self._qz, out=polyline[:, 2])
+        section = needle_cross_section_m(polyline, z_mm * MM)
+        true_xy = None if section is None else (section[0] / MM, section[1] / MM)
+        image = self._probe.image(true_xy, self._speckle_base + self._frame_count)
+        if self._tracker is None:  # at reset: the user's initial ROI on the needle
+            self._tracker = NeedleTracker(self._probe.geometry, (0.0, 0.0) if true_xy is None else true_xy)
+        detected = self._tracker.update(image)
+        self._frame = UltrasoundFrame(
+            frame=self._frame_count, time_s=t, probe_z_mm=z_mm, probe_depth_mm=z_mm - surface_mm,
+            mode=self._probe_mode, image=image,
+            detected_xy_mm=None if detected is None else (float(detected[0]), float(detected[1])),
+            true_xy_mm=true_xy)
+        self._frame_count += 1
+        if self.on_frame is not None:
+            self.on_frame(self._frame)
+
+    @property
+    def ultrasound(self) -> UltrasoundFrame | None:
+        """The latest ultrasound frame (None when built with ``ultrasound=False``)."""
+        return self._frame
+
+    @property
+    def ultrasound_geometry(self):
+        """The images' :class:`needlesim.ultrasound.ImageGeometry` (None without ultrasound)."""
+        return None if self._probe is None else self._probe.geometry
+
+    @property
+    def probe_mode(self) -> str:
+        """The probe's mode: ``"follow_tip"``, ``"scan_back"`` or ``"scan_forward"``."""
+        return self._probe_mode
+
+    def set_probe_mode(self, mode: str, speed_mm_s: float | None = None) -> None:
+        """Set the probe stage's mode from now on (:func:`needlesim.ultrasound.probe_z_mm`):
+        ``"follow_tip"``, or a scan starting now, ``"scan_back"`` (tip to entry point) or
+        ``"scan_forward"`` (entry point to tip), at ``speed_mm_s`` (None: ``sensors.probe_speed_mm_s``)
+        with the tip's position frozen at the scan's start (hold the insertion while scanning)."""
+        validation.one_of("mode", mode, PROBE_MODES)
+        if speed_mm_s is not None:
+            self._probe_speed = float(validation.positive("speed_mm_s", speed_mm_s))
+        self._probe_mode = mode
+        self._scan_start = self.time_s
+        self._scan_tip_z_mm = (self._z0_tip + self._qpos[self._ztq]) / MM
+
+    def start_scan_back(self, speed_mm_s: float | None = None) -> None:
+        """Scan the probe back from the tip to the entry point at ``speed_mm_s`` (None:
+        ``sensors.probe_speed_mm_s``, 15 mm/s by default as in Section 5.4.1), starting now."""
+        self.set_probe_mode("scan_back", speed_mm_s)
+
+    def _scan_steps(self) -> int:
+        duration = float(scan_duration_s(self._scan_tip_z_mm, entry_z_mm=self._surface / MM,
+                                         offset_mm=self.probe_offset_mm, speed_mm_s=self._probe_speed))
+        return math.ceil((duration + self._frame_period) / self._dt)
+
+    def scan_back(self, speed_mm_s: float | None = None) -> list[UltrasoundFrame]:
+        """Hold the needle, scan back to the entry point (:meth:`start_scan_back`) and return the
+        frames taken on the way (the last one at the entry point)."""
+        if self._probe is None:
+            raise ValueError("ultrasound: this Testbed was built with ultrasound=False")
+        self.set_depth_command(self.depth_mm)
+        self.start_scan_back(speed_mm_s)
+        frames, hook = [], self.on_frame
+        self.on_frame = lambda frame: (frames.append(frame), hook is not None and hook(frame))
+        try:
+            self.step(self._scan_steps())
+        finally:
+            self.on_frame = hook
+        return frames
+
+    # ------------------------------------------------------------------ rendering
+
+    def render(self, camera: str = "side", width: int = 640, height: int = 480) -> np.ndarray:
+        """An RGB image (height, width, 3) uint8 of the scene from ``camera`` (``"side"``: the bench;
+        ``"probe"``: along the ultrasound beam), the probe stage at the latest frame's plane.
+
+        Needs an OpenGL backend: RuntimeError (with how to enable one) when none is available.
+        """
+        validation.one_of("camera", camera, ("side", "probe"))
+        for name, value in (("width", width), ("height", height)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        limit = (self.model.vis.global_.offwidth, self.model.vis.global_.offheight)
+        if width > limit[0] or height > limit[1]:
+            raise ValueError(f"width, height must be at most the offscreen buffer {limit}, got {(width, height)}")
+        hint = ("set MUJOCO_GL=egl (GPU or Mesa, Debian packages libegl1 libgl1) or MUJOCO_GL=osmesa "
+                "(libosmesa6) before importing mujoco")
+        if not os.environ.get("MUJOCO_GL") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise RuntimeError(f"render: no OpenGL backend (MUJOCO_GL unset and no display); {hint}")
+        key = (int(width), int(height))
+        if key not in self._renderers:
+            try:
+                self._renderers[key] = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            except Exception as error:  # noqa: BLE001 - any backend failure becomes one clear error
+                raise RuntimeError(f"render: could not create an OpenGL context ({error}); {hint}") from None
+        mujoco.mj_kinematics(self.model, self.data)  # show the mocap stages where they were moved
+        renderer = self._renderers[key]
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render()
 
     # ------------------------------------------------------------------ commands
 
@@ -480,10 +836,12 @@ class Testbed:
         self._require_guide()
         force = validation.finite("force_N", force_N)
         force = np.array([0.0, float(force)]) if force.ndim == 0 else _pair("force_N", force)
-        self._guide_setpoint = np.clip(force, -GUIDE_MAX_FORCE_N, GUIDE_MAX_FORCE_N)
+        force = np.clip(force, -GUIDE_MAX_FORCE_N, GUIDE_MAX_FORCE_N)
+        self._setpoint = (float(force[0]), float(force[1]))
         if self._guide_mode != "force":
-            self._pid_e1 = self._pid_e2 = self._guide_setpoint - self._guide_force
+            self._e1 = self._e2 = (self._setpoint[0] - self._fx, self._setpoint[1] - self._fy)
         self._guide_mode = "force"
+        self._guide_active = True
 
     def set_guide_displacement(self, displacement_mm) -> None:
         """Hold the guide at a lateral displacement [mm] from the axis: scalar (y) or (x, y)."""
@@ -492,14 +850,16 @@ class Testbed:
         value = np.array([0.0, float(value)]) if value.ndim == 0 else _pair("displacement_mm", value)
         validation.at_most("displacement_mm", np.abs(value), GUIDE_MAX_DISPLACEMENT_MM,
                            f"the guide travel {GUIDE_MAX_DISPLACEMENT_MM} mm in magnitude")
-        self._guide_displacement = value * MM
+        self._displacement = (float(value[0]) * MM, float(value[1]) * MM)
         self._guide_mode = "displacement"
+        self._guide_active = True
 
     def release_guide(self) -> None:
         """Retract the guide from the needle (no contact force)."""
         self._require_guide()
         self._guide_mode = "off"
-        self._guide_force = np.zeros(2)
+        self._guide_active = False
+        self._fx = self._fy = 0.0
 
     def _require_guide(self) -> None:
         if not self._has_guide:
@@ -533,7 +893,7 @@ class Testbed:
     @property
     def depth_mm(self) -> float:
         """Insertion depth [mm]: tip z minus the tissue surface (conventions)."""
-        return float((self._z0[-1] + self.data.qpos[self._zq[-1]] - self.scene.geometry.surface_z_m) / MM)
+        return float((self._z0_tip + self._qpos[self._ztq] - self._surface) / MM)
 
     def _clamp_z(self, z) -> float:
         return 0.0 if self.scene.geometry.kind == "template" else 0.5 * (z[0] + z[1])
@@ -541,8 +901,7 @@ class Testbed:
     def polyline_m(self) -> np.ndarray:
         """World positions of the needle's vertices [m], (N+1, 3), base to tip (world frame of
         :mod:`needlesim.scene`; for slice imaging)."""
-        x, y, z = self._vertices()
-        return np.stack((x, y, z), axis=1)
+        return np.stack(self._vertices(), axis=1)
 
     def shape_mm(self) -> tuple[np.ndarray, np.ndarray]:
         """The needle's shape: ``z_mm`` from the clamp (template face or base clamp tip; vertices
@@ -559,7 +918,7 @@ class Testbed:
     @property
     def tip_mm(self) -> float:
         """Lateral tip deflection in the steering plane (y) [mm]."""
-        return float(self.data.qpos[self._yq[-1]] / MM)
+        return float(self._qpos[self._yq[-1]] / MM)
 
     @property
     def tip_heading(self) -> np.ndarray:
@@ -571,12 +930,13 @@ class Testbed:
     @property
     def bevel_direction(self) -> np.ndarray:
         """Unit vector, normal to the tip, toward which the bevel pushes (+y before any rotation)."""
-        return self._bevel_direction(*self._vertices())
+        return np.array(self._bevel_xyz(*self._vertices()))
 
     def tip_path_mm(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The path the tip has cut: depth, x and y [mm] of the recorded points."""
         n = self._path_n
-        return self._path_s[:n] / MM, self._path_x[:n] / MM, self._path_y[:n] / MM
+        c = self._path_c[:n]
+        return self._path_s[:n] / MM, c.real / MM, c.imag / MM
 
     @property
     def loads(self) -> dict[str, np.ndarray]:
@@ -585,16 +945,19 @@ class Testbed:
         of shape (N+1, 2), and the bevel force ``tip_N`` (x, y, z) on the tip vertex."""
         x, y, _ = self._vertices()
         lateral = np.stack((x, y), axis=1)
-        s_path, x_path, y_path = self._path_now
-        path = np.stack((np.interp(self._s_vertex, s_path, x_path), np.interp(self._s_vertex, s_path, y_path)), axis=1)
+        n, tentative = self._path_used
+        s_path, c_path = self._path_s[:n], self._path_c[:n]
+        if tentative is not None:
+            s_path, c_path = np.append(s_path, tentative[0]), np.append(c_path, tentative[1])
+        anchor = np.interp(self._s_vertex, s_path, c_path)
+        path = np.stack((anchor.real, anchor.imag), axis=1)
         guide = np.zeros_like(lateral)
-        if self._has_guide and self._guide_mode != "off":
-            i, (w0, w1) = self._guide_index, self._guide_weight
-            guide[i] = GUIDE_CONTACT_N_M * w0 * (self._guide_anchor[0] - lateral[i])
-            guide[i + 1] = GUIDE_CONTACT_N_M * w1 * (self._guide_anchor[1] - lateral[i + 1])
         k_guide = np.zeros(self._n + 1)
-        if self._has_guide and self._guide_mode != "off":
-            k_guide[self._guide_index:self._guide_index + 2] = GUIDE_CONTACT_N_M * np.array(self._guide_weight)
+        if self._guide_active:
+            i, (w0, w1) = self._guide_index, self._guide_weight
+            guide[i] = GUIDE_CONTACT_N_M * w0 * (np.array(self._guide_anchor[0]) - lateral[i])
+            guide[i + 1] = GUIDE_CONTACT_N_M * w1 * (np.array(self._guide_anchor[1]) - lateral[i + 1])
+            k_guide[i:i + 2] = GUIDE_CONTACT_N_M * np.array(self._guide_weight)
         k_template = self._k_total - self._k_tissue - self._clamp_k - k_guide
         return {
             "tissue_N": -self._k_tissue[:, None] * (lateral - path),
@@ -617,21 +980,35 @@ class Testbed:
         angle.
         """
         d = self.data
-        x, y, z = self._vertices()
-        reaction = self._clamp_k[:2, None] * np.stack((x[:2], y[:2]), axis=1)  # needle on clamp
-        arm = z[:2] - 0.5 * (z[0] + z[1])
-        bending = arm @ reaction
+        fx, fy, mx, my = self._clamp_resultants()
         servo = -ROTATION_SERVO_KP_NM_RAD * (d.qpos[self._rot_qadr] - self._rotation_cmd)
         damper = -self.model.dof_damping[self._rot_dof] * d.qvel[self._rot_dof]
         torque = d.qfrc_passive[self._rot_dof] - servo - damper
         return {
-            "base_force_N": np.append(reaction.sum(axis=0), d.qfrc_constraint[self.scene.carriage_dof]),
-            "base_moment_Nm": np.array([-bending[1], bending[0], torque]),
-            "base_Mb_Nm": bending,
-            "guide_force_N": self._guide_force.copy(),
-            "guide_position_mm": self._guide_pos / MM,
+            "base_force_N": np.array([fx, fy, d.qfrc_constraint[self.scene.carriage_dof]]),
+            "base_moment_Nm": np.array([-my, mx, torque]),
+            "base_Mb_Nm": np.array([mx, my]),
+            "guide_force_N": np.array([self._fx, self._fy]),
+            "guide_position_mm": np.array([self._gx, self._gy]) / MM,
             "carriage_mm": self._stage / MM,
             "rotation_deg": math.degrees(d.qpos[self._rot_qadr]),
+        }
+
+    @property
+    def measurements(self) -> dict:
+        """The latest sensor readings (noisy, as the bench reports them; one sample per step).
+
+        ``base_force_N`` (x, y) and ``base_moment_about_sensor_Nm`` (x, y), i.e. ``F`` and
+        ``M_R = M_b + F_b c`` of the base F/T sensor after its Butterworth filter (clamp moments:
+        ``M_b = M_R - F c`` with ``c`` = ``base_sensor_offset_mm``, see :mod:`needlesim.sensors`);
+        ``guide_force_N`` (x, y): the guide sensor's reading (None without a guide); ``time_s``.
+        """
+        return {
+            "time_s": self.time_s,
+            "base_force_N": np.array(self._ft_force),
+            "base_moment_about_sensor_Nm": np.array(self._ft_moment),
+            "base_sensor_offset_mm": self._ft_sensor.offset_mm,
+            "guide_force_N": None if self._guide_reading is None else np.array(self._guide_reading),
         }
 
     @property

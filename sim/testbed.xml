@@ -18,7 +18,7 @@
   <option timestep="0.01" integrator="discrete" solver="Newton" tolerance="1e-6" iterations="400"
           gravity="0 0 0"/>
   <visual>
-    <global offwidth="640" offheight="480"/>
+    <global offwidth="1280" offheight="960"/>
   </visual>
   <default>
     <geom contype="0" conaffinity="0"/>
@@ -38,6 +38,13 @@
     <!-- Spring-bed tissue block; its surface is z = c. Layers are added per scenario. -->
     <body name="tissue" pos="0 0 0.116">
       <geom name="tissue_block" type="box" size="0.04 0.04 0.08" rgba="0.9 0.7 0.6 0.15"/>
+    </body>
+    <!-- Virtual transverse ultrasound probe (Section 2.3.2) on a linear stage along the insertion
+         axis: a mocap body that needlesim.testbed moves to the imaging plane z = z_probe. It lies on
+         the tissue's -x face (the beam runs along +x); its camera looks along the beam. -->
+    <body name="probe" pos="-0.0445 0 0.036" mocap="true">
+      <geom name="probe" type="box" size="0.004 0.019 0.003" rgba="0.15 0.15 0.2 1"/>
+      <camera name="probe" pos="0.0045 0 0" xyaxes="0 1 0 0 0 -1" fovy="45"/>
     </body>
     <!-- Needle: 200 mm, tip at z = c + 5 mm, 40 segments (regenerated per scenario). -->
     <flexcomp name="needle" type="direct" dim="1" radius="0.000635" mass="0.000756" rgba="0.8 0.8 0.85 1"

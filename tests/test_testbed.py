@@ -294,3 +294,181 @@ def test_invalid_arguments_name_the_argument():
         testbed.set_guide_force(float("nan"))
     with pytest.raises(ValueError, match="^guide"):
         Bench(load_scenario("ch3/sec333-tissue1")).set_guide_force(1.0)
+
+
+# ------------------------------------------------------------------ sensor chain and ultrasound
+
+PIXEL_MM = 0.064  # ultrasound pixel, thesis Section 2.3.2
+
+
+@pytest.fixture(scope="module")
+def clean_insertion():
+    """A full Chapter 6 insertion on clean images (no speckle), then a scan back at 15 mm/s; every
+    frame with the plane's true crossing and the tip z, computed here from the vertices."""
+    testbed = Bench(load_scenario("ch6/scenario1", {"sensors.ultrasound_speckle": False}))
+    seen = []
+
+    def keep(frame):
+        p = testbed.polyline_m() * 1e3
+        crossing = (np.interp(frame.probe_z_mm, p[:, 2], p[:, 0]), np.interp(frame.probe_z_mm, p[:, 2], p[:, 1]))
+        inside = p[0, 2] <= frame.probe_z_mm <= p[-1, 2]
+        seen.append((frame, crossing if inside else None, p[-1, 2], testbed.data.mocap_pos[testbed.scene.probe_mocap, 2] * 1e3))
+
+    testbed.on_frame = keep
+    testbed.run()
+    inserted = list(seen)
+    seen.clear()
+    scanned = testbed.scan_back(15.0)
+    return testbed, inserted, list(seen), scanned
+
+
+def test_tracker_finds_the_needle_within_two_pixels_on_clean_images(clean_insertion):
+    _, inserted, scan, _ = clean_insertion
+    errors = []
+    for frame, crossing, _, _ in inserted + scan:
+        assert crossing is not None and frame.detected_xy_mm is not None
+        errors.append(np.hypot(frame.detected_xy_mm[0] - crossing[0], frame.detected_xy_mm[1] - crossing[1]))
+    assert max(abs(frame.true_xy_mm[1]) for frame, *_ in inserted) > 8.0  # the needle moved across the image
+    assert max(errors) < 2 * PIXEL_MM
+    # 20 Hz over the insertion's 27.35 s, frame 0 at reset
+    assert len(inserted) == pytest.approx(27.35 * 20, abs=2)
+
+
+def test_probe_follows_the_tip_and_scans_back_at_the_set_speed(clean_insertion):
+    testbed, inserted, scan, returned = clean_insertion
+    surface_mm = testbed.scene.geometry.surface_z_m * 1e3
+    for frame, _, tip_z_mm, stage_mm in inserted:
+        assert frame.probe_z_mm == pytest.approx(max(tip_z_mm - 1.0, surface_mm), abs=1e-6)
+        assert stage_mm == pytest.approx(frame.probe_z_mm, abs=1e-6)  # the probe body is on the stage
+    assert [f.frame for f, *_ in scan] == [f.frame for f in returned]
+    t = np.array([f.time_s for f, *_ in scan])
+    z = np.array([f.probe_z_mm for f, *_ in scan])
+    moving = z > surface_mm + 1e-9
+    speed = -np.diff(z[moving]) / np.diff(t[moving])
+    np.testing.assert_allclose(speed, 15.0, rtol=1e-6)
+    assert z[-1] == pytest.approx(surface_mm) and scan[-1][0].probe_depth_mm == pytest.approx(0.0, abs=1e-9)
+    assert all(f.mode == "scan_back" for f, *_ in scan)
+
+
+def test_force_torque_sensor_without_noise_reads_the_true_resultant_about_its_centre():
+    scenario = load_scenario("ch3/sec333-tissue1", {"sensors.force_noise_N": 0.0, "sensors.moment_noise_Nm": 0.0})
+    testbed = _settled(Bench(scenario, ultrasound=False), 40.0)
+    truth, reading = testbed.sensors, testbed.measurements
+    force, moment = truth["base_force_N"][:2], truth["base_Mb_Nm"]
+    c = 52.75e-3  # sensor centre to clamp tip, thesis Section 3.2.1
+    assert abs(force[1]) > 0.05
+    np.testing.assert_allclose(reading["base_force_N"], force, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(reading["base_moment_about_sensor_Nm"], moment + force * c, rtol=1e-5, atol=1e-9)
+    assert reading["guide_force_N"] is None  # the base-clamped bench has no guide
+
+
+def test_filtered_force_noise_has_the_butterworth_noise_gain():
+    """Std of the filtered noise = sigma * sqrt(sum h^2), h the impulse response of the 4th-order
+    30 Hz Butterworth at the 100 Hz physics rate (scipy, independent of the sensor code)."""
+    from scipy import signal
+    sigma = 0.05
+    scenario = load_scenario("ch3/sec333-tissue1", {"sensors.force_noise_N": sigma})
+    testbed = Bench(scenario, ultrasound=False)
+    testbed.reset(seed=3)
+    errors = []
+    for _ in range(3000):
+        testbed.step()
+        errors.append(testbed.measurements["base_force_N"] - testbed.sensors["base_force_N"][:2])
+    impulse = signal.sosfilt(signal.butter(4, 30.0, fs=100.0, output="sos"), np.eye(1, 400)[0])
+    expected = sigma * math.sqrt(np.sum(impulse**2))
+    assert np.std(np.array(errors)[100:], axis=0) == pytest.approx([expected, expected], rel=0.1)
+
+
+def test_same_seed_same_measurements_and_images():
+    scenario = load_scenario("ch6/scenario1")
+
+    def trace(testbed, seed):
+        testbed.reset(seed=seed)
+        testbed.set_guide_force(-1.0)
+        testbed.set_depth_command(20.0)
+        readings = []
+        for _ in range(30):
+            testbed.step()
+            m = testbed.measurements
+            readings.append(np.concatenate((m["base_force_N"], m["base_moment_about_sensor_Nm"], m["guide_force_N"])))
+        return np.array(readings), testbed.ultrasound.image.copy(), testbed.ultrasound.detected_xy_mm
+
+    first, second = Bench(scenario), Bench(scenario)
+    a, b, c = trace(first, 7), trace(second, 7), trace(first, 8)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert a[2] == b[2]
+    assert np.all(a[0] != c[0]) and np.any(a[1] != c[1])
+
+
+def test_guide_force_control_on_the_measured_force():
+    testbed = Bench(load_scenario("ch6/scenario1"), guide_feedback="measured", ultrasound=False)
+    testbed.reset(seed=1)
+    testbed.set_guide_force(-1.5)
+    forces = []
+    for _ in range(400):
+        testbed.step()
+        forces.append(testbed.sensors["guide_force_N"][1])
+    assert np.mean(forces[200:]) == pytest.approx(-1.5, abs=0.01)
+    # the loop passes the 0.02 N sensor noise into the true force at about its own level
+    assert 0.005 < np.std(forces[200:]) < 0.04
+
+
+def test_filter_cut_off_must_be_below_the_physics_nyquist_frequency():
+    scenario = load_scenario("ch6/scenario1", {"sensors.filter_cutoff_Hz": 60.0})
+    with pytest.raises(ValueError, match=r"^sensors\.filter_cutoff_Hz .*50 Hz"):
+        Bench(scenario, ultrasound=False)
+    Bench(scenario, timestep_s=0.005, ultrasound=False)  # 100 Hz Nyquist: fine
+
+
+def test_render_without_gl_raises_a_clear_error(monkeypatch):
+    testbed = Bench(load_scenario("ch6/scenario1"), ultrasound=False)
+    for name in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    with pytest.raises(RuntimeError, match="MUJOCO_GL=egl"):
+        testbed.render("probe", 64, 48)
+    with pytest.raises(ValueError, match="^camera"):
+        testbed.render("top")
+
+
+def test_render_probe_and_side_views():
+    import os
+    if not os.environ.get("MUJOCO_GL"):
+        pytest.skip("no OpenGL backend selected (set MUJOCO_GL=egl)")
+    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed.set_depth_command(30.0)
+    testbed.step(100)
+    try:
+        images = [testbed.render(camera, 160, 120) for camera in ("side", "probe")]
+    except RuntimeError as error:
+        pytest.skip(f"OpenGL unavailable: {error}")
+    for image in images:
+        assert image.shape == (120, 160, 3) and image.dtype == np.uint8
+        assert image.std() > 1.0  # not a blank frame
+
+
+def test_sensor_and_probe_arguments_are_checked():
+    scenario = load_scenario("ch6/scenario1")
+    with pytest.raises(ValueError, match="^guide_feedback"):
+        Bench(scenario, guide_feedback="noisy", ultrasound=False)
+    testbed = Bench(scenario, ultrasound=False)
+    assert testbed.ultrasound is None
+    with pytest.raises(ValueError, match="^ultrasound"):
+        testbed.scan_back()
+    with pytest.raises(ValueError, match="^mode"):
+        testbed.set_probe_mode("sideways")
+    with pytest.raises(ValueError, match="^speed_mm_s"):
+        testbed.set_probe_mode("scan_back", -1.0)
+
+
+def test_run_scans_back_after_the_insertion_when_the_scenario_asks():
+    scenario = load_scenario("ch6/scenario1", {"insertion.depth_mm": 20.0, "sensors.probe_mode": "scan_back",
+                                                "sensors.probe_speed_mm_s": 10.0})
+    testbed = Bench(scenario)
+    record = testbed.run().arrays()
+    surface_mm = testbed.scene.geometry.surface_z_m * 1e3
+    held = record["depth_mm"] >= 20.0 - 1e-6
+    assert record["probe_z_mm"][-1] == pytest.approx(surface_mm)
+    # the scan from 19 mm deep at 10 mm/s takes 1.9 s with the needle held at the final depth
+    assert record["time_s"][-1] - record["time_s"][np.argmax(held)] == pytest.approx(1.9, abs=0.1)
+    assert np.all(np.isfinite(record["tracked_y_mm"]))
