@@ -77,7 +77,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.record and args.record.suffix != ".rrd":
         raise ValueError(f"--record: the recording file must end in .rrd, got {args.record}")
     scenario = load_scenario(args.scenario, parse_overrides(args.set))
-    result = run(scenario, engine=args.engine)
+    result = run(scenario, engine=args.engine, runs=args.runs)
     written = write_run(result, args.out or _default_out(args.scenario), scenario.published)
     print_result_table(result)
     print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
@@ -147,7 +147,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _add_common(command: argparse.ArgumentParser) -> None:
     command.add_argument("scenario", metavar="SCENARIO", help="a bundled name such as ch6/scenario3, or a TOML path")
-    command.add_argument("--engine", default="model", help="model (analytic models) or sim (MuJoCo; not yet available)")
+    command.add_argument("--engine", default="model", help="model (the analytic models; default) or sim (the MuJoCo testbed; insertion and estimation so far)")
     command.add_argument("--out", type=Path, help="result directory (default: out/<scenario>)")
     command.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                          help="override a scenario key, e.g. --set tissue.tip_force_N=0.3 (TOML value syntax)")
@@ -168,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(run)
     run.add_argument("--record", type=Path, metavar="FILE.rrd",
                      help="also write a Rerun recording of the run (headless; open it with needlesim view)")
+    run.add_argument("--runs", type=int, default=1, metavar="N",
+                     help="sim engine: N trials with seeded sensor noise and varied tissue; mean and std")
     run.set_defaults(handler=_cmd_run)
     sweep = commands.add_parser("sweep", help="run a sweep file in parallel processes and print one summary table")
     _add_common(sweep)

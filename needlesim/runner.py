@@ -16,30 +16,40 @@ from needlesim.scenario import Scenario, ScenarioError, load_scenario
 ENGINES = ("model", "sim")
 
 
-def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None = None) -> RunResult:
+def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None = None, *,
+        runs: int = 1, seed: int = 0, testbed_options: dict | None = None) -> RunResult:
     """Run one scenario (a :class:`Scenario`, a path, or a bundled name) on an engine.
 
-    ``engine="model"`` runs the thesis's analytic models (fast, deterministic). ``engine="sim"``,
-    the MuJoCo testbed, is not available yet and raises :class:`ScenarioError` saying so.
+    ``engine="model"`` runs the thesis's analytic models (fast, deterministic). ``engine="sim"``
+    runs the MuJoCo testbed with the models in lockstep, fed by its simulated sensors
+    (:mod:`needlesim.experiments.sim_bench`); ``runs`` repeated trials (seeded sensor noise from
+    ``seed`` on, tissue drawn around the scenario's) report the mean and standard deviation of the
+    metrics; ``testbed_options`` are keyword arguments of :class:`needlesim.testbed.Testbed`
+    (``n_segments``, ``timestep_s``, ...). Experiment kinds without a sim runner raise
+    :class:`ScenarioError` naming those that have one.
     """
-    from needlesim.experiments import EXPERIMENTS
+    from needlesim.experiments import EXPERIMENTS, SIM_EXPERIMENTS
 
     if engine not in ENGINES:
         raise ScenarioError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-    if engine == "sim":
-        raise ScenarioError(
-            "engine 'sim' (the MuJoCo testbed) is not available in this version; use --engine model"
-        )
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ScenarioError(f"runs must be an integer >= 1, got {runs!r}")
+    if engine == "model" and (runs != 1 or testbed_options):
+        raise ScenarioError("runs and testbed_options apply to engine 'sim' (the model engine is deterministic)")
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario, overrides)
     elif overrides:
         raise ScenarioError("overrides apply when loading; pass a name or path, or use scenario_from_dict")
-    if scenario.experiment not in EXPERIMENTS:
+    runners = EXPERIMENTS if engine == "model" else SIM_EXPERIMENTS
+    if scenario.experiment not in runners:
         raise ScenarioError(
-            f"experiment {scenario.experiment!r} has no model-engine runner in this version "
-            f"(available: {', '.join(sorted(EXPERIMENTS))})"
+            f"experiment {scenario.experiment!r} has no {engine}-engine runner in this version "
+            f"(available: {', '.join(sorted(runners))})"
         )
-    result = EXPERIMENTS[scenario.experiment](scenario)
+    if engine == "model":
+        result = runners[scenario.experiment](scenario)
+    else:
+        result = runners[scenario.experiment](scenario, runs=runs, seed=seed, testbed_options=testbed_options)
     result.engine = engine
     result.reference = scenario.reference
     result.settings = scenario.to_dict()

@@ -61,9 +61,9 @@ def test_control_scenarios_reproduce_section_6_4_rotation_counts():
     assert needlesim.run("ch6/control3").metrics["peak_abs_force_N"] == pytest.approx(10.0)
 
 
-def test_sim_engine_and_unknown_engine_are_clear_errors():
-    with pytest.raises(ScenarioError, match="not available"):
-        needlesim.run("ch6/scenario1", engine="sim")
+def test_sim_engine_gaps_and_unknown_engine_are_clear_errors():
+    with pytest.raises(ScenarioError, match="no sim-engine runner"):
+        needlesim.run("ch6/control1", engine="sim")
     with pytest.raises(ScenarioError, match="engine must be one of"):
         needlesim.run("ch6/scenario1", engine="fast")
 

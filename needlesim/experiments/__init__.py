@@ -1,7 +1,9 @@
-"""One function per experiment kind: ``Scenario -> RunResult`` on the model engine.
+"""One function per experiment kind and engine: ``Scenario -> RunResult``.
 
-``EXPERIMENTS`` maps ``scenario.experiment`` to that function; :func:`needlesim.runner.run` adds the
-engine name, the published comparison and the scenario settings.
+``EXPERIMENTS`` maps ``scenario.experiment`` to the model-engine function; ``SIM_EXPERIMENTS`` to
+the sim-engine one (the MuJoCo testbed with the models in lockstep; keyword arguments ``runs``,
+``seed`` and ``testbed_options``). :func:`needlesim.runner.run` adds the engine name, the published
+comparison and the scenario settings.
 """
 
 from needlesim.experiments.bicycle import run_bicycle
@@ -10,6 +12,8 @@ from needlesim.experiments.estimation import run_estimation
 from needlesim.experiments.identification import run_identification, run_prediction
 from needlesim.experiments.insertion import run_insertion
 from needlesim.experiments.planned import run_planned_steering
+from needlesim.experiments.sim_estimation import run_sim_estimation
+from needlesim.experiments.sim_insertion import run_sim_insertion
 
 EXPERIMENTS = {
     "insertion": run_insertion,
@@ -19,4 +23,9 @@ EXPERIMENTS = {
     "planned_steering": run_planned_steering,
     "estimation": run_estimation,
     "bicycle": run_bicycle,
+}
+
+SIM_EXPERIMENTS = {
+    "insertion": run_sim_insertion,
+    "estimation": run_sim_estimation,
 }

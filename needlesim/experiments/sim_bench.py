@@ -1,0 +1,195 @@
+"""Sim-engine plumbing: drive the MuJoCo testbed through a scenario and sample it at the model step.
+
+The sim-engine runners (:mod:`needlesim.experiments.sim_insertion`, ...) all do the same thing:
+build :class:`needlesim.testbed.Testbed` for the scenario, insert at the scenario speed with the
+scenario's own steering (lateral guide-force segments, 180-degree rotations, as
+:meth:`Testbed.run` does), read the sensors after every physics step, and stop at each model step
+depth ``d_k`` (:func:`~needlesim.experiments.common.step_depths`, every ``insertion.step_mm``) to
+feed the analytic models in lockstep. The models see only *measurements*; the ground truth
+(``testbed.tip_mm``, interpolated linearly between the two physics steps around ``d_k``) is kept
+only to judge them.
+
+Measurements: :attr:`Testbed.measurements` (the testbed's noisy, filtered sensor chain, seeded by
+``testbed.reset(seed)``), read after every physics step; the guide force and the base force and
+moment are averaged over the readings of each model step.
+
+Repeated runs (``runs > 1``, the thesis's repeated trials): run ``i`` uses the sensor-noise seed
+``seed + i`` and a tissue drawn around the scenario's (each layer stiffness and the tip force
+times ``1 + 0.1 n``, ``n`` standard normal, :func:`varied_scenario`); the lockstep models keep the
+nominal values, as the thesis's models keep the values identified once. :func:`aggregate_runs`
+reports the mean of every metric and its standard deviation under ``metrics["std"]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from needlesim import validation
+from needlesim.results import RunResult
+from needlesim.scenario import Scenario
+
+TISSUE_VARIATION = 0.1
+"""Relative standard deviation of the layer stiffness and tip force between repeated runs."""
+
+
+@dataclass
+class SampledRun:
+    """The testbed sampled at the model-step depths (mm, N, N m, s); arrays of one row per sample."""
+
+    depth_mm: np.ndarray
+    tip_mm: np.ndarray
+    """Ground truth (steering plane y), interpolated at ``depth_mm``."""
+    time_s: np.ndarray
+    guide_force_N: np.ndarray
+    """Measured guide force (y), mean of the readings over the step ending at the sample."""
+    guide_setpoint_N: np.ndarray
+    bevel_sign: np.ndarray
+    """Cosine of the rotation stage's angle (its encoder, ``sensors["rotation_deg"]``), mean over the
+    step: the bevel direction the base commands, +1 before a rotation and -1 after it."""
+    base_force_N: np.ndarray
+    """Measured base force (y), mean of the filtered readings over the step ending at the sample."""
+    sensor_moment_Nm: np.ndarray
+    """Measured base moment about the sensor centre, ``M_R`` (y), mean over the step likewise."""
+    shape_z_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
+    shape_u_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
+    physics_steps: int = 0
+
+
+def run_sampled(testbed, depth_mm, on_sample=None) -> SampledRun:
+    """Insert from the testbed's current state through every depth of ``depth_mm`` (increasing, mm)
+    with the scenario's steering; ``on_sample(k, sample)`` is called at each depth with the row
+    ``k`` just filled (a dict of the :class:`SampledRun` fields), so models can step in lockstep.
+    """
+    depth = validation.finite("depth_mm", depth_mm)
+    if depth.ndim != 1 or depth.size == 0 or np.any(np.diff(depth) <= 0):
+        raise ValueError("depth_mm must be a non-empty, strictly increasing 1-D array")
+    scenario = testbed.scenario
+    segments = [(seg.start_mm, seg.end_mm, seg.force_N) for seg in scenario.steering.lateral]
+    rotations = sorted(scenario.steering.rotations_mm)
+    done = sum(1 for r in rotations if r <= testbed.depth_mm)
+    has_guide = scenario.setup.kind == "template"
+    testbed.set_depth_command(float(depth[-1]))
+    n = depth.size
+    out = {name: np.zeros(n) for name in ("tip_mm", "time_s", "guide_force_N", "guide_setpoint_N",
+                                          "bevel_sign", "base_force_N", "sensor_moment_Nm")}
+    previous = (testbed.depth_mm, testbed.tip_mm)
+    guide_sum, bevel_sum, count, steps, k = 0.0, 0.0, 0, 0, 0
+    base_sum = np.zeros(2)
+    final_tolerance = 1e-6
+    setpoint = 0.0
+    while k < n:
+        now = testbed.depth_mm
+        if has_guide and segments:
+            setpoint = sum(f for lo, hi, f in segments if lo <= now < hi)
+            testbed.set_guide_force(setpoint)
+        while done < len(rotations) and now >= rotations[done]:
+            testbed.rotate(180.0)
+            done += 1
+        testbed.step()
+        steps += 1
+        reading = testbed.measurements
+        guide_now = 0.0 if reading["guide_force_N"] is None else float(reading["guide_force_N"][1])
+        bevel_now = math.cos(math.radians(testbed.sensors["rotation_deg"]))
+        guide_sum, bevel_sum, count = guide_sum + guide_now, bevel_sum + bevel_now, count + 1
+        base_now = np.array([reading["base_force_N"][1], reading["base_moment_about_sensor_Nm"][1]])
+        base_sum = base_sum + base_now
+        current = (testbed.depth_mm, testbed.tip_mm)
+        while k < n and current[0] >= depth[k] - (final_tolerance if k == n - 1 else 0.0):
+            span = current[0] - previous[0]
+            w = 1.0 if span <= 0 else min(max((depth[k] - previous[0]) / span, 0.0), 1.0)
+            out["tip_mm"][k] = previous[1] + w * (current[1] - previous[1])
+            out["time_s"][k] = testbed.time_s
+            out["guide_force_N"][k] = guide_sum / count if count else guide_now
+            out["bevel_sign"][k] = bevel_sum / count if count else bevel_now
+            out["guide_setpoint_N"][k] = setpoint
+            base = base_sum / count if count else base_now
+            out["base_force_N"][k], out["sensor_moment_Nm"][k] = base
+            if on_sample is not None:
+                on_sample(k, {"depth_mm": float(depth[k]), **{key: v[k] for key, v in out.items()}})
+            k += 1
+            guide_sum, bevel_sum, count, base_sum = 0.0, 0.0, 0, np.zeros(2)
+        previous = current
+        if steps > 10 * (depth[-1] + 1) / (scenario.insertion.speed_mm_s * testbed.model.opt.timestep):
+            raise RuntimeError(f"insertion stalled at {testbed.depth_mm:.2f} mm (target {depth[-1]} mm)")
+    z, u = testbed.shape_mm()
+    keep = z >= -1e-9
+    return SampledRun(depth_mm=depth.copy(), shape_z_mm=z[keep], shape_u_mm=u[keep], physics_steps=steps,
+                      **out)
+
+
+def varied_scenario(scenario: Scenario, rng: np.random.Generator,
+                    relative_std: float = TISSUE_VARIATION) -> Scenario:
+    """The scenario with each layer stiffness and the tip force drawn as ``nominal (1 + std n)``
+    (clipped at 5 % of nominal so they stay positive)."""
+    def draw(value):
+        return value * max(1.0 + relative_std * rng.standard_normal(), 0.05)
+
+    layers = tuple(dataclasses.replace(layer, stiffness_kPa=draw(layer.stiffness_kPa))
+                   for layer in scenario.tissue.layers)
+    tissue = dataclasses.replace(scenario.tissue, layers=layers, tip_force_N=draw(scenario.tissue.tip_force_N))
+    return dataclasses.replace(scenario, tissue=tissue)
+
+
+def trial_scenarios(scenario: Scenario, runs: int, seed: int) -> list[tuple[Scenario, int]]:
+    """``[(scenario of trial i, noise seed of trial i)]``: the nominal scenario for a single run,
+    tissue drawn around it (:func:`varied_scenario`) for repeated runs."""
+    if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1:
+        raise ValueError(f"runs must be an integer >= 1, got {runs!r}")
+    if runs == 1:
+        return [(scenario, seed)]
+    rng = np.random.default_rng(seed)
+    return [(varied_scenario(scenario, rng), seed + i) for i in range(runs)]
+
+
+def make_testbed(scenario: Scenario, seed: int, testbed_options: dict | None):
+    """A reset :class:`~needlesim.testbed.Testbed` (``testbed_options``: its keyword arguments,
+    e.g. ``n_segments``, ``timestep_s``)."""
+    from needlesim.testbed import Testbed
+
+    testbed = Testbed(scenario, **(testbed_options or {}))
+    testbed.reset(seed)
+    return testbed
+
+
+def tracking_metrics(depth_mm, predicted_mm, truth_mm, at_mm) -> dict:
+    """``{"mae_mm", "max_error_mm", "error_mm_at": {depth: |error|}}`` of a model against the
+    ground truth (mm), errors at ``at_mm`` interpolated (depths inside the run only)."""
+    from needlesim.experiments.common import values_at
+
+    error = np.abs(np.asarray(predicted_mm, dtype=float) - np.asarray(truth_mm, dtype=float))
+    return {"mae_mm": float(np.mean(error)), "max_error_mm": float(np.max(error)),
+            "error_mm_at": values_at(depth_mm, error, at_mm)}
+
+
+def _numeric_tree(values: list):
+    """Mean and std of same-shaped metric trees (dicts of numbers); other leaves from the first."""
+    first = values[0]
+    if isinstance(first, dict):
+        keys = [key for key in first if all(isinstance(v, dict) and key in v for v in values)]
+        pairs = {key: _numeric_tree([v[key] for v in values]) for key in keys}
+        means = {key: mean for key, (mean, _) in pairs.items()}
+        stds = {key: std for key, (_, std) in pairs.items() if std is not None}
+        return means, stds
+    if all(isinstance(v, (int, float, np.floating)) and not isinstance(v, bool) for v in values):
+        array = np.asarray(values, dtype=float)
+        return float(np.mean(array)), float(np.std(array, ddof=1)) if array.size > 1 else 0.0
+    return first, None
+
+
+def aggregate_runs(results: list[RunResult], trials: list[tuple[Scenario, int]]) -> RunResult:
+    """One result for repeated runs: series and shape of the first run, metrics averaged over the
+    runs with their (sample) standard deviation under ``metrics["std"]``, like the thesis tables."""
+    result = results[0]
+    if len(results) == 1:
+        return result
+    means, stds = _numeric_tree([r.metrics for r in results])
+    means["std"] = stds
+    means["runs"] = len(results)
+    means["trial_tissue"] = [{"stiffness_kPa": [layer.stiffness_kPa for layer in s.tissue.layers],
+                              "tip_force_N": s.tissue.tip_force_N, "seed": seed} for s, seed in trials]
+    result.metrics = means
+    return result
