@@ -7,6 +7,8 @@ float ``numpy`` array (0-d for a scalar), ready for vectorised arithmetic.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -23,7 +25,8 @@ def finite(name: str, value) -> np.ndarray:
         array = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a real number or array of numbers, got {value!r}") from None
-    if not np.all(np.isfinite(array)):
+    finite_values = math.isfinite(array) if array.ndim == 0 else np.isfinite(array).all()
+    if not finite_values:
         raise ValueError(f"{name} must be finite, got {_describe(array)}")
     return array
 
@@ -31,7 +34,7 @@ def finite(name: str, value) -> np.ndarray:
 def positive(name: str, value) -> np.ndarray:
     """Finite and strictly greater than zero."""
     array = finite(name, value)
-    if not np.all(array > 0):
+    if not (array > 0).all():
         raise ValueError(f"{name} must be > 0, got {_describe(array)}")
     return array
 
@@ -39,7 +42,7 @@ def positive(name: str, value) -> np.ndarray:
 def nonnegative(name: str, value) -> np.ndarray:
     """Finite and greater than or equal to zero."""
     array = finite(name, value)
-    if not np.all(array >= 0):
+    if not (array >= 0).all():
         raise ValueError(f"{name} must be >= 0, got {_describe(array)}")
     return array
 
@@ -47,7 +50,7 @@ def nonnegative(name: str, value) -> np.ndarray:
 def at_most(name: str, value, limit, limit_name: str) -> np.ndarray:
     """Finite and not larger than ``limit`` (elementwise); the message names ``limit_name``."""
     array = finite(name, value)
-    if not np.all(array <= limit):
+    if not (array <= limit).all():
         raise ValueError(f"{name} must be <= {limit_name}, got {_describe(array)}")
     return array
 
