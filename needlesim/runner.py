@@ -17,7 +17,7 @@ ENGINES = ("model", "sim")
 
 
 def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None = None, *,
-        runs: int = 1, seed: int = 0, testbed_options: dict | None = None) -> RunResult:
+        runs: int = 1, seed: int = 0, testbed_options: dict | None = None, recorder=None) -> RunResult:
     """Run one scenario (a :class:`Scenario`, a path, or a bundled name) on an engine.
 
     ``engine="model"`` runs the thesis's analytic models (fast, deterministic). ``engine="sim"``
@@ -25,7 +25,8 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
     (:mod:`needlesim.experiments.sim_bench`); ``runs`` repeated trials (seeded sensor noise from
     ``seed`` on, tissue drawn around the scenario's) report the mean and standard deviation of the
     metrics; ``testbed_options`` are keyword arguments of :class:`needlesim.testbed.Testbed`
-    (``n_segments``, ``timestep_s``, ...). Experiment kinds without a sim runner raise
+    (``n_segments``, ``timestep_s``, ...); ``recorder``, a :class:`needlesim.recording.NeedleRecorder`,
+    logs the (first) simulated run step by step. Experiment kinds without a sim runner raise
     :class:`ScenarioError` naming those that have one.
     """
     from needlesim.experiments import EXPERIMENTS, SIM_EXPERIMENTS
@@ -34,8 +35,9 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
         raise ScenarioError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ScenarioError(f"runs must be an integer >= 1, got {runs!r}")
-    if engine == "model" and (runs != 1 or testbed_options):
-        raise ScenarioError("runs and testbed_options apply to engine 'sim' (the model engine is deterministic)")
+    if engine == "model" and (runs != 1 or testbed_options or recorder is not None):
+        raise ScenarioError("runs, testbed_options and recorder apply to engine 'sim' (the model engine is "
+                            "deterministic; record it from its result with needlesim.recording.record_run)")
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario, overrides)
     elif overrides:
@@ -49,7 +51,8 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
     if engine == "model":
         result = runners[scenario.experiment](scenario)
     else:
-        result = runners[scenario.experiment](scenario, runs=runs, seed=seed, testbed_options=testbed_options)
+        result = runners[scenario.experiment](scenario, runs=runs, seed=seed, testbed_options=testbed_options,
+                                              recorder=recorder)
     result.engine = engine
     result.reference = scenario.reference
     result.settings = scenario.to_dict()

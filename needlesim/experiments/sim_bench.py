@@ -145,13 +145,16 @@ def trial_scenarios(scenario: Scenario, runs: int, seed: int) -> list[tuple[Scen
     return [(varied_scenario(scenario, rng), seed + i) for i in range(runs)]
 
 
-def make_testbed(scenario: Scenario, seed: int, testbed_options: dict | None):
+def make_testbed(scenario: Scenario, seed: int, testbed_options: dict | None, recorder=None):
     """A reset :class:`~needlesim.testbed.Testbed` (``testbed_options``: its keyword arguments,
-    e.g. ``n_segments``, ``timestep_s``)."""
+    e.g. ``n_segments``, ``timestep_s``); ``recorder``, a
+    :class:`~needlesim.recording.NeedleRecorder`, is attached to it (it then logs every step)."""
     from needlesim.testbed import Testbed
 
     testbed = Testbed(scenario, **(testbed_options or {}))
     testbed.reset(seed)
+    if recorder is not None:
+        recorder.attach(testbed)
     return testbed
 
 

@@ -30,11 +30,12 @@ from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario, ScenarioError
 
 
-def _one_estimation(nominal: Scenario, trial: Scenario, seed: int, testbed_options: dict | None) -> RunResult:
+def _one_estimation(nominal: Scenario, trial: Scenario, seed: int, testbed_options: dict | None,
+                    recorder=None) -> RunResult:
     setup, options = nominal.setup, nominal.options
     depth = step_depths(nominal)
     _, sign = steering_inputs(nominal, depth)
-    sampled = run_sampled(make_testbed(trial, seed, testbed_options), depth)
+    sampled = run_sampled(make_testbed(trial, seed, testbed_options, recorder), depth)
     F_b = sampled.base_force_N
     M_b = clamp_moment(sampled.sensor_moment_Nm, F_b, setup.sensor_offset_mm)
     tips = sampled.tip_mm
@@ -61,10 +62,11 @@ def _one_estimation(nominal: Scenario, trial: Scenario, seed: int, testbed_optio
 
 
 def run_sim_estimation(scenario: Scenario, runs: int = 1, seed: int = 0,
-                       testbed_options: dict | None = None) -> RunResult:
+                       testbed_options: dict | None = None, recorder=None) -> RunResult:
     """The Chapter 3 estimators on the base-clamped testbed (module docstring); ``runs``, ``seed``,
     ``testbed_options`` as in :func:`~needlesim.experiments.sim_insertion.run_sim_insertion`."""
     if scenario.setup.kind != "base_clamped":
         raise ScenarioError("setup.kind must be 'base_clamped' for experiment 'estimation'")
     trials = trial_scenarios(scenario, runs, seed)
-    return aggregate_runs([_one_estimation(scenario, trial, s, testbed_options) for trial, s in trials], trials)
+    return aggregate_runs([_one_estimation(scenario, trial, s, testbed_options, recorder if i == 0 else None)
+                           for i, (trial, s) in enumerate(trials)], trials)

@@ -38,7 +38,8 @@ TABLE_6_2_DEPTHS_MM = (30.0, 60.0, 90.0, 120.0, 140.0)
 """Depths of Table 6.2 (model error against the measured tip)."""
 
 
-def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_options: dict | None) -> RunResult:
+def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_options: dict | None,
+                   recorder=None) -> RunResult:
     depth = step_depths(nominal)
     model = energy_model(nominal)
     model.reset(nominal.insertion.pre_insertion_mm)
@@ -48,7 +49,7 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
     def lockstep(k, sample):
         predicted[k] = model.step(sample["depth_mm"], sample["guide_force_N"], sample["bevel_sign"] * tip_force)
 
-    testbed = make_testbed(trial, seed, testbed_options)
+    testbed = make_testbed(trial, seed, testbed_options, recorder)
     sampled = run_sampled(testbed, depth, lockstep)
     metrics = shape_metrics(sampled.shape_z_mm, sampled.shape_u_mm, entry_mm=nominal.setup.template_to_tissue_mm)
     track = tracking_metrics(depth, predicted, sampled.tip_mm, TABLE_6_2_DEPTHS_MM)
@@ -70,11 +71,12 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
 
 
 def run_sim_insertion(scenario: Scenario, runs: int = 1, seed: int = 0,
-                      testbed_options: dict | None = None) -> RunResult:
+                      testbed_options: dict | None = None, recorder=None) -> RunResult:
     """The insertion on the testbed with the energy model in lockstep (module docstring);
     ``runs`` trials (seeded noise, varied tissue, see :mod:`~needlesim.experiments.sim_bench`),
     ``testbed_options``: keyword arguments of :class:`~needlesim.testbed.Testbed`."""
     if scenario.setup.kind != "template":
         raise ScenarioError("setup.kind must be 'template' for the sim-engine insertion (the Chapter 6 bench)")
     trials = trial_scenarios(scenario, runs, seed)
-    return aggregate_runs([_one_insertion(scenario, trial, s, testbed_options) for trial, s in trials], trials)
+    return aggregate_runs([_one_insertion(scenario, trial, s, testbed_options, recorder if i == 0 else None)
+                           for i, (trial, s) in enumerate(trials)], trials)
