@@ -2,10 +2,13 @@
 
 Run: python benchmarks/bench_envs.py
 
-Target (task brief): the model-engine env at >= 2000 env steps per second on one core (default
-0.1 s control period: 270 steps per 140 mm episode of ch6/control4). Also timed: whole episodes
-with random actions, gymnasium.vector with 1 worker (sync) and 2 workers (async processes), and one
-episode of each baseline controller (per-step cost included).
+Targets (task brief): the model-engine env at >= 2000 env steps per second on one core (default
+0.1 s control period: 270 steps per 140 mm episode of ch6/control4); the sim-engine env (MuJoCo
+testbed, 40 segments) at >= 20x real time per episode on one core (simulated seconds per wall
+second, the testbed's build at reset included). Also timed: whole episodes with random actions,
+gymnasium.vector with 1 worker (sync) and 2 workers (async processes) on both engines, the sim
+reset (testbed reused: same tissue; rebuilt: randomized tissue), and one episode of each baseline
+controller on the model engine (per-step cost included).
 """
 
 import gymnasium
@@ -28,8 +31,8 @@ def episode(env, action_for):
     return steps
 
 
-def vector_steps_per_s(num_envs, mode, steps=540):
-    envs = gymnasium.make_vec(ENV_ID, num_envs=num_envs, vectorization_mode=mode)
+def vector_steps_per_s(num_envs, mode, engine, steps):
+    envs = gymnasium.make_vec(ENV_ID, num_envs=num_envs, vectorization_mode=mode, engine=engine)
     envs.reset(seed=0)
     zero = np.zeros((num_envs, 2), np.float32)
     seconds = median_seconds(lambda: [envs.step(zero) for _ in range(steps)], 3)
@@ -38,7 +41,7 @@ def vector_steps_per_s(num_envs, mode, steps=540):
 
 
 def controller_episode(name):
-    env = gymnasium.make(DEFAULT_ENV[name], randomize=True).unwrapped
+    env = gymnasium.make(DEFAULT_ENV[name], engine="model", randomize=True).unwrapped
     controller = make_controller(name)
 
     def run():
@@ -51,8 +54,34 @@ def controller_episode(name):
     return median_seconds(run, 5)
 
 
+def sim_figures():
+    env = gymnasium.make(ENV_ID, engine="sim").unwrapped
+    zero = np.zeros(2, np.float32)
+    times = []
+
+    def run():
+        steps = episode(env, lambda: zero)
+        times.append(env._backend.time_s)
+        return steps
+    steps = run()
+    seconds = median_seconds(run, 3)
+    rtf = times[-1] / seconds
+    print(f"sim env (40 segments), zero actions: {steps} steps per episode, {seconds:.2f} s median per "
+          f"episode, {steps / seconds:.0f} steps/s, {rtf:.1f}x real time (target >= 20x; "
+          f"{rtf / 20:.2f}x)")
+    print(f"sim env reset, testbed reused: {median_seconds(lambda: env.reset(seed=0), 10) * 1e3:.1f} ms median")
+    randomized = gymnasium.make(ENV_ID, engine="sim", randomize=True).unwrapped
+    seeds = iter(range(10**6))
+    print(f"sim env reset, randomized (testbed rebuilt): "
+          f"{median_seconds(lambda: randomized.reset(seed=next(seeds)), 10) * 1e3:.1f} ms median")
+    for num_envs, mode in ((1, "sync"), (2, "async")):
+        print(f"sim gymnasium.vector, {num_envs} worker(s) ({mode}): "
+              f"{vector_steps_per_s(num_envs, mode, 'sim', 100):.0f} env steps/s in total")
+
+
 def main():
-    env = gymnasium.make(ENV_ID).unwrapped
+    sim_figures()
+    env = gymnasium.make(ENV_ID, engine="model").unwrapped
     zero = np.zeros(2, np.float32)
     steps = episode(env, lambda: zero)
     seconds = median_seconds(lambda: episode(env, lambda: zero), 15)
@@ -65,7 +94,7 @@ def main():
     print(f"env reset: {median_seconds(lambda: env.reset(seed=0), 50) * 1e6:.0f} us median")
     for num_envs, mode in ((1, "sync"), (2, "async")):
         print(f"gymnasium.vector, {num_envs} worker(s) ({mode}): "
-              f"{vector_steps_per_s(num_envs, mode):.0f} env steps/s in total")
+              f"{vector_steps_per_s(num_envs, mode, 'model', 540):.0f} env steps/s in total")
     for name in ("none", "bangbang", "planned", "mpc"):
         seconds = controller_episode(name)
         print(f"controller {name:<9} one episode (warm): {seconds * 1e3:.0f} ms median, "

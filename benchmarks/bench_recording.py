@@ -3,34 +3,33 @@
 1. Model engine (``needlesim run SCENARIO --record``): median wall time of the run and of
    ``record_run`` (file sink, plots, replay of the ground truth for the per-step 3D shapes), their
    ratio, and the file size.
-2. Simulation-like stream (what the MuJoCo testbed will send): a 140 mm insertion at 5 mm/s
-   (28 s simulated) sampled at 1 kHz; every sample logs 9 plot values and calls ``log_frame``
-   (101-point needle, 2 model shapes; written at 20 Hz); ultrasound 128 x 128 images at 20 Hz.
-   Budget: at most 25 % of the simulation's own time. The testbed's cost is not known yet; the
-   figure printed is against the ~1.5 s per 140 mm run that bench_ultrasound.py assumes.
-   Budget for size: under 50 MB.
+2. Sim engine (``needlesim run ch6/scenario3 --engine sim --record``): the MuJoCo testbed with its
+   default settings (40 segments, 10 ms steps), a 140 mm insertion (2718 physics steps), bare
+   ``needlesim.run(..., engine="sim")`` against the same run with a :class:`NeedleRecorder` attached
+   (plots every physics step, the 3D scene at the default 20 Hz of simulated time, every 125 x 500
+   ultrasound frame at 20 Hz) plus :func:`record_result_series`; the two are run alternately and
+   their medians compared. Budgets: at most 25 % slower, file under 50 MB.
 
-Run: python benchmarks/bench_recording.py
+Run: python benchmarks/bench_recording.py [repeats]   (default 5)
 """
 
 from __future__ import annotations
 
 import os
+import statistics
+import sys
 import tempfile
+import time
 from pathlib import Path
 
-import numpy as np
 from timing import median_seconds
 
 import needlesim
-from needlesim.recording import NeedleRecorder, record_run
-from needlesim.ultrasound import UltrasoundProbe
+from needlesim.recording import NeedleRecorder, record_result_series, record_run
 
-SIM_RATE_HZ = 1000.0
-SPEED_MM_S = 5.0
-DEPTH_MM = 140.0
-ASSUMED_SIM_S = 1.5
-"""Wall time of one simulated 140 mm insertion assumed by bench_ultrasound.py (testbed not built yet)."""
+SIM_SCENARIO = "ch6/scenario3"
+TIME_BUDGET = 0.25
+SIZE_BUDGET_MB = 50.0
 
 
 def model_engine(folder: Path) -> None:
@@ -46,49 +45,42 @@ def model_engine(folder: Path) -> None:
               f"ratio {record_s / run_s:5.2f}  frames {info['frames']:4d}  file {os.path.getsize(path) / 1e6:5.2f} MB")
 
 
-def stream_inputs():
-    """Synthetic needle shapes and ultrasound images, made before the timed loop."""
-    z = np.linspace(0.0, 176.0, 101)
-    shapes = [np.column_stack([np.zeros_like(z), 1e-3 * k * (z / 176.0) ** 2, z]) for k in range(200)]
-    probe = UltrasoundProbe(seed=0)
-    return shapes, [probe.image((0.0, 0.01 * k), k) for k in range(20)]
+def sim_engine(folder: Path, repeats: int) -> None:
+    scenario = needlesim.load_scenario(SIM_SCENARIO)
+    path = folder / "sim.rrd"
+
+    def bare():
+        return needlesim.run(scenario, engine="sim")
+
+    def recorded():
+        with NeedleRecorder(path) as recorder:
+            record_result_series(recorder, needlesim.run(scenario, engine="sim", recorder=recorder))
+
+    recorded()  # imports rerun, warms the caches
+    times = {"bare": [], "recorded": []}
+    for _ in range(repeats):
+        for name, call in (("bare", bare), ("recorded", recorded)):
+            start = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - start)
+    bare_s, recorded_s = (statistics.median(times[k]) for k in ("bare", "recorded"))
+    steps = bare().metrics["physics_steps"]
+    overhead = recorded_s / bare_s - 1.0
+    size_mb = os.path.getsize(path) / 1e6
+    print(f"sim engine {SIM_SCENARIO} ({scenario.insertion.depth_mm:g} mm, {steps} physics steps, default testbed), "
+          f"median of {repeats} alternate runs")
+    print(f"  bare {bare_s:.3f} s   recorded {recorded_s:.3f} s   overhead {100 * overhead:+.1f} % "
+          f"(budget {100 * TIME_BUDGET:.0f} %: {'ok' if overhead <= TIME_BUDGET else 'OVER'})")
+    print(f"  file {size_mb:.1f} MB for the {scenario.insertion.depth_mm:g} mm insertion "
+          f"(budget {SIZE_BUDGET_MB:g} MB: {'ok' if size_mb < SIZE_BUDGET_MB else 'OVER'})")
 
 
-def simulation_stream(path: Path, shapes, images) -> None:
-    samples = int(DEPTH_MM / SPEED_MM_S * SIM_RATE_HZ)
-    every_us = int(SIM_RATE_HZ / 20.0)
-    with NeedleRecorder(path, scene_rate_hz=20.0) as recorder:
-        recorder.log_scene(tissue_z_mm=(36.0, 196.0), layer_starts_mm=[0.0, 40.0], template_z_mm=0.0)
-        for k in range(samples):
-            t = k / SIM_RATE_HZ
-            d = SPEED_MM_S * t
-            needle = shapes[k % 200]
-            tip = needle[-1, 1]
-            recorder.log_scalars(t, d, {"tip_mm/truth": tip, "tip_mm/model5": tip + 0.1, "tip_mm/energy": tip - 0.1,
-                                        "tip_error_mm/model5": 0.1, "tip_error_mm/energy": -0.1,
-                                        "lateral_force_N/commanded": -2.5, "lateral_force_N/measured": -2.49,
-                                        "base_force_N/measured": 0.1, "bevel_sign/commanded": 1.0})
-            recorder.log_frame(t, d, needle, guide_mm=(0.0, 0.0, 27.0), lateral_force_N=-2.5, bevel_sign=1.0,
-                               probe_z_mm=35.0 + d, model_shapes_mm={"model5": needle, "energy": needle})
-            if k % every_us == 0:
-                recorder.log_ultrasound(t, images[(k // every_us) % 20], (0.0, tip), (0.0, tip), depth_mm=d)
-
-
-def main() -> None:
+def main(repeats: int = 5) -> None:
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         model_engine(folder)
-        path = folder / "stream.rrd"
-        samples = int(DEPTH_MM / SPEED_MM_S * SIM_RATE_HZ)
-        shapes, images = stream_inputs()
-        stream_s = median_seconds(lambda: simulation_stream(path, shapes, images), 3)
-        size_mb = os.path.getsize(path) / 1e6
-        print(f"simulation-like stream: {samples} samples at {SIM_RATE_HZ:g} Hz ({DEPTH_MM:g} mm at "
-              f"{SPEED_MM_S:g} mm/s), 3D at 20 Hz, ultrasound 128x128 at 20 Hz (median of 3)")
-        print(f"  recorder time {stream_s:.3f} s = {1e6 * stream_s / samples:.1f} us per sample; "
-              f"{100 * stream_s / ASSUMED_SIM_S:.0f} % of an assumed {ASSUMED_SIM_S:g} s simulation (budget 25 %)")
-        print(f"  file {size_mb:.1f} MB (budget 50 MB)")
+        sim_engine(folder, repeats)
 
 
 if __name__ == "__main__":
-    main()
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 5)

@@ -16,7 +16,11 @@ import needlesim
 from needlesim import load_scenario
 from needlesim.testbed import Testbed
 
-SCENARIOS = ("ch6/scenario1", "ch6/scenario3", "ch3/sec333-tissue1")
+SCENARIOS = ("ch6/scenario1", "ch6/scenario3", "ch3/sec333-tissue1", "ch6/control4", "ch7/steering",
+             "ch8/identification-30mm", "ch8/prediction-50mm")
+"""The bare run is the scenario's own open-loop insertion (for control and planned steering the
+unsteered needle, for Chapter 8 without the hold and scan), so the ratio includes their extra work:
+planned steering inserts twice (steered and unsteered), Chapter 8 runs 80 segments."""
 
 
 def bare_run(name: str) -> None:

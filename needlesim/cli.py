@@ -77,16 +77,36 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.record and args.record.suffix != ".rrd":
         raise ValueError(f"--record: the recording file must end in .rrd, got {args.record}")
     scenario = load_scenario(args.scenario, parse_overrides(args.set))
-    result = run(scenario, engine=args.engine, runs=args.runs)
+    if args.record and args.engine == "sim":
+        result = _run_sim_recorded(scenario, args)
+    else:
+        result = run(scenario, engine=args.engine, runs=args.runs)
     written = write_run(result, args.out or _default_out(args.scenario), scenario.published)
     print_result_table(result)
     print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
     if args.record:
-        from needlesim.recording import record_run
+        if args.engine != "sim":
+            from needlesim.recording import record_run
 
-        record_run(result, scenario, args.record)
+            record_run(result, scenario, args.record)
         print(f"wrote {args.record} (open it with: needlesim view {args.record})")
     return 0
+
+
+def _run_sim_recorded(scenario, args: argparse.Namespace):
+    """The sim-engine run with a recorder attached to its (first) testbed, then the lockstep models'
+    curves from the result; the recording is closed (readable) even when the run is interrupted."""
+    from needlesim.recording import NeedleRecorder, record_result_series
+    from needlesim.runner import run
+
+    with NeedleRecorder(args.record, name=str(scenario.source or scenario.name)) as recorder:
+        try:
+            result = run(scenario, engine="sim", runs=args.runs, recorder=recorder)
+        except KeyboardInterrupt:
+            print(f"needlesim: interrupted; {args.record} holds the run so far", file=sys.stderr)
+            raise
+        record_result_series(recorder, result)
+    return result
 
 
 def _has_display() -> bool:
@@ -122,7 +142,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from needlesim.evaluate import evaluate
 
     env_kwargs = {"scenario": args.scenario} if args.scenario else {}
-    evaluate(args.controller, episodes=args.episodes, seed=args.seed, workers=args.workers, **env_kwargs)
+    evaluate(args.controller, episodes=args.episodes, seed=args.seed, workers=args.workers,
+             engine=args.engine, env_engine=args.env_engine, **env_kwargs)
     return 0
 
 
@@ -189,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("--seed", type=int, default=0, help="first seed")
     evaluation.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     evaluation.add_argument("--scenario", default=None, help="scenario configuring the env (default: the controller's)")
+    evaluation.add_argument("--engine", default="local", help="where episodes run: local processes or ray (needs needlesim[ray])")
+    evaluation.add_argument("--env-engine", default=None, help="the env's engine: sim (MuJoCo, default) or model (Chapter 6 model)")
     evaluation.set_defaults(handler=_cmd_evaluate)
     return parser
 

@@ -2,8 +2,17 @@
 
 ``evaluate("mpc", episodes=10, seed=0)`` runs episodes with seeds ``seed, seed + 1, ...`` of the
 controller's default env variant (:data:`needlesim.controllers.DEFAULT_ENV`, or ``env_id``), with
-domain randomization on unless ``randomize=False`` is passed among the env keyword arguments, in
-local processes (:mod:`concurrent.futures`; ``workers=1`` runs in this process). Per episode, from
+domain randomization on unless ``randomize=False`` is passed among the env keyword arguments.
+
+Where the episodes run (``engine``): ``"local"``, local processes (:mod:`concurrent.futures`;
+``workers=1`` runs in this process), or ``"ray"``, one Ray task per episode
+(``ray.remote(run_episode)``, Ray schedules them on the cluster's CPUs; ``workers`` is then
+ignored). Ray is an optional extra (``pip install needlesim[ray]``); ``ray_address`` (None: a
+local instance, or the ``RAY_ADDRESS`` environment variable's cluster) is passed to ``ray.init``
+when Ray is not initialised yet, and that instance is shut down at the end; an instance the caller
+started is used as it is. On a cluster every node needs needlesim installed. Both engines give the
+same rows (each episode is seeded). The env's own engine (``"sim"``/``"model"``) is ``env_engine``.
+Per episode, from
 the env's ground truth at the final depth: ``tip_final_mm`` (signed), ``abs_tip_final_mm``,
 ``area_mm2``, ``max_abs_shape_mm``, ``rotations``, ``peak_abs_force_N`` and the episode ``return``.
 The result holds the rows and their mean and standard deviation (population, ``ddof = 0``);
@@ -20,6 +29,7 @@ import gymnasium
 import numpy as np
 
 import needlesim.envs  # noqa: F401  (registers the env ids)
+from needlesim import validation
 from needlesim.controllers import CONTROLLERS, DEFAULT_ENV, make_controller
 
 METRICS = ("abs_tip_final_mm", "tip_final_mm", "area_mm2", "max_abs_shape_mm", "rotations",
@@ -72,14 +82,40 @@ def _run_many(args) -> list[dict]:
     return [run_episode(controller, s, env_id, env_kwargs, controller_kwargs) for s in seeds]
 
 
+EXECUTION_ENGINES = ("local", "ray")
+"""Where :func:`evaluate` runs the episodes."""
+
+RAY_MISSING = "engine 'ray' needs `pip install needlesim[ray]`"
+
+
+def _run_on_ray(controller: str, seeds, env_id: str, env_kwargs: dict, controller_kwargs: dict,
+                address: str | None) -> list[dict]:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError(RAY_MISSING) from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address)
+    try:
+        task = ray.remote(run_episode)
+        return ray.get([task.remote(controller, s, env_id, env_kwargs, controller_kwargs) for s in seeds])
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id: str | None = None,
              workers: int | None = None, controller_kwargs: dict | None = None, verbose: bool = True,
+             engine: str = "local", ray_address: str | None = None, env_engine: str | None = None,
              **env_kwargs) -> Evaluation:
     """Run ``controller_name`` (:data:`needlesim.controllers.CONTROLLERS`) for ``episodes`` seeds
     from ``seed``; print the table when ``verbose``; return the :class:`Evaluation`.
 
     ``env_kwargs`` go to ``gymnasium.make`` (``scenario=...``, ``sensor_noise=...``; ``randomize``
-    defaults to True here). ``workers``: processes (default ``min(episodes, cpu count)``).
+    defaults to True here); ``env_engine``: the env's ``engine`` (None: its default).
+    ``engine``: ``"local"`` or ``"ray"`` (module docstring); ``workers``: local processes (default
+    ``min(episodes, cpu count)``); ``ray_address``: for ``ray.init`` (engine ``"ray"`` only).
     """
     if controller_name not in CONTROLLERS:
         raise ValueError(f"controller_name must be one of {sorted(CONTROLLERS)}, got {controller_name!r}")
@@ -87,18 +123,23 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    validation.one_of("engine", engine, EXECUTION_ENGINES)
     workers = min(episodes, os.cpu_count() or 1) if workers is None else workers
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     env_id = env_id or DEFAULT_ENV[controller_name]
     env_kwargs = {"randomize": True, **env_kwargs}
+    if env_engine is not None:
+        env_kwargs["engine"] = env_engine
     controller_kwargs = dict(controller_kwargs or {})
     seeds = tuple(range(seed, seed + episodes))
-    chunks = [seeds[i::workers] for i in range(workers)]
-    jobs = [(controller_name, chunk, env_id, env_kwargs, controller_kwargs) for chunk in chunks if chunk]
-    if workers == 1:
-        rows = _run_many(jobs[0])
+    if engine == "ray":
+        rows = _run_on_ray(controller_name, seeds, env_id, env_kwargs, controller_kwargs, ray_address)
+    elif workers == 1:
+        rows = _run_many((controller_name, seeds, env_id, env_kwargs, controller_kwargs))
     else:
+        chunks = [seeds[i::workers] for i in range(workers)]
+        jobs = [(controller_name, chunk, env_id, env_kwargs, controller_kwargs) for chunk in chunks if chunk]
         with ProcessPoolExecutor(max_workers=workers) as pool:
             rows = [row for part in pool.map(_run_many, jobs) for row in part]
     rows.sort(key=lambda row: row["seed"])

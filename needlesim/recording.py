@@ -1,13 +1,17 @@
 """Rerun recordings of a needle insertion: :class:`NeedleRecorder` (plain numpy arrays in, ``.rrd`` out).
 
 The recorder writes a Rerun (``rerun-sdk`` 0.41) recording straight to a file: no viewer, no display,
-no network. It knows nothing about scenarios or the command line; an engine (the model engine via
-:func:`record_run`, the MuJoCo testbed or a Gymnasium env later) feeds it arrays every step.
+no network. It knows nothing about the command line; an engine feeds it arrays every step: the model
+engine through :func:`record_run` (after the run), the MuJoCo testbed through
+:meth:`NeedleRecorder.attach` (during the run, from the testbed's ``on_step`` and ``on_frame`` hooks,
+then :func:`record_result_series` adds the lockstep models' curves from the result).
 
 Frames and units: world coordinates are those of :mod:`needlesim.conventions` in mm (``z`` the
 insertion axis from the clamp, ``y`` the steering plane); the base-clamped bench's clamp moves with
 the needle, so there the world origin is the clamp's position at the final depth (the tissue is
-fixed in the world). Values in plots carry their unit in the quantity name (``tip_mm``).
+fixed in the world). A recording of the testbed (:meth:`NeedleRecorder.attach`) uses the scene's own
+world frame (:mod:`needlesim.scene`) in mm: on the base-clamped bench ``z = 0`` is there the clamp's
+*initial* position. Values in plots carry their unit in the quantity name (``tip_mm``).
 
 Timelines: ``sim_time`` (a duration, seconds of simulated time) and ``depth_um`` (a sequence: the
 insertion depth in integer micrometres, because Rerun sequences are integers; 140 mm is 140000).
@@ -20,11 +24,16 @@ Entity paths (outside scripts rely on them):
   ``world/bevel`` and ``world/lateral_force`` (arrows), ``world/axes`` (labelled axes);
 * ``ultrasound/image``, ``ultrasound/detected``, ``ultrasound/true`` (points in image pixels);
 * ``plots/<quantity>/<source>``: scalars, e.g. ``plots/tip_mm/truth``, ``plots/tip_mm/model5``,
-  ``plots/tip_error_mm/model5``, ``plots/lateral_force_N/commanded``, ``plots/bevel_sign/commanded``.
+  ``plots/tip_error_mm/model5``, ``plots/lateral_force_N/commanded``, ``plots/bevel_sign/commanded``;
+  the testbed adds, every physics step, ``plots/base_force_N/measured``,
+  ``plots/sensor_moment_Nm/measured`` (``M_R``), ``plots/lateral_force_N/measured`` and
+  ``.../setpoint`` (force mode), ``plots/rotation_deg/stage`` (the base angle),
+  ``plots/bevel_sign/stage`` (its cosine) and ``plots/bevel_sign/truth`` (the tip's bevel direction, y).
 
 Cost: the 3D scene is logged at most ``scene_rate_hz`` times per simulated second (a call in between
 returns at once; the newest skipped frame is written on :meth:`NeedleRecorder.close`, so the final
-state is always there); frames and scalars are buffered and sent as columns. The tip path keeps the
+state is always there; the testbed's skipped frames are not even computed, the newest state is
+drawn on close); frames and scalars are buffered and sent as columns. The tip path keeps the
 frames' tips, one per ``tip_path_spacing_mm`` of tip travel at most. :meth:`close` runs in ``__exit__``, so a run interrupted with
 Ctrl-C inside ``with NeedleRecorder(...)`` leaves a readable file of what was logged so far.
 """
@@ -33,12 +42,14 @@ from __future__ import annotations
 
 import math
 import re
+from functools import partial
 from pathlib import Path
 from typing import Self
 
 import numpy as np
 
 from needlesim import validation
+from needlesim.conventions import MM
 
 TIME = "sim_time"
 DEPTH = "depth_um"
@@ -175,11 +186,12 @@ class NeedleRecorder:
 
     def log_frame(self, time_s: float, depth_mm: float, needle_mm, *, guide_mm=None, lateral_force_N=None,
                   bevel_sign=None, probe_z_mm=None, clamp_mm=None,
-                  model_shapes_mm: dict | None = None, force: bool = False) -> bool:
+                  model_shapes_mm: dict | None = None, bevel_direction=None, force: bool = False) -> bool:
         """One 3D frame at ``time_s`` [s], ``depth_mm`` [mm]: the needle centreline ``needle_mm``
         ((N, 3) x, y, z in mm, base to tip); the guide's contact point ``guide_mm`` (x, y, z) with the
-        guide force ``lateral_force_N`` drawn there; the bevel direction ``bevel_sign`` at the tip; the
-        imaging plane at ``probe_z_mm``; the moving base clamp at ``clamp_mm`` (x, y, z of its face);
+        guide force ``lateral_force_N`` drawn there; the bevel at the tip, along ``bevel_direction``
+        (a unit (x, y, z) vector) or else ``+-y`` by ``bevel_sign``; the imaging plane at
+        ``probe_z_mm``; the moving base clamp at ``clamp_mm`` (x, y, z of its face);
         ``model_shapes_mm``: ``{name: (M, 3)}`` lockstep model shapes.
 
         Logged only when ``scene_rate_hz`` allows (or ``force``); returns whether it was logged. A
@@ -187,9 +199,9 @@ class NeedleRecorder:
         a simulation may call this every step at almost no cost.
         """
         args = (float(time_s), float(depth_mm), needle_mm, guide_mm, lateral_force_N, bevel_sign, probe_z_mm,
-                clamp_mm, model_shapes_mm)
+                clamp_mm, model_shapes_mm, bevel_direction)
         if not force and not self.frame_due(time_s):
-            self._pending = args
+            self._pending = partial(tuple, args)
             return False
         self._write_frame(*args)
         return True
@@ -229,7 +241,7 @@ class NeedleRecorder:
         self._queued_rows = 0
 
     def _write_frame(self, time_s, depth_mm, needle, guide_mm, lateral_force_N, bevel_sign, probe_z_mm,
-                     clamp_mm, model_shapes_mm) -> None:
+                     clamp_mm, model_shapes_mm, bevel_direction=None) -> None:
         rr = _rerun()
         self._pending = None
         self._last_frame_s = time_s
@@ -243,10 +255,12 @@ class NeedleRecorder:
         path = np.array(self._tip_path if np.array_equal(self._tip_path[-1], tip) else [*self._tip_path, tip])
         self._style("world/tip_path", lambda: rr.LineStrips3D.from_fields(colors=[(230, 50, 50)], radii=[0.3]))
         self._queue("world/tip_path", rr.LineStrips3D, when, strips=path)
-        if bevel_sign is not None:
-            sign = float(validation.finite("bevel_sign", bevel_sign))
+        if bevel_direction is not None or bevel_sign is not None:
+            vector = (_BEVEL_ARROW_MM * validation.finite("bevel_direction", bevel_direction).reshape(3)
+                      if bevel_direction is not None else
+                      [0.0, _BEVEL_ARROW_MM * float(validation.finite("bevel_sign", bevel_sign)), 0.0])
             self._style("world/bevel", lambda: rr.Arrows3D.from_fields(colors=[(250, 200, 30)], labels=["bevel"]))
-            self._queue("world/bevel", rr.Arrows3D, when, origins=tip, vectors=[0.0, _BEVEL_ARROW_MM * sign, 0.0])
+            self._queue("world/bevel", rr.Arrows3D, when, origins=tip, vectors=vector)
         if guide_mm is not None:
             guide = validation.finite("guide_mm", guide_mm)
             self._style("world/guide", lambda: rr.Boxes3D.from_fields(half_sizes=[[6.0, 3.0, 1.5]], colors=[(90, 90, 220, 200)],
@@ -296,7 +310,12 @@ class NeedleRecorder:
         if pixels.ndim != 2 or min(pixels.shape) < 1:
             raise ValueError(f"image must be a 2D array (rows, cols), got shape {pixels.shape}")
         if pixels.dtype != np.uint8:
-            pixels = np.round(np.clip(validation.finite("image", pixels), 0.0, 1.0) * 255.0).astype(np.uint8)
+            # in the image's own float type (float32 images stay float32: a tenth of the cost of float64)
+            scaled = (pixels if pixels.dtype.kind == "f" else validation.finite("image", pixels)) * 255.0
+            if not np.isfinite(scaled).all():
+                raise ValueError("image must be finite, got NaN or infinite pixels")
+            np.clip(scaled, 0.0, 255.0, out=scaled)
+            pixels = np.rint(scaled, out=scaled).astype(np.uint8)
         geometry = ImageGeometry(pixels.shape, float(validation.positive(
             "pixel_mm", PIXEL_MM if pixel_mm is None else pixel_mm)), tuple(validation.finite("centre_mm", centre_mm)))
         when = (float(time_s), float(depth_mm))
@@ -366,6 +385,105 @@ class NeedleRecorder:
             self._send_columns(_plot_path(key), t[keep], d[keep], v[keep])
         self._rows.clear()
 
+    # ------------------------------------------------------------------ the MuJoCo testbed
+
+    def attach(self, testbed) -> None:
+        """Record ``testbed`` (a :class:`needlesim.testbed.Testbed`, usually just reset) from now on.
+
+        Logs its static scene (tissue block and layers from the scene geometry, the template on the
+        template bench), its current state and latest ultrasound frame (frame 0 after a reset), then
+        through the testbed's hooks (any hook already set is still called, after the recorder):
+
+        * ``on_step``, every physics step: the plots ``tip_mm/truth`` (``testbed.tip_mm``),
+          ``base_force_N/measured`` and ``sensor_moment_Nm/measured`` (the base sensor's ``F`` and
+          ``M_R``, y), ``lateral_force_N/measured`` (guide sensor, y) and ``lateral_force_N/setpoint``
+          (in force mode), ``rotation_deg/stage``, ``bevel_sign/stage`` (its cosine) and
+          ``bevel_sign/truth`` (y of ``testbed.bevel_direction``); at the scene rate the 3D frame: the
+          true needle polyline, tip path, guide (position and true contact force), the probe plane at
+          the latest frame's z, the bevel arrow along ``testbed.bevel_direction``, the moving clamp on
+          the base-clamped bench;
+        * ``on_frame``, every ultrasound frame: :meth:`log_ultrasound` (image, detected and true
+          centre, and ``plots/tip_mm/ultrasound``).
+
+        Times are ``testbed.time_s`` and depths ``testbed.depth_mm``; the world is the scene's frame in
+        mm (module docstring).
+        """
+        for name in ("on_step", "on_frame", "scene", "scenario", "polyline_m", "measurements"):
+            if not hasattr(testbed, name):
+                raise ValueError(f"testbed must be a needlesim.testbed.Testbed (it has no {name!r})")
+        geometry = testbed.scene.geometry
+        self.log_scene(tissue_z_mm=(geometry.surface_z_m / MM, geometry.tissue_end_z_m / MM),
+                       layer_starts_mm=np.asarray(geometry.layer_start_m) / MM,
+                       layer_labels=[f"K = {layer.stiffness_kPa:g} kPa" for layer in testbed.scenario.tissue.layers],
+                       template_z_mm=None if geometry.template_z_m is None else geometry.template_z_m[1] / MM)
+        previous_step, previous_frame = testbed.on_step, testbed.on_frame
+
+        def on_step(bench) -> None:
+            self._record_step(bench)
+            if previous_step is not None:
+                previous_step(bench)
+
+        def on_frame(frame) -> None:
+            self._record_ultrasound(testbed, frame)
+            if previous_frame is not None:
+                previous_frame(frame)
+
+        testbed.on_step, testbed.on_frame = on_step, on_frame
+        if testbed.ultrasound is not None:
+            self._record_ultrasound(testbed, testbed.ultrasound)
+        self._record_step(testbed)
+
+    def _record_step(self, testbed) -> None:
+        """The plots of one physics step, and the 3D frame when the scene rate allows (else only a
+        note to draw the testbed's newest state on close; nothing is computed)."""
+        time_s, depth_mm = testbed.time_s, testbed.depth_mm
+        reading = testbed.measurements
+        rotation_deg = testbed.sensors["rotation_deg"]
+        values = {"tip_mm/truth": testbed.tip_mm,
+                  "base_force_N/measured": float(reading["base_force_N"][1]),
+                  "sensor_moment_Nm/measured": float(reading["base_moment_about_sensor_Nm"][1]),
+                  "rotation_deg/stage": rotation_deg,
+                  "bevel_sign/stage": math.cos(math.radians(rotation_deg)),
+                  "bevel_sign/truth": float(testbed.bevel_direction[1])}
+        guide = reading["guide_force_N"]
+        if guide is not None:
+            values["lateral_force_N/measured"] = float(guide[1])
+            if testbed.guide_mode == "force":
+                # the set-point has no public accessor on Testbed (RunRecord.guide_setpoint_N reads it too)
+                values["lateral_force_N/setpoint"] = float(testbed._setpoint[1])
+        self.log_scalars(time_s, depth_mm, values)
+        if self.frame_due(time_s):
+            args = self._testbed_frame(testbed)
+            if args is not None:
+                self._write_frame(*args)
+        else:
+            self._pending = partial(self._testbed_frame, testbed)
+
+    @staticmethod
+    def _testbed_frame(testbed) -> tuple | None:
+        """:meth:`_write_frame`'s arguments for the testbed's current state (None if it is not
+        finite, e.g. after a diverged step)."""
+        needle = testbed.polyline_m() / MM
+        if not np.all(np.isfinite(needle)):
+            return None
+        geometry = testbed.scene.geometry
+        guide_mm = lateral_force_N = clamp_mm = None
+        if geometry.guide_z_m is not None:
+            sensors = testbed.sensors
+            gx, gy = sensors["guide_position_mm"]
+            guide_mm = [gx, gy, geometry.guide_z_m / MM]
+            lateral_force_N = sensors["guide_force_N"][1]
+        if geometry.kind == "base_clamped":
+            clamp_mm = [0.0, 0.0, 0.5 * (needle[0, 2] + needle[1, 2])]
+        frame = testbed.ultrasound
+        return (testbed.time_s, testbed.depth_mm, needle, guide_mm, lateral_force_N, None,
+                None if frame is None else frame.probe_z_mm, clamp_mm, None, testbed.bevel_direction)
+
+    def _record_ultrasound(self, testbed, frame) -> None:
+        geometry = testbed.ultrasound_geometry
+        self.log_ultrasound(frame.time_s, frame.image, frame.detected_xy_mm, frame.true_xy_mm,
+                            depth_mm=testbed.depth_mm, pixel_mm=geometry.pixel_mm, centre_mm=geometry.centre_mm)
+
     # ------------------------------------------------------------------ closing
 
     def close(self) -> None:
@@ -375,13 +493,17 @@ class NeedleRecorder:
             return
         self._closed = True
         try:
-            if self._pending is not None:
-                self._write_frame(*self._pending)
-            self._flush_frames()
             self._flush_scalars()
+            pending, self._pending = self._pending, None
+            args = None if pending is None else pending()
+            if args is not None:
+                self._write_frame(*args)
         finally:
-            self._rec.flush()
-            self._rec.disconnect()
+            try:
+                self._flush_frames()
+            finally:
+                self._rec.flush()
+                self._rec.disconnect()
 
     def __enter__(self) -> Self:
         return self
@@ -523,3 +645,27 @@ def record_run(result, scenario, path: str | Path, *, scene_rate_hz: float = 20.
                                clamp_mm=[0.0, 0.0, 0.0] if base_clamped else None)
             frames += 1
     return {"frames": frames, "replayed": replayed, "path": Path(path)}
+
+
+def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
+    """Add a sim-engine result's lockstep model curves to ``recorder`` (attached to the run's testbed).
+
+    Every model tip series of ``result.series`` (``model_tip_mm``, ``model<k>_estimate_tip_mm``, any
+    ``<name>_tip_mm``) becomes ``plots/tip_mm/<name>`` (``model``, ``model5``, ...) and its error to the
+    sampled truth ``series["tip_mm"]``, ``plots/tip_error_mm/<name>`` [mm], at the model steps:
+    ``sim_time`` = ``series["time_s"]`` (the physics step at which the sample was taken, at most one
+    step after the depth was reached) and ``depth_mm``. The truth itself is already plotted at every
+    physics step by :meth:`NeedleRecorder.attach`. Returns ``{series key: plot}``.
+    """
+    series = {key: np.asarray(value, dtype=float) for key, value in result.series.items()}
+    for key in ("depth_mm", "time_s", "tip_mm"):
+        if key not in series:
+            raise ValueError(f"result must be a sim-engine result with a {key!r} series, got keys {sorted(series)}")
+    plots = {key: plot for key, plot in _plot_keys(series).items()
+             if plot.startswith("tip_mm/") and plot != "tip_mm/truth"}
+    values = {}
+    for key, plot in plots.items():
+        values[plot] = series[key]
+        values[f"tip_error_mm/{plot.split('/')[1]}"] = series[key] - series["tip_mm"]
+    recorder.log_series(series["time_s"], series["depth_mm"], values)
+    return plots

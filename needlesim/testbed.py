@@ -93,8 +93,8 @@ benchmarks/bench_testbed.py for the figures.
 Hooks for other layers: :meth:`Testbed.polyline_m` (vertex positions), :attr:`Testbed.sensors` (true
 resultants, before noise), :attr:`Testbed.measurements` (the sensor readings), :attr:`Testbed.loads`,
 :attr:`Testbed.rng` (seeded by :meth:`Testbed.reset`, free for the caller),
-:attr:`Testbed.guide_force_feedback` (what the guide PID sees) and :attr:`Testbed.on_frame` (called
-with every new ultrasound frame).
+:attr:`Testbed.guide_force_feedback` (what the guide PID sees), :attr:`Testbed.on_frame` (called
+with every new ultrasound frame) and :attr:`Testbed.on_step` (called after every physics step).
 """
 
 from __future__ import annotations
@@ -271,6 +271,9 @@ class Testbed:
         reading); None: the true guide force."""
         self.on_frame: Callable[[UltrasoundFrame], None] | None = None
         """Optional hook, called with every new :class:`UltrasoundFrame`."""
+        self.on_step: Callable[[Testbed], None] | None = None
+        """Optional hook, called with the testbed at the end of every physics step (after the
+        sensors and any ultrasound frame of that step)."""
         self.probe_offset_mm = PROBE_OFFSET_MM
         self._build_sensors(scenario, bool(ultrasound))
         self._prepare_indices()
@@ -637,7 +640,7 @@ class Testbed:
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps (each ``timestep_s``): controls, springs, ``mj_step``, then
-        one sample of each force sensor and, when due, an ultrasound frame."""
+        one sample of each force sensor, when due an ultrasound frame, and :attr:`on_step`."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         m, d = self.model, self.data
@@ -653,6 +656,8 @@ class Testbed:
             self._measure_sensors()
             if imaging and d.time >= self._frame_count * self._frame_period - 1e-9:
                 self._ultrasound_frame()
+            if self.on_step is not None:
+                self.on_step(self)
 
     def run(self, until_depth_mm: float | None = None) -> RunRecord:
         """Insert at the scenario speed with the scenario's own steering (lateral guide force

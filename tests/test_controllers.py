@@ -42,7 +42,7 @@ def episode(env, controller, seed=0, info_filter=None):
     ("needlesim/NeedleSteering-v0", "ch6/control4", 4, 3),
 ])
 def test_bang_bang_pi_reproduces_section_6_4(env_id, scenario, table_row, thesis_rotations):
-    env = gymnasium.make(env_id, scenario=scenario, sensor_noise=False).unwrapped
+    env = gymnasium.make(env_id, engine="model", scenario=scenario, sensor_noise=False).unwrapped
     final, _ = episode(env, BangBangPI())
     s = load_scenario(scenario)
     reference = simulate_control(
@@ -57,7 +57,7 @@ def test_bang_bang_pi_reproduces_section_6_4(env_id, scenario, table_row, thesis
 
 
 def test_controllers_use_observations_only():
-    env = gymnasium.make("needlesim/NeedleSteering-v0", randomize=True).unwrapped
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", randomize=True).unwrapped
     for name in ("bangbang", "mpc"):
         _, with_truth = episode(env, make_controller(name), seed=2)
         _, without = episode(env, make_controller(name), seed=2, info_filter=True)
@@ -65,7 +65,7 @@ def test_controllers_use_observations_only():
 
 
 def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
-    env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", scenario="ch6/scenario1",
+    env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", engine="model", scenario="ch6/scenario1",
                          sensor_noise=False).unwrapped
     steered, actions = episode(env, make_controller("planned"))
     free, _ = episode(env, make_controller("none"))
@@ -75,7 +75,7 @@ def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
 
 
 def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():
-    env = gymnasium.make("needlesim/NeedleSteering-v0", randomize=True).unwrapped
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", randomize=True).unwrapped
     mpc_rotations, bang_rotations = 0, 0
     for seed in range(4):
         mpc, _ = episode(env, ModelPredictive(), seed)
@@ -89,23 +89,60 @@ def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():
 
 
 def test_mpc_respects_its_rotation_budget():
-    env = gymnasium.make("needlesim/NeedleSteeringRotation-v0").unwrapped
+    env = gymnasium.make("needlesim/NeedleSteeringRotation-v0", engine="model").unwrapped
     final, _ = episode(env, ModelPredictive(rotation_budget=1), seed=0)
     assert final["rotations"] <= 1
 
 
 def test_evaluate_table_is_reproducible_and_checks_its_arguments():
-    first = evaluate("bangbang", episodes=2, seed=5, workers=1, verbose=False)
-    again = run_episode("bangbang", 6, "needlesim/NeedleSteering-v0", {"randomize": True}, {})
+    first = evaluate("bangbang", episodes=2, seed=5, workers=1, verbose=False, env_engine="model")
+    again = run_episode("bangbang", 6, "needlesim/NeedleSteering-v0", {"randomize": True, "engine": "model"}, {})
     assert first.rows[1] == again
     assert set(METRICS) <= set(first.mean) and "rotations" in first.table()
     assert first.mean["rotations"] == np.mean([row["rotations"] for row in first.rows])
     for kwargs, name in (({"controller_name": "pid"}, "controller_name"),
                          ({"controller_name": "mpc", "episodes": 0}, "episodes"),
-                         ({"controller_name": "mpc", "workers": 0}, "workers")):
+                         ({"controller_name": "mpc", "workers": 0}, "workers"),
+                         ({"controller_name": "mpc", "engine": "dask"}, "engine")):
         with pytest.raises(ValueError, match=name):
             evaluate(**kwargs, verbose=False)
     with pytest.raises(ValueError, match="controller"):
         make_controller("pid")
     with pytest.raises(ValueError, match="rotation_budget"):
         ModelPredictive(rotation_budget=-1)
+
+
+SHORT_SIM = {"scenario": load_scenario("ch6/control4", overrides={"insertion.depth_mm": 30.0}),
+             "testbed_options": {"n_segments": 20}}
+"""A 30 mm insertion on the sim engine at 20 segments (about 0.1 s per episode)."""
+
+
+def test_baselines_run_on_the_sim_engine_from_its_observations():
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="sim", sensor_noise=False,
+                         **SHORT_SIM).unwrapped
+    free, _ = episode(env, make_controller("none"))
+    steered, actions = episode(env, BangBangPI())
+    # the PI pushes toward -y against the bevel's +y drift, and the tip ends closer to the line
+    assert np.all(actions[5:, 0] <= 0.0) and abs(steered["tip_final_mm"]) < abs(free["tip_final_mm"])
+
+
+def test_evaluate_on_ray_gives_the_local_rows():
+    ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install needlesim[ray]); "
+                                            "CI installs only .[test]")
+    local = evaluate("bangbang", episodes=2, seed=3, workers=1, verbose=False, env_engine="sim",
+                     **SHORT_SIM)
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        remote = evaluate("bangbang", episodes=2, seed=3, engine="ray", verbose=False,
+                          env_engine="sim", **SHORT_SIM)
+        assert ray.is_initialized()                  # a caller's instance is left running
+    finally:
+        ray.shutdown()
+    assert remote.rows == local.rows and remote.seeds == (3, 4)
+
+
+def test_evaluate_on_ray_without_ray_says_how_to_install_it(monkeypatch):
+    import sys
+    monkeypatch.setitem(sys.modules, "ray", None)       # import ray now raises ImportError
+    with pytest.raises(RuntimeError, match=r"engine 'ray' needs `pip install needlesim\[ray\]`"):
+        evaluate("none", episodes=1, engine="ray", verbose=False, env_engine="sim", **SHORT_SIM)

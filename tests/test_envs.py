@@ -42,7 +42,7 @@ def rollout(env, seed, actions_seed=0, options=None):
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
 def test_check_env_passes_for_every_variant(env_id, tmp_path):
-    env = gymnasium.make(env_id, rerun_path=tmp_path / "check.rrd")
+    env = gymnasium.make(env_id, engine="model", rerun_path=tmp_path / "check.rrd")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*(infinity|symmetric and normalized).*")
         check_env(env.unwrapped)
@@ -50,7 +50,7 @@ def test_check_env_passes_for_every_variant(env_id, tmp_path):
 
 
 def test_reward_is_the_sum_of_the_info_terms_and_the_area_comes_at_the_end():
-    env = gymnasium.make("needlesim/NeedleSteering-v0", randomize=True).unwrapped
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", randomize=True).unwrapped
     _, rewards, infos = rollout(env, seed=3)
     for reward, info in zip(rewards, infos[1:]):
         terms = [info[name] for name in REWARD_TERMS]
@@ -61,7 +61,7 @@ def test_reward_is_the_sum_of_the_info_terms_and_the_area_comes_at_the_end():
 
 
 def test_same_seed_same_episode_bit_for_bit_and_another_seed_differs():
-    env = gymnasium.make("needlesim/NeedleSteering-v0", randomize=True).unwrapped
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", randomize=True).unwrapped
     obs_a, rew_a, info_a = rollout(env, seed=7)
     obs_b, rew_b, info_b = rollout(env, seed=7)
     assert np.array_equal(obs_a, obs_b) and np.array_equal(rew_a, rew_b)
@@ -72,7 +72,7 @@ def test_same_seed_same_episode_bit_for_bit_and_another_seed_differs():
 
 def test_unsteered_episode_matches_the_vectorised_model_and_ends_exactly_at_the_final_depth():
     # 0.07 s at 5 mm/s: 0.35 mm steps, 135 / 0.35 is not an integer, so the last step is shorter
-    env = NeedleSteeringEnv("ch6/scenario1", control_period_s=0.07, sensor_noise=False)
+    env = NeedleSteeringEnv("ch6/scenario1", engine="model", control_period_s=0.07, sensor_noise=False)
     scenario = load_scenario("ch6/scenario1")
     obs, info = env.reset(seed=0)
     depths = insertion_depths(140.0, 0.35, 5.0)
@@ -98,7 +98,7 @@ def test_unsteered_episode_matches_the_vectorised_model_and_ends_exactly_at_the_
 
 
 def test_ultrasound_tip_is_noisy_quantised_and_held_between_frames():
-    env = NeedleSteeringEnv(control_period_s=0.1)
+    env = NeedleSteeringEnv(engine="model", control_period_s=0.1)
     obs, _ = env.reset(seed=1)
     errors = []
     for _ in range(250):
@@ -108,7 +108,7 @@ def test_ultrasound_tip_is_noisy_quantised_and_held_between_frames():
     # frames at the step ends (0.1 s is two 20 Hz frames): noise 0.03 mm plus rounding 0.064^2/12
     assert np.std(errors) == pytest.approx(math.sqrt(0.03**2 + 0.064**2 / 12), rel=0.2)
     assert abs(np.mean(errors)) < 0.01
-    fast = NeedleSteeringEnv(control_period_s=0.02)
+    fast = NeedleSteeringEnv(engine="model", control_period_s=0.02)
     obs, _ = fast.reset(seed=1)
     tips, ages = [], []
     for _ in range(50):
@@ -120,7 +120,7 @@ def test_ultrasound_tip_is_noisy_quantised_and_held_between_frames():
 
 
 def test_rotation_request_is_edge_triggered():
-    env = NeedleSteeringEnv(sensor_noise=False)
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False)
     env.reset(seed=0)
     rotations = []
     for request in [0, 1, 1, 1, 0, 1, 0, 0]:
@@ -133,8 +133,8 @@ def test_rotation_request_is_edge_triggered():
 
 
 def test_invalid_actions_raise_or_are_clipped_without_touching_the_state():
-    env = NeedleSteeringEnv(sensor_noise=False)
-    twin = NeedleSteeringEnv(sensor_noise=False)
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False)
+    twin = NeedleSteeringEnv(engine="model", sensor_noise=False)
     env.reset(seed=0), twin.reset(seed=0)
     for bad, match in (([math.nan, 0.0], "finite"), ([0.0, math.inf], "finite"), ([1.0], "shape"),
                        ("left", "shape")):
@@ -147,7 +147,7 @@ def test_invalid_actions_raise_or_are_clipped_without_touching_the_state():
 
 
 def test_randomization_draws_within_the_documented_ranges_and_options_fix_values():
-    env = NeedleSteeringEnv(randomize=True)
+    env = NeedleSteeringEnv(engine="model", randomize=True)
     r = Randomization()
     counts = set()
     for seed in range(40):
@@ -176,7 +176,7 @@ def test_stiffer_randomized_tissue_deflects_less():
     # physics sanity of the randomized parameters: the unsteered final tip falls with K
     final = []
     for k in (10.0, 25.0):
-        env = NeedleSteeringEnv(sensor_noise=False)
+        env = NeedleSteeringEnv(engine="model", sensor_noise=False)
         env.reset(seed=0, options={"layers": [(0.0, k)]})
         done = False
         while not done:
@@ -186,19 +186,19 @@ def test_stiffer_randomized_tissue_deflects_less():
 
 
 def test_rendering_and_engine_errors(tmp_path):
-    env = NeedleSteeringEnv(render_mode="rgb_array")
+    env = NeedleSteeringEnv(engine="model", render_mode="rgb_array")
     env.reset(seed=0)
     image = env.render()
     assert image.dtype == np.uint8 and image.shape == (240, 480, 3)
-    recorded = NeedleSteeringEnv(render_mode="rerun", rerun_path=tmp_path / "run.rrd")
+    recorded = NeedleSteeringEnv(engine="model", render_mode="rerun", rerun_path=tmp_path / "run.rrd")
     recorded.reset(seed=0)
     for _ in range(5):
         recorded.step(np.zeros(2, np.float32))
     assert recorded.render() is None
     recorded.close()
     assert (tmp_path / "run.rrd").stat().st_size > 0
-    with pytest.raises(NotImplementedError, match="engine='sim' needs the MuJoCo testbed"):
-        gymnasium.make("needlesim/NeedleSteering-v0", engine="sim")
+    with pytest.raises(ValueError, match="testbed_options"):
+        gymnasium.make("needlesim/NeedleSteering-v0", engine="model", testbed_options={"n_segments": 20})
 
 
 @pytest.mark.parametrize("kwargs, name", [
@@ -210,11 +210,12 @@ def test_rendering_and_engine_errors(tmp_path):
 ])
 def test_invalid_constructor_arguments_name_the_argument(kwargs, name):
     with pytest.raises(ValueError, match=name):
-        NeedleSteeringEnv(**kwargs)
+        NeedleSteeringEnv(**{"engine": "model", **kwargs})
 
 
 def test_vector_env_steps_both_workers_alike():
-    envs = gymnasium.make_vec("needlesim/NeedleSteering-v0", num_envs=2, vectorization_mode="sync")
+    envs = gymnasium.make_vec("needlesim/NeedleSteering-v0", num_envs=2, vectorization_mode="sync",
+                                engine="model")
     obs, _ = envs.reset(seed=[0, 0])
     assert np.array_equal(obs[0], obs[1])
     obs, reward, *_ = envs.step(np.zeros((2, 2), np.float32))
@@ -225,7 +226,7 @@ def test_vector_env_steps_both_workers_alike():
 def test_applied_bevel_sign_follows_the_ramped_profile():
     # reference: profiles.bevel_sign over all rotation depths (the env passes only the ramping ones)
     from needlesim.models.profiles import bevel_sign
-    env = NeedleSteeringEnv(sensor_noise=False)            # 15 mm ramp
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False)            # 15 mm ramp
     obs, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
     depths, signs, rotations = [], [], []
@@ -239,3 +240,142 @@ def test_applied_bevel_sign_follows_the_ramped_profile():
             break
     assert len(rotations) > 20
     np.testing.assert_allclose(signs, bevel_sign(np.array(depths), rotations, 15.0), atol=1e-12)
+
+
+# ------------------------------------------------------------------ engine="sim" (MuJoCo testbed)
+# Short insertions keep these fast: 30 mm at 20 segments (about 0.1 s of CPU per episode).
+SIM_DEPTH_MM = 30.0
+SIM_OPTIONS = {"n_segments": 20}
+
+
+def sim_scenario(**overrides):
+    return load_scenario("ch6/control4", overrides={"insertion.depth_mm": SIM_DEPTH_MM, **overrides})
+
+
+def sim_env(env_id="needlesim/NeedleSteering-v0", **kwargs):
+    kwargs.setdefault("scenario", sim_scenario())
+    kwargs.setdefault("testbed_options", SIM_OPTIONS)
+    return gymnasium.make(env_id, engine="sim", **kwargs).unwrapped
+
+
+def test_default_engine_is_the_sim():
+    assert NeedleSteeringEnv(sim_scenario(), testbed_options=SIM_OPTIONS).engine == "sim"
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_sim_check_env_passes_for_every_variant(env_id):
+    env = sim_env(env_id)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*(infinity|symmetric and normalized).*")
+        check_env(env)
+
+
+def test_sim_reward_is_the_sum_of_the_info_terms():
+    env = sim_env(randomize=True)
+    _, rewards, infos = rollout(env, seed=3)
+    for reward, info in zip(rewards, infos[1:]):
+        terms = [info[name] for name in REWARD_TERMS]
+        assert reward == terms[0] + terms[1] + terms[2] + terms[3]
+    assert all(info["reward_area"] == 0.0 for info in infos[1:-1])
+    assert infos[-1]["reward_area"] == -infos[-1]["final"]["area_mm2"] < 0.0
+    assert sum(info["reward_rotation"] for info in infos[1:]) == -10.0 * infos[-1]["final"]["rotations"]
+
+
+def test_sim_same_seed_same_episode_bit_for_bit_reused_or_rebuilt_testbed():
+    env = sim_env(randomize=True)
+    obs_a, rew_a, info_a = rollout(env, seed=7)
+    rollout(env, seed=8)                                   # another tissue: the testbed is rebuilt
+    obs_b, rew_b, info_b = rollout(env, seed=7)
+    fresh = sim_env(randomize=True)
+    obs_c, rew_c, _ = rollout(fresh, seed=7)
+    obs_d, rew_d, _ = rollout(fresh, seed=7)               # same tissue: the testbed is reused
+    for obs, rew in ((obs_b, rew_b), (obs_c, rew_c), (obs_d, rew_d)):
+        assert np.array_equal(obs_a, obs) and np.array_equal(rew_a, rew)
+    assert info_a[0]["tissue"] == info_b[0]["tissue"]
+    obs_e, _, info_e = rollout(env, seed=9)
+    assert info_e[0]["tissue"] != info_a[0]["tissue"] and not np.array_equal(obs_a, obs_e)
+    # noise alone (nominal tissue, same testbed, other seed) changes the readings, not the physics
+    nominal = sim_env()
+    obs_f, _, info_f = rollout(nominal, seed=1)
+    obs_g, _, info_g = rollout(nominal, seed=2)
+    assert not np.array_equal(obs_f[:, TIP], obs_g[:, TIP])
+    assert [i["tip_mm"] for i in info_f] == [i["tip_mm"] for i in info_g]
+
+
+def test_sim_episode_has_the_nominal_steps_and_ends_at_the_final_depth():
+    env = sim_env(sensor_noise=False)
+    obs, info = env.reset(seed=0)
+    depths = insertion_depths(SIM_DEPTH_MM, 0.5, 5.0)
+    assert np.array_equal(info["step_depths_mm"], depths) and obs[DEPTH] == pytest.approx(5.0, abs=1e-6)
+    steps, done = 0, False
+    while not done:
+        obs, _, done, truncated, info = env.step(np.zeros(2, np.float32))
+        steps += 1
+        assert not truncated and steps <= depths.size
+    assert steps == depths.size
+    assert SIM_DEPTH_MM - 1e-3 <= obs[DEPTH] <= SIM_DEPTH_MM + 1e-3
+    assert env._backend.testbed.depth_mm == obs[DEPTH]
+    assert info["time_s"] >= (SIM_DEPTH_MM - 5.0) / 5.0
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(2, np.float32))
+
+
+@pytest.mark.parametrize("options", [
+    {"layers": [(0.0, 10.0)], "template_to_tissue_mm": 30.0, "tip_force_N": 0.4},
+    {"layers": [(0.0, 25.0), (15.0, 12.0)], "template_to_tissue_mm": 42.0, "tip_force_N": 0.25},
+])
+def test_sim_applies_the_episode_tissue_and_bench(options):
+    # reference: the Chapter 6 energy model's vectorised replay with the same tissue and bench; the
+    # two cases' model tips differ by 0.26 mm, so a testbed that kept the nominal tissue fails one
+    env = sim_env(sensor_noise=False)
+    _, info = env.reset(seed=0, options=options)
+    tissue = info["tissue"]
+    done = False
+    while not done:
+        *_, done, _, step_info = env.step(np.zeros(2, np.float32))
+    depths = insertion_depths(SIM_DEPTH_MM, 0.5, 5.0)
+    reference = simulate_insertion(depths, 0.0, tissue["tip_force_N"],
+                                   tissue_mm=tissue["template_to_tissue_mm"], guide_mm=tissue["guide_mm"],
+                                   layers=[tuple(layer) for layer in tissue["layers"]],
+                                   EI_Nm2=env.scenario.needle.EI_Nm2, pre_insertion_mm=5.0)
+    # 20 segments: the testbed's discretisation (tests/test_testbed.py) leaves about 0.08 mm here
+    assert step_info["final"]["tip_final_mm"] == pytest.approx(reference.tip_mm[-1], abs=0.12)
+    testbed_scenario = env._backend.testbed.scenario
+    assert testbed_scenario.setup.template_to_tissue_mm == options["template_to_tissue_mm"]
+    assert testbed_scenario.setup.guide_to_tissue_mm == pytest.approx(9.0)
+
+
+def test_sim_observations_are_the_testbed_sensors():
+    # 2.5 mm ramp: the rotation servo turns 180 degrees in 0.5 s (five steps)
+    env = sim_env(scenario=sim_scenario(**{"steering.rotation_ramp_mm": 2.5}), sensor_noise=False)
+    obs, _ = env.reset(seed=0)
+    rotations, bevel, truth_bevel = OBSERVATIONS.index("rotations"), OBSERVATIONS.index("bevel_sign"), []
+    for k in range(20):
+        obs, _, _, _, info = env.step(np.array([-2.0, float(k == 8)], np.float32))
+        truth_bevel.append(info["bevel_sign"])
+        # no noise: the guide sensor reads the true contact force; the ultrasound frame is held
+        assert obs[OBSERVATIONS.index("guide_force_N")] == info["lateral_force_N"]
+        assert 0.0 <= obs[AGE] < 0.05 + 1e-9
+        assert abs(obs[TIP] - info["tip_mm"]) < 0.15         # tracker plane 1 mm behind the tip
+        if k == 7:
+            assert obs[bevel] == 1.0 and obs[rotations] == 0
+            assert info["lateral_force_N"] == pytest.approx(-2.0, abs=0.1)   # PID settled
+        if k == 9:
+            assert -1.0 < obs[bevel] < 1.0 and obs[rotations] == 1         # the encoder is turning
+    assert obs[bevel] == pytest.approx(-1.0, abs=1e-6) and truth_bevel[-1] < -0.99
+    noisy = sim_env()
+    obs, _ = noisy.reset(seed=0)
+    obs, _, _, _, info = noisy.step(np.array([-2.0, 0.0], np.float32))
+    assert obs[OBSERVATIONS.index("guide_force_N")] != info["lateral_force_N"]
+
+
+def test_sim_invalid_arguments_name_the_argument():
+    from needlesim.envs import SensorNoise
+    with pytest.raises(ValueError, match="control_period_s"):
+        sim_env(control_period_s=0.105)
+    with pytest.raises(ValueError, match="sensor_noise"):
+        sim_env(sensor_noise=SensorNoise())
+    with pytest.raises(ValueError, match="testbed_options"):
+        sim_env(testbed_options=[("n_segments", 20)])
+    with pytest.raises(ValueError, match="n_segments"):
+        NeedleSteeringEnv(sim_scenario(), testbed_options={"n_segments": 2}).reset(seed=0)

@@ -249,3 +249,182 @@ def test_cli_record_then_view_without_a_display(tmp_path):
     assert missing.returncode == 2 and missing.stderr.startswith("needlesim: error: FILE")
     sweep = needlesim_cmd("run", "ch6/sensitivity", "--record", "x.rrd", cwd=tmp_path)
     assert sweep.returncode == 2 and "--record" in sweep.stderr
+
+
+# ---------------------------------------------------------------------- the sim engine (MuJoCo testbed)
+
+
+class KeepingRecorder(NeedleRecorder):
+    """Keeps the testbed it is attached to, and puts a frame collector on its on_frame hook before
+    attaching (the recorder must chain it, not replace it)."""
+
+    def attach(self, testbed):
+        self.testbed, self.frames = testbed, []
+        testbed.on_frame = self.frames.append
+        super().attach(testbed)
+
+
+@pytest.fixture(scope="module")
+def sim_insertion(tmp_path_factory):
+    """Table 6.1 scenario 1 on the testbed, shortened to 30 mm, 20 segments."""
+    from needlesim.recording import record_result_series
+
+    folder = tmp_path_factory.mktemp("sim")
+    scenario = needlesim.load_scenario("ch6/scenario1", {"insertion.depth_mm": 30.0})
+    with KeepingRecorder(folder / "sim.rrd") as recorder:
+        result = needlesim.run(scenario, engine="sim", testbed_options={"n_segments": 20}, recorder=recorder)
+        plots = record_result_series(recorder, result)
+    written = write_run(result, folder / "out", scenario.published)
+    return scenario, json.loads((written / "result.json").read_text()), recorder, plots, read_back(folder / "sim.rrd")
+
+
+def test_sim_run_entity_paths(sim_insertion):
+    _, _, _, plots, entities = sim_insertion
+    assert plots == {"model_tip_mm": "tip_mm/model"}
+    for path in ("world/needle", "world/tip_path", "world/tissue/layer_0", "world/template", "world/guide",
+                 "world/probe", "world/bevel", "world/lateral_force", "ultrasound/image", "ultrasound/detected",
+                 "ultrasound/true", "plots/tip_mm/truth", "plots/tip_mm/ultrasound", "plots/tip_mm/model",
+                 "plots/tip_error_mm/model", "plots/base_force_N/measured", "plots/sensor_moment_Nm/measured",
+                 "plots/lateral_force_N/measured", "plots/lateral_force_N/setpoint", "plots/rotation_deg/stage",
+                 "plots/bevel_sign/truth"):
+        assert path in entities, path
+    assert entities["world/template"]["static"] and entities["world/tissue/layer_0"]["static"]
+    assert "world/clamp" not in entities
+
+
+def test_sim_run_truth_per_step_matches_result_json(sim_insertion):
+    scenario, saved, _, _, entities = sim_insertion
+    series = {k: np.array(v) for k, v in saved["series"].items()}
+    truth = entities["plots/tip_mm/truth"]
+    # the state at attach (after reset) and one row per physics step
+    assert len(truth["sim_time_s"]) == saved["metrics"]["physics_steps"] + 1
+    np.testing.assert_allclose(np.diff(truth["sim_time_s"]), scenario_timestep_s(), rtol=1e-6)
+    # the runner samples the truth by linear interpolation between the physics steps around each depth;
+    # the depth timeline holds whole micrometres, so each end of a step may be off by 0.5 um in depth
+    # (each sample's tolerance: that step's slope times 1 um)
+    depth, tip = truth["depth_um"] / 1000.0, scalars(truth)
+    step = np.clip(np.searchsorted(depth, series["depth_mm"]), 1, depth.size - 1)
+    slope = np.abs((tip[step] - tip[step - 1]) / np.maximum(depth[step] - depth[step - 1], 1e-3))
+    error = np.abs(np.interp(series["depth_mm"], depth, tip) - series["tip_mm"])
+    assert np.all(error <= 1e-3 * slope + 1e-9), (error, 1e-3 * slope)
+    assert np.max(error) < 1e-4
+    model = entities["plots/tip_mm/model"]
+    np.testing.assert_array_equal(scalars(model), series["model_tip_mm"])
+    np.testing.assert_allclose(model["sim_time_s"], series["time_s"], atol=1e-9)
+    np.testing.assert_array_equal(model["depth_um"], np.round(series["depth_mm"] * 1000).astype(int))
+    np.testing.assert_allclose(scalars(entities["plots/tip_error_mm/model"]), series["model_tip_mm"] - series["tip_mm"],
+                               atol=1e-12)
+    # before any rotation the bevel pushes along +y (conventions), normal to the tip: the final arrow
+    # (10 mm) is normal to the last segment of result.json's final shape
+    np.testing.assert_allclose(scalars(entities["plots/bevel_sign/truth"]), 1.0, atol=1e-3)
+    arrow = np.array(entities["world/bevel"]["Arrows3D:vectors"][-1][0])
+    z, u = (np.array(saved["final_shape"][key][-2:]) for key in ("z_mm", "u_mm"))
+    tangent = np.array([0.0, u[1] - u[0], z[1] - z[0]]) / np.hypot(u[1] - u[0], z[1] - z[0])
+    assert np.linalg.norm(arrow) == pytest.approx(10.0, rel=1e-5)
+    assert arrow[0] == pytest.approx(0.0, abs=1e-4) and arrow[1] > 9.9
+    assert arrow @ tangent == pytest.approx(0.0, abs=1e-3)
+
+
+def scenario_timestep_s():
+    from needlesim.scene import DEFAULT_TIMESTEP_S
+
+    return DEFAULT_TIMESTEP_S
+
+
+def test_sim_run_final_needle_and_guide(sim_insertion):
+    scenario, saved, recorder, _, entities = sim_insertion
+    last = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
+    inside = last[:, 2] >= 0.0                  # template bench: world z = 0 is the template face (scene)
+    np.testing.assert_allclose(last[inside, 2], saved["final_shape"]["z_mm"], atol=1e-4)
+    np.testing.assert_allclose(last[inside, 1], saved["final_shape"]["u_mm"], atol=1e-4)
+    assert entities["world/needle"]["sim_time_s"][-1] == pytest.approx(saved["series"]["time_s"][-1])
+    guide = np.array(entities["world/guide"]["Boxes3D:centers"][-1][0])
+    assert guide[2] == pytest.approx(scenario.setup.template_to_tissue_mm - scenario.setup.guide_to_tissue_mm)
+    probe = np.array(entities["world/probe"]["Boxes3D:centers"][-1][0])
+    assert probe[2] == pytest.approx(recorder.testbed.ultrasound.probe_z_mm, abs=1e-4)
+
+
+def test_sim_run_records_every_ultrasound_frame(sim_insertion):
+    _, _, recorder, _, entities = sim_insertion
+    testbed, frames = recorder.testbed, recorder.frames
+    count = testbed.ultrasound.frame + 1                      # frames 0..k since the reset
+    image = entities["ultrasound/image"]
+    assert len(image["sim_time_s"]) == count == len(frames) + 1  # frame 0 came before the hooks
+    np.testing.assert_allclose(image["sim_time_s"][1:], [f.time_s for f in frames], atol=1e-9)
+    geometry = testbed.ultrasound_geometry
+    rows, cols = geometry.shape_px
+    p = geometry.pixel_mm
+    true_points = entities["ultrasound/true"]["Points2D:positions"][1:]
+    detected_points = entities["ultrasound/detected"]["Points2D:positions"][1:]
+    for frame, true_point, detected_point in zip(frames, true_points, detected_points):
+        for xy, point in ((frame.true_xy_mm, true_point), (frame.detected_xy_mm, detected_point)):
+            if xy is None:
+                assert point == []
+            else:       # row = x / p + (R - 1) / 2, col = y / p + (C - 1) / 2 (image centred on the axis)
+                assert point[0] == pytest.approx([xy[1] / p + (cols - 1) / 2, xy[0] / p + (rows - 1) / 2], abs=1e-3)
+    blob = np.frombuffer(bytes(image["Image:buffer"][-1][0]), dtype=np.uint8).reshape(rows, cols)
+    assert np.abs(blob.astype(int) - np.round(frames[-1].image * 255.0)).max() <= 1
+
+
+def test_ctrl_c_mid_sim_run_leaves_a_readable_recording(tmp_path):
+    from needlesim.testbed import Testbed
+
+    testbed = Testbed(needlesim.load_scenario("ch6/scenario3"), n_segments=20)
+
+    def interrupt(bench):
+        if bench.data.time >= 0.6 - 1e-9:
+            raise KeyboardInterrupt
+
+    testbed.on_step = interrupt                   # an existing hook: the recorder chains it
+    path = tmp_path / "interrupted.rrd"
+    with pytest.raises(KeyboardInterrupt), NeedleRecorder(path) as recorder:
+        recorder.attach(testbed)
+        testbed.run()
+    entities = read_back(path)
+    truth = entities["plots/tip_mm/truth"]
+    assert len(truth["sim_time_s"]) == 61                     # the reset state and 60 steps of 10 ms
+    assert scalars(truth)[-1] == pytest.approx(testbed.tip_mm)
+    needle = entities["world/needle"]
+    # 20 Hz frames at 0, 0.05, ..., 0.55 s and the newest state (0.6 s), drawn on close
+    assert len(needle["sim_time_s"]) == 13 and needle["sim_time_s"][-1] == pytest.approx(0.6)
+    np.testing.assert_allclose(np.array(needle["LineStrips3D:strips"][-1][0]), testbed.polyline_m() * 1e3, atol=1e-4)
+    assert len(entities["ultrasound/image"]["sim_time_s"]) == testbed.ultrasound.frame + 1
+
+
+def test_attach_rejects_a_non_testbed(tmp_path):
+    with NeedleRecorder(tmp_path / "x.rrd") as recorder, pytest.raises(ValueError, match="^testbed"):
+        recorder.attach(object())
+    from needlesim.recording import record_result_series
+
+    with NeedleRecorder(tmp_path / "y.rrd") as recorder, pytest.raises(ValueError, match="^result"):
+        record_result_series(recorder, needlesim.run("ch6/control1", overrides={"insertion.depth_mm": 20.0}))
+
+
+def test_cli_sim_record_and_ctrl_c(tmp_path):
+    import signal
+    import time
+
+    ran = needlesim_cmd("run", "ch6/scenario1", "--engine", "sim", "--set", "insertion.depth_mm=20",
+                        "--out", "res", "--record", "sim.rrd", cwd=tmp_path)
+    assert ran.returncode == 0, ran.stderr
+    saved = json.loads((tmp_path / "res" / "result.json").read_text())
+    entities = read_back(tmp_path / "sim.rrd")
+    assert len(entities["plots/tip_mm/truth"]["sim_time_s"]) == saved["metrics"]["physics_steps"] + 1
+    np.testing.assert_array_equal(scalars(entities["plots/tip_mm/model"]), saved["series"]["model_tip_mm"])
+    # Ctrl-C (SIGINT) in the middle of a 140 mm run: exit 130, no result, a readable partial recording
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    process = subprocess.Popen([sys.executable, "-m", "needlesim", "run", "ch6/scenario3", "--engine", "sim",
+                                "--out", "cut", "--record", "cut.rrd"], cwd=tmp_path, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def written_mb():
+        return (tmp_path / "cut.rrd").stat().st_size / 1e6 if (tmp_path / "cut.rrd").exists() else 0.0
+
+    deadline = time.monotonic() + 60    # the first 64 ultrasound frames (4 MB) mean the run is under way
+    while written_mb() < 1.0 and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.02)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert not (tmp_path / "cut").exists()
+    truth = read_back(tmp_path / "cut.rrd")["plots/tip_mm/truth"]
+    assert 0 < len(truth["sim_time_s"]) < 2719

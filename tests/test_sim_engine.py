@@ -9,6 +9,7 @@ than 4 better than 3).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -93,8 +94,9 @@ def test_tissue_variation_has_the_stated_spread():
 
 
 def test_sim_engine_errors_are_clear():
-    with pytest.raises(ScenarioError, match="no sim-engine runner.*available: estimation, insertion"):
-        needlesim.run("ch6/control1", engine="sim")
+    sweep_only = dataclasses.replace(load_scenario("ch6/scenario1"), experiment="sensitivity")
+    with pytest.raises(ScenarioError, match="no sim-engine runner.*available: .*control.*estimation"):
+        needlesim.run(sweep_only, engine="sim")
     with pytest.raises(ScenarioError, match="^runs"):
         needlesim.run("ch6/scenario1", engine="sim", runs=0)
     with pytest.raises(ScenarioError, match="engine 'sim'"):
@@ -111,3 +113,105 @@ def test_invalid_sample_depths_name_the_argument():
         run_sampled(testbed, [10.0, 9.0])
     with pytest.raises(ValueError, match="^depth_mm"):
         run_sampled(testbed, [np.nan])
+
+
+# ---------------------------------------------------------------- Chapter 8 on the sim engine
+
+K_REF_SAMPLE_1_KPA = 16.23
+"""Thesis Section 8.4.2: K_REF of tissue sample 1 (indentation), the scenario's stiffness."""
+
+
+def test_stiffness_identified_on_the_testbed_within_10_percent():
+    """Issue 5 CI check: K identified from the measured guide force, the guide stage and the
+    detected ultrasound shape at d_K = 30 mm is within 10 % of the simulation's K (the "beam"
+    shape model); the thesis's polynomials are reported too and fall low at this depth, as the
+    thesis's own Table 8.1 does (14.0 kPa against K_REF 16.23)."""
+    result = needlesim.run("ch8/identification-30mm", engine="sim")
+    metrics = result.metrics
+    assert metrics["true_stiffness_kPa"] == K_REF_SAMPLE_1_KPA
+    assert metrics["stiffness_kPa"] == pytest.approx(K_REF_SAMPLE_1_KPA, rel=0.10)
+    assert metrics["stiffness_kPa"] == metrics["stiffness_kPa_by_shape_model"]["beam"]
+    assert metrics["stiffness_kPa_by_shape_model"]["thesis"] < metrics["stiffness_kPa"]
+    assert metrics["scan_samples"] >= 25  # one detected frame per mm of the 30 mm in tissue
+    # the guide pushes along -x (perpendicular to the bevel plane): force and displacement agree
+    assert metrics["guide_force_N"] < 0 and -1.2 < metrics["measured_guide_displacement_mm"] < -0.8
+    assert {row["quantity"] for row in result.comparison} == {"stiffness_kPa"}
+
+
+def test_prediction_on_the_testbed_follows_the_true_tip():
+    """Table 8.2 setup (d_K = 30 mm, d_s = 50 mm): F_t identified on the ultrasound tip is within
+    10 % of the simulation's, and the prediction beyond d_s stays within 0.5 mm (MAE) of the
+    testbed's true tip, whose deflection grows to several mm."""
+    result = needlesim.run("ch8/prediction-50mm", engine="sim", testbed_options={"n_segments": 40})
+    metrics = result.metrics
+    assert metrics["tip_force_N"] == pytest.approx(metrics["true_tip_force_N"], rel=0.10)
+    assert metrics["tip_mm_at"]["140"] > 5.0
+    assert metrics["prediction_mae_mm"] < 0.5
+    assert abs(metrics["predicted_tip_mm_at"]["140"] - metrics["tip_mm_at"]["140"]) < 1.0
+    ultrasound = np.asarray(result.series["ultrasound_tip_mm"])
+    assert not np.allclose(ultrasound, result.series["tip_mm"], atol=1e-3)  # a measurement, not the truth
+    assert {"predicted_tip_mm_at.140", "tip_mm_at.140"} <= {row["quantity"] for row in result.comparison}
+
+
+# ---------------------------------------------------------------- Section 6.4 on the sim engine
+
+def test_control_closes_the_loop_on_the_simulated_ultrasound():
+    """Table 6.3 control scenario 4 (bang-bang rotation and PI lateral force): on the testbed, fed
+    by the detected ultrasound tip, three rotations bring the tip below 1 mm at 140 mm, as the
+    thesis reports; the unsteered needle (control scenario 1) ends at more than 10 mm."""
+    result = needlesim.run("ch6/control4", engine="sim")
+    metrics = result.metrics
+    assert metrics["rotations"] == 3  # Section 6.4: three rotations
+    assert abs(metrics["tip_mm_at"]["140"]) < 1.0
+    assert metrics["max_abs_tip_mm"] < 1.5
+    assert 1.0 < metrics["peak_abs_force_N"] <= 10.0  # the PI acts, within the saturation
+    ultrasound = np.asarray(result.series["ultrasound_tip_mm"])
+    tip = np.asarray(result.series["tip_mm"])
+    assert np.max(np.abs(ultrasound - tip)) < 0.3 and not np.allclose(ultrasound, tip, atol=1e-3)
+    sign = np.asarray(result.series["bevel_sign"])
+    assert sign[0] == pytest.approx(1.0) and sign[-1] < 0  # odd number of turns (the last still turning)
+    unsteered = needlesim.run("ch6/control1", engine="sim", testbed_options=COARSE)
+    assert unsteered.metrics["rotations"] == 0 and unsteered.metrics["tip_mm_at"]["140"] > 10.0
+
+
+# ---------------------------------------------------------------- Chapter 7 on the sim engine
+
+def test_planned_steering_on_the_testbed_reduces_the_deflection():
+    """Section 7.2: the plan flown on the testbed with the inverse model on the ultrasound tip
+    reduces the final deflection against an unsteered run of the same tissue by about the thesis's
+    80 % (here > 60 %) and tracks the plan within the thesis's 2 mm; the model plan and its
+    safety criteria are used (the force is removed, at the latest beyond d_l2 = 100 mm)."""
+    result = needlesim.run("ch7/steering", engine="sim")
+    metrics = result.metrics
+    assert metrics["unsteered_tip_final_mm"] > 8.0
+    assert metrics["reduction_pct"] > 60.0
+    tip = np.asarray(result.series["tip_mm"])
+    assert metrics["reduction_pct"] == pytest.approx(100 * (1 - abs(tip[-1]) / metrics["unsteered_tip_final_mm"]))
+    assert metrics["max_tracking_error_mm"] < 2.0
+    assert metrics["force_removed_because"] in ("max_force", "max_force_change", "release_depth")
+    assert metrics["force_removed_at_mm"] <= 101.0
+    command = np.asarray(result.series["lateral_force_command_N"])
+    depth = np.asarray(result.series["depth_mm"])
+    assert np.all(command[depth >= metrics["force_removed_at_mm"]] == 0.0)
+    assert np.max(np.abs(np.diff(command[depth < metrics["force_removed_at_mm"]]))) <= 4.0
+
+
+# ---------------------------------------------------------------- Chapter 5 final shape by ultrasound
+
+def test_scan_back_measures_the_final_shape_with_the_ultrasound():
+    """Section 5.4.1: with ``sensors.probe_mode = "scan_back"`` the probe scans the held needle at
+    15 mm/s; the detected shape (one frame per 0.75 mm at 20 Hz) follows the true shape within
+    0.2 mm and gives the Table 5.2 metrics within 0.2 mm / 10 % of the true needle's."""
+    result = needlesim.run("ch5/scenario1", engine="sim", testbed_options=COARSE,
+                           overrides={"sensors.probe_mode": "scan_back"})
+    metrics = result.metrics
+    scan = result.extra_series["ultrasound_scan"]
+    z = np.asarray(scan["z_mm"])
+    assert z.size > 140 / (15.0 / 20.0) * 0.9 and np.all(np.diff(z) > 0)
+    assert z[0] == pytest.approx(50.0, abs=1.0) and z[-1] == pytest.approx(50.0 + 140.0 - 1.0, abs=1.0)  # the plane trails the tip by 1 mm
+    assert metrics["ultrasound_shape_max_error_mm"] < 0.2
+    shape = metrics["ultrasound_shape"]
+    assert shape["max_abs_shape_mm"] == pytest.approx(metrics["max_abs_shape_mm"], abs=0.2)
+    assert shape["area_mm2"] == pytest.approx(metrics["area_mm2"], rel=0.1)
+    plain = needlesim.run("ch5/scenario1", engine="sim", testbed_options=COARSE)
+    assert "ultrasound_shape" not in plain.metrics

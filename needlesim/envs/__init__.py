@@ -7,7 +7,8 @@
     gymnasium.make("needlesim/NeedleSteeringRotation-v0")    # rotation only
 
 Keyword arguments of :class:`NeedleSteeringEnv` pass through ``gymnasium.make``, e.g.
-``scenario="ch6/scenario1"``, ``engine="model"``, ``control_period_s=0.1``, ``randomize=True``.
+``scenario="ch6/scenario1"``, ``engine="sim"`` (default) or ``"model"``,
+``testbed_options={"n_segments": 20}``, ``control_period_s=0.1``, ``randomize=True``.
 """
 
 import gymnasium

@@ -4,9 +4,16 @@ One episode is one insertion of the template bench (thesis Section 2.2, Chapters
 scenario's pre-insertion to its final depth at its speed; each step is one control period
 (``control_period_s``, default 0.1 s of simulated time, 0.5 mm at 5 mm/s; the last step ends
 exactly at the final depth, then ``terminated`` is True). The engine (:mod:`needlesim.envs.backends`)
-is the Chapter 6 energy model (``engine="model"``, the default for now; the MuJoCo testbed,
-``engine="sim"``, will become the default once it is wired in). Axes, signs and units:
-:mod:`needlesim.conventions` (+y: where the bevel first pushes; a force toward -y, as the thesis's
+is the MuJoCo testbed (``engine="sim"``, the default; :class:`~needlesim.envs.backends.SimBackend`:
+physics, guide PID, rotation servo, ultrasound images and tracker, filtered F/T sensor;
+``testbed_options`` passes :class:`~needlesim.testbed.Testbed` keyword arguments such as
+``n_segments``) or the Chapter 6 energy model (``engine="model"``, about 15x faster: 0.1 s per
+140 mm episode against about 1.4 s, 20x real time, on the sim at 40 segments). What each
+observation row means on each engine is in :mod:`needlesim.envs.backends`. The sim is the default
+because it passes Gymnasium's checker and its unsteered ch6/control4 insertion ends within 0.1 mm
+of the model's (11.72 against 11.64 mm); the published-number checks of the baselines (Section
+6.4 rotation counts) name ``engine="model"``, whose sensor model they were written for. Axes,
+signs and units: :mod:`needlesim.conventions` (+y: where the bevel first pushes; a force toward -y, as the thesis's
 F_l < 0, corrects an unsteered needle).
 
 Variants (``inputs``): ``NeedleSteering-v0`` both inputs, ``NeedleSteeringLateral-v0`` lateral
@@ -28,7 +35,7 @@ clipped to the box (``info["action_clipped"]``); NaN, infinite or wrongly shaped
 ``ValueError``, and the state is left untouched.
 
 Observation space (``Box`` of 8, float64, unbounded; measured, with sensor noise,
-:mod:`needlesim.envs.backends`)
+:mod:`needlesim.envs.backends`, which says how rows 1, 3, 4 and 6 differ between the engines)
 
 ===  =============================================================  =====
 row  observation                                                    unit
@@ -36,10 +43,10 @@ row  observation                                                    unit
 0    insertion depth (stage encoder)                                mm
 1    ultrasound tip deflection, newest frame (20 Hz, held)          mm
 2    age of that frame                                              s
-3    base force F_b: resultant about the template (template bench)  N
-4    base moment M_b about the template                             N m
+3    base force F_b (model: about the template; sim: at the chuck)  N
+4    base moment M_b (likewise)                                     N m
 5    measured guide force                                           N
-6    bevel orientation (commanded, rotation encoder): +1 / -1       -
+6    bevel orientation (rotation encoder): +1 / -1 (sim: cosine)    -
 7    rotations used                                                 -
 ===  =============================================================  =====
 
@@ -84,12 +91,7 @@ import numpy as np
 from gymnasium import spaces
 
 from needlesim import validation
-from needlesim.envs.backends import (
-    DEFAULT_ENGINE,
-    IDEAL_SENSORS,
-    SensorNoise,
-    make_backend,
-)
+from needlesim.envs.backends import DEFAULT_ENGINE, SensorNoise, make_backend
 from needlesim.envs.randomization import Randomization, draw_episode
 from needlesim.results import shape_metrics
 from needlesim.scenario import Scenario, load_scenario
@@ -118,11 +120,13 @@ class NeedleSteeringEnv(gym.Env):
 
     Keyword arguments: ``scenario`` (bundled name, TOML path or :class:`Scenario`; default
     :data:`DEFAULT_SCENARIO`), ``inputs`` (``"both"``, ``"lateral"``, ``"rotation"``), ``engine``
-    (``"model"``), ``control_period_s`` (> 0), ``max_force_N`` (> 0), the reward weights
+    (``"model"`` or ``"sim"``), ``control_period_s`` (> 0), ``max_force_N`` (> 0), the reward weights
     ``deflection_weight`` [1/mm^2], ``area_weight`` [1/mm^2], ``rotation_weight`` [per rotation],
     ``force_weight`` [1/(N^2 mm)] (>= 0), ``randomize``, ``randomization`` (a
     :class:`Randomization` or a dict of its fields), ``sensor_noise`` (True, False or a
-    :class:`SensorNoise`), ``render_mode`` and ``rerun_path``.
+    :class:`SensorNoise`, model engine only), ``testbed_options`` (sim engine only: a dict of
+    :class:`~needlesim.testbed.Testbed` keyword arguments, e.g. ``{"n_segments": 20}``),
+    ``render_mode`` and ``rerun_path``.
     """
 
     metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 10}
@@ -132,8 +136,8 @@ class NeedleSteeringEnv(gym.Env):
                  max_force_N: float | None = None, deflection_weight: float = 1.0,
                  area_weight: float = 1.0, rotation_weight: float = 10.0,
                  force_weight: float = 0.01, randomize: bool = False, randomization=None,
-                 sensor_noise: bool | SensorNoise = True, render_mode: str | None = None,
-                 rerun_path: str | Path | None = None):
+                 sensor_noise: bool | SensorNoise = True, testbed_options: dict | None = None,
+                 render_mode: str | None = None, rerun_path: str | Path | None = None):
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         self.inputs = INPUTS[validation.one_of("inputs", inputs, set(INPUTS))]
         if max_force_N is None:
@@ -145,16 +149,12 @@ class NeedleSteeringEnv(gym.Env):
         validation.one_of("randomize", randomize, {False, True})
         self.randomize = randomize
         self.randomization = Randomization.from_value(randomization)
-        if isinstance(sensor_noise, SensorNoise):
-            noise = sensor_noise
-        else:
-            noise = SensorNoise() if validation.one_of("sensor_noise", sensor_noise, {False, True}) \
-                else IDEAL_SENSORS
         if render_mode is not None:
             validation.one_of("render_mode", render_mode, set(self.metadata["render_modes"]))
         self.render_mode = render_mode
         self.engine = engine
-        self._backend = make_backend(engine, self.scenario, control_period_s, noise)
+        self._backend = make_backend(engine, self.scenario, control_period_s, sensor_noise,
+                                     testbed_options)
         self.control_period_s = self._backend.period_s
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.control_period_s}
 

@@ -12,8 +12,11 @@ from needlesim.experiments.estimation import run_estimation
 from needlesim.experiments.identification import run_identification, run_prediction
 from needlesim.experiments.insertion import run_insertion
 from needlesim.experiments.planned import run_planned_steering
+from needlesim.experiments.sim_control import run_sim_control
 from needlesim.experiments.sim_estimation import run_sim_estimation
+from needlesim.experiments.sim_identification import run_sim_identification, run_sim_prediction
 from needlesim.experiments.sim_insertion import run_sim_insertion
+from needlesim.experiments.sim_planned import run_sim_planned_steering
 
 EXPERIMENTS = {
     "insertion": run_insertion,
@@ -28,4 +31,8 @@ EXPERIMENTS = {
 SIM_EXPERIMENTS = {
     "insertion": run_sim_insertion,
     "estimation": run_sim_estimation,
+    "control": run_sim_control,
+    "identification": run_sim_identification,
+    "prediction": run_sim_prediction,
+    "planned_steering": run_sim_planned_steering,
 }

@@ -158,6 +158,29 @@ def make_testbed(scenario: Scenario, seed: int, testbed_options: dict | None, re
     return testbed
 
 
+def ultrasound_tip_mm(testbed, previous_mm: float) -> float:
+    """The tip deflection (y, mm) the ultrasound measures now: the latest frame's detected y (held
+    between frames), or ``previous_mm`` when the tracker has lost the needle or there is no frame."""
+    frame = testbed.ultrasound
+    return previous_mm if frame is None or frame.detected_xy_mm is None else float(frame.detected_xy_mm[1])
+
+
+def scan_shape_mm(testbed, entry_mm: float, speed_mm_s: float | None = None, axis: int = 1):
+    """The needle shape the ultrasound measures (Section 5.4.1): hold the needle, scan the probe
+    back from the tip to the entry point (:meth:`Testbed.scan_back`, ``speed_mm_s`` None: the
+    scenario's ``sensors.probe_speed_mm_s``, 15 mm/s) and return ``(z_mm, u_mm)`` of the frames
+    that detected the needle inside tissue, ``z`` = ``entry_mm`` + the plane's depth below the
+    surface (from the template or clamp, as ``shape_mm``), ``u`` the detected coordinate
+    ``axis`` (1: y, the steering plane; 0: x), increasing in z."""
+    frames = testbed.scan_back(speed_mm_s)
+    inserted = testbed.depth_mm
+    rows = sorted((entry_mm + f.probe_depth_mm, f.detected_xy_mm[axis]) for f in frames
+                  if f.detected_xy_mm is not None and 0.0 < f.probe_depth_mm <= inserted)
+    z = np.array([r[0] for r in rows])
+    u = np.array([r[1] for r in rows])
+    return z, u
+
+
 def tracking_metrics(depth_mm, predicted_mm, truth_mm, at_mm) -> dict:
     """``{"mae_mm", "max_error_mm", "error_mm_at": {depth: |error|}}`` of a model against the
     ground truth (mm), errors at ``at_mm`` interpolated (depths inside the run only)."""

@@ -22,6 +22,13 @@ Metrics: those of the model engine (final shape of the testbed, tip at the repor
 model against the ground truth: ``model_mae_mm``, ``model_max_error_mm`` and ``model_error_mm_at``,
 the absolute error at the Table 6.2 depths, the key under which the bundled scenarios publish the
 thesis's model-against-experiment errors.
+
+With ``sensors.probe_mode = "scan_back"`` the needle is then held and the probe scans back along
+the shaft at ``sensors.probe_speed_mm_s`` (15 mm/s, Section 5.4.1;
+:func:`~needlesim.experiments.sim_bench.scan_shape_mm`): ``metrics.ultrasound_shape`` holds the
+Table 5.2 final-shape metrics of the *detected* shape (the thesis's measurement),
+``metrics.ultrasound_shape_max_error_mm`` its largest deviation from the true shape, and
+``extra_series.ultrasound_scan`` the samples; the top-level shape metrics stay the true needle's.
 """
 
 from __future__ import annotations
@@ -29,8 +36,8 @@ from __future__ import annotations
 import numpy as np
 
 from needlesim.experiments.common import energy_model, step_depths, values_at
-from needlesim.experiments.sim_bench import (aggregate_runs, make_testbed, run_sampled, tracking_metrics,
-                                             trial_scenarios)
+from needlesim.experiments.sim_bench import (aggregate_runs, make_testbed, run_sampled, scan_shape_mm,
+                                             tracking_metrics, trial_scenarios)
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario, ScenarioError
 
@@ -61,12 +68,21 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
         "model_error_mm_at": track["error_mm_at"],
         "physics_steps": sampled.physics_steps,
     })
+    extra = {}
+    if nominal.sensors.probe_mode == "scan_back":
+        entry = nominal.setup.template_to_tissue_mm
+        scan_z, scan_u = scan_shape_mm(testbed, entry)
+        metrics["ultrasound_shape"] = shape_metrics(scan_z, scan_u, entry_mm=entry)
+        metrics["ultrasound_shape_max_error_mm"] = float(
+            np.max(np.abs(scan_u - np.interp(scan_z, sampled.shape_z_mm, sampled.shape_u_mm))))
+        extra["ultrasound_scan"] = {"z_mm": scan_z, "u_mm": scan_u}
     return RunResult(
         scenario=nominal.source or nominal.name, engine="sim",
         series={"depth_mm": depth, "tip_mm": sampled.tip_mm, "model_tip_mm": predicted,
                 "lateral_force_N": sampled.guide_force_N, "lateral_force_command_N": sampled.guide_setpoint_N,
                 "bevel_sign": sampled.bevel_sign, "time_s": sampled.time_s},
         final_shape={"z_mm": sampled.shape_z_mm, "u_mm": sampled.shape_u_mm}, metrics=metrics,
+        extra_series=extra,
     )
 
 

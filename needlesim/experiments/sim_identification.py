@@ -1,0 +1,233 @@
+"""``experiment = "identification"`` and ``"prediction"`` on the sim engine (thesis Chapter 8).
+
+Identification (Section 8.2) on the template testbed:
+
+1. Insert straight to ``d_K`` at the scenario speed, the guide free (force mode, 0 N set-point;
+   it follows the needle as the thesis's guide does before it acts).
+2. Hold the needle; the guide switches to displacement mode and moves by
+   ``options.guide_displacement_mm`` along the lateral **x** axis, perpendicular to the bevel plane
+   (the bevel force and the tip path lie in y, conventions), while holding its y where the free
+   guide stood (its stage encoder), so the needle's x shape before the displacement is zero
+   (u_0 = 0 in eq. 8.3, as the thesis requires).
+3. After :data:`SETTLE_S` the measured guide force ``F_l`` (x) is averaged over :data:`AVERAGE_S`
+   (:attr:`Testbed.measurements`, noisy); the displacement ``u(c2)`` is the guide stage's
+   position (its encoder, the thesis's camera) less the compression of the guide's contact,
+   ``F_l / k_c`` (:data:`~needlesim.scene.GUIDE_CONTACT_N_M`, a calibrated property of the
+   bench's guide: the thesis's guide is a close-fitting hole, the testbed's touches the needle
+   through that spring; without the correction ``u(c2)`` is 20 % too large at 4 N).
+4. The ultrasound probe scans back along the shaft (:meth:`Testbed.scan_back`) at
+   ``scan_spacing_mm`` times the frame rate, one frame per ``scan_spacing_mm``; each frame's
+   *detected* x (the tracker's, not the true one) at ``c + probe depth`` is a shape sample.
+5. K from the energy balance (:func:`~needlesim.models.identification.identify_stiffness`), with
+   both shape models: ``metrics.stiffness_kPa_by_shape_model``.
+
+Which shape model: ``metrics.stiffness_kPa`` is the **"beam"** model's on this engine (whatever
+``options.shape_model`` says, which chooses the model engine's). On the testbed at 80 segments it
+recovers K = 16.23 kPa within +0.8 % at d_K = 20, 30 and 40 mm (ch8/identification-*), while the
+thesis's polynomials (eqs. 8.7, 8.8) are off by -1.6 %, -11 % and -22 % (their first-order shape
+error, see :mod:`needlesim.models.identification`; the thesis's own Table 8.1 falls likewise,
+16.53, 14.0, 13.94 kPa against K_REF 16.23), so only "beam" meets the 10 % check of issue 5 at
+every depth. The identification needs a fine needle: the guide's force comes from the short spans
+between template, guide and tissue, and K_beam was -29 % at 20 segments, -6 % at 40 and -0.1 % at
+80 (ch8/identification-30mm), so :data:`IDENTIFICATION_SEGMENTS` is the default here.
+
+Prediction (Section 8.3), in the same insertion: K identified at ``d_K`` as above; the guide is
+freed again, the probe follows the tip, and the insertion goes on from ``d_K``. The tip trajectory
+the models use is the ultrasound's: the latest frame's detected y (held between frames; the
+plane runs :data:`~needlesim.testbed.PROBE_OFFSET_MM` behind the tip). F_t is identified on it from
+``d_K`` to ``d_s`` (:func:`~needlesim.models.energy.identify_tip_force`, eqs. 6.16-6.18) with the
+identified K, and the energy model with both, started from the ultrasound path up to ``d_s``,
+predicts the tip beyond ``d_s``; the testbed's true tip judges it. Metrics under the model
+engine's keys (Table 8.1/8.2): ``stiffness_kPa``, ``tip_mm_at`` (true), ``predicted_tip_mm_at``,
+``prediction_mae_mm``, plus ``ultrasound_tip_mae_mm`` (ultrasound against truth).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from needlesim.experiments.common import energy_model, step_depths, values_at
+from needlesim.experiments.identification import _true_stiffness
+from needlesim.experiments.sim_bench import (aggregate_runs, make_testbed, run_sampled, scan_shape_mm,
+                                             trial_scenarios, ultrasound_tip_mm)
+from needlesim.models.energy import identify_tip_force
+from needlesim.models.identification import SHAPE_MODELS, identify_stiffness
+from needlesim.results import RunResult, shape_metrics
+from needlesim.scenario import Scenario, ScenarioError
+from needlesim.scene import GUIDE_CONTACT_N_M
+from needlesim.conventions import MM
+
+SETTLE_S = 0.5
+"""Hold after the guide displacement is commanded (the stage moves at 20 mm/s; the needle settles
+within a few of its ~37 Hz periods)."""
+
+AVERAGE_S = 0.5
+"""Time over which the measured guide force is averaged (50 readings at 10 ms)."""
+
+IDENTIFICATION_SEGMENTS = 80
+"""Default ``n_segments`` of the Chapter 8 sim runs (module docstring: the convergence in K)."""
+
+REPORTED_SHAPE_MODEL = "beam"
+"""The shape model behind ``metrics.stiffness_kPa`` on the sim engine (module docstring)."""
+
+
+def _options(testbed_options: dict | None) -> dict:
+    return {"n_segments": IDENTIFICATION_SEGMENTS, **(testbed_options or {})}
+
+
+def identify_on_testbed(testbed, scenario: Scenario) -> dict:
+    """Steps 2-5 of the module docstring on a testbed held at ``d_K``; afterwards the guide is free
+    (force mode, 0 N) and the probe follows the tip again. Returns ``{"stiffness_kPa_by_shape_model",
+    "guide_force_N", "guide_displacement_mm", "samples", "z_mm", "u_mm", "shape_z_mm", "shape_x_mm"}``
+    (mm, N; ``shape_*``: the true displaced needle, x, for reporting)."""
+    options, setup = scenario.options, scenario.setup
+    testbed.set_depth_command(testbed.depth_mm)
+    free_y = float(testbed.sensors["guide_position_mm"][1])
+    testbed.set_guide_displacement((options.guide_displacement_mm, free_y))
+    dt = testbed.model.opt.timestep
+    testbed.step(max(1, round(SETTLE_S / dt)))
+    readings = []
+    for _ in range(max(1, round(AVERAGE_S / dt))):
+        testbed.step()
+        readings.append(testbed.measurements["guide_force_N"][0])
+    force = float(np.mean(readings))
+    displacement = float(testbed.sensors["guide_position_mm"][0]) - force / GUIDE_CONTACT_N_M / MM
+    inserted = testbed.depth_mm
+    z, u = scan_shape_mm(testbed, setup.template_to_tissue_mm,
+                         options.scan_spacing_mm * scenario.sensors.ultrasound_rate_Hz, axis=0)
+    if z.size < 3:
+        raise RuntimeError(f"the ultrasound scan found the needle in {z.size} frames inside tissue (at least 3 needed)")
+    stiffness = {model: identify_stiffness(z, u, force, displacement, setup.guide_mm, setup.template_to_tissue_mm,
+                                           inserted, EI_Nm2=scenario.needle.EI_Nm2, shape_model=model)
+                 for model in SHAPE_MODELS}
+    shape_z, _ = testbed.shape_mm()
+    shape_x = testbed.polyline_m()[:, 0] / MM
+    keep = shape_z >= -1e-9
+    testbed.set_guide_force(0.0)
+    testbed.set_probe_mode("follow_tip")
+    return {"stiffness_kPa_by_shape_model": stiffness, "guide_force_N": force,
+            "guide_displacement_mm": displacement, "samples": int(z.size), "z_mm": z, "u_mm": u,
+            "shape_z_mm": shape_z[keep], "shape_x_mm": shape_x[keep]}
+
+
+def _identification_metrics(identified: dict, true_k: float) -> dict:
+    stiffness = identified["stiffness_kPa_by_shape_model"][REPORTED_SHAPE_MODEL]
+    return {
+        "stiffness_kPa": stiffness,
+        "stiffness_shape_model": REPORTED_SHAPE_MODEL,
+        "stiffness_kPa_by_shape_model": identified["stiffness_kPa_by_shape_model"],
+        "true_stiffness_kPa": true_k,
+        "stiffness_error_pct": 100.0 * (stiffness - true_k) / true_k,
+        "guide_force_N": identified["guide_force_N"],
+        "measured_guide_displacement_mm": identified["guide_displacement_mm"],
+        "scan_samples": identified["samples"],
+    }
+
+
+def _one_identification(nominal: Scenario, trial: Scenario, seed: int, testbed_options: dict | None,
+                        recorder=None) -> RunResult:
+    d_k = nominal.options.stiffness_depth_mm
+    depth = step_depths(nominal)
+    depth = np.append(depth[depth < d_k], d_k)
+    testbed = make_testbed(trial, seed, _options(testbed_options), recorder)
+    sampled = run_sampled(testbed, depth)
+    identified = identify_on_testbed(testbed, nominal)
+    z, x = identified["shape_z_mm"], identified["shape_x_mm"]
+    metrics = shape_metrics(z, x, entry_mm=nominal.setup.template_to_tissue_mm)
+    metrics.update(_identification_metrics(identified, _true_stiffness(trial)))
+    return RunResult(
+        scenario=nominal.source or nominal.name, engine="sim",
+        series={"depth_mm": depth, "tip_mm": sampled.tip_mm, "lateral_force_N": sampled.guide_force_N,
+                "bevel_sign": sampled.bevel_sign, "time_s": sampled.time_s},
+        final_shape={"z_mm": z, "u_mm": x}, metrics=metrics,
+        extra_series={"scan": {"z_mm": identified["z_mm"], "u_mm": identified["u_mm"]}},
+    )
+
+
+def _one_prediction(nominal: Scenario, trial: Scenario, seed: int, testbed_options: dict | None,
+                    recorder=None) -> RunResult:
+    options, setup = nominal.options, nominal.setup
+    d_k, d_s = options.stiffness_depth_mm, options.switch_depth_mm
+    depth = step_depths(nominal)
+    ultrasound = np.zeros_like(depth)
+    testbed = make_testbed(trial, seed, _options(testbed_options), recorder)
+    last = [0.0]
+
+    def track(k, sample):
+        last[0] = ultrasound[k] = ultrasound_tip_mm(testbed, last[0])
+
+    before = depth <= d_k
+    first = run_sampled(testbed, depth[before], track)
+    identified = identify_on_testbed(testbed, nominal)
+    offset = int(np.count_nonzero(before))
+    second = run_sampled(testbed, depth[~before], lambda k, sample: track(k + offset, sample))
+    tips = np.concatenate((first.tip_mm, second.tip_mm))
+    stiffness = identified["stiffness_kPa_by_shape_model"][REPORTED_SHAPE_MODEL]
+    measured = depth <= d_s
+    tip_force = identify_tip_force(depth[measured], ultrasound[measured], setup.template_to_tissue_mm, setup.guide_mm,
+                                   [(0.0, stiffness)], from_depth_mm=d_k, to_depth_mm=d_s,
+                                   EI_Nm2=nominal.needle.EI_Nm2).mean_N
+    predictor = energy_model(nominal, stiffness_scale=stiffness / _true_stiffness(nominal))
+    predictor.reset(path_depth_mm=np.concatenate(([0.0], depth[measured])),
+                    path_tip_mm=np.concatenate(([0.0], ultrasound[measured])))
+    predicted = np.full(depth.shape, np.nan)
+    predicted[measured] = ultrasound[measured]
+    for k in np.flatnonzero(~measured):
+        predicted[k] = predictor.step(depth[k], 0.0, tip_force)
+    beyond = ~measured
+    metrics = shape_metrics(second.shape_z_mm, second.shape_u_mm, entry_mm=setup.template_to_tissue_mm)
+    metrics.update(_identification_metrics(identified, _true_stiffness(trial)))
+    metrics.update({
+        "tip_force_N": tip_force,
+        "true_tip_force_N": trial.tissue.tip_force_N,
+        "tip_mm_at": values_at(depth, tips),
+        "predicted_tip_mm_at": values_at(depth, predicted),
+        "prediction_mae_mm": float(np.mean(np.abs(predicted[beyond] - tips[beyond]))),
+        "ultrasound_tip_mae_mm": float(np.mean(np.abs(ultrasound - tips))),
+        "physics_steps": first.physics_steps + second.physics_steps,
+    })
+    return RunResult(
+        scenario=nominal.source or nominal.name, engine="sim",
+        series={"depth_mm": depth, "tip_mm": tips, "ultrasound_tip_mm": ultrasound, "predicted_tip_mm": predicted,
+                "lateral_force_N": np.concatenate((first.guide_force_N, second.guide_force_N)),
+                "bevel_sign": np.concatenate((first.bevel_sign, second.bevel_sign)),
+                "time_s": np.concatenate((first.time_s, second.time_s))},
+        final_shape={"z_mm": second.shape_z_mm, "u_mm": second.shape_u_mm}, metrics=metrics,
+    )
+
+
+def _check(scenario: Scenario) -> None:
+    if scenario.setup.kind != "template":
+        raise ScenarioError("setup.kind must be 'template' for the Chapter 8 sim runs (they need the actuated guide)")
+    if scenario.steering.lateral or scenario.steering.rotations_mm:
+        raise ScenarioError("steering must be empty for the Chapter 8 sim runs (the insertion is straight)")
+    _true_stiffness(scenario)
+
+
+def run_sim_identification(scenario: Scenario, runs: int = 1, seed: int = 0,
+                           testbed_options: dict | None = None, recorder=None) -> RunResult:
+    """K identified on the testbed at ``d_K`` (module docstring); ``runs``, ``seed`` as in
+    :func:`~needlesim.experiments.sim_insertion.run_sim_insertion`; ``testbed_options`` default to
+    :data:`IDENTIFICATION_SEGMENTS` segments."""
+    _check(scenario)
+    if scenario.options.stiffness_depth_mm > scenario.insertion.depth_mm:
+        raise ScenarioError(f"options.stiffness_depth_mm must be <= insertion.depth_mm={scenario.insertion.depth_mm}")
+    trials = trial_scenarios(scenario, runs, seed)
+    return aggregate_runs([_one_identification(scenario, trial, s, testbed_options, recorder if i == 0 else None)
+                           for i, (trial, s) in enumerate(trials)], trials)
+
+
+def run_sim_prediction(scenario: Scenario, runs: int = 1, seed: int = 0,
+                       testbed_options: dict | None = None, recorder=None) -> RunResult:
+    """K at ``d_K``, F_t from ``d_K`` to ``d_s`` on the ultrasound tip, the tip predicted beyond
+    ``d_s`` and judged against the testbed (module docstring); arguments as
+    :func:`run_sim_identification`."""
+    _check(scenario)
+    d_k, d_s = scenario.options.stiffness_depth_mm, scenario.options.switch_depth_mm
+    if not scenario.insertion.pre_insertion_mm < d_k < d_s < scenario.insertion.depth_mm:
+        raise ScenarioError(
+            "options.switch_depth_mm must be > options.stiffness_depth_mm > insertion.pre_insertion_mm "
+            f"and < insertion.depth_mm, got d_K={d_k}, d_s={d_s}")
+    trials = trial_scenarios(scenario, runs, seed)
+    return aggregate_runs([_one_prediction(scenario, trial, s, testbed_options, recorder if i == 0 else None)
+                           for i, (trial, s) in enumerate(trials)], trials)
