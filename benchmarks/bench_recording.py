@@ -6,9 +6,10 @@
 2. Sim engine (``needlesim run ch6/scenario3 --engine sim --record``): the MuJoCo testbed with its
    default settings (40 segments, 10 ms steps), a 140 mm insertion (2718 physics steps), bare
    ``needlesim.run(..., engine="sim")`` against the same run with a :class:`NeedleRecorder` attached
-   (plots every physics step, the 3D scene at the default 20 Hz of simulated time, every 125 x 500
-   ultrasound frame at 20 Hz) plus :func:`record_result_series`; the two are run alternately and
-   their medians compared. Budgets: at most 25 % slower, file under 50 MB.
+   as the CLI makes it (plots every physics step, the 3D scene at ``SIM_SCENE_RATE_HZ`` = 10 Hz of
+   simulated time, every 125 x 500 ultrasound frame at 20 Hz) plus :func:`record_result_series`;
+   the two are run alternately and their medians compared. Budgets: at most 25 % slower, file
+   under 50 MB.
 
 Run: python benchmarks/bench_recording.py [repeats]   (default 5)
 """
@@ -25,7 +26,7 @@ from pathlib import Path
 from timing import median_seconds
 
 import needlesim
-from needlesim.recording import NeedleRecorder, record_result_series, record_run
+from needlesim.recording import SIM_SCENE_RATE_HZ, NeedleRecorder, record_result_series, record_run
 
 SIM_SCENARIO = "ch6/scenario3"
 TIME_BUDGET = 0.25
@@ -53,7 +54,7 @@ def sim_engine(folder: Path, repeats: int) -> None:
         return needlesim.run(scenario, engine="sim")
 
     def recorded():
-        with NeedleRecorder(path) as recorder:
+        with NeedleRecorder(path, scene_rate_hz=SIM_SCENE_RATE_HZ) as recorder:
             record_result_series(recorder, needlesim.run(scenario, engine="sim", recorder=recorder))
 
     recorded()  # imports rerun, warms the caches
@@ -68,7 +69,7 @@ def sim_engine(folder: Path, repeats: int) -> None:
     overhead = recorded_s / bare_s - 1.0
     size_mb = os.path.getsize(path) / 1e6
     print(f"sim engine {SIM_SCENARIO} ({scenario.insertion.depth_mm:g} mm, {steps} physics steps, default testbed), "
-          f"median of {repeats} alternate runs")
+          f"3D at {SIM_SCENE_RATE_HZ:g} Hz, median of {repeats} alternate runs")
     print(f"  bare {bare_s:.3f} s   recorded {recorded_s:.3f} s   overhead {100 * overhead:+.1f} % "
           f"(budget {100 * TIME_BUDGET:.0f} %: {'ok' if overhead <= TIME_BUDGET else 'OVER'})")
     print(f"  file {size_mb:.1f} MB for the {scenario.insertion.depth_mm:g} mm insertion "

@@ -96,10 +96,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _run_sim_recorded(scenario, args: argparse.Namespace):
     """The sim-engine run with a recorder attached to its (first) testbed, then the lockstep models'
     curves from the result; the recording is closed (readable) even when the run is interrupted."""
-    from needlesim.recording import NeedleRecorder, record_result_series
+    from needlesim.recording import SIM_SCENE_RATE_HZ, NeedleRecorder, record_result_series
     from needlesim.runner import run
 
-    with NeedleRecorder(args.record, name=str(scenario.source or scenario.name)) as recorder:
+    with NeedleRecorder(args.record, scene_rate_hz=SIM_SCENE_RATE_HZ,
+                        name=str(scenario.source or scenario.name)) as recorder:
         try:
             result = run(scenario, engine="sim", runs=args.runs, recorder=recorder)
         except KeyboardInterrupt:

@@ -58,6 +58,12 @@ PLOT_VIEWS = (("tip_mm",), ("tip_error_mm",), ("lateral_force_N",), ("base_force
 """The blueprint's plots, top to bottom, by the quantities each shows (any other quantity is still
 recorded under ``plots/`` and can be added in the viewer)."""
 
+SIM_SCENE_RATE_HZ = 10.0
+"""3D frames per simulated second for a recording of the testbed (``needlesim run --engine sim
+--record``): at the 5 mm/s insertion speed a frame per 0.5 mm, the tip path's spacing; the plots
+still get every physics step and the ultrasound every frame. It keeps the recorder's cost on a
+140 mm insertion near a fifth of the simulation's (benchmarks/bench_recording.py)."""
+
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 _MODEL_COLOURS = ((230, 120, 20), (40, 160, 60), (150, 60, 200), (20, 150, 200), (200, 40, 120),
                   (120, 120, 20))
@@ -449,8 +455,7 @@ class NeedleRecorder:
         if guide is not None:
             values["lateral_force_N/measured"] = float(guide[1])
             if testbed.guide_mode == "force":
-                # the set-point has no public accessor on Testbed (RunRecord.guide_setpoint_N reads it too)
-                values["lateral_force_N/setpoint"] = float(testbed._setpoint[1])
+                values["lateral_force_N/setpoint"] = float(testbed.guide_setpoint_N[1])
         self.log_scalars(time_s, depth_mm, values)
         if self.frame_due(time_s):
             args = self._testbed_frame(testbed)
@@ -655,7 +660,9 @@ def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
     sampled truth ``series["tip_mm"]``, ``plots/tip_error_mm/<name>`` [mm], at the model steps:
     ``sim_time`` = ``series["time_s"]`` (the physics step at which the sample was taken, at most one
     step after the depth was reached) and ``depth_mm``. The truth itself is already plotted at every
-    physics step by :meth:`NeedleRecorder.attach`. Returns ``{series key: plot}``.
+    physics step by :meth:`NeedleRecorder.attach`, and so is a source the recorder already plots
+    (``ultrasound``: every frame's detected tip): then only its error is added. Returns
+    ``{series key: plot}`` of the curves added.
     """
     series = {key: np.asarray(value, dtype=float) for key, value in result.series.items()}
     for key in ("depth_mm", "time_s", "tip_mm"):
@@ -663,9 +670,8 @@ def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
             raise ValueError(f"result must be a sim-engine result with a {key!r} series, got keys {sorted(series)}")
     plots = {key: plot for key, plot in _plot_keys(series).items()
              if plot.startswith("tip_mm/") and plot != "tip_mm/truth"}
-    values = {}
-    for key, plot in plots.items():
-        values[plot] = series[key]
-        values[f"tip_error_mm/{plot.split('/')[1]}"] = series[key] - series["tip_mm"]
+    values = {f"tip_error_mm/{plot.split('/')[1]}": series[key] - series["tip_mm"] for key, plot in plots.items()}
+    plots = {key: plot for key, plot in plots.items() if plot not in recorder._plot_keys}
+    values.update({plot: series[key] for key, plot in plots.items()})
     recorder.log_series(series["time_s"], series["depth_mm"], values)
     return plots

@@ -1017,6 +1017,11 @@ class Testbed:
         }
 
     @property
+    def guide_setpoint_N(self) -> np.ndarray:
+        """The guide's force set-point (x, y) [N] (meaningful in ``"force"`` mode)."""
+        return np.array(self._setpoint, dtype=float)
+
+    @property
     def guide_mode(self) -> str:
         """``"force"``, ``"displacement"`` or ``"off"``."""
         return self._guide_mode

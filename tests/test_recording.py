@@ -293,12 +293,12 @@ def test_sim_run_entity_paths(sim_insertion):
 
 
 def test_sim_run_truth_per_step_matches_result_json(sim_insertion):
-    scenario, saved, _, _, entities = sim_insertion
+    _, saved, recorder, _, entities = sim_insertion
     series = {k: np.array(v) for k, v in saved["series"].items()}
     truth = entities["plots/tip_mm/truth"]
     # the state at attach (after reset) and one row per physics step
     assert len(truth["sim_time_s"]) == saved["metrics"]["physics_steps"] + 1
-    np.testing.assert_allclose(np.diff(truth["sim_time_s"]), scenario_timestep_s(), rtol=1e-6)
+    np.testing.assert_allclose(np.diff(truth["sim_time_s"]), recorder.testbed.model.opt.timestep, rtol=1e-6)
     # the runner samples the truth by linear interpolation between the physics steps around each depth;
     # the depth timeline holds whole micrometres, so each end of a step may be off by 0.5 um in depth
     # (each sample's tolerance: that step's slope times 1 um)
@@ -323,12 +323,6 @@ def test_sim_run_truth_per_step_matches_result_json(sim_insertion):
     assert np.linalg.norm(arrow) == pytest.approx(10.0, rel=1e-5)
     assert arrow[0] == pytest.approx(0.0, abs=1e-4) and arrow[1] > 9.9
     assert arrow @ tangent == pytest.approx(0.0, abs=1e-3)
-
-
-def scenario_timestep_s():
-    from needlesim.scene import DEFAULT_TIMESTEP_S
-
-    return DEFAULT_TIMESTEP_S
 
 
 def test_sim_run_final_needle_and_guide(sim_insertion):
@@ -428,3 +422,20 @@ def test_cli_sim_record_and_ctrl_c(tmp_path):
     assert not (tmp_path / "cut").exists()
     truth = read_back(tmp_path / "cut.rrd")["plots/tip_mm/truth"]
     assert 0 < len(truth["sim_time_s"]) < 2719
+
+
+def test_result_series_keeps_the_per_frame_ultrasound_plot(tmp_path):
+    from types import SimpleNamespace
+
+    from needlesim.recording import record_result_series
+
+    result = SimpleNamespace(series={"depth_mm": [1.0, 2.0], "time_s": [0.2, 0.4], "tip_mm": [0.1, 0.3],
+                                     "ultrasound_tip_mm": [0.15, 0.2], "model5_estimate_tip_mm": [0.0, 0.5]})
+    with NeedleRecorder(tmp_path / "s.rrd") as recorder:
+        recorder.log_ultrasound(0.1, np.zeros((8, 8)), (0.0, 0.05), None, depth_mm=0.5)
+        assert record_result_series(recorder, result) == {"model5_estimate_tip_mm": "tip_mm/model5"}
+    entities = read_back(tmp_path / "s.rrd")
+    assert scalars(entities["plots/tip_mm/ultrasound"]).tolist() == [0.05]          # the frame's, only
+    np.testing.assert_allclose(scalars(entities["plots/tip_error_mm/ultrasound"]), [0.05, -0.1], atol=1e-12)
+    np.testing.assert_allclose(scalars(entities["plots/tip_error_mm/model5"]), [-0.1, 0.2], atol=1e-12)
+    np.testing.assert_allclose(entities["plots/tip_mm/model5"]["sim_time_s"], [0.2, 0.4])

@@ -63,7 +63,7 @@ def test_control_scenarios_reproduce_section_6_4_rotation_counts():
 
 def test_sim_engine_gaps_and_unknown_engine_are_clear_errors():
     with pytest.raises(ScenarioError, match="no sim-engine runner"):
-        needlesim.run("ch6/control1", engine="sim")
+        needlesim.run("ch4/sec42-tissue1", engine="sim")
     with pytest.raises(ScenarioError, match="engine must be one of"):
         needlesim.run("ch6/scenario1", engine="fast")
 

@@ -8,15 +8,15 @@ depths, ``depth - age * speed``, straight over the pre-insertion) and the invers
 :meth:`~needlesim.models.energy.InsertionModel.lateral_force_for_tip` gives the force that takes the
 tip to the planned tip at the next step depth; the force is removed for good when
 ``|F_l| > max_force_N`` (8 N), ``|Delta F_l| > max_force_change_N`` (4 N) or the depth passes the
-release depth ``d_l2`` (100 mm). ``track_plan`` runs a whole insertion on a plant of its own, so its
-loop body is restated here for a step-by-step env. No rotations (Chapter 7 steers laterally only).
+release depth ``d_l2`` (100 mm); :class:`~needlesim.models.planning.PlanTracker` does the work,
+as in ``track_plan``. No rotations (Chapter 7 steers laterally only).
 """
 
 from __future__ import annotations
 
 from needlesim.controllers.base import DEPTH, TIP, TIP_AGE, Controller
 from needlesim.experiments.common import layers_of
-from needlesim.models.planning import plan_trajectory
+from needlesim.models.planning import PlanTracker, plan_trajectory
 
 
 class PlannedTrajectory(Controller):
@@ -48,27 +48,12 @@ class PlannedTrajectory(Controller):
                 force_bounds_N=self.force_bounds_N, start_bounds_mm=self.start_bounds_mm,
                 EI_Nm2=scenario.needle.EI_Nm2)
         self.plan = self._plans[key]
-        self.model = self.plan.model()
-        path = self.model.tip_path
-        self.path_depth, self.path_tip = list(path.depth_mm), list(path.tip_mm)
+        self.tracker = PlanTracker(self.plan, self.safety_force_N, self.max_force_change_N)
         self.step = 0
-        self.removed = False
-        self.previous_N = 0.0
 
     def _command(self, observation):
-        frame_depth = observation[DEPTH] - observation[TIP_AGE] * self.speed_mm_s
-        if frame_depth > self.path_depth[-1] + 1e-9:
-            self.path_depth.append(float(frame_depth))
-            self.path_tip.append(float(observation[TIP]))
+        self.tracker.measure(observation[DEPTH] - observation[TIP_AGE] * self.speed_mm_s, observation[TIP])
         k, self.step = self.step, self.step + 1
-        if self.removed or k >= self.plan.depth_mm.size:
+        if k >= self.plan.depth_mm.size:
             return 0.0, False
-        depth = float(self.plan.depth_mm[k])
-        self.model.reset(path_depth_mm=self.path_depth, path_tip_mm=self.path_tip)
-        force = float(self.model.lateral_force_for_tip(depth, self.plan.tip_mm[k], self.plan.tip_force_N))
-        if (abs(force) > self.safety_force_N or abs(force - self.previous_N) > self.max_force_change_N
-                or depth > self.plan.release_depth_mm):
-            self.removed = True
-            return 0.0, False
-        self.previous_N = force
-        return force, False
+        return self.tracker.command(k), False

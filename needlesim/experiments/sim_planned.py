@@ -26,24 +26,13 @@ import math
 
 import numpy as np
 
-from needlesim.experiments.common import layers_of, step_depths
+from needlesim.experiments.common import step_depths
+from needlesim.experiments.planned import plan_for
 from needlesim.experiments.sim_bench import (aggregate_runs, make_testbed, run_sampled, trial_scenarios,
                                              ultrasound_tip_mm)
-from needlesim.models.planning import plan_trajectory
+from needlesim.models.planning import PlanTracker
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario, ScenarioError
-
-
-def plan_for(scenario: Scenario):
-    """The Section 7.1.1 plan of the scenario's nominal model (the model engine's call)."""
-    options, setup, ins = scenario.options, scenario.setup, scenario.insertion
-    return plan_trajectory(
-        setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario), scenario.tissue.tip_force_N,
-        depth_mm=ins.depth_mm, step_mm=ins.step_mm, pre_insertion_mm=ins.pre_insertion_mm,
-        release_depth_mm=options.release_depth_mm, line_start_mm=options.line_start_mm,
-        force_bounds_N=options.force_bounds_N, start_bounds_mm=options.start_bounds_mm,
-        EI_Nm2=scenario.needle.EI_Nm2,
-    )
 
 
 def _one_planned(nominal: Scenario, trial: Scenario, seed: int, plan, testbed_options: dict | None,
@@ -53,35 +42,20 @@ def _one_planned(nominal: Scenario, trial: Scenario, seed: int, plan, testbed_op
     if depth.shape != plan.depth_mm.shape or not np.allclose(depth, plan.depth_mm):
         raise RuntimeError("the plan's step depths differ from the scenario's")
     testbed = make_testbed(trial, seed, testbed_options, recorder)
-    controller = plan.model()
-    path_depth = list(controller.tip_path.depth_mm)
-    path_tip = list(controller.tip_path.tip_mm)
+    tracker = PlanTracker(plan, options.max_force_N, options.max_force_step_N, options.release_depth_mm)
     n = depth.size
     measured, predicted, applied = np.zeros(n), np.full(n, np.nan), np.zeros(n)
-    state = {"reason": None, "removed_at": math.nan, "previous": 0.0, "tip": 0.0}
+    last_tip = {"mm": 0.0}
 
     def command(k):
         """The force held over the step ending at depth[k] (safety rules of Section 7.2)."""
-        if state["reason"] is None:
-            controller.reset(path_depth_mm=path_depth, path_tip_mm=path_tip)
-            force = float(controller.lateral_force_for_tip(depth[k], plan.tip_mm[k], plan.tip_force_N))
-            predicted[k] = force
-            if abs(force) > options.max_force_N:
-                state["reason"] = "max_force"
-            elif abs(force - state["previous"]) > options.max_force_step_N:
-                state["reason"] = "max_force_change"
-            elif depth[k] > options.release_depth_mm:
-                state["reason"] = "release_depth"
-            if state["reason"] is None:
-                applied[k] = state["previous"] = force
-            else:
-                state["removed_at"] = float(depth[k])
+        applied[k] = tracker.command(k)
+        predicted[k] = tracker.predicted_N
         testbed.set_guide_force(applied[k])
 
     def steer(k, sample):
-        state["tip"] = measured[k] = ultrasound_tip_mm(testbed, state["tip"])
-        path_depth.append(float(depth[k]))
-        path_tip.append(float(measured[k]))
+        last_tip["mm"] = measured[k] = ultrasound_tip_mm(testbed, last_tip["mm"])
+        tracker.measure(depth[k], measured[k])
         if k + 1 < n:
             command(k + 1)
 
@@ -97,8 +71,8 @@ def _one_planned(nominal: Scenario, trial: Scenario, seed: int, plan, testbed_op
         "reduction_pct": 100.0 * (1.0 - abs(tips[-1]) / abs(free)) if free != 0 else math.nan,
         "max_tracking_error_mm": float(np.max(np.abs(tips - plan.tip_mm))),
         "unsteered_tip_final_mm": free,
-        "force_removed_at_mm": state["removed_at"],
-        "force_removed_because": state["reason"] or "",
+        "force_removed_at_mm": tracker.removed_at_mm,
+        "force_removed_because": tracker.removal_reason or "",
         "ultrasound_tip_mae_mm": float(np.mean(np.abs(measured - tips))),
         "physics_steps": steered.physics_steps + unsteered.physics_steps,
     })

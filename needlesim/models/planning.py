@@ -342,6 +342,63 @@ class TrackingResult:
     reduction_percent: float
 
 
+class PlanTracker:
+    """The on-line adjustment of Section 7.1.2 for any plant, one step at a time.
+
+    :meth:`measure` appends a measured tip to the controller's path; :meth:`command` gives the guide
+    force to hold over the step that ends at ``plan.depth_mm[k]``: the inverse model (7.4, 7.5) on
+    the plan's model, reset to the measured path, for the planned tip there. The three safety
+    criteria remove the force for the rest of the insertion: ``|F_l| > max_force_N`` (F_l,max,
+    8 N in Section 7.2), ``|Delta F_l| > max_force_change_N`` (4 N) or ``depth > release_depth_mm``
+    (d_l2, default the plan's); ``removed_at_mm`` and ``removal_reason`` (one of
+    :data:`REMOVAL_REASONS`) then say when and why.
+    """
+
+    def __init__(self, plan: Plan, max_force_N: float = 8.0, max_force_change_N: float = 4.0,
+                 release_depth_mm: float | None = None):
+        if not isinstance(plan, Plan):
+            raise ValueError(f"plan must be a Plan from plan_trajectory, got {type(plan).__name__}")
+        self.plan = plan
+        self.max_force_N = float(validation.positive("max_force_N", max_force_N))
+        self.max_force_change_N = float(validation.positive("max_force_change_N", max_force_change_N))
+        self.release_depth_mm = plan.release_depth_mm if release_depth_mm is None else float(
+            validation.positive("release_depth_mm", release_depth_mm))
+        self._model = plan.model()
+        path = self._model.tip_path
+        self._path_depth, self._path_tip = list(path.depth_mm), list(path.tip_mm)
+        self._previous_N = 0.0
+        self.removed_at_mm, self.removal_reason = math.nan, None
+        self.predicted_N = math.nan
+        """The inverse model's force at the last :meth:`command` (NaN once the force is removed)."""
+
+    def measure(self, depth_mm: float, tip_mm: float) -> None:
+        """Record the tip measured at ``depth_mm`` (deeper than the last recorded point)."""
+        if depth_mm > self._path_depth[-1] + 1e-9:
+            self._path_depth.append(float(depth_mm))
+            self._path_tip.append(float(tip_mm))
+
+    def command(self, k: int) -> float:
+        """Guide force [N] for the step ending at ``plan.depth_mm[k]`` (0 once removed)."""
+        self.predicted_N = math.nan
+        if self.removal_reason is not None:
+            return 0.0
+        depth = float(self.plan.depth_mm[k])
+        self._model.reset(path_depth_mm=self._path_depth, path_tip_mm=self._path_tip)
+        force = float(self._model.lateral_force_for_tip(depth, self.plan.tip_mm[k], self.plan.tip_force_N))
+        self.predicted_N = force
+        if abs(force) > self.max_force_N:
+            self.removal_reason = "max_force"
+        elif abs(force - self._previous_N) > self.max_force_change_N:
+            self.removal_reason = "max_force_change"
+        elif depth > self.release_depth_mm:
+            self.removal_reason = "release_depth"
+        if self.removal_reason is not None:
+            self.removed_at_mm = depth
+            return 0.0
+        self._previous_N = force
+        return force
+
+
 def track_plan(plan: Plan, plant: InsertionModel | None = None, plant_tip_force_N: float | None = None,
                *, max_force_N: float = 8.0, max_force_change_N: float = 4.0,
                release_depth_mm: float | None = None, noise_mm: float = 0.0,
@@ -356,55 +413,33 @@ def track_plan(plan: Plan, plant: InsertionModel | None = None, plant_tip_force_
     measures. Safety limits: ``max_force_N`` (F_l,max, 8 N in Section 7.2), ``max_force_change_N``
     (Delta F_l, 4 N) and ``release_depth_mm`` (d_l2, default the plan's).
     """
-    if not isinstance(plan, Plan):
-        raise ValueError(f"plan must be a Plan from plan_trajectory, got {type(plan).__name__}")
+    tracker = PlanTracker(plan, max_force_N, max_force_change_N, release_depth_mm)
     if plant is not None and not isinstance(plant, InsertionModel):
         raise ValueError(f"plant must be an InsertionModel, got {type(plant).__name__}")
     plant_tip_force = plan.tip_force_N if plant_tip_force_N is None else float(
         validation.finite("plant_tip_force_N", plant_tip_force_N))
-    max_force = float(validation.positive("max_force_N", max_force_N))
-    max_change = float(validation.positive("max_force_change_N", max_force_change_N))
-    release = plan.release_depth_mm if release_depth_mm is None else float(
-        validation.positive("release_depth_mm", release_depth_mm))
     noise = float(validation.nonnegative("noise_mm", noise_mm))
     rng = np.random.default_rng(seed)
 
     plant = plan.model() if plant is None else plant.copy()
     plant.reset(plan.pre_insertion_mm)
     unsteered = plant.copy()
-    controller = plan.model()
     depths = plan.depth_mm
-    path_depth = list(controller.tip_path.depth_mm)
-    path_tip = list(controller.tip_path.tip_mm)
-
     n = depths.size
     tips, measured = np.empty(n), np.empty(n)
     predicted, applied = np.full(n, np.nan), np.zeros(n)
-    removed_at, reason, previous = math.nan, None, 0.0
     for k, depth in enumerate(depths):
-        if reason is None:
-            controller.reset(path_depth_mm=path_depth, path_tip_mm=path_tip)
-            force = float(controller.lateral_force_for_tip(depth, plan.tip_mm[k], plan.tip_force_N))
-            predicted[k] = force
-            if abs(force) > max_force:
-                reason = "max_force"
-            elif abs(force - previous) > max_change:
-                reason = "max_force_change"
-            elif depth > release:
-                reason = "release_depth"
-            if reason is None:
-                applied[k] = previous = force
-            else:
-                removed_at = float(depth)
+        applied[k] = tracker.command(k)
+        predicted[k] = tracker.predicted_N
         tips[k] = plant.step(depth, applied[k], plant_tip_force)
         measured[k] = tips[k] + (rng.normal(0.0, noise) if noise > 0 else 0.0)
-        path_depth.append(float(depth))
-        path_tip.append(float(measured[k]))
+        tracker.measure(depth, measured[k])
         unsteered.step(depth, 0.0, plant_tip_force)
 
     z, u = plant.sampled_shape()
     free = unsteered.tip_mm
     reduction = 100.0 * (1.0 - abs(tips[-1]) / abs(free)) if free != 0 else math.nan
     return TrackingResult(depths.copy(), tips, measured, plan.tip_mm.copy(), predicted, applied,
-                          removed_at, reason, z, u, float(np.max(np.abs(tips - plan.tip_mm))),
+                          tracker.removed_at_mm, tracker.removal_reason, z, u,
+                          float(np.max(np.abs(tips - plan.tip_mm))),
                           float(tips[-1]), float(free), float(reduction))
