@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from needlesim.models.energy import InsertionModel, simulate_insertion
-from needlesim.models.planning import (evaluate_plan, pattern_search, plan_trajectory,
+from needlesim.models.planning import (PlanTracker, evaluate_plan, pattern_search, plan_trajectory,
                                        pulse_profile, track_plan)
 
 THESIS = dict(tissue_mm=36.0, guide_mm=27.0, layers=12.16, tip_force_N=0.25)  # Section 7.2
@@ -67,6 +67,20 @@ def test_tracking_with_a_perfect_model_reproduces_the_plan():
     np.testing.assert_allclose(result.force_N[~released], plan.force_N[~released], atol=1e-7)
     assert result.removal_reason == "release_depth" and result.removed_at_mm == 101.0  # first step depth > d_l2 (steps 7, 9, ...)
     assert np.all(result.force_N[released] == 0.0)
+
+
+def test_tracker_ignores_a_measurement_taken_past_the_next_step():
+    """A bench that runs slightly ahead of the plan's depths (the MuJoCo stage) must not break the
+    inverse model: a measurement at or beyond the commanded step's depth is not part of its path."""
+    plan = evaluate_plan(**THESIS, lateral_force_N=-2.98, start_depth_mm=10.5, step_mm=2.0,
+                         pre_insertion_mm=5.0)
+    reference, ahead = PlanTracker(plan), PlanTracker(plan)
+    for tracker in (reference, ahead):
+        for k in range(5):
+            tracker.command(k)
+            tracker.measure(plan.depth_mm[k], plan.tip_mm[k])
+    ahead.measure(plan.depth_mm[5] + 0.001, plan.tip_mm[5])
+    assert ahead.command(5) == pytest.approx(reference.command(5), abs=1e-12)
 
 
 def test_thesis_setup_reduces_deflection_under_model_mismatch():

@@ -383,7 +383,10 @@ class PlanTracker:
         if self.removal_reason is not None:
             return 0.0
         depth = float(self.plan.depth_mm[k])
-        self._model.reset(path_depth_mm=self._path_depth, path_tip_mm=self._path_tip)
+        # a measurement taken at or beyond this step's depth (a bench running slightly ahead of the
+        # plan's depths) cannot be part of the path the step starts from
+        count = int(np.searchsorted(self._path_depth, depth - 1e-6))
+        self._model.reset(path_depth_mm=self._path_depth[:count], path_tip_mm=self._path_tip[:count])
         force = float(self._model.lateral_force_for_tip(depth, self.plan.tip_mm[k], self.plan.tip_force_N))
         self.predicted_N = force
         if abs(force) > self.max_force_N:
