@@ -16,8 +16,23 @@ from needlesim.results import write_result_dir
 from needlesim.scenario import bundled_scenarios, load_scenario
 from needlesim.sweep import _progress, is_sweep_file, load_sweep, run_sweep
 
-REPORT_ENGINES = ("model",)
-"""Engines the report runs; the MuJoCo engine joins once it exists."""
+REPORT_ENGINES = ("model", "sim")
+"""Engines the report runs: every scenario on the model engine, and on the MuJoCo testbed where its
+experiment kind has a sim runner (:data:`needlesim.experiments.SIM_EXPERIMENTS`)."""
+
+
+def _jobs(names: list[str], engines, figure_dir: str) -> list[tuple[str, str, str]]:
+    """(name, engine, figure folder) for every scenario and every engine that can run it."""
+    from needlesim.experiments import SIM_EXPERIMENTS
+
+    jobs = []
+    for name in names:
+        kind = "sweep" if is_sweep_file(name) else load_scenario(name).experiment
+        for engine in engines:
+            if engine == "model" or (kind != "sweep" and kind in SIM_EXPERIMENTS):
+                jobs.append((name, engine, figure_dir))
+    # the slow simulations first, so the pool is not left waiting on one at the end
+    return sorted(jobs, key=lambda job: job[1] != "sim")
 
 
 def _run_scenario(job):
@@ -49,19 +64,22 @@ def build_page(entries: list[tuple]) -> str:
     lines = [
         "# needlesim reproduction report",
         "",
-        "Every bundled scenario, run on " + ", ".join(f"the {e} engine" for e in engines) + ". For each, the numbers",
-        "the thesis publishes (scenario `[published]` tables) beside ours and the difference (ours - thesis).",
-        "Numbers the thesis gives as model-vs-experiment errors can only be filled by the simulation engine;",
-        "they show `-` until then.",
+        "Every bundled scenario, run on " + " and ".join(f"the {e} engine" for e in engines) + " (the sim engine",
+        "where its experiment kind has a runner). For each, the numbers the thesis publishes (the scenario's",
+        "`[published]` table) beside ours and the difference (ours - thesis). Errors the thesis gives between its",
+        "model and its experiment (Table 6.2) are matched on the sim engine by the model against the simulation.",
+        "`-`: not produced by that engine.",
         "",
-        "| scenario | experiment | thesis reference | published numbers | reproduced |",
-        "|---|---|---|---|---|",
+        "| scenario | experiment | thesis reference | published numbers | "
+        + " | ".join(f"reproduced ({e})" for e in engines) + " |",
+        "|---|---|---|---|" + "---|" * len(engines),
     ]
     for name, item in sorted(by_name.items()):
         rows = next(iter(item["engines"].values()))[0]
-        done = sum(row["ours"] is not None for row in rows)
+        done = [str(sum(row["ours"] is not None for row in item["engines"][e][0])) if e in item["engines"] else "-"
+                for e in engines]
         lines.append(f"| [{name}](#{name.replace('/', '')}) | {item['kind']} | "
-                     f"{item['reference']} | {len(rows)} | {done} |")
+                     f"{item['reference']} | {len(rows)} | " + " | ".join(done) + " |")
     for name, item in sorted(by_name.items()):
         lines += ["", f"## {name}", "", f"{item['reference']} ({item['kind']})", ""]
         header = "| quantity | thesis | " + " | ".join(f"{e} engine | difference" for e in engines) + " |"
@@ -84,7 +102,7 @@ def build_page(entries: list[tuple]) -> str:
 
 
 def write_report(out_dir: str | Path = "report", workers: int | None = None, progress: bool = True,
-                 scenarios: list[str] | None = None) -> Path:
+                 scenarios: list[str] | None = None, engines=REPORT_ENGINES) -> Path:
     """Run the bundled scenarios (all, or the names in ``scenarios``) on :data:`REPORT_ENGINES` and
     write ``out_dir/README.md``, ``out_dir/report.json`` and ``out_dir/figures/``."""
     out = Path(out_dir)
@@ -96,16 +114,16 @@ def write_report(out_dir: str | Path = "report", workers: int | None = None, pro
     def figures_and_page(folder: Path) -> None:
         figure_dir = folder / "figures"
         figure_dir.mkdir()
-        jobs = [(name, engine, str(figure_dir)) for name in names for engine in REPORT_ENGINES]
+        jobs = _jobs(names, engines, str(figure_dir))
         entries = []
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-            for i, entry in enumerate(pool.map(_run_scenario, jobs)):
+            for i, entry in enumerate(pool.map(_run_scenario, jobs, chunksize=1)):
                 entries.append(entry)
                 if progress:
                     _progress(i + 1, len(jobs))
         (folder / "README.md").write_text(build_page(entries), encoding="utf-8")
 
-    summary = {"scenarios": names, "engines": list(REPORT_ENGINES)}
+    summary = {"scenarios": names, "engines": list(engines)}
     written = write_result_dir(summary, out, json_name="report.json", write_files=figures_and_page)
     print(f"wrote {written / 'README.md'}")
     return written

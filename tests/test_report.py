@@ -22,4 +22,6 @@ def test_report_runs_scenarios_and_sweeps_into_one_page(tmp_path):
     assert "## ch6/control4" in page and "## ch6/sensitivity" in page
     assert "`reduction_pct.force_N=-3.5, start_mm=10`" in page
     assert (out / "figures" / "ch6-control4-model.png").is_file()
+    assert (out / "figures" / "ch6-control4-sim.png").is_file()  # control has a sim runner
+    assert "reproduced (sim)" in page and "| sim engine | difference |" in page
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
