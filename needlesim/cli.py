@@ -77,37 +77,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.record and args.record.suffix != ".rrd":
         raise ValueError(f"--record: the recording file must end in .rrd, got {args.record}")
     scenario = load_scenario(args.scenario, parse_overrides(args.set))
-    if args.record and args.engine == "sim":
-        result = _run_sim_recorded(scenario, args)
+    if args.record:
+        from needlesim.recording import run_recorded
+
+        try:
+            result = run_recorded(scenario, args.engine, args.record, runs=args.runs)
+        except KeyboardInterrupt:
+            print(f"needlesim: interrupted; {args.record} holds the run so far", file=sys.stderr)
+            raise
     else:
         result = run(scenario, engine=args.engine, runs=args.runs)
     written = write_run(result, args.out or _default_out(args.scenario), scenario.published)
     print_result_table(result)
     print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
     if args.record:
-        if args.engine != "sim":
-            from needlesim.recording import record_run
-
-            record_run(result, scenario, args.record)
         print(f"wrote {args.record} (open it with: needlesim view {args.record})")
     return 0
-
-
-def _run_sim_recorded(scenario, args: argparse.Namespace):
-    """The sim-engine run with a recorder attached to its (first) testbed, then the lockstep models'
-    curves from the result; the recording is closed (readable) even when the run is interrupted."""
-    from needlesim.recording import SIM_SCENE_RATE_HZ, NeedleRecorder, record_result_series
-    from needlesim.runner import run
-
-    with NeedleRecorder(args.record, scene_rate_hz=SIM_SCENE_RATE_HZ,
-                        name=str(scenario.source or scenario.name)) as recorder:
-        try:
-            result = run(scenario, engine="sim", runs=args.runs, recorder=recorder)
-        except KeyboardInterrupt:
-            print(f"needlesim: interrupted; {args.record} holds the run so far", file=sys.stderr)
-            raise
-        record_result_series(recorder, result)
-    return result
 
 
 def _has_display() -> bool:
@@ -151,7 +136,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from needlesim.report import write_report
 
-    write_report(args.out, workers=args.workers)
+    write_report(args.out, workers=args.workers, record=args.record)
     return 0
 
 
@@ -203,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="run every bundled scenario; write a Markdown page with figures")
     report.add_argument("--out", type=Path, default=Path("report"), help="output folder (default: report/)")
     report.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    report.add_argument("--record", action="store_true",
+                        help="also write a Rerun recording of every run into DIR/recordings (sim ones ~30 MB each)")
     report.set_defaults(handler=_cmd_report)
     evaluation = commands.add_parser(
         "evaluate", help="run a baseline controller on the steering env over a fixed seed set; print a table")

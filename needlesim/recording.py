@@ -675,3 +675,23 @@ def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
     values.update({plot: series[key] for key, plot in plots.items()})
     recorder.log_series(series["time_s"], series["depth_mm"], values)
     return plots
+
+
+def run_recorded(scenario, engine: str, path: str | Path, runs: int = 1):
+    """Run ``scenario`` on ``engine`` and record it to ``path``; returns the run's result.
+
+    Sim engine: a recorder is attached to the (first) testbed, so every physics step and ultrasound
+    frame is logged as it happens, then the lockstep models' curves are added from the result; the
+    recording is closed (readable) even when the run is interrupted. Model engine: the result is
+    recorded afterwards (:func:`record_run`).
+    """
+    from needlesim.runner import run
+
+    if engine != "sim":
+        result = run(scenario, engine=engine, runs=runs)
+        record_run(result, scenario, path)
+        return result
+    with NeedleRecorder(path, scene_rate_hz=SIM_SCENE_RATE_HZ, name=str(scenario.source or scenario.name)) as recorder:
+        result = run(scenario, engine="sim", runs=runs, recorder=recorder)
+        record_result_series(recorder, result)
+    return result

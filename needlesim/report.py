@@ -21,8 +21,8 @@ REPORT_ENGINES = ("model", "sim")
 experiment kind has a sim runner (:data:`needlesim.experiments.SIM_EXPERIMENTS`)."""
 
 
-def _jobs(names: list[str], engines, figure_dir: str) -> list[tuple[str, str, str]]:
-    """(name, engine, figure folder) for every scenario and every engine that can run it."""
+def _jobs(names: list[str], engines, figure_dir: str, record: bool) -> list[tuple[str, str, str, bool]]:
+    """(name, engine, figure folder, record?) for every scenario and every engine that can run it."""
     from needlesim.experiments import SIM_EXPERIMENTS
 
     jobs = []
@@ -30,7 +30,7 @@ def _jobs(names: list[str], engines, figure_dir: str) -> list[tuple[str, str, st
         kind = "sweep" if is_sweep_file(name) else load_scenario(name).experiment
         for engine in engines:
             if engine == "model" or (kind != "sweep" and kind in SIM_EXPERIMENTS):
-                jobs.append((name, engine, figure_dir))
+                jobs.append((name, engine, figure_dir, record))
     # the slow simulations first, so the pool is not left waiting on one at the end
     return sorted(jobs, key=lambda job: job[1] != "sim")
 
@@ -39,13 +39,21 @@ def _run_scenario(job):
     from needlesim.figures import save_run_figure
     from needlesim.runner import run
 
-    name, engine, figure_dir = job
+    name, engine, figure_dir, record = job
     if is_sweep_file(name):
         result = run_sweep(load_sweep(name), workers=1, engine=engine)
         return name, engine, "sweep", result.sweep.reference, result.comparison, None
     scenario = load_scenario(name)
-    result = run(scenario, engine=engine)
-    figure = Path(figure_dir) / f"{name.replace('/', '-')}-{engine}.png"
+    stem = f"{name.replace('/', '-')}-{engine}"
+    if record:
+        from needlesim.recording import run_recorded
+
+        recordings = Path(figure_dir).parent / "recordings"
+        recordings.mkdir(exist_ok=True)
+        result = run_recorded(scenario, engine, recordings / f"{stem}.rrd")
+    else:
+        result = run(scenario, engine=engine)
+    figure = Path(figure_dir) / f"{stem}.png"
     save_run_figure(result, figure, scenario.published)
     return name, engine, scenario.experiment, scenario.reference, result.comparison, figure.name
 
@@ -54,7 +62,7 @@ def _number(value) -> str:
     return "-" if value is None else f"{value:.3g}"
 
 
-def build_page(entries: list[tuple]) -> str:
+def build_page(entries: list[tuple], record: bool = False) -> str:
     """The Markdown page from ``(name, engine, kind, reference, comparison, figure)`` entries."""
     by_name: dict[str, dict] = {}
     for name, engine, kind, reference, comparison, figure in entries:
@@ -98,13 +106,18 @@ def build_page(entries: list[tuple]) -> str:
             figure = item["engines"].get(engine, (None, None))[1]
             if figure:
                 lines += ["", f"![{name} on the {engine} engine](figures/{figure})"]
+                if record:
+                    rrd = figure.removesuffix(".png") + ".rrd"
+                    lines += ["", f"Recording: [recordings/{rrd}](recordings/{rrd}) (`needlesim view recordings/{rrd}`)"]
     return "\n".join(lines) + "\n"
 
 
 def write_report(out_dir: str | Path = "report", workers: int | None = None, progress: bool = True,
-                 scenarios: list[str] | None = None, engines=REPORT_ENGINES) -> Path:
+                 scenarios: list[str] | None = None, engines=REPORT_ENGINES, record: bool = False) -> Path:
     """Run the bundled scenarios (all, or the names in ``scenarios``) on :data:`REPORT_ENGINES` and
-    write ``out_dir/README.md``, ``out_dir/report.json`` and ``out_dir/figures/``."""
+    write ``out_dir/README.md``, ``out_dir/report.json`` and ``out_dir/figures/``; with ``record``
+    also a Rerun recording of every run in ``out_dir/recordings/`` (linked from the page; sim
+    recordings are about 30 MB each)."""
     out = Path(out_dir)
     names = list(bundled_scenarios()) if scenarios is None else list(scenarios)
     workers = workers or os.cpu_count() or 1
@@ -114,14 +127,14 @@ def write_report(out_dir: str | Path = "report", workers: int | None = None, pro
     def figures_and_page(folder: Path) -> None:
         figure_dir = folder / "figures"
         figure_dir.mkdir()
-        jobs = _jobs(names, engines, str(figure_dir))
+        jobs = _jobs(names, engines, str(figure_dir), record)
         entries = []
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
             for i, entry in enumerate(pool.map(_run_scenario, jobs, chunksize=1)):
                 entries.append(entry)
                 if progress:
                     _progress(i + 1, len(jobs))
-        (folder / "README.md").write_text(build_page(entries), encoding="utf-8")
+        (folder / "README.md").write_text(build_page(entries, record), encoding="utf-8")
 
     summary = {"scenarios": names, "engines": list(engines)}
     written = write_result_dir(summary, out, json_name="report.json", write_files=figures_and_page)

@@ -24,4 +24,14 @@ def test_report_runs_scenarios_and_sweeps_into_one_page(tmp_path):
     assert (out / "figures" / "ch6-control4-model.png").is_file()
     assert (out / "figures" / "ch6-control4-sim.png").is_file()  # control has a sim runner
     assert "reproduced (sim)" in page and "| sim engine | difference |" in page
+
+
+def test_report_can_record_each_run_beside_its_figure(tmp_path):
+    from rerun.chunk import RrdReader
+
+    out = write_report(tmp_path / "report", workers=1, progress=False, scenarios=["ch6/scenario1"],
+                       engines=("model",), record=True)
+    recording = out / "recordings" / "ch6-scenario1-model.rrd"
+    assert recording.is_file() and RrdReader(recording).recordings()
+    assert "recordings/ch6-scenario1-model.rrd" in (out / "README.md").read_text()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
