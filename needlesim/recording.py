@@ -100,8 +100,12 @@ def default_blueprint():
     left, the plots of :data:`PLOT_VIEWS` on the right, the depth timeline selected."""
     import rerun.blueprint as rrb
 
-    plots = [rrb.TimeSeriesView(origin=f"plots/{group[0]}", name=group[0]) if len(group) == 1 else
-             rrb.TimeSeriesView(origin="plots", contents=[f"+ plots/{q}/**" for q in group], name=" / ".join(group))
+    whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    span = {"time_ranges": [rrb.VisibleTimeRange(timeline, range=whole) for timeline in ("depth_um", "sim_time")],
+            "axis_x": rrb.TimeAxis(view_range=whole)}  # every plot shows the whole insertion
+    plots = [rrb.TimeSeriesView(origin=f"plots/{group[0]}", name=group[0], **span) if len(group) == 1 else
+             rrb.TimeSeriesView(origin="plots", contents=[f"+ plots/{q}/**" for q in group], name=" / ".join(group),
+                                **span)
              for group in PLOT_VIEWS]
     return rrb.Blueprint(
         rrb.Horizontal(

@@ -139,6 +139,15 @@ class Sensors:
 
 
 @dataclass(frozen=True)
+class Simulation:
+    """Numerical settings of the MuJoCo testbed (sim engine). Within the tolerances of
+    tests/test_testbed.py the results do not depend on them; runs that need a finer needle say so."""
+
+    n_segments: int = field(default=40, metadata=_key("", "segments of the needle rod", minimum=4))
+    timestep_s: float = field(default=0.01, metadata=_key("s", "physics time step", positive=True))
+
+
+@dataclass(frozen=True)
 class NoOptions:
     """Plain insertions take no ``[options]``."""
 
@@ -233,6 +242,7 @@ class Scenario:
     insertion: Insertion = field(default_factory=Insertion)
     steering: Steering = field(default_factory=Steering)
     sensors: Sensors = field(default_factory=Sensors)
+    sim: Simulation = field(default_factory=Simulation)
     options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see README)"))
     published: dict = field(default_factory=dict, metadata=_key("", "[published]: the thesis's numbers for comparison"))
     source: str = field(default="", metadata=_key("", "where the scenario was loaded from (set by the loader)"))

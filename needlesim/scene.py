@@ -50,7 +50,7 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.conventions import KPA, MM
-from needlesim.scenario import Scenario
+from needlesim.scenario import Scenario, Simulation
 
 TEMPLATE_THICKNESS_MM = 20.0
 """Thickness of the fixed grid template along the needle (thesis Section 2.2)."""
@@ -58,11 +58,12 @@ TEMPLATE_THICKNESS_MM = 20.0
 STEEL_DENSITY_KG_M3 = 7850.0
 """Density of the needle's stainless steel, for its mass (the hollow section's area)."""
 
-DEFAULT_SEGMENTS = 40
-"""Default number of needle segments (rod edges)."""
+DEFAULT_SEGMENTS = Simulation().n_segments
+"""Default number of needle segments (rod edges): the scenario key ``sim.n_segments``."""
 
-DEFAULT_TIMESTEP_S = 0.01
-"""Default physics time step; the convergence tests in tests/test_testbed.py bound its effect."""
+DEFAULT_TIMESTEP_S = Simulation().timestep_s
+"""Default physics time step (``sim.timestep_s``); the convergence tests in tests/test_testbed.py
+bound its effect."""
 
 CARRIAGE_MASS_KG = 0.2
 """Mass of the insertion stage's carriage (the first needle vertex's body carries it)."""

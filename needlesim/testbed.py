@@ -245,12 +245,14 @@ class Testbed:
     ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
     """
 
-    def __init__(self, scenario: Scenario, *, n_segments: int = DEFAULT_SEGMENTS,
-                 timestep_s: float = DEFAULT_TIMESTEP_S, mass_scale: float = 1.0,
+    def __init__(self, scenario: Scenario, *, n_segments: int | None = None,
+                 timestep_s: float | None = None, mass_scale: float = 1.0,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
                  rotation_speed_deg_s: float | None = None, guide_feedback: str = "true",
                  ultrasound: bool = True):
         self.scenario = scenario
+        n_segments = scenario.sim.n_segments if n_segments is None else n_segments
+        timestep_s = scenario.sim.timestep_s if timestep_s is None else timestep_s
         self.scene: Scene = build_scene(scenario, n_segments, timestep_s, mass_scale)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)

@@ -61,9 +61,10 @@ def test_control_scenarios_reproduce_section_6_4_rotation_counts():
     assert needlesim.run("ch6/control3").metrics["peak_abs_force_N"] == pytest.approx(10.0)
 
 
-def test_sim_engine_gaps_and_unknown_engine_are_clear_errors():
-    with pytest.raises(ScenarioError, match="no sim-engine runner"):
-        needlesim.run("ch4/sec42-tissue1", engine="sim")
+def test_every_experiment_kind_runs_on_both_engines_and_unknown_engines_are_errors():
+    from needlesim.experiments import SIM_EXPERIMENTS
+
+    assert set(SIM_EXPERIMENTS) == set(EXPERIMENTS)
     with pytest.raises(ScenarioError, match="engine must be one of"):
         needlesim.run("ch6/scenario1", engine="fast")
 

@@ -215,3 +215,44 @@ def test_scan_back_measures_the_final_shape_with_the_ultrasound():
     assert shape["area_mm2"] == pytest.approx(metrics["area_mm2"], rel=0.1)
     plain = needlesim.run("ch5/scenario1", engine="sim", testbed_options=COARSE)
     assert "ultrasound_shape" not in plain.metrics
+
+
+# ---------------------------------------------------------------- Chapter 4 on the sim engine
+
+BICYCLE_TESTBED = {"n_segments": 160}
+"""In the soft agar (10 kPa) the 190 mm free needle's tip follows each vertex entering the tissue:
+a segment-periodic sawtooth of about 2.6 mm peak to peak at 40 segments, 1 mm at 80; 160 segments
+leave about 0.1 mm (rms step-to-step), below the Model 3 estimate's noise (about 0.6 mm)."""
+
+
+def test_bicycle_fit_and_rotation_on_the_testbed():
+    """Section 4.2 (Tissue 1) on the testbed: the bicycle fitted to the Model 3 estimate from the
+    noisy base sensor follows the smoothed estimate and the testbed's true path, both relative to
+    the start (mean of the first 3 mm), within 0.5 mm rms (the thesis's fit stays within 1.5 mm of
+    the measured tip, Section 4.2); the rotation depth is on the 2 mm grid of Algorithm 4.1; the
+    rotated insertion's bevel (the rotation stage's encoder) turns there; the prediction before the
+    rotation is within the thesis's Table 4.2 MAE (at most 1.01 mm)."""
+    result = needlesim.run("ch4/sec42-tissue1", engine="sim", testbed_options=BICYCLE_TESTBED)
+    metrics = result.metrics
+    fit_run = {key: np.asarray(value) for key, value in result.extra_series["fit_run"].items()}
+    depth, estimate, truth = fit_run["depth_mm"], fit_run["estimate_tip_mm"], fit_run["tip_mm"]
+    first = depth <= depth[0] + 3.0
+    assert np.count_nonzero(first) == 4
+    b = metrics["bicycle"]
+    # eq. 4.1 in closed form (one arc from depth 0 with heading theta0): sin(theta) = sin(theta0) + kappa z
+    kappa, theta0 = b["kappa_per_mm"], b["theta0_rad"]
+    path = (np.cos(theta0) - np.sqrt(1.0 - (np.sin(theta0) + kappa * depth) ** 2)) / kappa
+    np.testing.assert_allclose(fit_run["bicycle_fit_tip_mm"] - np.mean(estimate[first]), path, atol=1e-9)
+    assert np.sqrt(np.mean((fit_run["bicycle_fit_tip_mm"] - fit_run["smoothed_estimate_tip_mm"]) ** 2)) < 0.5
+    assert np.sqrt(np.mean((path - (truth - np.mean(truth[first]))) ** 2)) < 0.5
+    assert np.ptp(path) > 5.0  # a curving path, not a flat one
+    assert not np.allclose(estimate, truth, atol=0.05)  # fed by the noisy sensor, not the truth
+    rotation = metrics["rotation_depth_mm"]
+    assert rotation % 2.0 == 0.0 and 20.0 <= rotation <= 140.0
+    sign = np.asarray(result.series["bevel_sign"])
+    rotated_depth = np.asarray(result.series["depth_mm"])
+    assert np.all(sign[rotated_depth < rotation] == pytest.approx(1.0))
+    assert sign[rotated_depth == rotation + 1.0][0] < 0.99
+    assert np.all(sign[rotated_depth >= rotation + 10.0] < -0.95)
+    assert metrics["prediction_mae_mm"]["before_rotation"] < 1.01
+    assert metrics["physics_steps"] > 0

@@ -186,14 +186,23 @@ SCENARIOS = sorted(name for name in bundled_scenarios() if "base" not in read_sc
 
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_every_bundled_scenario_compiles_and_steps_one_second(name):
+    """At the default resolution the stage inserts at the scenario speed; at the scenario's own
+    ``[sim]`` resolution (finer for Chapters 4 and 8) the scene also steps without warnings."""
     scenario = load_scenario(name)
-    testbed = Bench(scenario)
+    testbed = Bench(scenario, n_segments=testbed_module.DEFAULT_SEGMENTS,
+                    timestep_s=testbed_module.DEFAULT_TIMESTEP_S)
     testbed.set_depth_command(testbed.depth_mm + 10.0)
     testbed.step(round(1.0 / testbed.model.opt.timestep))  # inserting at the scenario speed
     assert testbed.warnings() == {}
     assert np.isfinite(testbed.tip_mm)
     expected = scenario.insertion.pre_insertion_mm + scenario.insertion.speed_mm_s
     assert testbed.depth_mm == pytest.approx(min(expected, scenario.insertion.pre_insertion_mm + 10.0), abs=0.3)
+    own = Bench(scenario)
+    if own.scene.model.nv != testbed.scene.model.nv or own.model.opt.timestep != testbed.model.opt.timestep:
+        own.set_depth_command(own.depth_mm + 10.0)
+        own.step(round(1.0 / own.model.opt.timestep))
+        assert own.warnings() == {}
+        assert np.isfinite(own.tip_mm) and own.depth_mm > scenario.insertion.pre_insertion_mm
 
 
 def test_nan_injection_raises_naming_step_and_time(tmp_path, monkeypatch):

@@ -329,8 +329,6 @@ class SimBackend:
 
     def __init__(self, scenario: Scenario, control_period_s: float, sensor_noise: bool,
                  testbed_options: dict | None = None):
-        from needlesim.scene import DEFAULT_TIMESTEP_S
-
         if scenario.setup.kind != "template":
             raise ValueError(f"scenario must be a template-bench scenario (setup.kind = 'template'), "
                              f"got {scenario.setup.kind!r}")
@@ -345,7 +343,7 @@ class SimBackend:
         ins = scenario.insertion
         self.period_s = float(validation.positive("control_period_s", control_period_s))
         timestep = float(validation.positive("testbed_options['timestep_s']",
-                                             self.testbed_options.get("timestep_s", DEFAULT_TIMESTEP_S)))
+                                             self.testbed_options.get("timestep_s", scenario.sim.timestep_s)))
         self.physics_steps = round(self.period_s / timestep)
         if self.physics_steps < 1 or abs(self.physics_steps * timestep - self.period_s) > 1e-9 * self.period_s:
             raise ValueError(f"control_period_s must be a whole number of the testbed's timestep_s "

@@ -12,6 +12,7 @@ from needlesim.experiments.estimation import run_estimation
 from needlesim.experiments.identification import run_identification, run_prediction
 from needlesim.experiments.insertion import run_insertion
 from needlesim.experiments.planned import run_planned_steering
+from needlesim.experiments.sim_bicycle import run_sim_bicycle
 from needlesim.experiments.sim_control import run_sim_control
 from needlesim.experiments.sim_estimation import run_sim_estimation
 from needlesim.experiments.sim_identification import run_sim_identification, run_sim_prediction
@@ -35,4 +36,5 @@ SIM_EXPERIMENTS = {
     "identification": run_sim_identification,
     "prediction": run_sim_prediction,
     "planned_steering": run_sim_planned_steering,
+    "bicycle": run_sim_bicycle,
 }

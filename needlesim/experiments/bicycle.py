@@ -1,5 +1,9 @@
 """``experiment = "bicycle"`` (thesis Chapter 4, Algorithm 4.1): fit, predict, rotate, check.
 
+The procedure (:func:`run_chapter4`, shared by both engines, which differ only in how the two
+insertions are produced, see :func:`run_bicycle` and
+:func:`~needlesim.experiments.sim_bicycle.run_sim_bicycle`):
+
 1. An unrotated insertion to ``options.fit_depth_mm`` on the base-clamped bench; the tip trajectory
    is *estimated* from the base sensor (the thesis uses the Section 3.2 estimator, Model 3), not
    taken from the ground truth.
@@ -10,14 +14,21 @@
    bicycle prediction is compared with the ground truth before and after the rotation (Table 4.2).
 
 The fit, the target and the targeting error are taken relative to the tip at the start of the run
-(after the pre-insertion), the reference the thesis's measurements use (Chapter 2: the needle is pre-inserted so that an initial
-needle location can be observed). On the base-clamped model the long free needle takes most of its
-first deflection when the bevel force comes on (about ``F_t L^3 / 3 EI``); relative to that start
-the trajectory is the smooth, curving path the bicycle model describes. Series and shape stay in
-absolute deflection; the bicycle prediction is drawn from the start position.
+(after the pre-insertion), the reference the thesis's measurements use (Chapter 2: the needle is
+pre-inserted so that an initial needle location can be observed). The start is the mean over the
+first :data:`START_WINDOW_MM` of the run (:func:`start_reference`), of the estimate for the fit and
+of the ground truth for the rotated insertion: a single sample would carry the sensor noise and
+the filter's start-up transient of the sim engine into every fitted offset. On the base-clamped
+model the long free needle takes most of its first deflection when the bevel force comes on (about
+``F_t L^3 / 3 EI``); relative to that start the trajectory is the smooth, curving path the bicycle
+model describes. Series and shape stay in absolute deflection; the bicycle prediction is drawn from
+the start position.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -29,44 +40,101 @@ from needlesim.models.quasistatic import clamp_moment, estimate_tip
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario, ScenarioError
 
+START_WINDOW_MM = 3.0
+"""Depth after the first step over which the start reference is averaged, on both engines (the
+first four samples at the 1 mm step). Longer windows shift the reference by the trajectory's slope
+(about 0.04 mm per mm here) times half the window, which moves the model-engine rotation depth of
+ch4/sec42-tissue1 by one grid step from 4 mm on; 3 mm leaves it at 70 mm."""
 
-def run_bicycle(scenario: Scenario) -> RunResult:
+
+@dataclass
+class BenchInsertion:
+    """One insertion on the base-clamped bench, sampled at the model-step depths (mm, N, N m).
+
+    :class:`~needlesim.experiments.sim_bench.SampledRun` has the same fields (the sim engine's)."""
+
+    depth_mm: np.ndarray
+    tip_mm: np.ndarray
+    """Ground-truth tip (steering plane y)."""
+    bevel_sign: np.ndarray
+    base_force_N: np.ndarray
+    sensor_moment_Nm: np.ndarray
+    """Base moment about the sensor centre, ``M_R``."""
+    shape_z_mm: np.ndarray
+    shape_u_mm: np.ndarray
+
+
+Insert = Callable[[np.ndarray, tuple[float, ...]], BenchInsertion]
+"""``insert(depth_mm, rotations_mm)``: an insertion through ``depth_mm`` with 180-degree rotations
+at ``rotations_mm`` (a :class:`BenchInsertion` or anything with its fields)."""
+
+
+def start_reference(depth_mm: np.ndarray, values: np.ndarray) -> float:
+    """Mean of ``values`` over the first :data:`START_WINDOW_MM` of depth (from ``depth_mm[0]``,
+    the first step after the pre-insertion, inclusive), the run's start position [mm]."""
+    depth = np.asarray(depth_mm, dtype=float)
+    return float(np.mean(np.asarray(values, dtype=float)[depth <= depth[0] + START_WINDOW_MM]))
+
+
+def run_chapter4(scenario: Scenario, insert: Insert, engine: str) -> RunResult:
+    """The Chapter 4 procedure (module docstring) with the two insertions made by ``insert``."""
     options, setup = scenario.options, scenario.setup
+    if setup.kind != "base_clamped":
+        raise ScenarioError("setup.kind must be 'base_clamped' for experiment 'bicycle'")
+    if scenario.steering.lateral:
+        raise ScenarioError("steering.lateral must be empty on the base-clamped bench (it has no guide)")
     if not options.target_depth_mm <= scenario.insertion.depth_mm:
         raise ScenarioError(f"options.target_depth_mm must be <= insertion.depth_mm={scenario.insertion.depth_mm}")
     depth = step_depths(scenario)
     fit_depth = depth[depth <= options.fit_depth_mm]
     if fit_depth.size < 10:
         raise ScenarioError("options.fit_depth_mm must leave at least 10 steps after the pre-insertion")
-    _, fit_tips, F_b, M_R = base_clamped_insertion(scenario, fit_depth, np.ones_like(fit_depth))
-    estimated = estimate_tip(F_b, clamp_moment(M_R, F_b, setup.sensor_offset_mm), fit_depth,
+    unrotated = insert(fit_depth, ())
+    F_b = unrotated.base_force_N
+    estimated = estimate_tip(F_b, clamp_moment(unrotated.sensor_moment_Nm, F_b, setup.sensor_offset_mm), fit_depth,
                              setup.free_length_mm, model=options.estimator_model, EI_Nm2=scenario.needle.EI_Nm2)
-    estimated_start = estimated[0]
+    estimated_start = start_reference(fit_depth, estimated)
     fit = fit_bicycle(fit_depth, estimated - estimated_start, window_mm=options.smoothing_window_mm)
     rotation = optimal_rotation_depth(fit.l_mm, fit.phi_rad, fit.theta0_rad, options.target_depth_mm,
                                       options.target_offset_mm, options.grid_mm)
-    bevel = bevel_sign(depth, (rotation,), scenario.steering.rotation_ramp_mm)
-    model, tips, _, _ = base_clamped_insertion(scenario, depth, bevel)
-    start = tips[0]
+    rotated = insert(depth, (rotation,))
+    tips = rotated.tip_mm
+    start = start_reference(depth, tips)
     predicted = start + tip_trajectory(depth, fit.l_mm, fit.phi_rad, fit.theta0_rad, rotations_mm=(rotation,))
     before, after = depth < rotation, depth >= rotation
-    z, u = model.sampled_shape(1.0)
-    metrics = shape_metrics(z, u, entry_mm=setup.free_length_mm - scenario.insertion.depth_mm)
+    metrics = shape_metrics(rotated.shape_z_mm, rotated.shape_u_mm,
+                            entry_mm=setup.free_length_mm - scenario.insertion.depth_mm)
     metrics.update({
         "rotation_depth_mm": rotation,
         "targeting_error_mm": float(np.interp(options.target_depth_mm, depth, tips) - start) - options.target_offset_mm,
         "bicycle": {"l_mm": fit.l_mm, "phi_rad": fit.phi_rad, "theta0_rad": fit.theta0_rad,
                     "kappa_per_mm": fit.kappa_per_mm, "fit_rms_mm": fit.rms_mm},
-        "fit_estimate_mae_mm": float(np.mean(np.abs(estimated - fit_tips))),
+        "fit_estimate_mae_mm": float(np.mean(np.abs(estimated - unrotated.tip_mm))),
         "prediction_mae_mm": {"before_rotation": float(np.mean(np.abs(predicted[before] - tips[before])))
                               if before.any() else None,
                               "after_rotation": float(np.mean(np.abs(predicted[after] - tips[after])))},
     })
     return RunResult(
-        scenario=scenario.source or scenario.name, engine="model",
+        scenario=scenario.source or scenario.name, engine=engine,
         series={"depth_mm": depth, "tip_mm": tips, "bicycle_prediction_tip_mm": predicted,
-                "lateral_force_N": np.zeros_like(depth), "bevel_sign": bevel},
-        final_shape={"z_mm": z, "u_mm": u}, metrics=metrics,
-        extra_series={"fit_run": {"depth_mm": fit_depth, "tip_mm": fit_tips, "estimate_tip_mm": estimated,
-                                  "bicycle_fit_tip_mm": estimated_start + fit.fitted_tip_mm}},
+                "lateral_force_N": np.zeros_like(depth), "bevel_sign": rotated.bevel_sign},
+        final_shape={"z_mm": rotated.shape_z_mm, "u_mm": rotated.shape_u_mm}, metrics=metrics,
+        extra_series={"fit_run": {"depth_mm": fit_depth, "tip_mm": unrotated.tip_mm, "estimate_tip_mm": estimated,
+                                  "smoothed_estimate_tip_mm": estimated_start + fit.fitted_tip_mm,
+                                  "bicycle_fit_tip_mm": estimated_start + tip_trajectory(
+                                      fit_depth, fit.l_mm, fit.phi_rad, fit.theta0_rad)}},
     )
+
+
+def run_bicycle(scenario: Scenario) -> RunResult:
+    """The Chapter 4 procedure on the model engine: both insertions on the base-clamped
+    :class:`~needlesim.models.energy.InsertionModel` (the ground truth), whose base resultants are
+    the sensor's readings (:func:`~needlesim.experiments.estimation.base_clamped_insertion`)."""
+    def insert(depth_mm, rotations_mm):
+        bevel = bevel_sign(depth_mm, rotations_mm, scenario.steering.rotation_ramp_mm)
+        model, tips, F_b, M_R = base_clamped_insertion(scenario, depth_mm, bevel)
+        z, u = model.sampled_shape(1.0)
+        return BenchInsertion(depth_mm=depth_mm, tip_mm=tips, bevel_sign=bevel, base_force_N=F_b,
+                              sensor_moment_Nm=M_R, shape_z_mm=z, shape_u_mm=u)
+
+    return run_chapter4(scenario, insert, "model")

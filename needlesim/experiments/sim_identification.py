@@ -29,7 +29,7 @@ error, see :mod:`needlesim.models.identification`; the thesis's own Table 8.1 fa
 16.53, 14.0, 13.94 kPa against K_REF 16.23), so only "beam" meets the 10 % check of issue 5 at
 every depth. The identification needs a fine needle: the guide's force comes from the short spans
 between template, guide and tissue, and K_beam was -29 % at 20 segments, -6 % at 40 and -0.1 % at
-80 (ch8/identification-30mm), so :data:`IDENTIFICATION_SEGMENTS` is the default here.
+80 (ch8/identification-30mm), so the Chapter 8 scenarios set ``sim.n_segments = 80``.
 
 Prediction (Section 8.3), in the same insertion: K identified at ``d_K`` as above; the guide is
 freed again, the probe follows the tip, and the insertion goes on from ``d_K``. The tip trajectory
@@ -64,15 +64,8 @@ within a few of its ~37 Hz periods)."""
 AVERAGE_S = 0.5
 """Time over which the measured guide force is averaged (50 readings at 10 ms)."""
 
-IDENTIFICATION_SEGMENTS = 80
-"""Default ``n_segments`` of the Chapter 8 sim runs (module docstring: the convergence in K)."""
-
 REPORTED_SHAPE_MODEL = "beam"
 """The shape model behind ``metrics.stiffness_kPa`` on the sim engine (module docstring)."""
-
-
-def _options(testbed_options: dict | None) -> dict:
-    return {"n_segments": IDENTIFICATION_SEGMENTS, **(testbed_options or {})}
 
 
 def identify_on_testbed(testbed, scenario: Scenario) -> dict:
@@ -129,7 +122,7 @@ def _one_identification(nominal: Scenario, trial: Scenario, seed: int, testbed_o
     d_k = nominal.options.stiffness_depth_mm
     depth = step_depths(nominal)
     depth = np.append(depth[depth < d_k], d_k)
-    testbed = make_testbed(trial, seed, _options(testbed_options), recorder)
+    testbed = make_testbed(trial, seed, testbed_options, recorder)
     sampled = run_sampled(testbed, depth)
     identified = identify_on_testbed(testbed, nominal)
     z, x = identified["shape_z_mm"], identified["shape_x_mm"]
@@ -150,7 +143,7 @@ def _one_prediction(nominal: Scenario, trial: Scenario, seed: int, testbed_optio
     d_k, d_s = options.stiffness_depth_mm, options.switch_depth_mm
     depth = step_depths(nominal)
     ultrasound = np.zeros_like(depth)
-    testbed = make_testbed(trial, seed, _options(testbed_options), recorder)
+    testbed = make_testbed(trial, seed, testbed_options, recorder)
     last = [0.0]
 
     def track(k, sample):
@@ -207,8 +200,8 @@ def _check(scenario: Scenario) -> None:
 def run_sim_identification(scenario: Scenario, runs: int = 1, seed: int = 0,
                            testbed_options: dict | None = None, recorder=None) -> RunResult:
     """K identified on the testbed at ``d_K`` (module docstring); ``runs``, ``seed`` as in
-    :func:`~needlesim.experiments.sim_insertion.run_sim_insertion`; ``testbed_options`` default to
-    :data:`IDENTIFICATION_SEGMENTS` segments."""
+    :func:`~needlesim.experiments.sim_insertion.run_sim_insertion`;
+    ``testbed_options`` override the scenario's ``[sim]`` settings."""
     _check(scenario)
     if scenario.options.stiffness_depth_mm > scenario.insertion.depth_mm:
         raise ScenarioError(f"options.stiffness_depth_mm must be <= insertion.depth_mm={scenario.insertion.depth_mm}")
