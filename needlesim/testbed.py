@@ -111,8 +111,6 @@ from needlesim import validation
 from needlesim.conventions import MM
 from needlesim.scenario import Scenario
 from needlesim.scene import (
-    DEFAULT_SEGMENTS,
-    DEFAULT_TIMESTEP_S,
     GUIDE_CONTACT_N_M,
     GUIDE_MAX_DISPLACEMENT_MM,
     GUIDE_MAX_FORCE_N,

@@ -16,7 +16,7 @@ from scipy.linalg import solveh_banded
 from needlesim import load_scenario
 from needlesim import testbed as testbed_module
 from needlesim.scenario import bundled_scenarios, read_scenario_data
-from needlesim.scene import GUIDE_CONTACT_N_M, build_scene, scene_path
+from needlesim.scene import DEFAULT_SEGMENTS, DEFAULT_TIMESTEP_S, GUIDE_CONTACT_N_M, build_scene, scene_path
 from needlesim.testbed import SimulationDivergedError
 
 Bench = testbed_module.Testbed  # under its own name pytest would try to collect it
@@ -189,8 +189,8 @@ def test_every_bundled_scenario_compiles_and_steps_one_second(name):
     """At the default resolution the stage inserts at the scenario speed; at the scenario's own
     ``[sim]`` resolution (finer for Chapters 4 and 8) the scene also steps without warnings."""
     scenario = load_scenario(name)
-    testbed = Bench(scenario, n_segments=testbed_module.DEFAULT_SEGMENTS,
-                    timestep_s=testbed_module.DEFAULT_TIMESTEP_S)
+    testbed = Bench(scenario, n_segments=DEFAULT_SEGMENTS,
+                    timestep_s=DEFAULT_TIMESTEP_S)
     testbed.set_depth_command(testbed.depth_mm + 10.0)
     testbed.step(round(1.0 / testbed.model.opt.timestep))  # inserting at the scenario speed
     assert testbed.warnings() == {}
