@@ -154,7 +154,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _add_common(command: argparse.ArgumentParser) -> None:
     command.add_argument("scenario", metavar="SCENARIO", help="a bundled name such as ch6/scenario3, or a TOML path")
-    command.add_argument("--engine", default="model", help="model (the analytic models; default) or sim (the MuJoCo testbed with the models in lockstep)")
+    command.add_argument("--engine", default="sim", help="sim (the MuJoCo testbed with the models in lockstep; default) or model (the analytic models alone: milliseconds)")
     command.add_argument("--out", type=Path, help="result directory (default: out/<scenario>)")
     command.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                          help="override a scenario key, e.g. --set tissue.tip_force_N=0.3 (TOML value syntax)")

@@ -235,7 +235,7 @@ def needlesim_cmd(*args, cwd):
 
 
 def test_cli_record_then_view_without_a_display(tmp_path):
-    ran = needlesim_cmd("run", "ch6/control1", "--set", "insertion.depth_mm=30", "--out", "res",
+    ran = needlesim_cmd("run", "ch6/control1", "--engine", "model", "--set", "insertion.depth_mm=30", "--out", "res",
                         "--record", "rec/run.rrd", cwd=tmp_path)
     assert ran.returncode == 0, ran.stderr
     saved = json.loads((tmp_path / "res" / "result.json").read_text())
