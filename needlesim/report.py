@@ -42,7 +42,7 @@ def _run_scenario(job):
     name, engine, figure_dir, record = job
     if is_sweep_file(name):
         result = run_sweep(load_sweep(name), workers=1, engine=engine)
-        return name, engine, "sweep", result.sweep.reference, result.comparison, None
+        return name, engine, "sweep", result.sweep.reference, result.comparison, None, ""
     scenario = load_scenario(name)
     stem = f"{name.replace('/', '-')}-{engine}"
     if record:
@@ -55,7 +55,7 @@ def _run_scenario(job):
         result = run(scenario, engine=engine)
     figure = Path(figure_dir) / f"{stem}.png"
     save_run_figure(result, figure, scenario.published)
-    return name, engine, scenario.experiment, scenario.reference, result.comparison, figure.name
+    return name, engine, scenario.experiment, scenario.reference, result.comparison, figure.name, scenario.notes
 
 
 def _number(value) -> str:
@@ -63,10 +63,10 @@ def _number(value) -> str:
 
 
 def build_page(entries: list[tuple], record: bool = False) -> str:
-    """The Markdown page from ``(name, engine, kind, reference, comparison, figure)`` entries."""
+    """The Markdown page from ``(name, engine, kind, reference, comparison, figure, notes)`` entries."""
     by_name: dict[str, dict] = {}
-    for name, engine, kind, reference, comparison, figure in entries:
-        item = by_name.setdefault(name, {"kind": kind, "reference": reference, "engines": {}})
+    for name, engine, kind, reference, comparison, figure, notes in entries:
+        item = by_name.setdefault(name, {"kind": kind, "reference": reference, "notes": notes, "engines": {}})
         item["engines"][engine] = (comparison, figure)
     engines = [e for e in REPORT_ENGINES if any(e in item["engines"] for item in by_name.values())]
     lines = [
@@ -102,6 +102,8 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
                 row = values.get(engine, {})
                 cells += [_number(row.get("ours")), _number(row.get("difference"))]
             lines.append(f"| `{quantity}` | {_number(values['published'])} | " + " | ".join(cells) + " |")
+        if item["notes"]:
+            lines += ["", f"Where and why we differ: {item['notes']}"]
         for engine in engines:
             figure = item["engines"].get(engine, (None, None))[1]
             if figure:

@@ -230,6 +230,7 @@ class Scenario:
     name: str = field(default="", metadata=_key("", "short identifier, e.g. ch6-scenario3"))
     description: str = field(default="", metadata=_key("", "one line on what the experiment shows"))
     reference: str = field(default="", metadata=_key("", "the thesis table/figure it reproduces"))
+    notes: str = field(default="", metadata=_key("", "where and why the reproduction differs from the thesis (shown in the report)"))
     experiment: str = field(
         default="insertion",
         metadata=_key("", "what the runner does; see README", choices=(

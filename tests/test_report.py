@@ -7,12 +7,13 @@ def test_page_lists_published_beside_ours_with_difference():
     entries = [("ch6/control2", "model", "control", "Section 6.4",
                 [{"quantity": "rotations", "published": 4.0, "ours": 5.0, "difference": 1.0},
                  {"quantity": "model_error_mm_at.30", "published": 0.19, "ours": None, "difference": None}],
-                "ch6-control2-model.png")]
+                "ch6-control2-model.png", "The counts match.")]
     page = build_page(entries)
     assert "| `rotations` | 4 | 5 | 1 |" in page
     assert "| `model_error_mm_at.30` | 0.19 | - | - |" in page
     assert "![ch6/control2 on the model engine](figures/ch6-control2-model.png)" in page
     assert "| [ch6/control2](#ch6control2) | control | Section 6.4 | 2 | 1 |" in page
+    assert "Where and why we differ: The counts match." in page
 
 
 def test_report_runs_scenarios_and_sweeps_into_one_page(tmp_path):

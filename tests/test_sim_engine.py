@@ -40,6 +40,10 @@ def test_energy_model_follows_the_simulated_tip_over_the_whole_insertion(name):
     assert set(result.metrics["model_error_mm_at"]) == {"30", "60", "90", "120", "140"}
     # the published Table 6.2 errors are compared under the same key
     assert {row["quantity"] for row in result.comparison} >= {"model_error_mm_at.140"}
+    # Section 6.3.1: the tip force identified on the run's own ultrasound tip is the simulated one
+    assert result.metrics["identified_tip_force_N"] == pytest.approx(0.29, rel=0.05)
+    identified = np.asarray(result.series["model_identified_tip_mm"])
+    assert np.max(np.abs(identified - tip)) < 0.5
 
 
 def test_scenario_3_guide_force_is_the_measured_one():

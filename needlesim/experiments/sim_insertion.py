@@ -13,10 +13,14 @@ its finite rotation speed (180 degrees in 1.25 mm of insertion at 5 mm/s for a z
 the profile the model runs that far ahead of the needle and its error peaks at 1.7 mm just after
 the rotation of scenario 3, with the stage angle it follows the rotation as it happens.
 
-The model uses the scenario's K and F_t. The thesis identifies them from measurements (K by
-indentation or Chapter 8, F_t from scenario 1's tip path, Section 6.3.1); that identification on
-the testbed's own data is not done here, so this checks the model's physics against the
-simulation's with the same parameters, not the identification.
+The lockstep model uses the scenario's K and F_t (for Table 6.1 the values the thesis identified,
+16.24 kPa and 0.29 N), so ``model_tip_mm`` checks the model's physics against the simulation's with
+the same parameters. The thesis identifies F_t from a measured tip path (Section 6.3.1, eq.
+6.16-6.18); that is done here too, on the run's own ultrasound tip measurement with the measured
+guide force and the stage's bevel sign, averaged beyond 30 mm (``identified_tip_force_N``), and the
+model with it gives ``model_identified_tip_mm`` (``model_identified_mae_mm``,
+``model_identified_error_mm_at``). K is the scenario's (identified on the testbed by the Chapter 8
+scenarios).
 
 Metrics: those of the model engine (final shape of the testbed, tip at the report depths) plus the
 model against the ground truth: ``model_mae_mm``, ``model_max_error_mm`` and ``model_error_mm_at``,
@@ -35,9 +39,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlesim.experiments.common import energy_model, step_depths, values_at
+from needlesim.experiments.common import energy_model, layers_of, step_depths, values_at
 from needlesim.experiments.sim_bench import (aggregate_runs, make_testbed, run_sampled, scan_shape_mm,
-                                             tracking_metrics, trial_scenarios)
+                                             tracking_metrics, trial_scenarios, ultrasound_tip_mm)
+from needlesim.models.energy import identify_tip_force, simulate_insertion
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario, ScenarioError
 
@@ -50,22 +55,36 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
     depth = step_depths(nominal)
     model = energy_model(nominal)
     model.reset(nominal.insertion.pre_insertion_mm)
-    predicted = np.zeros_like(depth)
+    predicted, measured = np.zeros_like(depth), np.zeros_like(depth)
     tip_force = nominal.tissue.tip_force_N
 
     def lockstep(k, sample):
         predicted[k] = model.step(sample["depth_mm"], sample["guide_force_N"], sample["bevel_sign"] * tip_force)
+        measured[k] = ultrasound_tip_mm(testbed, measured[k - 1] if k else 0.0)
 
     testbed = make_testbed(trial, seed, testbed_options, recorder)
     sampled = run_sampled(testbed, depth, lockstep)
     metrics = shape_metrics(sampled.shape_z_mm, sampled.shape_u_mm, entry_mm=nominal.setup.template_to_tissue_mm)
     track = tracking_metrics(depth, predicted, sampled.tip_mm, TABLE_6_2_DEPTHS_MM)
+    setup = nominal.setup
+    identified = identify_tip_force(depth, measured, setup.template_to_tissue_mm, setup.guide_mm, layers_of(nominal),
+                                    lateral_force_N=sampled.guide_force_N, bevel_sign=sampled.bevel_sign,
+                                    from_depth_mm=min(30.0, float(depth[-1])), EI_Nm2=nominal.needle.EI_Nm2).mean_N
+    with_identified = simulate_insertion(
+        depth, sampled.guide_force_N, sampled.bevel_sign * identified, tissue_mm=setup.template_to_tissue_mm,
+        guide_mm=setup.guide_mm, layers=layers_of(nominal), EI_Nm2=nominal.needle.EI_Nm2,
+        pre_insertion_mm=nominal.insertion.pre_insertion_mm).tip_mm
+    track_identified = tracking_metrics(depth, with_identified, sampled.tip_mm, TABLE_6_2_DEPTHS_MM)
     metrics.update({
         "tip_mm_at": values_at(depth, sampled.tip_mm),
         "rotations": len(nominal.steering.rotations_mm),
         "model_mae_mm": track["mae_mm"],
         "model_max_error_mm": track["max_error_mm"],
         "model_error_mm_at": track["error_mm_at"],
+        "identified_tip_force_N": identified,
+        "model_identified_mae_mm": track_identified["mae_mm"],
+        "model_identified_error_mm_at": track_identified["error_mm_at"],
+        "ultrasound_tip_mae_mm": float(np.mean(np.abs(measured - sampled.tip_mm))),
         "physics_steps": sampled.physics_steps,
     })
     extra = {}
@@ -79,6 +98,7 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
     return RunResult(
         scenario=nominal.source or nominal.name, engine="sim",
         series={"depth_mm": depth, "tip_mm": sampled.tip_mm, "model_tip_mm": predicted,
+                "model_identified_tip_mm": with_identified, "ultrasound_tip_mm": measured,
                 "lateral_force_N": sampled.guide_force_N, "lateral_force_command_N": sampled.guide_setpoint_N,
                 "bevel_sign": sampled.bevel_sign, "time_s": sampled.time_s},
         final_shape={"z_mm": sampled.shape_z_mm, "u_mm": sampled.shape_u_mm}, metrics=metrics,
