@@ -280,7 +280,7 @@ def sim_insertion(tmp_path_factory):
 
 def test_sim_run_entity_paths(sim_insertion):
     _, _, _, plots, entities = sim_insertion
-    assert plots == {"model_tip_mm": "tip_mm/model"}
+    assert plots == {"model_tip_mm": "tip_mm/model", "model_identified_tip_mm": "tip_mm/model_identified"}
     for path in ("world/needle", "world/tip_path", "world/tissue/layer_0", "world/template", "world/guide",
                  "world/probe", "world/bevel", "world/lateral_force", "ultrasound/image", "ultrasound/detected",
                  "ultrasound/true", "plots/tip_mm/truth", "plots/tip_mm/ultrasound", "plots/tip_mm/model",

@@ -217,7 +217,8 @@ def test_scan_back_measures_the_final_shape_with_the_ultrasound():
     shape = metrics["ultrasound_shape"]
     assert shape["max_abs_shape_mm"] == pytest.approx(metrics["max_abs_shape_mm"], abs=0.2)
     assert shape["area_mm2"] == pytest.approx(metrics["area_mm2"], rel=0.1)
-    plain = needlesim.run("ch5/scenario1", engine="sim", testbed_options=COARSE)
+    plain = needlesim.run("ch5/scenario1", engine="sim", testbed_options=COARSE,
+                          overrides={"sensors.probe_mode": "follow_tip"})
     assert "ultrasound_shape" not in plain.metrics
 
 
