@@ -136,7 +136,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from needlesim.report import write_report
 
-    write_report(args.out, workers=args.workers, record=args.record)
+    write_report(args.out, workers=args.workers, record=args.record, executor=args.executor)
     return 0
 
 
@@ -145,7 +145,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from needlesim.sweep import load_sweep, print_sweep_table, run_sweep, write_sweep
 
     sweep = load_sweep(args.scenario, parse_overrides(args.set))
-    result = run_sweep(sweep, workers=getattr(args, "workers", None), engine=args.engine, progress=True)
+    result = run_sweep(sweep, workers=getattr(args, "workers", None), engine=args.engine, progress=True,
+                       executor=getattr(args, "executor", "local"))
     written = write_sweep(result, args.out or _default_out(args.scenario))
     print_sweep_table(result)
     print(f"wrote {written / 'sweep.json'}")
@@ -188,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="run every bundled scenario; write a Markdown page with figures")
     report.add_argument("--out", type=Path, default=Path("report"), help="output folder (default: report/)")
     report.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    report.add_argument("--executor", default="local", help="local processes, or ray (a Ray cluster; needs needlesim[ray])")
     report.add_argument("--record", action="store_true",
                         help="also write a Rerun recording of every run into DIR/recordings (sim ones ~30 MB each)")
     report.set_defaults(handler=_cmd_report)

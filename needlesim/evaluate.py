@@ -21,8 +21,6 @@ The result holds the rows and their mean and standard deviation (population, ``d
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import gymnasium
@@ -31,6 +29,7 @@ import numpy as np
 import needlesim.envs  # noqa: F401  (registers the env ids)
 from needlesim import validation
 from needlesim.controllers import CONTROLLERS, DEFAULT_ENV, make_controller
+from needlesim.parallel import EXECUTORS, map_jobs
 
 METRICS = ("abs_tip_final_mm", "tip_final_mm", "area_mm2", "max_abs_shape_mm", "rotations",
            "peak_abs_force_N", "return")
@@ -77,32 +76,8 @@ def run_episode(controller: str, seed: int, env_id: str, env_kwargs: dict,
     return row
 
 
-def _run_many(args) -> list[dict]:
-    controller, seeds, env_id, env_kwargs, controller_kwargs = args
-    return [run_episode(controller, s, env_id, env_kwargs, controller_kwargs) for s in seeds]
-
-
-EXECUTION_ENGINES = ("local", "ray")
-"""Where :func:`evaluate` runs the episodes."""
-
-RAY_MISSING = "engine 'ray' needs `pip install needlesim[ray]`"
-
-
-def _run_on_ray(controller: str, seeds, env_id: str, env_kwargs: dict, controller_kwargs: dict,
-                address: str | None) -> list[dict]:
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError(RAY_MISSING) from None
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=address)
-    try:
-        task = ray.remote(run_episode)
-        return ray.get([task.remote(controller, s, env_id, env_kwargs, controller_kwargs) for s in seeds])
-    finally:
-        if started:
-            ray.shutdown()
+def _run_job(args) -> dict:
+    return run_episode(*args)
 
 
 def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id: str | None = None,
@@ -123,25 +98,15 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    validation.one_of("engine", engine, EXECUTION_ENGINES)
-    workers = min(episodes, os.cpu_count() or 1) if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    validation.one_of("engine", engine, EXECUTORS)
     env_id = env_id or DEFAULT_ENV[controller_name]
     env_kwargs = {"randomize": True, **env_kwargs}
     if env_engine is not None:
         env_kwargs["engine"] = env_engine
     controller_kwargs = dict(controller_kwargs or {})
     seeds = tuple(range(seed, seed + episodes))
-    if engine == "ray":
-        rows = _run_on_ray(controller_name, seeds, env_id, env_kwargs, controller_kwargs, ray_address)
-    elif workers == 1:
-        rows = _run_many((controller_name, seeds, env_id, env_kwargs, controller_kwargs))
-    else:
-        chunks = [seeds[i::workers] for i in range(workers)]
-        jobs = [(controller_name, chunk, env_id, env_kwargs, controller_kwargs) for chunk in chunks if chunk]
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            rows = [row for part in pool.map(_run_many, jobs) for row in part]
+    jobs = [(controller_name, s, env_id, env_kwargs, controller_kwargs) for s in seeds]
+    rows = map_jobs(_run_job, jobs, executor=engine, workers=workers, ray_address=ray_address)
     rows.sort(key=lambda row: row["seed"])
     values = {name: np.array([row[name] for row in rows]) for name in METRICS}
     result = Evaluation(controller_name, env_id, seeds, tuple(rows),

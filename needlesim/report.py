@@ -8,10 +8,9 @@ temporary folder renamed into place), so an interrupted report never looks compl
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from needlesim.parallel import map_jobs
 from needlesim.results import write_result_dir
 from needlesim.scenario import bundled_scenarios, load_scenario
 from needlesim.sweep import _progress, is_sweep_file, load_sweep, run_sweep
@@ -115,27 +114,21 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
 
 
 def write_report(out_dir: str | Path = "report", workers: int | None = None, progress: bool = True,
-                 scenarios: list[str] | None = None, engines=REPORT_ENGINES, record: bool = False) -> Path:
+                 scenarios: list[str] | None = None, engines=REPORT_ENGINES, record: bool = False,
+                 executor: str = "local") -> Path:
     """Run the bundled scenarios (all, or the names in ``scenarios``) on :data:`REPORT_ENGINES` and
     write ``out_dir/README.md``, ``out_dir/report.json`` and ``out_dir/figures/``; with ``record``
     also a Rerun recording of every run in ``out_dir/recordings/`` (linked from the page; sim
-    recordings are about 30 MB each)."""
+    recordings are about 30 MB each); ``executor``: local processes or Ray (:mod:`needlesim.parallel`)."""
     out = Path(out_dir)
     names = list(bundled_scenarios()) if scenarios is None else list(scenarios)
-    workers = workers or os.cpu_count() or 1
-    if workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
 
     def figures_and_page(folder: Path) -> None:
         figure_dir = folder / "figures"
         figure_dir.mkdir()
         jobs = _jobs(names, engines, str(figure_dir), record)
-        entries = []
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-            for i, entry in enumerate(pool.map(_run_scenario, jobs, chunksize=1)):
-                entries.append(entry)
-                if progress:
-                    _progress(i + 1, len(jobs))
+        entries = map_jobs(_run_scenario, jobs, executor=executor, workers=workers,
+                           on_done=_progress if progress else None)
         (folder / "README.md").write_text(build_page(entries, record), encoding="utf-8")
 
     summary = {"scenarios": names, "engines": list(engines)}

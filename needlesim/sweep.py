@@ -24,11 +24,10 @@ named. The point label joins the last part of each grid key with its value
 from __future__ import annotations
 
 import itertools
-import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
+from needlesim.parallel import map_jobs
 from needlesim.results import build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, read_scenario_data, scenario_from_dict
 
@@ -122,26 +121,14 @@ class SweepResult:
         }
 
 
-def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", progress: bool = False) -> SweepResult:
-    """Run every point (and the baseline) in ``workers`` processes (default: one per core)."""
+def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", progress: bool = False,
+              executor: str = "local") -> SweepResult:
+    """Run every point (and the baseline) on ``engine`` ("model" or "sim"), in ``workers`` local
+    processes (default: one per core) or as Ray tasks (``executor="ray"``, :mod:`needlesim.parallel`)."""
     jobs = [(scenario, engine) for _, scenario in sweep.points]
     if sweep.baseline is not None:
         jobs.append((sweep.baseline, engine))
-    workers = workers or os.cpu_count() or 1
-    if workers < 1:
-        raise ScenarioError(f"--workers must be >= 1, got {workers}")
-    results = [None] * len(jobs)
-    if workers == 1:
-        for i, job in enumerate(jobs):
-            results[i] = _run_one(job)
-            if progress:
-                _progress(i + 1, len(jobs))
-    else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-            for i, metrics in enumerate(pool.map(_run_one, jobs, chunksize=max(1, len(jobs) // (4 * workers)))):
-                results[i] = metrics
-                if progress:
-                    _progress(i + 1, len(jobs))
+    results = map_jobs(_run_one, jobs, executor=executor, workers=workers, on_done=_progress if progress else None)
     baseline = results.pop() if sweep.baseline is not None else None
     rows = []
     for (values, _), metrics in zip(sweep.points, results):

@@ -1,0 +1,71 @@
+"""Running independent jobs in parallel: local processes by default, or Ray tasks on a cluster.
+
+:func:`map_jobs` is what ``needlesim sweep``, ``needlesim evaluate`` and ``needlesim report`` use:
+``function(job)`` for every job, results in job order. ``"local"`` runs a
+:class:`concurrent.futures.ProcessPoolExecutor` (one process per core by default; one worker runs
+in this process); ``"ray"`` submits one ``ray.remote`` task per job and lets Ray schedule them (an
+optional extra, ``pip install "needlesim[ray]"``; ``ray_address`` None starts a local instance, or
+joins the cluster of the ``RAY_ADDRESS`` environment variable; an instance the caller already
+started is used and left running). No scheduling of our own.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+
+EXECUTORS = ("local", "ray")
+"""Where jobs run."""
+
+RAY_MISSING = "engine 'ray' needs `pip install needlesim[ray]`"
+
+
+def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", workers: int | None = None,
+             on_done: Callable[[int, int], None] | None = None, ray_address: str | None = None) -> list:
+    """``[function(job) for job in jobs]``, in parallel on ``executor``; ``on_done(done, total)`` is
+    called as jobs finish (for progress bars). ``function`` and the jobs must be picklable."""
+    jobs = list(jobs)
+    if executor not in EXECUTORS:
+        raise ValueError(f"engine must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if executor == "ray":
+        return _map_on_ray(function, jobs, on_done, ray_address)
+    workers = min(workers or os.cpu_count() or 1, max(len(jobs), 1))
+    results = []
+    if workers == 1:
+        for job in jobs:
+            results.append(function(job))
+            if on_done:
+                on_done(len(results), len(jobs))
+        return results
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for result in pool.map(function, jobs, chunksize=1):
+            results.append(result)
+            if on_done:
+                on_done(len(results), len(jobs))
+    return results
+
+
+def _map_on_ray(function, jobs, on_done, address):
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError(RAY_MISSING) from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address)
+    try:
+        task = ray.remote(function)
+        futures = [task.remote(job) for job in jobs]
+        pending, done = list(futures), 0
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            done += len(ready)
+            if on_done:
+                on_done(done, len(futures))
+        return ray.get(futures)
+    finally:
+        if started:
+            ray.shutdown()
