@@ -25,7 +25,8 @@ def main() -> None:
     print(f"ch6/sensitivity sweep in-process, 1 worker            median {serial_s:8.3f} s")
     print(f"ch6/sensitivity sweep in-process, 2 workers           median {parallel_s:8.3f} s   "
           f"(ratio to 1 worker {parallel_s / serial_s:.2f})")
-    command = [sys.executable, "-m", "needlesim", "sweep", "ch6/sensitivity", "--out", "/tmp/needlesim-bench-sweep"]
+    command = [sys.executable, "-m", "needlesim", "sweep", "ch6/sensitivity", "--engine", "model",
+               "--out", "/tmp/needlesim-bench-sweep"]
     cli_s = median_seconds(lambda: subprocess.run(command, check=True, capture_output=True), 3)
     print(f"`needlesim sweep ch6/sensitivity` end to end (CLI)    median {cli_s:8.3f} s   (target < 5 s)")
 
