@@ -12,6 +12,7 @@ started is used and left running). No scheduling of our own.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 
@@ -19,6 +20,16 @@ EXECUTORS = ("local", "ray")
 """Where jobs run."""
 
 RAY_MISSING = "engine 'ray' needs `pip install needlesim[ray]`"
+
+
+def progress_bar(done: int, total: int) -> None:
+    """An ``on_done`` for :func:`map_jobs`: a one-line progress bar on stderr."""
+    width = 30
+    filled = int(width * done / total)
+    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
+    if done == total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
 
 
 def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", workers: int | None = None,

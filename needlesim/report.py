@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from needlesim.parallel import map_jobs
+from needlesim.parallel import map_jobs, progress_bar
 from needlesim.results import write_result_dir
 from needlesim.scenario import bundled_scenarios, load_scenario
-from needlesim.sweep import _progress, is_sweep_file, load_sweep, run_sweep
+from needlesim.sweep import is_sweep_file, load_sweep, run_sweep
 
 REPORT_ENGINES = ("model", "sim")
 """Engines the report runs: every scenario on the model engine, and on the MuJoCo testbed where its
@@ -128,7 +128,7 @@ def write_report(out_dir: str | Path = "report", workers: int | None = None, pro
         figure_dir.mkdir()
         jobs = _jobs(names, engines, str(figure_dir), record)
         entries = map_jobs(_run_scenario, jobs, executor=executor, workers=workers,
-                           on_done=_progress if progress else None)
+                           on_done=progress_bar if progress else None)
         (folder / "README.md").write_text(build_page(entries, record), encoding="utf-8")
 
     summary = {"scenarios": names, "engines": list(engines)}

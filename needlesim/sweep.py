@@ -24,10 +24,9 @@ named. The point label joins the last part of each grid key with its value
 from __future__ import annotations
 
 import itertools
-import sys
 from dataclasses import dataclass, field
 
-from needlesim.parallel import map_jobs
+from needlesim.parallel import map_jobs, progress_bar
 from needlesim.results import build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, read_scenario_data, scenario_from_dict
 
@@ -97,15 +96,6 @@ def _run_one(job):
     return run(scenario, engine=engine).metrics
 
 
-def _progress(done: int, total: int) -> None:
-    width = 30
-    filled = int(width * done / total)
-    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
-    if done == total:
-        sys.stderr.write("\n")
-    sys.stderr.flush()
-
-
 @dataclass
 class SweepResult:
     sweep: Sweep
@@ -128,7 +118,7 @@ def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", p
     jobs = [(scenario, engine) for _, scenario in sweep.points]
     if sweep.baseline is not None:
         jobs.append((sweep.baseline, engine))
-    results = map_jobs(_run_one, jobs, executor=executor, workers=workers, on_done=_progress if progress else None)
+    results = map_jobs(_run_one, jobs, executor=executor, workers=workers, on_done=progress_bar if progress else None)
     baseline = results.pop() if sweep.baseline is not None else None
     rows = []
     for (values, _), metrics in zip(sweep.points, results):

@@ -71,6 +71,16 @@ def same_shape(**arrays: np.ndarray) -> tuple[int, ...]:
         raise ValueError(f"arguments must be scalars or equal-length arrays, got {shapes}") from None
 
 
+def strictly_increasing(name: str, value, *, min_samples: int = 0, check=finite) -> np.ndarray:
+    """A 1-D, strictly increasing array of at least ``min_samples`` values passing ``check``."""
+    array = check(name, value)
+    if array.ndim != 1 or array.size < min_samples:
+        raise ValueError(f"{name} must be a 1-D sequence of at least {min_samples} values, got shape {array.shape}")
+    if np.any(np.diff(array) <= 0):
+        raise ValueError(f"{name} must be strictly increasing, got {_describe(array)}")
+    return array
+
+
 def curve(x_name: str, x, y_name: str, y, *, min_samples: int = 1, increasing: bool = False,
           x_check=finite) -> tuple[np.ndarray, np.ndarray]:
     """A sampled curve ``y(x)``: both 1-D of equal length (at least ``min_samples``), finite,
@@ -81,6 +91,6 @@ def curve(x_name: str, x, y_name: str, y, *, min_samples: int = 1, increasing: b
         raise ValueError(f"{x_name} must be a 1-D array of at least {min_samples} samples, got shape {x.shape}")
     if y.shape != x.shape:
         raise ValueError(f"{y_name} must have the shape of {x_name} {x.shape}, got {y.shape}")
-    if increasing and np.any(np.diff(x) <= 0):
-        raise ValueError(f"{x_name} must be strictly increasing")
+    if increasing:
+        strictly_increasing(x_name, x)
     return x, y

@@ -64,9 +64,7 @@ def run_sampled(testbed, depth_mm, on_sample=None) -> SampledRun:
     with the scenario's steering; ``on_sample(k, sample)`` is called at each depth with the row
     ``k`` just filled (a dict of the :class:`SampledRun` fields), so models can step in lockstep.
     """
-    depth = validation.finite("depth_mm", depth_mm)
-    if depth.ndim != 1 or depth.size == 0 or np.any(np.diff(depth) <= 0):
-        raise ValueError("depth_mm must be a non-empty, strictly increasing 1-D array")
+    depth = validation.strictly_increasing("depth_mm", depth_mm, min_samples=1)
     scenario = testbed.scenario
     segments = [(seg.start_mm, seg.end_mm, seg.force_N) for seg in scenario.steering.lateral]
     rotations = sorted(scenario.steering.rotations_mm)

@@ -138,12 +138,7 @@ def _check_bicycle(l_mm, phi_rad, theta0_rad, reset_heading):
 
 
 def _check_rotations(rotations_mm):
-    rotations = validation.nonnegative("rotations_mm", rotations_mm)
-    if rotations.ndim > 1:
-        raise ValueError(f"rotations_mm must be a sequence of depths, got shape {rotations.shape}")
-    rotations = np.atleast_1d(rotations)
-    if np.any(np.diff(rotations) <= 0):
-        raise ValueError(f"rotations_mm must be strictly increasing, got {rotations.tolist()}")
+    rotations = validation.strictly_increasing("rotations_mm", np.atleast_1d(rotations_mm), check=validation.nonnegative)
     return rotations * MM
 
 

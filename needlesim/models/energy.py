@@ -650,9 +650,7 @@ def _load(name: str, load, depth: np.ndarray, batch: bool = False) -> np.ndarray
 
 
 def _step_depths(depth_mm) -> np.ndarray:
-    depth = np.array(validation.finite("depth_mm", depth_mm), dtype=float, ndmin=1)
-    if depth.ndim != 1 or depth.size == 0 or np.any(np.diff(depth) <= 0):
-        raise ValueError("depth_mm must be a non-empty, strictly increasing 1-d sequence")
+    depth = np.array(validation.strictly_increasing("depth_mm", np.atleast_1d(depth_mm), min_samples=1), dtype=float)
     depth.setflags(write=False)
     return depth
 

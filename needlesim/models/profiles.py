@@ -76,11 +76,7 @@ def bevel_sign(depth_mm, rotations_mm: Sequence[float] = (), ramp_mm: float = 0.
     Multiply by the tip force magnitude ``F_t`` to get the signed tip force the models take.
     """
     depth = validation.finite("depth_mm", depth_mm)
-    rotations = np.atleast_1d(validation.nonnegative("rotations_mm", rotations_mm))
-    if rotations.ndim != 1:
-        raise ValueError(f"rotations_mm must be a sequence of depths, got shape {rotations.shape}")
-    if np.any(np.diff(rotations) <= 0):
-        raise ValueError(f"rotations_mm must be strictly increasing, got {rotations.tolist()}")
+    rotations = validation.strictly_increasing("rotations_mm", np.atleast_1d(rotations_mm), check=validation.nonnegative)
     ramp = float(validation.nonnegative("ramp_mm", ramp_mm))
     sign = np.ones_like(depth)
     for index, rotation in enumerate(rotations):
