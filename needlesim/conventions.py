@@ -50,6 +50,43 @@ Signs of loads and deflections
   180-degree rotations. The tip force is ``bevel_sign * F_t`` with ``F_t >= 0``.
 * Lateral guide forces follow the load sign above: the thesis's ``F_l = -2.5 N`` pushes toward
   ``-y``, against the bevel-induced deflection.
+
+Tissue physics (both engines)
+-----------------------------
+The rule the spring-bed tissue follows is written here once; the MuJoCo testbed
+(:mod:`needlesim.testbed`) and the energy model (:mod:`needlesim.models.energy`) each implement
+it, in code that shares nothing (the same rule on purpose, so the energy model is a fast solver of
+the testbed's physics and the finite-element beams of the tests are a third implementation).
+
+* Tissue coordinates are fixed in space: depth ``s >= 0`` below the surface, lateral ``u`` (per
+  axis). The tissue acts on the inserted needle (``0 <= s <= d``) as a bed of springs, a force per
+  unit length ``q(s) = -K(s) (u(s) - u_t(s))`` (eq. 6.3; ``K`` per layer), distributed along the
+  needle, where ``u_t`` is the *cut path*: where the needle cut the tissue, at rest.
+* The cut path starts at the entry point on the axis, ``u_t(0) = 0``; a pre-insertion is cut
+  straight (``u_t = 0``). It grows only while the tip advances into uncut tissue (``d > s_max``,
+  the deepest depth reached); a retracting needle leaves it as it is.
+* ``tissue.path_rule = "tip_heading"`` (default): the tissue is cut along the tip's heading,
+  ``du_t/ds (s) = theta(s)``, the tip's lateral slope ``du/dz`` when it reached ``s``; the newest
+  springs, between the deepest cut point and the tip, are anchored on that extension,
+  ``u_t(s) = u_t(s_max) + (s - s_max) theta``. The tip may therefore sit off the cut path, held by
+  the springs, and the bevel force steers the needle by turning its heading: the tip moves along
+  its direction, as in the nonholonomic model of Webster et al. (IJRR 25(5), 2006), while the
+  tissue resists any lateral motion of the tip, as in the spring-based needle-tissue models of
+  Roesthuis et al. (IEEE BioRob 2012) and Chevrie, Krupa and Babel (IEEE IROS 2016). A long free
+  needle is restrained at its tip, and results converge in insertion step and discretisation.
+* ``tissue.path_rule = "tip_position"``: the thesis's Chapter 6 rule (eq. 6.3 with the tip path):
+  ``u_t(s)`` is the tip's lateral position when it reached ``s``, and the newest springs are tied
+  to the straight line from the deepest cut point to the current tip, so they are unstretched
+  wherever the tip goes. Nothing but the springs behind the tip restrains it; on the base-clamped
+  bench this is ill-posed (the result depends on the insertion step and does not converge).
+* Bevel force: magnitude ``F_t(d) = F_t min(1, d / b)`` (``b = needle.bevel_length_mm``; 0 gives the
+  full force from entry, the thesis's assumption), zero for ``d <= 0``; it acts at the tip, normal to
+  the needle, along the bevel direction (``+y`` before any rotation). The force builds up while the
+  bevel face embeds in the tissue (the tissue's reaction on the bevel face, Misra et al., IJRR
+  29(13), 2010); ``b`` is the bevel's axial length, ``D / tan(bevel angle)``.
+* The thesis's analytic models running in lockstep with the testbed keep the thesis's own
+  assumptions (``tip_position``, full bevel force from entry): with the default physics their
+  errors against the testbed are model errors, as Table 6.2's are against the experiment.
 """
 
 MM = 1e-3

@@ -47,6 +47,9 @@ class Needle:
     youngs_modulus_GPa: float = field(default=200.0, metadata=_key("GPa", "Young's modulus (steel)", positive=True))
     outer_diameter_mm: float = field(default=1.27, metadata=_key("mm", "outer diameter (18G)", positive=True))
     inner_diameter_mm: float = field(default=1.0, metadata=_key("mm", "inner diameter (hollow needle)", minimum=0.0))
+    bevel_length_mm: float = field(
+        default=3.5, metadata=_key("mm", "axial length of the bevel, D / tan(20 deg) (Sec. 6.3); the bevel force builds up over it "
+                                         "(conventions; 0: full force from entry, the thesis's assumption)", minimum=0.0))
 
     @property
     def area_moment_m4(self) -> float:
@@ -93,6 +96,11 @@ class Tissue:
         default=(Layer(),), metadata=_key("", "list of {start_mm, stiffness_kPa}; the first starts at 0")
     )
     tip_force_N: float = field(default=0.29, metadata=_key("N", "bevel tip force F_t magnitude (Sec. 6.3.1)", minimum=0.0))
+    path_rule: str = field(
+        default="tip_heading",
+        metadata=_key("", '"tip_heading": the tissue is cut along the tip\'s heading (default, well-posed); "tip_position": '
+                          "springs tied to the tip's path, eq. 6.3 (thesis Ch. 6); see conventions",
+                      choices=("tip_heading", "tip_position")))
 
 
 @dataclass(frozen=True)
