@@ -24,7 +24,7 @@ Needle model: a 1-D flexcomp, i.e. a discrete elastic rod (DER) of bending and t
 ``young = EI / (pi r^4 / 4)`` so that its bending stiffness is the hollow needle's ``EI``
 (:attr:`needlesim.scenario.Needle.EI_Nm2`); ``poisson = 0.3`` then gives the torsion stiffness of the
 hollow steel tube to within 1 % (``G J = E I / (1 + nu)`` for both). The edges are inextensible
-(flex edge equality). No vertex is pinned: every vertex is a body with three slide joints along the
+(flex edge equality, regularised as :data:`EDGE_REGULARISATION_SCALE` says). No vertex is pinned: every vertex is a body with three slide joints along the
 world axes, so that the implicit joint springs of :mod:`needlesim.testbed` can hold it, and the
 first edge's twist joint is the rotation input.
 
@@ -97,6 +97,19 @@ ROTATION_SERVO_KP_NM_RAD = 10.0
 ROTATION_SERVO_DAMPING_NMS = 0.01
 """Damping of the rotation servo [N m s/rad]."""
 
+EDGE_REGULARISATION_SCALE = 1e-4
+"""Factor on MuJoCo's regularisation of the rod's edge-length equality rows (``flexedge_invweight0``).
+
+MuJoCo softens every constraint row by ``R = (1 - d) / d`` times the row's diagonal estimate; under
+the ``discrete`` integrator a short ``solref`` drives the impedance ``d`` to its cap ``mjMAXIMP =
+0.9999`` whatever ``solimp`` says, and for flex edges the diagonal estimate is ``flexedge_invweight0``,
+the inverse of the (tiny) vertex masses. The edges then yield statically, about ``1e-4 F h^2 / m``:
+the 200 mm rod measured 0.15 % short at 40 segments and 2.4 % at 160 under the bevel force's axial
+component of a few hundredths of a newton (independent of ``solref``, ``solimp``, solver tolerance and
+``refsafe``; proportional to ``1 / m`` and to the load). Scaling the estimate by 1e-4 keeps the rows
+regularised (``R > 0``) and makes the rod inextensible: 0.0002 % at 160 segments, no MuJoCo warning,
+no change in speed (tests/test_testbed.py measures the length in every bundled scenario)."""
+
 TISSUE_HALF_WIDTH_MM = 40.0
 """Half the lateral width of the (visual) tissue block, on x and y."""
 
@@ -129,6 +142,7 @@ class SceneGeometry:
     layer_start_m: np.ndarray  # layer start depths below the surface
     layer_K_Pa: np.ndarray     # spring-bed stiffness of each layer (eq. 6.3)
     tip_force_N: float         # bevel force magnitude F_t
+    bevel_length_m: float      # the bevel force builds up over this depth (conventions)
     EI_Nm2: float
     mass_kg: float             # simulated needle mass (after mass scaling)
 
@@ -186,7 +200,7 @@ def geometry(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, mass_scale:
         clamp_z0_m=0.0, template_z_m=template, guide_z_m=guide,
         layer_start_m=np.array([layer.start_mm * MM for layer in tissue.layers]),
         layer_K_Pa=np.array([layer.stiffness_kPa * KPA for layer in tissue.layers]),
-        tip_force_N=tissue.tip_force_N, EI_Nm2=needle.EI_Nm2,
+        tip_force_N=tissue.tip_force_N, bevel_length_m=needle.bevel_length_mm * MM, EI_Nm2=needle.EI_Nm2,
         mass_kg=STEEL_DENSITY_KG_M3 * area * rod_length * scale,
     )
 
@@ -270,6 +284,7 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
         spec.delete(spec.body("template"))
 
     model = spec.compile()
+    model.flexedge_invweight0[:] *= EDGE_REGULARISATION_SCALE
 
     def name(kind, label):
         return mujoco.mj_name2id(model, kind, label)

@@ -167,6 +167,8 @@ axis; wide in y for the steering plane's deflections (the thesis's 0.064 mm pixe
 
 _TINY = 1e-300  # stands in for a zero stiffness when dividing out the spring anchors
 
+_GAUSS_T = 0.5 + np.array([-0.5, 0.5]) / math.sqrt(3.0)  # 2-point Gauss-Legendre nodes on [0, 1]
+
 
 class SimulationDivergedError(RuntimeError):
     """The simulation produced non-finite or runaway values; the message names the step and time."""
@@ -314,6 +316,7 @@ class Testbed:
         self._tip_body = int(s.vertex_body[-1])
         self._clamp_k = np.zeros(n + 1)
         self._clamp_k[:2] = CLAMP_STIFFNESS_N_M
+        self._heading_rule = self.scenario.tissue.path_rule == "tip_heading"
         layer_lo = g.surface_z_m + g.layer_start_m
         layer_hi = np.append(layer_lo[1:], np.inf)
         self._layers = [(float(a), float(b), float(K)) for a, b, K in zip(layer_lo, layer_hi, g.layer_K_Pa)]
@@ -338,8 +341,7 @@ class Testbed:
         self._x0q, self._x1q = int(self._xq[0]), int(self._xq[1])
         self._y0q, self._y1q = int(self._yq[0]), int(self._yq[1])
         self._z0q, self._z1q, self._ztq = int(self._zq[0]), int(self._zq[1]), int(self._zq[-1])
-        buffers = ("_z_next", "_lo", "_hi", "_top", "_tmp", "_tmp2", "_k_tissue", "_k_total", "_ax", "_ay",
-                   "_s_vertex")
+        buffers = ("_z_next", "_tmp", "_k_tissue", "_k_total", "_ax", "_ay", "_tissue_ax", "_tissue_ay")
         for name in buffers:
             setattr(self, name, np.zeros(n + 1))
         self._tip_force = np.zeros(3)
@@ -422,47 +424,16 @@ class Testbed:
         np.multiply(self._vz, self._dt, out=z)
         z += self._qz
         z += self._z0
-        lo, hi = self._lo, self._hi
-        np.add(z[1:], z[:-1], out=hi[:-1])
-        hi[:-1] *= 0.5
-        hi[-1] = z[-1]
-        lo[1:] = hi[:-1]
-        lo[0] = z[0]
-        z_tip = float(z[-1])
         surface = self._surface
-        depth = z_tip - surface
-        # tissue: each tributary's overlap with each layer, up to the tip (eq. 6.3, lumped)
-        top, tmp, tmp2, k_tissue, k_total = self._top, self._tmp, self._tmp2, self._k_tissue, self._k_total
-        np.minimum(hi, z_tip, out=top)
-        k_tissue.fill(0.0)
-        for start, end, K in self._layers:
-            if start >= z_tip:
-                continue
-            np.minimum(top, end, out=tmp)
-            np.maximum(lo, start, out=tmp2)
-            tmp -= tmp2
-            np.maximum(tmp, 0.0, out=tmp)
-            tmp *= K
-            k_tissue += tmp
+        depth = float(z[-1]) - surface
+        k_tissue, k_total, ax, ay = self._k_tissue, self._k_total, self._ax, self._ay
+        self._tissue_springs(x, y, z, depth)
         np.copyto(k_total, k_tissue)
         k_total[:2] += CLAMP_STIFFNESS_N_M
         if g.template_z_m is not None:
             self._add_template_stiffness(z, k_total)
-        # anchors: the tip path at each vertex's depth, the newest segment ending at the current tip
-        n = self._path_n
-        s_buf, c_buf = self._path_s, self._path_c
-        used, tentative = n, None
-        if depth > s_buf[n - 1]:
-            tentative = (depth, complex(x[-1], y[-1]))
-            s_buf[n], c_buf[n] = tentative
-            used = n + 1
-        self._path_used = (n, tentative)
-        s_vertex = self._s_vertex
-        np.subtract(z, surface, out=s_vertex)
-        anchor = np.interp(s_vertex, s_buf[:used], c_buf[:used])
-        ax, ay = self._ax, self._ay
-        np.multiply(k_tissue, anchor.real, out=ax)
-        np.multiply(k_tissue, anchor.imag, out=ay)
+        np.multiply(k_tissue, self._tissue_ax, out=ax)
+        np.multiply(k_tissue, self._tissue_ay, out=ay)
         # guide contact: a spring on the needle point at z = c2, shared by the two vertices around it
         # with their interpolation weights; each vertex is anchored at the guide plus its offset from
         # that point, so the pair carries the point force k (g - u(c2)) and no moment
@@ -489,18 +460,86 @@ class Testbed:
                 self._guide_weight = (0.0, 0.0)
         self._kx[:] = k_total
         self._ky[:] = k_total
+        tmp = self._tmp
         np.maximum(k_total, _TINY, out=tmp)
         np.divide(ax, tmp, out=self._spring_x)
         np.divide(ay, tmp, out=self._spring_y)
-        # bevel tip force, normal to the last edge along the tip's material director
+        # bevel tip force, normal to the last edge along the tip's material director, building up
+        # over the bevel length (conventions)
         force = self._tip_force
         if self._tip_force_on and depth > 0 and g.tip_force_N > 0:
             dx, dy, dz = self._bevel_xyz(x, y, z)
-            F = g.tip_force_N
+            bevel = g.bevel_length_m
+            F = g.tip_force_N * (min(1.0, depth / bevel) if bevel > 0 else 1.0)
             force[0], force[1], force[2] = F * dx, F * dy, F * dz
         else:
             force[:] = 0.0
         self._xfrc_tip[:3] = force
+
+    def _tissue_springs(self, x, y, z, depth: float) -> None:
+        """The spring bed's reaction, distributed along the rod (conventions, eq. 6.3), as one
+        implicit spring per vertex: ``k_i`` and the anchor ``(a_x, a_y)_i`` for the coming step.
+
+        The needle's lateral position is the rod's linear interpolation ``u_h`` between vertices,
+        and the reaction on vertex ``i`` is ``F_i = int K N_i (u_t - u_h) dz`` over the inserted part
+        (``N_i`` the hat function of vertex ``i``; the partial edges at the surface and at layer
+        boundaries integrated exactly, 2-point Gauss per piece). The spring's stiffness is the
+        row sum ``k_i = int K N_i dz`` (what the implicit step treats implicitly) and its anchor
+        ``a_i = u_i + F_i / k_i``, so at the current state the springs exert exactly the distributed
+        reaction; the coupling between neighbours (``int K N_i N_j``, ``j != i``, about ``K h / 6``
+        against the rod's ``EI / h^3``) thus lags by one step, which does not change an equilibrium.
+        Everything varies continuously as vertices cross the surface and the tip advances.
+        The cut path ``u_t`` (``tissue.path_rule``) ends at the tip's depth with the newest segment
+        of the rule: the extension along the tip's heading, or the straight line to the tip.
+        """
+        k, ax, ay = self._k_tissue, self._tissue_ax, self._tissue_ay
+        k.fill(0.0)
+        u = x + 1j * y
+        ax[:], ay[:] = x, y
+        n = self._path_n
+        s_buf, c_buf = self._path_s, self._path_c
+        used, tentative = n, None
+        s_last = float(s_buf[n - 1])
+        if depth > s_last:
+            if self._heading_rule:
+                tz = float(z[-1] - z[-2])
+                heading = complex(float(x[-1] - x[-2]) / tz, float(y[-1] - y[-2]) / tz)
+                tentative = (depth, c_buf[n - 1] + (depth - s_last) * heading)
+            else:
+                tentative = (depth, complex(x[-1], y[-1]))
+            s_buf[n], c_buf[n] = tentative
+            used = n + 1
+        self._path_used = (n, tentative)
+        if depth <= 0:
+            return
+        za, zb = z[:-1], z[1:]
+        z_tip = float(z[-1])
+        force = np.zeros(self._n + 1, dtype=complex)
+        for start, end, K in self._layers:
+            if start >= z_tip or K == 0:
+                continue
+            p = np.maximum(za, start)
+            q = np.minimum(zb, min(end, z_tip))
+            length = q - p
+            inside = length > 0
+            if not inside.any():
+                continue
+            edges = np.nonzero(inside)[0]
+            p, length, zea, zeb = p[edges], length[edges], za[edges], zb[edges]
+            zg = p[:, None] + length[:, None] * _GAUSS_T          # (edges, 2)
+            nb = (zg - zea[:, None]) / (zeb - zea)[:, None]
+            na = 1.0 - nb
+            weight = (0.5 * K) * length[:, None]
+            gap = np.interp(zg - self._surface, s_buf[:used], c_buf[:used]) \
+                - (na * u[edges, None] + nb * u[edges + 1, None])
+            np.add.at(k, edges, (weight * na).sum(axis=1))
+            np.add.at(k, edges + 1, (weight * nb).sum(axis=1))
+            np.add.at(force, edges, (weight * na * gap).sum(axis=1))
+            np.add.at(force, edges + 1, (weight * nb * gap).sum(axis=1))
+        held = k > 0
+        shift = force[held] / k[held]
+        ax[held] += shift.real
+        ay[held] += shift.imag
 
     def _add_template_stiffness(self, z, k) -> None:
         """Add the template's lateral stiffness on each vertex [N/m] to ``k`` (module docstring).
@@ -618,7 +657,14 @@ class Testbed:
             if n + 1 == self._path_s.size:  # keep a free slot for the newest segment's end
                 self._path_s = np.concatenate((self._path_s, np.zeros(n + 1)))
                 self._path_c = np.concatenate((self._path_c, np.zeros(n + 1, dtype=complex)))
-            self._path_s[n], self._path_c[n] = depth, complex(self._qx[-1], self._qy[-1])
+            x, y, z = self._qx, self._qy, self._qz
+            if self._heading_rule:  # cut along the tip's heading from the deepest cut point
+                tz = float(self._z0[-1] + z[-1] - self._z0[-2] - z[-2])
+                heading = complex(float(x[-1] - x[-2]) / tz, float(y[-1] - y[-2]) / tz)
+                point = self._path_c[n - 1] + (depth - self._path_s[n - 1]) * heading
+            else:  # the tip's own position
+                point = complex(x[-1], y[-1])
+            self._path_s[n], self._path_c[n] = depth, point
             self._path_n = n + 1
 
     def _check(self) -> None:
@@ -950,12 +996,7 @@ class Testbed:
         of shape (N+1, 2), and the bevel force ``tip_N`` (x, y, z) on the tip vertex."""
         x, y, _ = self._vertices()
         lateral = np.stack((x, y), axis=1)
-        n, tentative = self._path_used
-        s_path, c_path = self._path_s[:n], self._path_c[:n]
-        if tentative is not None:
-            s_path, c_path = np.append(s_path, tentative[0]), np.append(c_path, tentative[1])
-        anchor = np.interp(self._s_vertex, s_path, c_path)
-        path = np.stack((anchor.real, anchor.imag), axis=1)
+        tissue_anchor = np.stack((self._tissue_ax, self._tissue_ay), axis=1)
         guide = np.zeros_like(lateral)
         k_guide = np.zeros(self._n + 1)
         if self._guide_active:
@@ -965,7 +1006,7 @@ class Testbed:
             k_guide[i:i + 2] = GUIDE_CONTACT_N_M * np.array(self._guide_weight)
         k_template = self._k_total - self._k_tissue - self._clamp_k - k_guide
         return {
-            "tissue_N": -self._k_tissue[:, None] * (lateral - path),
+            "tissue_N": self._k_tissue[:, None] * (tissue_anchor - lateral),
             "template_N": -k_template[:, None] * lateral,
             "guide_N": guide,
             "clamp_N": -self._clamp_k[:, None] * lateral,
