@@ -97,8 +97,29 @@ DEFAULT_N_MODES_BASE_CLAMPED = 20
 of a 140 mm insertion into 10 to 60 kPa moves by less than 0.01 mm when two modes are added, and
 stays within 0.05 mm of a finite-element beam (tests/test_energy.py); 8 modes are 0.17 mm short."""
 
+DEFAULT_N_MODES_HEADING = 10
+DEFAULT_N_MODES_BASE_CLAMPED_HEADING = 24
+"""Defaults under ``"tip_heading"`` (template, base-clamped bench). That rule couples the newest
+springs to the tip slope, whose modal series converges more slowly (error ~ n^-2) than the tip
+deflection's: against the finite-element beam of tests/fe_beam.py the Table 6.1 scenario 1, 3, 5
+and 6 trajectories agree within 0.038 mm with 10 modes (0.059 mm with 8), and base-clamped
+insertions into 10 to 60 kPa within 0.034 mm with 24 modes (0.048 mm with 20)."""
+
 MAX_N_MODES = 100
 """Largest accepted number of modes."""
+
+PATH_RULES = ("tip_position", "tip_heading")
+"""The cut-path rules of :mod:`needlesim.conventions` ("Tissue physics"); this module defaults to
+the thesis's ``"tip_position"``."""
+
+
+def default_n_modes(path_rule: str = "tip_position", base_clamped: bool = False) -> int:
+    """The default number of modes for a path rule and bench (the ``DEFAULT_N_MODES*`` constants);
+    the models use it wherever ``n_modes`` is None."""
+    heading = validation.one_of("path_rule", path_rule, PATH_RULES) == "tip_heading"
+    if base_clamped:
+        return DEFAULT_N_MODES_BASE_CLAMPED_HEADING if heading else DEFAULT_N_MODES_BASE_CLAMPED
+    return DEFAULT_N_MODES_HEADING if heading else DEFAULT_N_MODES
 
 _GAUSS_T, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_T = 0.5 * (_GAUSS_T + 1.0)  # nodes on [0, 1]
@@ -116,6 +137,7 @@ class _Modes(NamedTuple):
     cos: np.ndarray      # coefficient of cos(b x): -1 / phi(1)
     sin: np.ndarray      # coefficient of sin(b x): sigma / phi(1)
     strain: np.ndarray   # int_0^1 q''(x)^2 dx = b^4 / phi(1)^2
+    slope: np.ndarray    # q'(1): the tip slope of each mode, times l
 
 
 def _validated_n_modes(n_modes) -> int:
@@ -137,7 +159,9 @@ def _modes(n_modes: int) -> _Modes:
     grow = (np.sin(beta) - np.cos(beta) - e) / denominator  # (1 - sigma) e^{b} / 2
     decay = 0.5 * (1.0 + sigma)
     tip = grow + decay * e - np.cos(beta) + sigma * np.sin(beta)
-    modes = _Modes(beta, grow / tip, decay / tip, -1.0 / tip, sigma / tip, beta**4 / tip**2)
+    modes = _Modes(beta, grow / tip, decay / tip, -1.0 / tip, sigma / tip, beta**4 / tip**2,
+                   np.zeros_like(beta))
+    modes = modes._replace(slope=_mode_values(np.array(1.0), modes, 1))
     for array in modes:
         array.setflags(write=False)
     return modes
@@ -232,11 +256,13 @@ class _Points(NamedTuple):
 
 
 class _Setup:
-    """Geometry, tissue and needle of one model, in SI (immutable)."""
+    """Geometry, tissue, needle and tissue physics of one model, in SI (immutable)."""
 
-    __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes")
+    __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "heading",
+                 "bevel")
 
-    def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None):
+    def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None,
+                 path_rule="tip_position", bevel_length_mm=0.0):
         tissue = float(validation.nonnegative("tissue_mm", tissue_mm))
         guide = float(validation.nonnegative("guide_mm", guide_mm))
         validation.at_most("guide_mm", guide, tissue, "tissue_mm")
@@ -246,7 +272,26 @@ class _Setup:
                             else float(validation.positive("free_length_mm", free_length_mm)) * MM)
         self.layer_start, self.layer_k = _parse_layers(layers)
         self.EI = float(validation.positive("EI_Nm2", EI_Nm2))
+        if n_modes is None:
+            n_modes = default_n_modes(path_rule, base_clamped=free_length_mm is not None)
         self.modes = _modes(_validated_n_modes(n_modes))
+        self.heading = validation.one_of("path_rule", path_rule, PATH_RULES) == "tip_heading"
+        self.bevel = float(validation.nonnegative("bevel_length_mm", bevel_length_mm)) * MM
+
+    def bevel_factor(self, depth):
+        """``min(1, d / b)`` at depths ``depth`` [m] (> 0): the part of the bevel force acting."""
+        depth = np.asarray(depth, dtype=float)
+        return np.minimum(1.0, depth / self.bevel) if self.bevel > 0 else np.ones_like(depth)
+
+    def anchor(self, length, advance):
+        """``(alpha, e)`` of the newest path point ``u_new = alpha u_prev + e^T g`` for steps to
+        beam lengths ``length`` [m] that advance the depth by ``advance`` [m] (arrays ``(S,)``;
+        ``e`` is ``(S, n)``): ``(0, 1)`` for the tip position, ``(1, advance q'(1) / l)`` for the
+        tip heading (module notes)."""
+        length = np.asarray(length, dtype=float)
+        if not self.heading:
+            return 0.0, np.ones(length.shape + self.modes.beta.shape)
+        return 1.0, (np.asarray(advance, dtype=float) / length)[..., None] * self.modes.slope
 
     def entry(self, depth):
         """Clamp-to-tissue-surface distance [m] at insertion depth ``depth`` [m]: ``c`` for the
@@ -370,37 +415,54 @@ def _path_at(points: _Points, node_u: np.ndarray) -> np.ndarray:
 
 
 class TipPath(NamedTuple):
-    """The recorded tip path: depths [mm] from the tissue surface and tip deflections [mm]."""
+    """A path in fixed tissue coordinates: depths [mm] below the surface and lateral positions [mm]
+    (the cut path, or the tip's trajectory; under ``tip_position`` the two are the same)."""
 
     depth_mm: np.ndarray
     tip_mm: np.ndarray
 
 
 class _Step(NamedTuple):
-    """(6.14) for one new step, before its tip is known."""
+    """(6.14) for one new step, before its newest path point ``u_new`` is known."""
 
     depth: float          # new depth [m]
     phi: np.ndarray       # (n, n)
     guide: np.ndarray     # q(c2)
-    omega: np.ndarray     # Omega from the known path (newest segment at its start value)
-    newest: np.ndarray    # w: the full Omega is omega + w * (new tip)
+    omega: np.ndarray     # Omega from the known path (newest segment at (1 - t) u_prev)
+    newest: np.ndarray    # w: the full Omega is omega + w * u_new
+    alpha: float          # u_new = alpha * u_prev + anchor @ g (the path rule, _Setup.anchor)
+    anchor: np.ndarray
+    u_prev: float         # the deepest path point before the step [m]
+    bevel: float          # part of the tip force acting at this depth, min(1, d / b)
     points: _Points       # the newest segment's Gauss points
 
+    def _system(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi - w e^T, Omega_known + alpha u_prev w)``: (6.14) with the newest point eliminated."""
+        return (self.phi - np.outer(self.newest, self.anchor),
+                self.omega + (self.alpha * self.u_prev) * self.newest)
+
     def forward(self) -> np.ndarray:
-        """Mode weights per load, ``g = G @ [F_l, F_t, 1]``: columns for F_l, F_t and the path."""
-        right = np.stack((self.guide, np.ones_like(self.guide), self.omega), axis=1)
-        return np.linalg.solve(self.phi - self.newest[:, None], right)
+        """Mode weights per load, ``g = G @ [F_l, F_t, 1]``: columns for F_l, the full signed F_t
+        and the path."""
+        matrix, path = self._system()
+        right = np.stack((self.guide, np.full_like(self.guide, self.bevel), path), axis=1)
+        return np.linalg.solve(matrix, right)
 
     def bordered(self, unknown: str, known_force, tip):
-        """Mode weights and the unknown load (``"lateral"`` or ``"tip"``) for the tip ``tip`` [m]."""
+        """Mode weights and the unknown load (``"lateral"`` or ``"tip"``, the full signed F_t) for
+        the tip ``tip`` [m]."""
         known = np.asarray(known_force, dtype=float)[..., None]
-        tip = np.asarray(tip, dtype=float)
+        tip_force = np.full_like(self.guide, self.bevel)
         if unknown == "lateral":
-            direction, rhs = self.guide, known * np.ones_like(self.guide)
+            direction, rhs = self.guide, known * tip_force
         else:
-            direction, rhs = np.ones_like(self.guide), known * self.guide
-        return bordered_solve(self.phi, rhs + self.omega + tip[..., None] * self.newest,
-                              direction, tip)
+            direction, rhs = tip_force, known * self.guide
+        matrix, path = self._system()
+        return bordered_solve(matrix, rhs + path, direction, np.asarray(tip, dtype=float))
+
+    def path_point(self, g: np.ndarray) -> float:
+        """The newest path point [m] for the mode weights ``g``."""
+        return float(self.alpha * self.u_prev + self.anchor @ g)
 
 
 class InsertionModel:
@@ -409,39 +471,51 @@ class InsertionModel:
     ``tissue_mm``: template to tissue surface ``c``; ``guide_mm``: template to actuated guide
     ``c2`` (``0 <= c2 <= c``); ``layers``: a single stiffness_kPa or a sequence of
     ``(start_depth_mm, stiffness_kPa)`` with the first layer starting at depth 0; ``EI_Nm2``: needle
-    flexural rigidity; ``n_modes``: number of Rayleigh-Ritz modes.
+    flexural rigidity; ``n_modes``: number of Rayleigh-Ritz modes (None: :func:`default_n_modes`
+    of the rule and bench); ``path_rule``: the cut-path rule
+    (:data:`PATH_RULES`, conventions "Tissue physics"; default the thesis's ``"tip_position"``);
+    ``bevel_length_mm``: the depth over which the bevel force builds up (0: full from entry, the
+    thesis's assumption). The engines pass the scenario's ``tissue.path_rule`` and
+    ``needle.bevel_length_mm``; the controllers' internal models keep the thesis's defaults.
 
-    The state is the tip path (in fixed tissue coordinates) and the current shape. ``step`` commits
-    a new depth; ``predict``, ``lateral_force_for_tip`` and ``tip_force_for_tip`` evaluate the next
-    step without committing it; ``copy`` is cheap (the state's arrays are never modified in place,
-    so copies share them).
+    The state is the cut path (in fixed tissue coordinates), the tip's trajectory and the current
+    shape. ``step`` commits a new depth; ``predict``, ``lateral_force_for_tip`` and
+    ``tip_force_for_tip`` evaluate the next step without committing it, with the rule in use;
+    ``copy`` is cheap (the state's arrays are never modified in place, so copies share them).
     """
 
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
-                 n_modes: int = DEFAULT_N_MODES, *, free_length_mm: float | None = None):
-        self._setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm)
+                 n_modes: int | None = None, *, free_length_mm: float | None = None,
+                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0):
+        self._setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm,
+                             path_rule, bevel_length_mm)
         self.reset()
 
     @classmethod
     def base_clamped(cls, free_length_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
-                     n_modes: int = DEFAULT_N_MODES_BASE_CLAMPED) -> InsertionModel:
+                     n_modes: int | None = None, *, path_rule: str = "tip_position",
+                     bevel_length_mm: float = 0.0) -> InsertionModel:
         """The base-clamped bench (thesis Section 2.1, Chapters 3 and 4; see conventions).
 
         The clamp at the needle base moves with the insertion stage: the beam keeps the free length
         ``L`` and the tissue surface sits at ``z = L - d``. There is no guide (pass 0 as the lateral
-        force). The physics is otherwise that of the template model: springs tied to the tip path
-        in fixed tissue coordinates and the bevel force at the tip.
+        force). The physics is otherwise that of the template model: springs tied to the cut path
+        in fixed tissue coordinates and the bevel force at the tip. Under ``"tip_position"`` this
+        bench is ill-posed (conventions): the tip depends on the insertion step and does not
+        converge as it shrinks; ``"tip_heading"`` converges (tests/test_energy.py).
         """
-        return cls(0.0, 0.0, layers, EI_Nm2, n_modes, free_length_mm=free_length_mm)
+        return cls(0.0, 0.0, layers, EI_Nm2, n_modes, free_length_mm=free_length_mm,
+                   path_rule=path_rule, bevel_length_mm=bevel_length_mm)
 
     # state ---------------------------------------------------------------------------------
     def reset(self, pre_insertion_mm: float = 0.0, *, path_depth_mm=None, path_tip_mm=None) -> None:
         """Start a new insertion.
 
         Either pre-inserted straight to ``pre_insertion_mm`` (path ``u_t = 0`` there, needle
-        straight), or from a recorded path (``path_depth_mm`` strictly increasing from 0, the
-        surface; ``path_tip_mm`` the tip deflections there), e.g. measured before a prediction.
-        After a path reset the shape is unknown until the next ``step``.
+        straight), or from a recorded cut path (``path_depth_mm`` strictly increasing from 0, the
+        surface; ``path_tip_mm`` the path there: under ``"tip_position"`` the tip deflections, e.g.
+        measured before a prediction). After a path reset the shape is unknown until the next
+        ``step``, and the path stands for the tip's trajectory so far.
         """
         if path_depth_mm is None and path_tip_mm is None:
             depth = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
@@ -461,6 +535,7 @@ class InsertionModel:
             self._g = None
         self._node_s = depths * MM
         self._node_u = tips * MM
+        self._tips = self._node_u
         self._loads = None
         if depths.size > 1:
             self._points = self._setup.points(self._node_s)
@@ -485,13 +560,24 @@ class InsertionModel:
 
     @property
     def tip_mm(self) -> float:
-        """Current tip deflection [mm] (the last point of the tip path)."""
-        return float(self._node_u[-1] / MM)
+        """Current tip deflection [mm] (the last point of :attr:`tip_trajectory`)."""
+        return float(self._tips[-1] / MM)
 
     @property
     def tip_path(self) -> TipPath:
-        """The tip path so far, including its start at the surface and any pre-insertion."""
+        """The cut path so far, including its start at the surface and any pre-insertion (the tip's
+        trajectory under ``"tip_position"``; under ``"tip_heading"`` the tip may sit off it)."""
         return TipPath(self._node_s / MM, self._node_u / MM)
+
+    @property
+    def tip_trajectory(self) -> TipPath:
+        """The tip deflection [mm] at every depth of :attr:`tip_path` (the same depths)."""
+        return TipPath(self._node_s / MM, self._tips / MM)
+
+    @property
+    def path_rule(self) -> str:
+        """The cut-path rule in use (:data:`PATH_RULES`)."""
+        return PATH_RULES[self._setup.heading]
 
     @property
     def n_modes(self) -> int:
@@ -513,34 +599,39 @@ class InsertionModel:
         node_s = np.append(self._node_s, s_new)
         new = setup.points(node_s[-2:], first_segment=k - 1)
         systems = _assemble(setup, self._points.extended(new), node_s, np.array([k]))
-        path = np.concatenate((self._path, (1.0 - new.t) * self._node_u[-1]))
+        u_prev = float(self._node_u[-1])
+        path = np.concatenate((self._path, (1.0 - new.t) * u_prev))
         qw = systems.qw
+        alpha, anchor = setup.anchor(systems.length[0], s_new - node_s[-2])
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
-                     qw[self._path.size:].T @ new.t, new)
+                     qw[self._path.size:].T @ new.t, alpha, anchor, u_prev,
+                     float(setup.bevel_factor(s_new)), new)
 
     def _commit(self, step: _Step, g: np.ndarray) -> float:
-        tip = float(g.sum())
+        tip, cut = float(g.sum()), step.path_point(g)
         new = step.points
-        self._path = np.concatenate((self._path, (1.0 - new.t) * self._node_u[-1] + new.t * tip))
+        self._path = np.concatenate((self._path, (1.0 - new.t) * step.u_prev + new.t * cut))
         self._points = self._points.extended(new)
         self._node_s = np.append(self._node_s, step.depth)
-        self._node_u = np.append(self._node_u, tip)
+        self._node_u = np.append(self._node_u, cut)
+        self._tips = np.append(self._tips, tip)
         self._g = g
         return tip / MM
 
     def step(self, depth_mm: float, lateral_force_N: float, tip_force_N: float) -> float:
-        """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l`` and the signed tip
-        force ``F_t`` [N] (see conventions), append the new tip to the path; return the tip [mm]."""
+        """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l`` and the signed full
+        tip force ``F_t`` [N] (see conventions; the bevel ramp is applied here), append the new path
+        point of the rule in use; return the tip [mm]."""
         lateral = float(validation.finite("lateral_force_N", lateral_force_N))
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
         step = self._next(depth_mm)
         tip = self._commit(step, step.forward() @ np.array([lateral, tip_force, 1.0]))
-        self._loads = (lateral, tip_force)
+        self._loads = (lateral, tip_force * step.bevel)
         return tip
 
     def base_resultants(self) -> tuple[float, float]:
         """``(F_b [N], M_b [N m])``: resultant force and moment about the clamp of every load on the
-        needle after the last :meth:`step` (springs, tip force, guide force), as the base
+        needle after the last :meth:`step` (springs, acting tip force, guide force), as the base
         force/torque sensor measures them (sign convention of :mod:`needlesim.conventions`)."""
         if self._loads is None:
             raise RuntimeError("no step has been taken since the last reset")
@@ -570,16 +661,18 @@ class InsertionModel:
         """Inverse model (7.3)-(7.5): the guide force [N] that puts the tip at ``desired_tip_mm``
         when the next step reaches ``depth_mm`` with the signed tip force ``tip_force_N``.
 
-        Nothing is committed; the arguments broadcast. The newest springs are tied to the line from
-        the current tip to the desired tip (the rule of :meth:`step`), so stepping with the
+        Nothing is committed; the arguments broadcast. The newest springs follow the rule of
+        :meth:`step` (under ``"tip_position"`` the line from the current tip to the desired tip;
+        under ``"tip_heading"`` the heading of the solved configuration), so stepping with the
         returned force reproduces the desired tip.
         """
         return self._load_for_tip("lateral", depth_mm, "desired_tip_mm", desired_tip_mm,
                                   "tip_force_N", tip_force_N)
 
     def tip_force_for_tip(self, depth_mm: float, tip_mm, lateral_force_N) -> np.ndarray:
-        """Tip force identification (6.16)-(6.18) for the next step: the signed tip force [N] that
-        puts the tip at ``tip_mm`` when the step reaches ``depth_mm`` with the guide force given."""
+        """Tip force identification (6.16)-(6.18) for the next step: the signed full tip force [N]
+        (before the bevel ramp) that puts the tip at ``tip_mm`` when the step reaches ``depth_mm``
+        with the guide force given."""
         return self._load_for_tip("tip", depth_mm, "tip_mm", tip_mm, "lateral_force_N",
                                   lateral_force_N)
 
@@ -659,18 +752,20 @@ class InsertionResponse:
     """The load-independent part of an insertion over fixed step depths, for fast replays.
 
     Assembles every step's system once (vectorised); :meth:`simulate` then runs the insertion for
-    any loads with a scalar recurrence (see the module notes). Arguments as for
-    :func:`simulate_insertion`. Sweeps and planners that vary only the loads should hold one.
+    any loads with a scalar recurrence (see the module notes), under either path rule. Arguments as
+    for :func:`simulate_insertion`. Sweeps and planners that vary only the loads should hold one.
     """
 
     def __init__(self, depth_mm, *, tissue_mm: float, guide_mm: float, layers,
-                 EI_Nm2: float = EI_18G_NM2, n_modes: int = DEFAULT_N_MODES,
-                 pre_insertion_mm: float = 0.0):
+                 EI_Nm2: float = EI_18G_NM2, n_modes: int | None = None,
+                 pre_insertion_mm: float = 0.0, path_rule: str = "tip_position",
+                 bevel_length_mm: float = 0.0):
         depth = _step_depths(depth_mm)
         pre = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
         if not depth[0] > pre:
             raise ValueError(f"depth_mm must be > pre_insertion_mm {pre}, got {depth[0]}")
-        self._setup = setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
+        self._setup = setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes,
+                                     path_rule=path_rule, bevel_length_mm=bevel_length_mm)
         self.depth_mm = depth
         self.pre_insertion_mm = pre
         start = [0.0, pre] if pre > 0 else [0.0]
@@ -678,27 +773,31 @@ class InsertionResponse:
         node = np.arange(len(start), node_s.size)
         points = setup.points(node_s)
         self._node_s, self._node, self._points = node_s, node, points
-        self._lateral = np.empty(node.size)
-        self._tip = np.empty(node.size)
-        self._history = []  # (S,) arrays: h_k for nodes 0..node[k]
+        self._bevel = setup.bevel_factor(depth * MM)
+        # per functional (the newest path point; under tip_heading also the tip): coefficients of
+        # F_l and F_t, and per step h_k over the path nodes 0..node[k] (module notes)
+        functionals = 2 if setup.heading else 1
+        self._drive = np.empty((functionals, 2, node.size))
+        self._history = [[] for _ in range(functionals)]
         for part, systems in _assemble_all(setup, points, node_s, node):
-            ones = np.ones_like(systems.guide)
-            r = np.linalg.solve(systems.phi.transpose(0, 2, 1), ones[..., None])[..., 0]
-            self._lateral[part] = np.einsum("sn,sn->s", r, systems.guide)
-            self._tip[part] = r.sum(axis=1)
-            step = np.repeat(np.arange(systems.node.size), np.diff(systems.block))
-            v = np.einsum("rn,rn->r", systems.qw, r[step])
-            seg, t = points.seg[systems.row], points.t[systems.row]
-            offset = np.concatenate(([0], np.cumsum(systems.node + 1)))
-            index = offset[step] + seg
-            flat = (np.bincount(index, v * (1.0 - t), minlength=offset[-1])
-                    + np.bincount(index + 1, v * t, minlength=offset[-1]))
-            self._history.extend(np.split(flat, offset[1:-1]))
+            alpha, anchor = setup.anchor(systems.length, node_s[systems.node] - node_s[systems.node - 1])
+            targets = np.stack((anchor, np.ones_like(anchor))[:functionals], axis=-1)
+            solved = np.linalg.solve(systems.phi.transpose(0, 2, 1), targets)
+            for f in range(functionals):
+                r = solved[..., f]
+                self._drive[f, 0, part] = np.einsum("sn,sn->s", r, systems.guide)
+                self._drive[f, 1, part] = r.sum(axis=1) * self._bevel[part]
+                histories = _histories(systems, points, r)
+                if f == 0 and alpha:
+                    for history in histories:
+                        history[-2] += alpha  # u_new = alpha u_prev + ...
+                self._history[f].extend(histories)
             last = systems
         self._last = _last_step(last)
 
     def simulate(self, lateral_force_N, tip_force_N, shape_spacing_mm: float = 1.0) -> InsertionResult:
-        """Run the insertion with the guide force and signed tip force [N] at each step depth.
+        """Run the insertion with the guide force and signed full tip force [N] at each step depth
+        (the bevel ramp is applied here; the result carries the loads as given).
 
         The loads are scalars, arrays like ``depth_mm`` or callables of the depth array; arrays
         may carry leading batch dimensions (e.g. ``(B, S)`` for ``B`` insertions at once), which
@@ -711,18 +810,36 @@ class InsertionResponse:
         spacing = float(validation.positive("shape_spacing_mm", shape_spacing_mm))
         node_u = np.zeros(lateral.shape[:-1] + self._node_s.shape)
         first = int(self._node[0])
-        drive = self._lateral * lateral + self._tip * tip_force
-        for j, history in enumerate(self._history):
+        drive = [c[0] * lateral + c[1] * tip_force for c in self._drive]
+        for j, history in enumerate(self._history[0]):
             k = first + j
-            node_u[..., k] = (drive[..., j] + node_u[..., :k] @ history[:k]) / (1.0 - history[k])
+            node_u[..., k] = (drive[0][..., j] + node_u[..., :k] @ history[:k]) / (1.0 - history[k])
+        if len(self._history) == 1:
+            tips = node_u[..., first:]
+        else:  # tip_heading: the tip from the path up to and including its newest point
+            tips = np.stack([drive[1][..., j] + node_u[..., :first + j + 1] @ history
+                             for j, history in enumerate(self._history[1])], axis=-1)
         last = self._last
         omega = _path_at(self._points, node_u)[..., last.row] @ last.qw
-        rhs = lateral[..., -1:] * last.guide[0] + tip_force[..., -1:] + omega
+        rhs = lateral[..., -1:] * last.guide[0] + tip_force[..., -1:] * self._bevel[-1] + omega
         g = np.linalg.solve(last.phi[0], rhs[..., None])[..., 0]
         length_mm = last.length[0] / MM
         z = np.linspace(0.0, length_mm, max(2, math.ceil(length_mm / spacing) + 1))
         shape = g @ _mode_values(z / length_mm, self._setup.modes).T / MM
-        return InsertionResult(depth, node_u[..., first:] / MM, lateral, tip_force, z, shape)
+        return InsertionResult(depth, tips / MM, lateral, tip_force, z, shape)
+
+
+def _histories(systems: _Systems, points: _Points, r: np.ndarray) -> list[np.ndarray]:
+    """Per step ``k``, ``h_k = r_k^T W_k`` (``r``: ``(S, n)``; ``W_k`` the map from the path nodes
+    ``0..node[k]`` to Omega): one array of ``node[k] + 1`` coefficients per step."""
+    step = np.repeat(np.arange(systems.node.size), np.diff(systems.block))
+    v = np.einsum("rn,rn->r", systems.qw, r[step])
+    seg, t = points.seg[systems.row], points.t[systems.row]
+    offset = np.concatenate(([0], np.cumsum(systems.node + 1)))
+    index = offset[step] + seg
+    flat = (np.bincount(index, v * (1.0 - t), minlength=offset[-1])
+            + np.bincount(index + 1, v * t, minlength=offset[-1]))
+    return np.split(flat, offset[1:-1])
 
 
 def _last_step(systems: _Systems) -> _Systems:
@@ -734,9 +851,10 @@ def _last_step(systems: _Systems) -> _Systems:
 
 @functools.lru_cache(maxsize=16)
 def _cached_response(key) -> InsertionResponse:
-    depth, tissue, guide, layers, EI, n_modes, pre = key
+    depth, tissue, guide, layers, EI, n_modes, pre, rule, bevel = key
     return InsertionResponse(np.frombuffer(depth), tissue_mm=tissue, guide_mm=guide, layers=layers,
-                             EI_Nm2=EI, n_modes=n_modes, pre_insertion_mm=pre)
+                             EI_Nm2=EI, n_modes=n_modes, pre_insertion_mm=pre, path_rule=rule,
+                             bevel_length_mm=bevel)
 
 
 def _hashable_layers(layers):
@@ -746,26 +864,30 @@ def _hashable_layers(layers):
 
 
 def simulate_insertion(depth_mm, lateral_force_N, tip_force_N, *, tissue_mm: float, guide_mm: float,
-                       layers, EI_Nm2: float = EI_18G_NM2, n_modes: int = DEFAULT_N_MODES,
-                       pre_insertion_mm: float = 0.0, shape_spacing_mm: float = 1.0) -> InsertionResult:
+                       layers, EI_Nm2: float = EI_18G_NM2, n_modes: int | None = None,
+                       pre_insertion_mm: float = 0.0, path_rule: str = "tip_position",
+                       bevel_length_mm: float = 0.0, shape_spacing_mm: float = 1.0) -> InsertionResult:
     """Simulate a whole insertion (same model and result as stepping :class:`InsertionModel`).
 
     ``depth_mm``: the step depths (strictly increasing, all > ``pre_insertion_mm``; see
-    :func:`insertion_depths`). ``lateral_force_N`` and ``tip_force_N`` (signed): scalars, arrays like
-    ``depth_mm``, or callables of the depth array (e.g. built from :mod:`needlesim.models.profiles`).
-    The other arguments are those of :class:`InsertionModel`. The load-independent
-    :class:`InsertionResponse` of the last few geometries is cached, so repeated calls that change
-    only the loads are fast.
+    :func:`insertion_depths`). ``lateral_force_N`` and ``tip_force_N`` (signed, full: the bevel
+    ramp is applied inside): scalars, arrays like ``depth_mm``, or callables of the depth array
+    (e.g. built from :mod:`needlesim.models.profiles`). The other arguments are those of
+    :class:`InsertionModel`. The load-independent :class:`InsertionResponse` of the last few
+    geometries is cached, so repeated calls that change only the loads are fast.
     """
     depth = _step_depths(depth_mm)
     try:
         key = (depth.tobytes(), float(tissue_mm), float(guide_mm), _hashable_layers(layers),
-               float(EI_Nm2), _validated_n_modes(n_modes), float(pre_insertion_mm))
+               float(EI_Nm2), None if n_modes is None else _validated_n_modes(n_modes),
+               float(pre_insertion_mm),
+               validation.one_of("path_rule", path_rule, PATH_RULES), float(bevel_length_mm))
     except (TypeError, ValueError):  # let the constructor name the bad argument
         key = None
     if key is None:
         response = InsertionResponse(depth, tissue_mm=tissue_mm, guide_mm=guide_mm, layers=layers,
-                                     EI_Nm2=EI_Nm2, n_modes=n_modes, pre_insertion_mm=pre_insertion_mm)
+                                     EI_Nm2=EI_Nm2, n_modes=n_modes, pre_insertion_mm=pre_insertion_mm,
+                                     path_rule=path_rule, bevel_length_mm=bevel_length_mm)
     else:
         response = _cached_response(key)
     return response.simulate(lateral_force_N, tip_force_N, shape_spacing_mm)
@@ -794,12 +916,17 @@ class TipForceEstimate:
 def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, layers,
                        lateral_force_N=None, bevel_sign=None, from_depth_mm: float = 30.0,
                        to_depth_mm: float | None = None, *, EI_Nm2: float = EI_18G_NM2,
-                       n_modes: int = DEFAULT_N_MODES) -> TipForceEstimate:
+                       n_modes: int | None = None, path_rule: str = "tip_position",
+                       bevel_length_mm: float = 0.0) -> TipForceEstimate:
     """Identify the tip force from a measured tip trajectory (Sections 6.2.3, 6.3.1; eq. 6.16-6.18).
 
-    At each sample the path up to it is the measured trajectory (piecewise linear; it starts at the
-    surface with 0 when ``depth_mm[0] > 0``); (6.14) bordered with the measured tip gives the signed
-    tip force there. ``lateral_force_N`` and ``bevel_sign``: None (0 and +1), scalars, or arrays like
+    At each sample (6.14), bordered with the measured tip, gives the signed full tip force there
+    (before the bevel ramp of ``bevel_length_mm``). The cut path up to the sample follows
+    ``path_rule``: under the thesis's ``"tip_position"`` it is the measured trajectory (piecewise
+    linear; it starts at the surface with 0 when ``depth_mm[0] > 0``), and every sample is solved
+    at once; under ``"tip_heading"`` it is rebuilt sample by sample from the solved
+    configurations' tip headings (from the surface, at 0), as :meth:`InsertionModel.step` cuts it.
+    ``lateral_force_N`` and ``bevel_sign``: None (0 and +1), scalars, or arrays like
     ``depth_mm``. The average uses the samples with ``from_depth_mm <= depth <= to_depth_mm``
     (``to_depth_mm`` None: to the end); Section 6.3.1 averages beyond 30 mm, Chapter 8 from d_K
     to d_s.
@@ -812,20 +939,30 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     upper = math.inf if to_depth_mm is None else float(validation.finite("to_depth_mm", to_depth_mm))
     if not upper >= lower:
         raise ValueError(f"to_depth_mm must be >= from_depth_mm, got {upper} and {lower}")
-    setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
+    setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
+                   bevel_length_mm=bevel_length_mm)
 
     surface = depth[0] > 0
-    node_s = (np.concatenate(([0.0], depth)) if surface else depth) * MM
-    node_u = (np.concatenate(([0.0], tip)) if surface else tip) * MM
     samples = np.arange(depth.size) if surface else np.arange(1, depth.size)
     signed = np.full(depth.shape, np.nan)
-    if samples.size:
+    if setup.heading:
+        model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
+                               bevel_length_mm=bevel_length_mm)
+        for i in samples:
+            step = model._next(depth[i])
+            g, signed[i] = step.bordered("tip", lateral[i], tip[i] * MM)
+            model._commit(step, g)
+    elif samples.size:
+        node_s = (np.concatenate(([0.0], depth)) if surface else depth) * MM
+        node_u = (np.concatenate(([0.0], tip)) if surface else tip) * MM
         points = setup.points(node_s)
         path = _path_at(points, node_u)
         node = samples + (1 if surface else 0)
+        bevel = setup.bevel_factor(node_s[node])
         for part, systems in _assemble_all(setup, points, node_s, node):
             rhs = lateral[samples[part], None] * systems.guide + systems.omega(path)
-            _, signed[samples[part]] = bordered_solve(systems.phi, rhs, 1.0, node_u[node[part]])
+            _, signed[samples[part]] = bordered_solve(systems.phi, rhs, bevel[part, None],
+                                                      node_u[node[part]])
     with np.errstate(divide="ignore", invalid="ignore"):
         magnitude = np.where(sign != 0, signed / sign, np.nan)
     window = (depth >= lower) & (depth <= upper) & np.isfinite(signed)
