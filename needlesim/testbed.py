@@ -8,20 +8,21 @@ joints, whose stiffness ``m.jnt_stiffness`` and anchor ``m.qpos_spring`` are rew
 step; under the ``discrete`` integrator joint stiffness enters the effective inertia, so the
 springs are implicit and stable however stiff):
 
-* Tissue, the spring bed of thesis Chapter 6 (eq. 6.3): a force ``K`` per unit length per unit
-  lateral displacement ties the needle inside the tissue to the tip path, the lateral position of
-  the tip recorded against depth in fixed tissue coordinates, in both lateral axes. Lumped per
-  vertex: vertex ``i`` gets ``k_i = sum_layers K * |T_i & layer & [surface, tip]|`` where ``T_i`` is
-  the vertex's tributary interval (between the midpoints to its neighbours), anchored at the path
-  at the vertex's depth. The path is recorded every :data:`PATH_RESOLUTION_MM` of new depth; beyond
-  the last recorded point it is the straight line to the current tip (the newest-segment rule of
-  :mod:`needlesim.models.energy`), so the springs at the tip are unstretched as for tissue just cut.
-  Any number of layers, each from its ``start_mm``.
+* Tissue, the spring bed of :mod:`needlesim.conventions` ("Tissue physics"; eq. 6.3): a force ``K``
+  per unit length per unit lateral displacement ties the needle inside the tissue to the cut path,
+  in both lateral axes, distributed along the rod (:meth:`Testbed._tissue_springs`). The path is
+  recorded every :data:`PATH_RESOLUTION_MM` of new depth, by the scenario's ``tissue.path_rule``:
+  ``"tip_heading"`` (default) extends it along the tip's heading (the last edge's direction),
+  ``"tip_position"`` (the thesis's rule) records the tip's position; beyond the last recorded point
+  the newest springs are anchored on that rule's newest segment. Any number of layers, each from
+  its ``start_mm``. This implements the rule of the conventions in code of its own (the energy
+  model and the tests' finite-element beams implement the same rule independently).
 * Bevel tip force ``F_t``: a force at the tip vertex, normal to the last edge, along the bevel
   direction, which is the last edge's DER material director ``d1 = u cos(theta) + (t x u) sin(theta)``
   (``t, u``: the edge's parallel-transported reference frame in ``mjData.plastic``, ``theta``: its
   twist angle), which is ``+y`` at the start. It follows the tip's actual orientation when the
-  needle is rotated; it acts while the tip is in the tissue (depth > 0).
+  needle is rotated; it acts while the tip is in the tissue (depth > 0) and builds up over
+  ``needle.bevel_length_mm`` of depth (conventions).
 * Fixed template (20 mm, Section 2.2): stiff springs (:data:`TEMPLATE_STIFFNESS_N_M`) anchored on
   the axis hold the vertices inside it, laterally and against pivoting, while the needle slides
   axially. A DER held up to vertex ``j`` is clamped at ``z_j - h/2`` (:mod:`needlesim.scene`), so a
@@ -65,11 +66,12 @@ Sensor chain (all seeded by :meth:`Testbed.reset`; same seed, same numbers and i
   It reports ``F`` and ``M_R = M_b + F_b c`` (conventions). In the template setup it sits on the
   insertion stage's chuck, ``c`` behind the midpoint of the two held vertices.
 * Guide force sensor: :class:`needlesim.sensors.GuideForceSensor` (noise ``sensors.guide_noise_N``,
-  unfiltered as in the thesis), one sample per step. The guide PID uses the *true* contact force by
-  default (``guide_feedback="true"``), so that force control is exact in the physics gates;
-  ``guide_feedback="measured"`` feeds it the previous step's reading, as on the bench (through
+  unfiltered as in the thesis), one sample per step. The guide PID is fed by that sensor by default
+  (``guide_feedback="measured"``: the previous step's reading, as on the bench, through
   :attr:`Testbed.guide_force_feedback`): the sensor noise then passes into the true guide force at
   about its own level (the loop gain ``kp k_contact`` is 0.4 per step; 0.02 N std by default).
+  ``guide_feedback="true"`` feeds it the true contact force instead, for physics gates that want
+  force control exact.
 * Ultrasound (Sections 2.3.2, 5.4.1): a transverse probe on a linear stage along ``z`` (the mocap body
   ``probe`` of the scene). At ``sensors.ultrasound_rate_Hz`` (frame ``k`` at ``t = k / rate``, frame
   0 at reset) the stage moves to :func:`needlesim.ultrasound.probe_z_mm` of its mode (follow the tip
@@ -240,7 +242,7 @@ class Testbed:
     ``guide_gains``: the force PID, see :data:`DEFAULT_GUIDE_GAINS`.
     ``rotation_speed_deg_s``: speed of the rotation servo's command; None: 180 degrees over
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0.
-    ``guide_feedback``: ``"true"`` (default) or ``"measured"``, see :data:`GUIDE_FEEDBACK`.
+    ``guide_feedback``: ``"measured"`` (default) or ``"true"``, see :data:`GUIDE_FEEDBACK`.
     ``ultrasound``: False skips the probe (no frames; saves its ~0.1 s build and ~5 % of a run).
     ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
     """
@@ -248,7 +250,7 @@ class Testbed:
     def __init__(self, scenario: Scenario, *, n_segments: int | None = None,
                  timestep_s: float | None = None, mass_scale: float = 1.0,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
-                 rotation_speed_deg_s: float | None = None, guide_feedback: str = "true",
+                 rotation_speed_deg_s: float | None = None, guide_feedback: str = "measured",
                  ultrasound: bool = True):
         self.scenario = scenario
         n_segments = scenario.sim.n_segments if n_segments is None else n_segments
@@ -344,6 +346,7 @@ class Testbed:
         buffers = ("_z_next", "_tmp", "_k_tissue", "_k_total", "_ax", "_ay", "_tissue_ax", "_tissue_ay")
         for name in buffers:
             setattr(self, name, np.zeros(n + 1))
+        self._tissue_force = np.zeros(n + 1, dtype=complex)
         self._tip_force = np.zeros(3)
         self._polyline = np.zeros((n + 1, 3))
         self._abs = np.zeros((n + 1, 2))
@@ -512,30 +515,32 @@ class Testbed:
         self._path_used = (n, tentative)
         if depth <= 0:
             return
-        za, zb = z[:-1], z[1:]
         z_tip = float(z[-1])
-        force = np.zeros(self._n + 1, dtype=complex)
+        force = self._tissue_force
+        force.fill(0.0)
         for start, end, K in self._layers:
             if start >= z_tip or K == 0:
                 continue
-            p = np.maximum(za, start)
-            q = np.minimum(zb, min(end, z_tip))
-            length = q - p
-            inside = length > 0
-            if not inside.any():
+            # the edges overlapping [start, min(end, tip)]: one index range (z increases to the tip)
+            first = max(int(np.searchsorted(z, start, side="right")) - 1, 0)
+            last = min(int(np.searchsorted(z, min(end, z_tip), side="left")), self._n)
+            if last <= first:
                 continue
-            edges = np.nonzero(inside)[0]
-            p, length, zea, zeb = p[edges], length[edges], za[edges], zb[edges]
+            za, zb = z[first:last], z[first + 1:last + 1]
+            p = np.maximum(za, start)
+            length = np.minimum(zb, end) - p
+            np.maximum(length, 0.0, out=length)
             zg = p[:, None] + length[:, None] * _GAUSS_T          # (edges, 2)
-            nb = (zg - zea[:, None]) / (zeb - zea)[:, None]
+            nb = (zg - za[:, None]) / (zb - za)[:, None]
             na = 1.0 - nb
             weight = (0.5 * K) * length[:, None]
-            gap = np.interp(zg - self._surface, s_buf[:used], c_buf[:used]) \
-                - (na * u[edges, None] + nb * u[edges + 1, None])
-            np.add.at(k, edges, (weight * na).sum(axis=1))
-            np.add.at(k, edges + 1, (weight * nb).sum(axis=1))
-            np.add.at(force, edges, (weight * na * gap).sum(axis=1))
-            np.add.at(force, edges + 1, (weight * nb * gap).sum(axis=1))
+            gap = np.interp(zg - self._surface, s_buf[:used], c_buf[:used])
+            gap -= na * u[first:last, None] + nb * u[first + 1:last + 1, None]
+            wa, wb = weight * na, weight * nb
+            k[first:last] += wa.sum(axis=1)
+            k[first + 1:last + 1] += wb.sum(axis=1)
+            force[first:last] += (wa * gap).sum(axis=1)
+            force[first + 1:last + 1] += (wb * gap).sum(axis=1)
         held = k > 0
         shift = force[held] / k[held]
         ax[held] += shift.real
