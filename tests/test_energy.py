@@ -2,10 +2,9 @@
 
 References, none produced by the code under test:
 
-* an independent Euler-Bernoulli finite-element beam written here (Hermite cubic elements of at
-  most 1 mm, clamped at the template, springs over the inserted part tied to the same piecewise-
-  linear tip path with the same newest-segment rule, point loads at the guide and the tip); its
-  mesh convergence is checked below;
+* the independent Euler-Bernoulli finite-element beam of tests/fe_beam.py (Hermite cubic
+  elements of at most 1 mm, consistent spring bed over the inserted part tied to the cut path
+  with either rule, point loads at the guide and the tip); it is checked in tests/test_fe_beam.py;
 * the textbook cantilever with point loads, ``P a^2 (3z - a) / 6EI`` (K = 0, one step);
 * the clamped-free modes as printed in thesis (6.9)/(6.10), with the textbook eigenvalues, and
   numerical quadrature of their products;
@@ -14,9 +13,9 @@ References, none produced by the code under test:
 
 import math
 
+import fe_beam
 import numpy as np
 import pytest
-import scipy.linalg
 
 from needlesim.models.energy import (DEFAULT_N_MODES, InsertionModel, InsertionResponse,
                                      bordered_solve, cantilever_eigenvalues, cantilever_modes,
@@ -33,6 +32,7 @@ SINGLE = dict(tissue_mm=36.0, guide_mm=27.0, layers=16.24)
 TWO_LAYER = dict(tissue_mm=42.0, guide_mm=33.0, layers=[(0.0, 21.59), (50.0, 13.36)])
 FT_SINGLE, FT_TWO = 0.29, 0.33
 DEPTH = insertion_depths(140.0)  # 1 mm steps to 140 mm
+RULES = ("tip_position", "tip_heading")  # needlesim.conventions, "Tissue physics"
 
 
 def scenario_3_loads(depth):
@@ -42,111 +42,31 @@ def scenario_3_loads(depth):
 
 # ------------------------------------------------------------------- finite-element reference
 
-_GP, _GW = np.polynomial.legendre.leggauss(4)
-_GP, _GW = 0.5 * (_GP + 1.0), 0.5 * _GW
 
-
-def _hermite(xi, h):
-    """Hermite cubic shape functions (w1, theta1, w2, theta2) at xi in [0, 1], element length h."""
-    xi, h = np.broadcast_arrays(xi, h)
-    return np.stack([1 - 3 * xi**2 + 2 * xi**3, h * (xi - 2 * xi**2 + xi**3),
-                     3 * xi**2 - 2 * xi**3, h * (-xi**2 + xi**3)], axis=-1)
-
-
-def _banded_solve(matrix, rhs):
-    rows, cols = np.nonzero(matrix)
-    lower, upper = int(np.max(rows - cols)), int(np.max(cols - rows))
-    n = matrix.shape[0]
-    banded = np.zeros((lower + upper + 1, n))
-    for k in range(-lower, upper + 1):
-        if k >= 0:
-            banded[upper - k, k:] = np.diagonal(matrix, k)
-        else:
-            banded[upper - k, :n + k] = np.diagonal(matrix, k)
-    return scipy.linalg.solve_banded((lower, upper), banded, rhs)
-
-
-class FEBeam:
-    """Euler-Bernoulli FE beam in SI, clamped at z = 0, tissue springs tied to the tip path."""
-
-    def __init__(self, tissue_mm, guide_mm, layers, pre_insertion_mm=0.0, element_mm=1.0):
-        layers = [(0.0, layers)] if np.ndim(layers) == 0 else layers
-        self.c, self.c2 = tissue_mm * 1e-3, guide_mm * 1e-3
-        self.starts = np.array([a for a, _ in layers]) * 1e-3
-        self.K = np.array([b for _, b in layers]) * 1e3
-        self.h = element_mm * 1e-3
-        self.path_s, self.path_u = [0.0], [0.0]
-        if pre_insertion_mm > 0:
-            self.path_s.append(pre_insertion_mm * 1e-3)
-            self.path_u.append(0.0)
-
-    def _mesh(self, s_new):
-        s_nodes = np.array(self.path_s + [s_new])
-        tissue = np.union1d(s_nodes, self.starts[(self.starts > 0) & (self.starts < s_new)])
-        breaks = np.concatenate(([0.0, self.c2], self.c + tissue))
-        pieces = [np.linspace(a, b, max(1, math.ceil((b - a) / self.h - 1e-9)) + 1)
-                  for a, b in zip(breaks[:-1], breaks[1:]) if b > a]
-        return np.unique(np.concatenate(pieces)), s_nodes
-
-    def _system(self, s_new, tip_force):
-        z, s_nodes = self._mesh(s_new)
-        nodes, ndof = z.size, 2 * z.size
-        za, h = z[:-1], np.diff(z)
-        element = np.arange(nodes - 1)
-        dofs = np.stack([2 * element, 2 * element + 1, 2 * element + 2, 2 * element + 3], axis=1)
-        base = np.array([[12, 6, -12, 6], [6, 4, -6, 2], [-12, -6, 12, -6], [6, 2, -6, 4]], float)
-        powers = np.array([[0, 1, 0, 1], [1, 2, 1, 2], [0, 1, 0, 1], [1, 2, 1, 2]])
-        stiffness = (EI / h**3)[:, None, None] * base * h[:, None, None] ** powers
-        mid = za + 0.5 * h - self.c
-        layer = np.clip(np.searchsorted(self.starts, mid, side="right") - 1, 0, None)
-        k_el = np.where(mid > 0, self.K[layer], 0.0)
-        shape = _hermite(_GP[None, :], h[:, None])
-        stiffness += (k_el * h)[:, None, None] * np.einsum("g,ega,egb->eab", _GW, shape, shape)
-        seg = np.clip(np.searchsorted(s_nodes, mid, side="right") - 1, 0, s_nodes.size - 2)
-        tau = (za[:, None] + h[:, None] * _GP - self.c - s_nodes[seg][:, None]) \
-            / (s_nodes[seg + 1] - s_nodes[seg])[:, None]
-        u_nodes = np.array(self.path_u + [0.0])  # the new tip enters through the coupling below
-        newest = seg == s_nodes.size - 2
-        path = (1 - tau) * u_nodes[seg][:, None] + tau * u_nodes[seg + 1][:, None]
-        force = (k_el * h)[:, None] * np.einsum("g,ega,eg->ea", _GW, shape, path)
-        coupling = (k_el * h * newest)[:, None] * np.einsum("g,ega,eg->ea", _GW, shape, tau)
-        matrix, rhs = np.zeros((ndof, ndof)), np.zeros(ndof)
-        np.add.at(matrix, (dofs[:, :, None], dofs[:, None, :]), stiffness)
-        np.add.at(rhs, dofs, force)
-        tip_dof = ndof - 2
-        np.add.at(matrix, (dofs, np.full_like(dofs, tip_dof)), -coupling)
-        rhs[tip_dof] += tip_force
-        guide_dof = 2 * int(np.argmin(np.abs(z - self.c2)))
-        free = np.arange(2, ndof)  # clamped: w(0) = w'(0) = 0
-        return matrix[np.ix_(free, free)], rhs[free], guide_dof - 2, tip_dof - 2
-
-    def solve(self, s_new, lateral, tip_force):
-        """Tip deflection [m] at the new depth s_new [m]."""
-        matrix, rhs, guide, tip = self._system(s_new, tip_force)
-        rhs[guide] += lateral
-        return _banded_solve(matrix, rhs)[tip]
-
-    def lateral_force_for_tip(self, s_new, tip_force, tip):
-        """The FE beam's own guide force [N] giving the tip ``tip`` [m] at s_new."""
-        matrix, rhs, guide, tip_dof = self._system(s_new, tip_force)
-        n = rhs.size
-        bordered = np.zeros((n + 1, n + 1))
-        bordered[:n, :n] = matrix
-        bordered[guide, n] = -1.0
-        bordered[n, tip_dof] = 1.0
-        return np.linalg.solve(bordered, np.append(rhs, tip))[n]
-
-    def step(self, s_new, lateral, tip_force):
-        tip = self.solve(s_new, lateral, tip_force)
-        self.path_s.append(s_new)
-        self.path_u.append(tip)
-        return tip
+def fe_kwargs(tissue_mm, guide_mm, layers, pre_insertion_mm=0.0, path_rule="tip_position",
+              bevel_length_mm=0.0, element_mm=1.0):
+    """:class:`fe_beam.FEBeam` keyword arguments (SI) of the template setup given as the energy
+    model takes it (mm, kPa; the energy module's default rule, the thesis's)."""
+    layers = [(0.0, layers)] if np.ndim(layers) == 0 else layers
+    return dict(EI_Nm2=EI, layers=[(start * 1e-3, k * 1e3) for start, k in layers],
+                tissue_z_m=tissue_mm * 1e-3, guide_z_m=guide_mm * 1e-3,
+                pre_insertion_m=pre_insertion_mm * 1e-3, path_rule=path_rule,
+                bevel_length_m=bevel_length_mm * 1e-3, element_m=element_mm * 1e-3)
 
 
 def fe_insertion(depth_mm, lateral, tip_force, tissue_mm, guide_mm, layers, **options):
-    beam = FEBeam(tissue_mm, guide_mm, layers, **options)
-    lateral, tip_force = np.broadcast_to(lateral, depth_mm.shape), np.broadcast_to(tip_force, depth_mm.shape)
-    return np.array([beam.step(d * 1e-3, f, t) for d, f, t in zip(depth_mm, lateral, tip_force)]) * 1e3
+    """The FE reference's tip [mm] at the step depths ``depth_mm`` (arguments as ``fe_kwargs``)."""
+    return fe_beam.fe_insertion(np.asarray(depth_mm) * 1e-3, lateral, tip_force,
+                                **fe_kwargs(tissue_mm, guide_mm, layers, **options)) * 1e3
+
+
+def fe_base_clamped(free_mm, stiffness_kPa, tip_force, depths, pre_mm, path_rule="tip_position",
+                    bevel_length_mm=0.0):
+    """The FE reference's tip [mm] on the base-clamped bench (clamp moving with the needle base)."""
+    return fe_beam.fe_insertion(np.asarray(depths) * 1e-3, 0.0, tip_force, kind="base_clamped", EI_Nm2=EI,
+                                layers=[(0.0, stiffness_kPa * 1e3)], free_length_m=free_mm * 1e-3,
+                                pre_insertion_m=pre_mm * 1e-3, path_rule=path_rule,
+                                bevel_length_m=bevel_length_mm * 1e-3) * 1e3
 
 
 @pytest.fixture(scope="module")
@@ -157,13 +77,6 @@ def fe_scenario_1():
 @pytest.fixture(scope="module")
 def fe_scenario_3():
     return fe_insertion(DEPTH, *scenario_3_loads(DEPTH), **SINGLE)
-
-
-def test_fe_reference_is_mesh_converged():
-    depth = insertion_depths(60.0)
-    coarse = fe_insertion(depth, -1.0, FT_SINGLE, **SINGLE)
-    fine = fe_insertion(depth, -1.0, FT_SINGLE, **SINGLE, element_mm=0.25)
-    assert np.max(np.abs(coarse - fine)) < 1e-4
 
 
 # ------------------------------------------------------------------------ against the FE beam
@@ -184,10 +97,68 @@ def test_scenario_3_matches_fe_with_both_apis(fe_scenario_3):
     assert np.max(np.abs(np.array(stepped) - fe_scenario_3)) < 0.1
 
 
-def test_scenario_5_two_layers_matches_fe():
-    fe = fe_insertion(DEPTH, 0.0, FT_TWO, **TWO_LAYER)
-    result = simulate_insertion(DEPTH, 0.0, FT_TWO, **TWO_LAYER)
-    assert np.max(np.abs(result.tip_mm - fe)) < 0.1
+def table_6_1(name):
+    """Setup and loads along DEPTH of a Table 6.1 scenario (1, 3, 5 or 6)."""
+    lateral, tip_force = scenario_3_loads(DEPTH)
+    return {1: (SINGLE, 0.0, FT_SINGLE), 3: (SINGLE, lateral, tip_force), 5: (TWO_LAYER, 0.0, FT_TWO),
+            6: (TWO_LAYER, lateral, tip_force * FT_TWO / FT_SINGLE)}[name]
+
+
+@pytest.mark.parametrize("scenario", [1, 3, 5, 6])
+@pytest.mark.parametrize("rule, bevel_mm, tolerance_mm", [("tip_position", 0.0, 0.1), ("tip_heading", 3.5, 0.05)])
+def test_table_6_1_scenarios_match_fe_under_both_rules(scenario, rule, bevel_mm, tolerance_mm):
+    """Default modes. Measured max |error| [mm], scenarios 1, 3, 5, 6: tip_position 0.012, 0.007,
+    0.015, 0.007; tip_heading (10 modes) 0.030, 0.011, 0.038, 0.014."""
+    setup, lateral, tip_force = table_6_1(scenario)
+    physics = dict(path_rule=rule, bevel_length_mm=bevel_mm)
+    fe = fe_insertion(DEPTH, lateral, tip_force, **setup, **physics)
+    result = simulate_insertion(DEPTH, lateral, tip_force, **setup, **physics)
+    assert np.max(np.abs(result.tip_mm - fe)) < tolerance_mm
+
+
+def test_heading_rule_stepping_equals_the_replay_and_cuts_along_the_heading():
+    lateral, tip_force = scenario_3_loads(DEPTH)
+    physics = dict(path_rule="tip_heading", bevel_length_mm=3.5)
+    replay = simulate_insertion(DEPTH, lateral, tip_force, **SINGLE, **physics)
+    model = InsertionModel(**SINGLE, **physics)
+    stepped = [model.step(d, f, t) for d, f, t in zip(DEPTH, lateral, tip_force)]
+    assert np.max(np.abs(np.array(stepped) - replay.tip_mm)) < 1e-9
+    assert replay.shape_u_mm[-1] == pytest.approx(stepped[-1], abs=1e-9)
+    assert model.path_rule == "tip_heading"
+    cut, trajectory = model.tip_path, model.tip_trajectory
+    assert np.array_equal(cut.depth_mm, trajectory.depth_mm) and trajectory.tip_mm[-1] == model.tip_mm
+    assert np.max(np.abs(cut.tip_mm - trajectory.tip_mm)) > 0.01  # the tip sits off the cut path
+    slope = (model.shape(model.length_mm) - model.shape(model.length_mm - 1e-3)) / 1e-3
+    assert cut.tip_mm[-1] - cut.tip_mm[-2] == pytest.approx(slope, rel=1e-3)  # 1 mm along the heading
+    position = InsertionModel(**SINGLE)
+    position.step(1.0, 0.0, FT_SINGLE)
+    assert position.tip_path.tip_mm[-1] == position.tip_mm
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_bevel_force_builds_up_over_the_bevel_length(rule):
+    full = InsertionModel(**SINGLE, path_rule=rule)
+    ramped = InsertionModel(**SINGLE, path_rule=rule, bevel_length_mm=3.5)
+    assert ramped.step(1.0, 0.0, FT_SINGLE) == pytest.approx(full.step(1.0, 0.0, FT_SINGLE) / 3.5, rel=1e-12)
+    assert ramped.base_resultants()[0] == pytest.approx(full.base_resultants()[0] / 3.5, rel=1e-9)
+    # identification and the inverse model return the full force, not the part acting
+    tip = ramped.predict(2.0, -0.5, FT_SINGLE)
+    assert float(ramped.tip_force_for_tip(2.0, tip, -0.5)) == pytest.approx(FT_SINGLE, rel=1e-9)
+    assert float(ramped.lateral_force_for_tip(2.0, tip, FT_SINGLE)) == pytest.approx(-0.5, rel=1e-9)
+    depth = insertion_depths(140.0)
+    trajectory = simulate_insertion(depth, 0.0, FT_SINGLE, **SINGLE, path_rule=rule, bevel_length_mm=3.5)
+    estimate = identify_tip_force(depth, trajectory.tip_mm, **SINGLE, from_depth_mm=1.0, path_rule=rule,
+                                  bevel_length_mm=3.5)
+    assert np.allclose(estimate.tip_force_N, FT_SINGLE, rtol=1e-9)
+
+
+def test_heading_rule_identifies_the_tip_force_of_the_fe_trajectory():
+    """Measured: mean 0.2921 N (+0.7 %), every sample within 1.8 % (10 modes)."""
+    physics = dict(path_rule="tip_heading", bevel_length_mm=3.5)
+    trajectory = fe_insertion(DEPTH, 0.0, FT_SINGLE, **SINGLE, **physics)
+    estimate = identify_tip_force(DEPTH, trajectory, **SINGLE, **physics)
+    assert estimate.mean_N == pytest.approx(FT_SINGLE, rel=0.01)
+    assert np.allclose(estimate.tip_force_N, FT_SINGLE, rtol=0.02)
 
 
 def test_layer_boundary_inside_coarse_steps_and_pre_insertion_match_fe():
@@ -307,12 +278,20 @@ def test_tip_force_identification_with_surface_sample_and_wrong_force_is_detecte
     assert identify_tip_force(DEPTH[:60], stronger, **SINGLE).mean_N == pytest.approx(0.4, rel=0.01)
 
 
-def test_inverse_model_gives_the_force_the_fe_beam_needs():
-    beam = FEBeam(**SINGLE)
+def model_reset_to_fe_path(beam, rule):
+    """An energy model of the Table 6.1 single-layer setup holding the FE beam's cut path."""
+    model = InsertionModel(**SINGLE, path_rule=rule)
+    depths, cut = beam.path
+    model.reset(path_depth_mm=depths * 1e3, path_tip_mm=cut * 1e3)
+    return model
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_inverse_model_gives_the_force_the_fe_beam_needs(rule):
+    beam = fe_beam.FEBeam(**fe_kwargs(**SINGLE, path_rule=rule))
     for d in DEPTH[:40]:
         beam.step(d * 1e-3, 0.0, FT_SINGLE)
-    model = InsertionModel(**SINGLE)
-    model.reset(path_depth_mm=np.array(beam.path_s) * 1e3, path_tip_mm=np.array(beam.path_u) * 1e3)
+    model = model_reset_to_fe_path(beam, rule)
     for depth, desired in ((41.0, 0.0), (45.0, -0.5)):
         force = float(model.lateral_force_for_tip(depth, desired, FT_SINGLE))
         fe_force = beam.lateral_force_for_tip(depth * 1e-3, FT_SINGLE, desired * 1e-3)
@@ -324,13 +303,13 @@ def test_inverse_model_gives_the_force_the_fe_beam_needs():
     assert forces.shape == (2,) and forces[1] > forces[0]
 
 
-def test_one_step_tip_force_identification_inverts_the_fe_step():
-    beam = FEBeam(**SINGLE)
+@pytest.mark.parametrize("rule", RULES)
+def test_one_step_tip_force_identification_inverts_the_fe_step(rule):
+    beam = fe_beam.FEBeam(**fe_kwargs(**SINGLE, path_rule=rule))
     for d in DEPTH[:30]:
         beam.step(d * 1e-3, -1.0, 0.25)
     tip = beam.solve(31e-3, -1.0, 0.25) * 1e3
-    model = InsertionModel(**SINGLE)
-    model.reset(path_depth_mm=np.array(beam.path_s) * 1e3, path_tip_mm=np.array(beam.path_u) * 1e3)
+    model = model_reset_to_fe_path(beam, rule)
     assert float(model.tip_force_for_tip(31.0, tip, -1.0)) == pytest.approx(0.25, rel=0.01)
 
 
@@ -505,24 +484,42 @@ def test_agreement_with_fe_tightens_with_more_modes(fe_scenario_3):
 # ------------------------------------------------------------------ base-clamped bench (Ch. 3, 4)
 
 
-def fe_base_clamped(free_mm, layers, tip_force, depths, pre_mm):
-    """The FE beam with its clamp moving with the needle base: tissue surface at z = L - d."""
-    beam = FEBeam(0.0, 0.0, layers, pre_insertion_mm=pre_mm)
-    tips = []
-    for d in depths:
-        beam.c = (free_mm - d) * 1e-3
-        tips.append(beam.step(d * 1e-3, 0.0, tip_force) * 1e3)
-    return np.array(tips)
-
-
+@pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("stiffness, tip_force", [(45.0, 0.42), (10.0, 0.3)])
-def test_base_clamped_insertion_matches_fe(stiffness, tip_force):
+def test_base_clamped_insertion_matches_fe(stiffness, tip_force, rule):
+    """Pre-inserted 10 mm (past the bevel length). Measured max |error| [mm] with the default
+    modes: tip_position 0.007 / 0.003, tip_heading 0.033 / 0.017 (45 / 10 kPa)."""
     depths = insertion_depths(140.0, 1.0, 10.0)
-    model = InsertionModel.base_clamped(190.0, stiffness)
+    model = InsertionModel.base_clamped(190.0, stiffness, path_rule=rule, bevel_length_mm=3.5)
     model.reset(10.0)
     tips = np.array([model.step(d, 0.0, tip_force) for d in depths])
-    reference = fe_base_clamped(190.0, stiffness, tip_force, depths, 10.0)
+    reference = fe_base_clamped(190.0, stiffness, tip_force, depths, 10.0, rule, 3.5)
     assert np.max(np.abs(tips - reference)) < 0.05
+
+
+def base_clamped_from_entry(step_mm, rule, bevel_length_mm):
+    """Tip [mm] at 120 mm of an insertion from the surface into 60 kPa, F_t = 0.365 N, L = 190 mm."""
+    model = InsertionModel.base_clamped(190.0, 60.0, path_rule=rule, bevel_length_mm=bevel_length_mm)
+    return [model.step(d, 0.0, 0.365) for d in insertion_depths(120.0, step_mm)][-1]
+
+
+def test_base_clamped_heading_rule_converges_in_the_insertion_step():
+    """Measured tip at 120 mm [mm] for 2, 1, 0.5, 0.25 mm steps: 3.878, 3.833, 3.811, 3.799 (the
+    changes halve: first order); the FE beam gives 3.858 with 1 mm steps."""
+    coarse, fine = (base_clamped_from_entry(step, "tip_heading", 3.5) for step in (1.0, 0.5))
+    assert abs(fine - coarse) <= 0.01 * abs(coarse)
+    assert coarse == pytest.approx(fe_base_clamped(190.0, 60.0, 0.365, insertion_depths(120.0), 0.0,
+                                                   "tip_heading", 3.5)[-1], abs=0.05)
+
+
+def test_base_clamped_tip_position_rule_does_not_converge_in_the_insertion_step():
+    """The documented ill-posedness of the thesis's rule on this bench (conventions): nothing but
+    the springs behind the tip restrains it, and they are tied to wherever the tip went, so a
+    long free needle entering with the full tip force drifts by an amount set by the step.
+    Measured tip at 120 mm [mm] for 2, 1, 0.5, 0.25 mm steps: 20.2, 30.0, 44.9, 64.1 (with the
+    bevel ramp of 3.5 mm the entry is softer: 16.8, 18.6, 20.0, 20.7)."""
+    coarse, fine = (base_clamped_from_entry(step, "tip_position", 0.0) for step in (1.0, 0.5))
+    assert abs(fine - coarse) > 0.10 * abs(coarse)
 
 
 def test_base_resultants_without_tissue_are_the_tip_load():
@@ -541,23 +538,14 @@ def test_base_resultants_equal_the_fe_clamp_reaction():
     for d in depths:
         model.step(d, 0.0, 0.42)
     force, moment = model.base_resultants()
-    beam = FEBeam(0.0, 0.0, 45.0, pre_insertion_mm=10.0, element_mm=0.5)
+    beam = fe_beam.FEBeam(kind="base_clamped", EI_Nm2=EI, layers=[(0.0, 45e3)], free_length_m=0.19,
+                          path_rule="tip_position", pre_insertion_m=10e-3, element_m=0.5e-3)
     for d in depths:
-        beam.c = (190.0 - d) * 1e-3
         beam.step(d * 1e-3, 0.0, 0.42)
-    # reaction of the clamped dofs of the last FE solve: full stiffness times the solution minus the loads
-    beam.path_s.pop(), beam.path_u.pop()
-    beam.c = (190.0 - depths[-1]) * 1e-3
-    matrix, rhs, _, _ = beam._system(depths[-1] * 1e-3, 0.42)
-    solution = np.linalg.solve(matrix, rhs)
-    z, _ = beam._mesh(depths[-1] * 1e-3)
-    w = np.concatenate(([0.0, 0.0], solution))
-    h = z[1] - z[0]
-    # EI w''(0) and EI w'''(0) of the first Hermite element: the clamp moment and (minus) the shear
-    bending = EI * (-6 * w[0] - 4 * w[1] * h + 6 * w[2] - 2 * w[3] * h) / h**2
-    shear = EI * (12 * w[0] + 6 * w[1] * h - 12 * w[2] + 6 * w[3] * h) / h**3
-    assert moment == pytest.approx(bending, rel=0.02)
-    assert force == pytest.approx(-shear, rel=0.05)
+    # EI w''(0) and -EI w'''(0) of the first Hermite element of the last FE solve
+    fe_force, fe_moment = beam.clamp_reaction()
+    assert moment == pytest.approx(fe_moment, rel=0.02)
+    assert force == pytest.approx(fe_force, rel=0.05)
 
 
 def test_base_clamped_depth_must_stay_inside_the_free_length():

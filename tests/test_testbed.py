@@ -1,7 +1,7 @@
 """Physics gates of the MuJoCo testbed (needlesim.testbed, needlesim.scene).
 
 Every numeric check is against a reference the testbed does not produce: the Euler-Bernoulli
-cantilever formula, a finite-element beam on an elastic bed written here, the equilibrium of the
+cantilever formula, the finite-element beam on an elastic bed of tests/fe_beam.py, the equilibrium of the
 loads the testbed reports, or the commanded set-points. The insertion runs are module fixtures shared
 by the gates; the whole file takes about a minute on two cores.
 """
@@ -11,8 +11,8 @@ import math
 import mujoco
 import numpy as np
 import pytest
-from scipy.linalg import solveh_banded
 
+from fe_beam import fe_insertion
 from needlesim import load_scenario
 from needlesim import testbed as testbed_module
 from needlesim.scenario import bundled_scenarios, read_scenario_data
@@ -31,96 +31,38 @@ GATE_DEPTHS_MM = np.arange(10.0, 141.0, 10.0)
 
 # ------------------------------------------------------------------------ reference solution
 
-
-def _hermite_stiffness(h):
-    """Bending (per EI) and consistent bed (per K) matrices of Hermite beam elements of lengths h."""
-    h = np.asarray(h)[:, None, None]
-    one = np.ones_like(h)
-    bend = np.concatenate([
-        np.concatenate([12 * one, 6 * h, -12 * one, 6 * h], axis=2),
-        np.concatenate([6 * h, 4 * h**2, -6 * h, 2 * h**2], axis=2),
-        np.concatenate([-12 * one, -6 * h, 12 * one, -6 * h], axis=2),
-        np.concatenate([6 * h, 2 * h**2, -6 * h, 4 * h**2], axis=2)], axis=1) / h**3
-    bed = np.concatenate([
-        np.concatenate([156 * one, 22 * h, 54 * one, -13 * h], axis=2),
-        np.concatenate([22 * h, 4 * h**2, 13 * h, -3 * h**2], axis=2),
-        np.concatenate([54 * one, 13 * h, 156 * one, -22 * h], axis=2),
-        np.concatenate([-13 * h, -3 * h**2, -22 * h, 4 * h**2], axis=2)], axis=1) * h / 420
-    geometric = np.concatenate([
-        np.concatenate([36 * one, 3 * h, -36 * one, 3 * h], axis=2),
-        np.concatenate([3 * h, 4 * h**2, -3 * h, -(h**2)], axis=2),
-        np.concatenate([-36 * one, -3 * h, 36 * one, -3 * h], axis=2),
-        np.concatenate([3 * h, -(h**2), -3 * h, 4 * h**2], axis=2)], axis=1) / (30 * h)
-    return bend, bed, geometric
+# The gate runs the thesis's Chapter 6 physics (conventions, "Tissue physics"): springs tied to the
+# tip's path, the full bevel force from entry; the reference is the same physics.
+GATE_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
 
 
-def fe_insertion_tip(depths_m, *, EI, K, c, pre, tip_force, element=1e-3):
-    """Quasi-static insertion of a beam clamped at z = 0 on an elastic bed (z > c) tied to the tip
-    path, with a bevel force normal to the beam at its tip; returns the tip deflection per depth.
-
-    Hermite cubic elements; at each depth the bed is tied to the recorded path, whose newest
-    segment runs from the previous tip to the (iterated) new tip. The force normal to the tip
-    tangent has a lateral part F cos(theta) and an axial compression F sin(theta), taken with the
-    beam's geometric stiffness (second-order theory), as the rod in the testbed feels it.
-    """
-    path_s, path_u = [0.0, pre], [0.0, 0.0]
-    gauss_t, gauss_w = np.polynomial.legendre.leggauss(6)
-    gauss_t, gauss_w = 0.5 * (gauss_t + 1.0), 0.5 * gauss_w
-    tips, tip, slope = [], 0.0, 0.0
-    for d in depths_m:
-        n1, n2 = max(1, math.ceil(c / element)), max(1, math.ceil(d / element))
-        nodes = np.concatenate((np.linspace(0.0, c, n1 + 1), np.linspace(c, c + d, n2 + 1)[1:]))
-        h = np.diff(nodes)
-        bend, bed, geometric = _hermite_stiffness(h)
-        in_bed = (np.arange(h.size) >= n1)[:, None, None]
-        base = EI * bend + K * bed * in_bed
-        dofs = 2 * np.arange(h.size)[:, None] + np.arange(4)
-        rows, cols = np.broadcast_to(dofs[:, :, None], base.shape), np.broadcast_to(dofs[:, None, :], base.shape)
-        upper = rows <= cols
-        ndof = 2 * nodes.size
-        xi = gauss_t
-        shape = np.stack([1 - 3 * xi**2 + 2 * xi**3, xi - 2 * xi**2 + xi**3, 3 * xi**2 - 2 * xi**3, -xi**2 + xi**3])
-        z_gauss = nodes[n1:-1, None] + h[n1:, None] * xi
-        for _ in range(4):  # fixed point on the unknown new tip and its slope
-            axial = tip_force * math.sin(math.atan(slope))
-            element_k = base - axial * geometric
-            band = np.zeros((4, ndof))
-            np.add.at(band, (3 + rows[upper] - cols[upper], cols[upper]), element_k[upper])
-            band[3, :2] += 1e20  # clamp: u(0) = u'(0) = 0
-            u_path = np.interp(z_gauss - c, np.array(path_s + [d]), np.array(path_u + [tip]))
-            weights = K * h[n1:, None] * gauss_w * u_path  # (elements, gauss)
-            local = np.einsum("eg,kg->ek", weights, shape)
-            local[:, 1] *= h[n1:]
-            local[:, 3] *= h[n1:]
-            load = np.zeros(ndof)
-            np.add.at(load, dofs[n1:], local)
-            load[-2] += tip_force * math.cos(math.atan(slope))
-            solution = solveh_banded(band, load)
-            tip, slope = solution[-2], solution[-1]
-        tips.append(tip)
-        path_s.append(d)
-        path_u.append(tip)
-    return np.array(tips)
+def fe_insertion_tip(depths_m, *, K, tip_force, element=1e-3):
+    """Tip deflection [m] per depth of the finite-element reference (tests/fe_beam.py: Hermite
+    beam clamped at the template, consistent spring bed over z > c, linear theory) for the gate's
+    insertion: pre-inserted 5 mm, no guide, the gate's physics."""
+    return fe_insertion(depths_m, 0.0, tip_force, EI_Nm2=EI, layers=[(0.0, K)], tissue_z_m=C_M,
+                        pre_insertion_m=PRE_M, element_m=element,
+                        path_rule=GATE_PHYSICS["tissue.path_rule"],
+                        bevel_length_m=GATE_PHYSICS["needle.bevel_length_mm"] * 1e-3)
 
 
 @pytest.fixture(scope="module")
 def reference_tip_mm():
     depths = np.arange(PRE_M + 0.5e-3, 0.1400001, 0.5e-3)
-    tips = fe_insertion_tip(depths, EI=EI, K=K_PA, c=C_M, pre=PRE_M, tip_force=TIP_FORCE_N)
+    tips = fe_insertion_tip(depths, K=K_PA, tip_force=TIP_FORCE_N)
     return np.interp(GATE_DEPTHS_MM, depths * 1e3, tips * 1e3)
 
 
 def test_fe_reference_against_closed_forms():
-    """The reference itself: with K = 0 it is a cantilever (P l^3 / 3 EI, to second order in the
-    small axial part); with a stiff bed the tip sits on the bed."""
+    """The reference itself: with K = 0 it is a cantilever, P l^3 / 3 EI (more in test_fe_beam.py)."""
     depth = np.array([0.04])
-    tip = fe_insertion_tip(depth, EI=EI, K=0.0, c=C_M, pre=PRE_M, tip_force=0.01)[0]
+    tip = fe_insertion_tip(depth, K=0.0, tip_force=0.01)[0]
     length = C_M + depth[0]
     assert tip == pytest.approx(0.01 * length**3 / (3 * EI), rel=1e-4)
 
 
 def _gate_run(**kwargs) -> np.ndarray:
-    testbed = Bench(load_scenario("ch6/scenario1"), **kwargs)
+    testbed = Bench(load_scenario("ch6/scenario1", GATE_PHYSICS), **kwargs)
     testbed.release_guide()  # no steering: the Chapter 6 model without the guide
     record = testbed.run().arrays()
     assert testbed.warnings() == {}
