@@ -1,13 +1,18 @@
 """The ``needlesim`` command line.
 
 Each subcommand is a small function that parses nothing itself; argument parsing lives in
-:func:`build_parser`. Errors a user can fix (a bad value, an unknown name) print one line,
-``needlesim: error: ...``, and exit with status 2.
+:func:`build_parser`. Errors a user can fix (a bad value, an unknown name, a path that cannot be
+written, a simulation that diverges) print one line, ``needlesim: error: ...``, and exit with
+status 2. Ctrl-C (SIGINT) exits with 130 and SIGTERM with 143, both after closing a recording so it
+stays readable, and neither leaves a result directory. Warnings about a run's validity (a model
+outside its domain, a MuJoCo warning) are printed on stderr, ``needlesim: warning: ...``, and kept in
+the result's ``warnings``.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -65,7 +70,13 @@ def _default_out(scenario: str) -> Path:
     return Path("out") / (path.stem if path.suffix == ".toml" else scenario.replace("/", "-"))
 
 
+def _print_warnings(warnings) -> None:
+    for line in warnings:
+        print(f"needlesim: warning: {line}", file=sys.stderr)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
+    from needlesim.results import claim_out_dir
     from needlesim.runner import run, write_run
     from needlesim.scenario import load_scenario, parse_overrides
     from needlesim.sweep import is_sweep_file
@@ -74,20 +85,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if args.record:
             raise ValueError("--record: records one scenario run, not a sweep file")
         return _cmd_sweep(args)
-    if args.record and args.record.suffix != ".rrd":
-        raise ValueError(f"--record: the recording file must end in .rrd, got {args.record}")
     scenario = load_scenario(args.scenario, parse_overrides(args.set))
-    if args.record:
-        from needlesim.recording import run_recorded
+    with claim_out_dir(args.out or _default_out(args.scenario), "--out") as out:
+        if args.record:
+            from needlesim.recording import check_record_path, run_recorded
 
-        try:
-            result = run_recorded(scenario, args.engine, args.record, runs=args.runs)
-        except KeyboardInterrupt:
-            print(f"needlesim: interrupted; {args.record} holds the run so far", file=sys.stderr)
-            raise
-    else:
-        result = run(scenario, engine=args.engine, runs=args.runs)
-    written = write_run(result, args.out or _default_out(args.scenario), scenario.published)
+            check_record_path(args.record, "--record", out_dir=out)
+            try:
+                result = run_recorded(scenario, args.engine, args.record, runs=args.runs)
+            except KeyboardInterrupt as stop:
+                stop.add_note(f"{args.record} holds the run so far")
+                raise
+        else:
+            result = run(scenario, engine=args.engine, runs=args.runs)
+        _print_warnings(result.warnings)
+        written = write_run(result, out, scenario.published, key="--out")
     print_result_table(result)
     print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
     if args.record:
@@ -129,7 +141,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     env_kwargs = {"scenario": args.scenario} if args.scenario else {}
     evaluate(args.controller, episodes=args.episodes, seed=args.seed, workers=args.workers,
-             engine=args.engine, env_engine=args.env_engine, **env_kwargs)
+             executor=args.executor, env_engine=args.engine, **env_kwargs)
     return 0
 
 
@@ -141,16 +153,25 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from needlesim.results import claim_out_dir
     from needlesim.scenario import parse_overrides
     from needlesim.sweep import load_sweep, print_sweep_table, run_sweep, write_sweep
 
     sweep = load_sweep(args.scenario, parse_overrides(args.set))
-    result = run_sweep(sweep, workers=getattr(args, "workers", None), engine=args.engine, progress=True,
-                       executor=getattr(args, "executor", "local"))
-    written = write_sweep(result, args.out or _default_out(args.scenario))
+    with claim_out_dir(args.out or _default_out(args.scenario), "--out") as out:
+        result = run_sweep(sweep, workers=args.workers, engine=args.engine, progress=True, executor=args.executor)
+        _print_warnings(result.warnings)
+        written = write_sweep(result, out, key="--out")
     print_sweep_table(result)
     print(f"wrote {written / 'sweep.json'}")
     return 0
+
+
+def _add_parallel(command: argparse.ArgumentParser) -> None:
+    """``--workers`` and ``--executor``, the same on sweep, report and evaluate (and run, for sweep files)."""
+    command.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    command.add_argument("--executor", default="local",
+                         help="where jobs run: local processes (default) or ray (a Ray cluster; needs needlesim[ray])")
 
 
 def _add_common(command: argparse.ArgumentParser) -> None:
@@ -178,18 +199,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also write a Rerun recording of the run (headless; open it with needlesim view)")
     run.add_argument("--runs", type=int, default=1, metavar="N",
                      help="sim engine: N trials with seeded sensor noise and varied tissue; mean and std")
+    _add_parallel(run)
     run.set_defaults(handler=_cmd_run)
     sweep = commands.add_parser("sweep", help="run a sweep file in parallel processes and print one summary table")
     _add_common(sweep)
-    sweep.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    _add_parallel(sweep)
     sweep.set_defaults(handler=_cmd_sweep, record=None)
     view = commands.add_parser("view", help="open a Rerun recording (needlesim run --record) in the Rerun viewer")
     view.add_argument("file", type=Path, metavar="FILE.rrd", help="the recording")
     view.set_defaults(handler=_cmd_view)
     report = commands.add_parser("report", help="run every bundled scenario; write a Markdown page with figures")
     report.add_argument("--out", type=Path, default=Path("report"), help="output folder (default: report/)")
-    report.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
-    report.add_argument("--executor", default="local", help="local processes, or ray (a Ray cluster; needs needlesim[ray])")
+    _add_parallel(report)
     report.add_argument("--record", action="store_true",
                         help="also write a Rerun recording of every run into DIR/recordings (sim ones ~30 MB each)")
     report.set_defaults(handler=_cmd_report)
@@ -198,12 +219,39 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("controller", metavar="CONTROLLER", help="none, bangbang, planned or mpc")
     evaluation.add_argument("--episodes", type=int, default=10, help="episodes (seeds SEED, SEED+1, ...)")
     evaluation.add_argument("--seed", type=int, default=0, help="first seed")
-    evaluation.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     evaluation.add_argument("--scenario", default=None, help="scenario configuring the env (default: the controller's)")
-    evaluation.add_argument("--engine", default="local", help="where episodes run: local processes or ray (needs needlesim[ray])")
-    evaluation.add_argument("--env-engine", default=None, help="the env's engine: sim (MuJoCo, default) or model (Chapter 6 model)")
+    evaluation.add_argument("--engine", default=None, help="the env's engine: sim (MuJoCo, default) or model (Chapter 6 model)")
+    _add_parallel(evaluation)
     evaluation.set_defaults(handler=_cmd_evaluate)
     return parser
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``timeout``, containers, schedulers), raised like Ctrl-C so that the same clean-up runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def _one_line(error: BaseException) -> str:
+    """The message of an error a user can act on, on one line (OS errors name their file)."""
+    if isinstance(error, OSError):
+        name = f" {error.filename}" if error.filename else ""
+        return f"cannot use{name}: {error.strerror or error}"
+    if isinstance(error, RecursionError):
+        return "input nested too deeply"
+    return " ".join(str(error).split())
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """What the CLI reports in one line: bad values, paths it cannot use, a diverged simulation, a
+    missing optional extra (each names what to change), not programming errors."""
+    errors = (ValueError, OSError, RecursionError, MemoryError)
+    for module, name in (("needlesim.testbed", "SimulationDivergedError"), ("needlesim.parallel", "ExtraMissing")):
+        if module in sys.modules:
+            errors += (getattr(sys.modules[module], name),)
+    return errors
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -212,11 +260,16 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "handler", None):
         parser.print_help()
         return 0
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return args.handler(args)
-    except ValueError as error:
-        print(f"needlesim: error: {error}", file=sys.stderr)
+    except _user_errors() as error:
+        print(f"needlesim: error: {_one_line(error)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("needlesim: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        terminated = isinstance(stop, Terminated)
+        notes = "".join(f"; {note}" for note in getattr(stop, "__notes__", ()))
+        print(f"needlesim: {'terminated' if terminated else 'interrupted'}{notes}", file=sys.stderr)
+        return 143 if terminated else 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)

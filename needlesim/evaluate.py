@@ -4,14 +4,15 @@
 controller's default env variant (:data:`needlesim.controllers.DEFAULT_ENV`, or ``env_id``), with
 domain randomization on unless ``randomize=False`` is passed among the env keyword arguments.
 
-Where the episodes run (``engine``): ``"local"``, local processes (:mod:`concurrent.futures`;
+Where the episodes run (``executor``, as for sweeps and the report): ``"local"``, local processes (:mod:`concurrent.futures`;
 ``workers=1`` runs in this process), or ``"ray"``, one Ray task per episode
 (``ray.remote(run_episode)``, Ray schedules them on the cluster's CPUs; ``workers`` is then
 ignored). Ray is an optional extra (``pip install needlesim[ray]``); ``ray_address`` (None: a
 local instance, or the ``RAY_ADDRESS`` environment variable's cluster) is passed to ``ray.init``
 when Ray is not initialised yet, and that instance is shut down at the end; an instance the caller
 started is used as it is. On a cluster every node needs needlesim installed. Both engines give the
-same rows (each episode is seeded). The env's own engine (``"sim"``/``"model"``) is ``env_engine``.
+same rows (each episode is seeded). The env's own engine (``"sim"``/``"model"``) is ``env_engine``
+(``--engine`` on the command line, as for ``run``).
 Per episode, from
 the env's ground truth at the final depth: ``tip_final_mm`` (signed), ``abs_tip_final_mm``,
 ``area_mm2``, ``max_abs_shape_mm``, ``rotations``, ``peak_abs_force_N`` and the episode ``return``.
@@ -82,15 +83,15 @@ def _run_job(args) -> dict:
 
 def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id: str | None = None,
              workers: int | None = None, controller_kwargs: dict | None = None, verbose: bool = True,
-             engine: str = "local", ray_address: str | None = None, env_engine: str | None = None,
+             executor: str = "local", ray_address: str | None = None, env_engine: str | None = None,
              **env_kwargs) -> Evaluation:
     """Run ``controller_name`` (:data:`needlesim.controllers.CONTROLLERS`) for ``episodes`` seeds
     from ``seed``; print the table when ``verbose``; return the :class:`Evaluation`.
 
     ``env_kwargs`` go to ``gymnasium.make`` (``scenario=...``, ``sensor_noise=...``; ``randomize``
     defaults to True here); ``env_engine``: the env's ``engine`` (None: its default).
-    ``engine``: ``"local"`` or ``"ray"`` (module docstring); ``workers``: local processes (default
-    ``min(episodes, cpu count)``); ``ray_address``: for ``ray.init`` (engine ``"ray"`` only).
+    ``executor``: ``"local"`` or ``"ray"`` (module docstring); ``workers``: local processes (default
+    ``min(episodes, cpu count)``); ``ray_address``: for ``ray.init`` (executor ``"ray"`` only).
     """
     if controller_name not in CONTROLLERS:
         raise ValueError(f"controller_name must be one of {sorted(CONTROLLERS)}, got {controller_name!r}")
@@ -98,7 +99,7 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    validation.one_of("engine", engine, EXECUTORS)
+    validation.one_of("executor", executor, EXECUTORS)
     env_id = env_id or DEFAULT_ENV[controller_name]
     env_kwargs = {"randomize": True, **env_kwargs}
     if env_engine is not None:
@@ -106,7 +107,7 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
     controller_kwargs = dict(controller_kwargs or {})
     seeds = tuple(range(seed, seed + episodes))
     jobs = [(controller_name, s, env_id, env_kwargs, controller_kwargs) for s in seeds]
-    rows = map_jobs(_run_job, jobs, executor=engine, workers=workers, ray_address=ray_address)
+    rows = map_jobs(_run_job, jobs, executor=executor, workers=workers, ray_address=ray_address)
     rows.sort(key=lambda row: row["seed"])
     values = {name: np.array([row[name] for row in rows]) for name in METRICS}
     result = Evaluation(controller_name, env_id, seeds, tuple(rows),

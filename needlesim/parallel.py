@@ -19,7 +19,11 @@ from concurrent.futures import ProcessPoolExecutor
 EXECUTORS = ("local", "ray")
 """Where jobs run."""
 
-RAY_MISSING = "engine 'ray' needs `pip install needlesim[ray]`"
+RAY_MISSING = "executor 'ray' needs `pip install needlesim[ray]`"
+
+
+class ExtraMissing(RuntimeError):
+    """An optional extra a job runner needs is not installed; the message says how to install it."""
 
 
 def progress_bar(done: int, total: int) -> None:
@@ -38,7 +42,7 @@ def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", wor
     called as jobs finish (for progress bars). ``function`` and the jobs must be picklable."""
     jobs = list(jobs)
     if executor not in EXECUTORS:
-        raise ValueError(f"engine must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     if executor == "ray":
@@ -63,7 +67,7 @@ def _map_on_ray(function, jobs, on_done, address):
     try:
         import ray
     except ImportError:
-        raise RuntimeError(RAY_MISSING) from None
+        raise ExtraMissing(RAY_MISSING) from None
     started = not ray.is_initialized()
     if started:
         ray.init(address=address)

@@ -41,6 +41,7 @@ Ctrl-C inside ``with NeedleRecorder(...)`` leaves a readable file of what was lo
 from __future__ import annotations
 
 import math
+import os
 import re
 from functools import partial
 from pathlib import Path
@@ -71,6 +72,9 @@ _NEEDLE_COLOUR = (220, 220, 230)
 _LAYER_COLOURS = ((230, 140, 140, 45), (140, 200, 140, 45), (140, 160, 230, 45), (220, 200, 120, 45))
 _SCALAR_FLUSH_ROWS = 2048
 _FRAME_FLUSH_COUNT = 64
+FLUSH_PERIOD_S = 1.0
+"""Simulated seconds between flushes of everything buffered to the file, so that a run killed
+outright (``kill -9``) leaves a file the Rerun tools read up to its last second."""
 _BEVEL_ARROW_MM = 10.0
 _FORCE_ARROW_MM_PER_N = 5.0
 
@@ -79,6 +83,43 @@ def _rerun():
     import rerun
 
     return rerun
+
+
+def check_record_path(path: str | Path, key: str = "path", out_dir: str | Path | None = None) -> Path:
+    """``path`` if a recording may be written there, else ValueError starting with ``key``: it must end
+    in ``.rrd``, not be a directory, lie outside the result directory ``out_dir`` (which a run
+    replaces as a whole), and be a new file in a writable directory or a needlesim recording (its
+    Rerun application id is ``needlesim``) that may be overwritten."""
+    path = Path(path)
+    where = f"{key} {path}"
+    if path.suffix != ".rrd":
+        raise ValueError(f"{where}: the recording file must end in .rrd")
+    if path.is_dir():
+        raise ValueError(f"{where} is a directory; give a file name ending in .rrd")
+    if out_dir is not None:
+        out = Path(out_dir).resolve()
+        if path.resolve() == out or out in path.resolve().parents:
+            raise ValueError(f"{where} is inside the result directory {out_dir}, which a run replaces; "
+                             "record elsewhere")
+    if path.exists():
+        from rerun.chunk import RrdReader
+
+        try:
+            ours = any(entry.application_id == "needlesim" for entry in RrdReader(path).recordings())
+        except Exception:  # the reader raises its own error types for anything that is not a recording
+            ours = False
+        if not ours:
+            raise ValueError(f"{where} exists and is not a needlesim recording; needlesim overwrites only its "
+                             "own recordings: give a new path, or remove it yourself")
+        if not os.access(path, os.W_OK):
+            raise ValueError(f"{where} is not writable")
+        return path
+    ancestor = path.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ValueError(f"{where}: cannot write in {ancestor}")
+    return path
 
 
 def _points_mm(name: str, points) -> np.ndarray:
@@ -154,6 +195,7 @@ class NeedleRecorder:
         self._styled: set[str] = set()
         self._frames: dict[str, tuple] = {}
         self._queued_rows = 0
+        self._flushed_s = 0.0
         self._closed = False
 
     # ------------------------------------------------------------------ time and static scene
@@ -359,6 +401,17 @@ class NeedleRecorder:
         self._rows.append((time_s, depth_mm, dict(values)))
         if len(self._rows) >= _SCALAR_FLUSH_ROWS:
             self._flush_scalars()
+        if time_s - self._flushed_s >= FLUSH_PERIOD_S:
+            self.flush(time_s)
+
+    def flush(self, time_s: float | None = None) -> None:
+        """Send everything buffered and flush the file (done every :data:`FLUSH_PERIOD_S` of
+        simulated time by :meth:`log_scalars`; ``time_s``: the time reached)."""
+        self._flush_scalars()
+        self._flush_frames()
+        self._rec.flush()
+        if time_s is not None:
+            self._flushed_s = time_s
 
     def log_series(self, time_s, depth_mm, values: dict) -> None:
         """Whole curves at once: ``time_s`` [s] and ``depth_mm`` [mm] are equal-length arrays and

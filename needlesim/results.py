@@ -8,19 +8,29 @@
 * ``final_shape``: ``z_mm`` (from the clamp, see :mod:`needlesim.conventions`) and ``u_mm``;
 * ``metrics``: ``tip_final_mm``, ``max_abs_shape_mm``, ``area_mm2`` and experiment metrics;
 * ``comparison``: rows ``{quantity, published, ours, difference}``, one per number in the
-  scenario's ``[published]`` table, matched to ``metrics`` by key (:func:`build_comparison`).
+  scenario's ``[published]`` table, matched to ``metrics`` by key (:func:`build_comparison`);
+* ``warnings``: one line per reason to doubt the numbers (a model outside its domain of validity,
+  a MuJoCo warning during the run; :func:`needlesim.runner.run`), empty when there is none.
 
 A result directory is written to a temporary sibling and renamed into place only when complete,
-so an interrupted or failed run never leaves a directory that looks finished.
+so an interrupted or failed run never leaves a directory that looks finished. It holds a marker,
+``.needlesim-result``, listing every file the run wrote; an existing ``out_dir`` is replaced only
+when it is such a directory holding nothing else (:func:`check_out_dir`), and never while another
+run holds it (:func:`claim_out_dir`). Anything else is refused with :class:`OutputError`.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import glob
 import json
 import math
 import os
 import shutil
 import tempfile
+import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +51,8 @@ class RunResult:
     settings: dict = field(default_factory=dict)
     extra_series: dict[str, dict[str, list]] = field(default_factory=dict)
     """Further named curves that do not share the main depth axis (e.g. the fit-run of Chapter 4)."""
+    warnings: list[str] = field(default_factory=list)
+    """Why the numbers may not be trusted (``result.json`` ``warnings``); empty when there is no reason."""
 
     def to_json(self) -> dict:
         return _plain(
@@ -53,6 +65,7 @@ class RunResult:
                 "metrics": self.metrics,
                 "comparison": self.comparison,
                 "extra_series": self.extra_series,
+                "warnings": self.warnings,
                 "scenario_settings": self.settings,
             }
         )
@@ -125,26 +138,160 @@ def shape_metrics(z_mm, u_mm, entry_mm: float) -> dict[str, float]:
     }
 
 
+MARKER = ".needlesim-result"
+"""The file that makes a directory recognisably a needlesim result: JSON, ``{"written_by": ...,
+"files": [every file written, relative, "/"-separated]}``."""
+
+
+class OutputError(ValueError):
+    """An output path a run will not write to; the message names the option and the path."""
+
+
+def _manifest(folder: Path) -> list[str]:
+    """Every file and symbolic link under ``folder``, relative, sorted (the marker's ``files``)."""
+    found = []
+    for root, dirs, files in os.walk(folder):
+        for name in files + [d for d in dirs if os.path.islink(os.path.join(root, d))]:
+            found.append(Path(root, name).relative_to(folder).as_posix())
+    return sorted(found)
+
+
+def _foreign_entry(folder: Path) -> str | None:
+    """The first entry of ``folder`` that its marker does not list (``MARKER`` itself if it is
+    missing or unreadable), or None when the folder is a needlesim result and nothing else."""
+    try:
+        listed = set(json.loads((folder / MARKER).read_text(encoding="utf-8"))["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return MARKER
+    parents = {part for name in listed for part in map(str, Path(name).parents)}
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            entry = Path(root, name).relative_to(folder).as_posix()
+            if entry != MARKER and entry not in listed and (name in files or entry not in parents):
+                return entry
+    return None
+
+
+def check_out_dir(out_dir: str | Path, key: str = "out_dir") -> Path:
+    """``out_dir`` resolved, if a run may write its result directory there; else :class:`OutputError`
+    (its message starts with ``key``, e.g. ``--out``).
+
+    Allowed: a path that does not exist yet, whose nearest existing ancestor is a writable
+    directory, or a previous needlesim result directory (:data:`MARKER`) holding only what that run
+    wrote. Refused: an existing file, a symbolic link, any other directory (the current directory or
+    one above it included), a path under a file or in a read-only directory.
+    """
+    given = Path(out_dir)
+    out = given.resolve()
+    where = f"{key} {given}"
+    if given.is_symlink():
+        raise OutputError(f"{where} is a symbolic link; give a new directory path")
+    cwd = Path.cwd().resolve()
+    if out == cwd or out in cwd.parents:
+        raise OutputError(f"{where} is the current directory or one above it; give a new directory path")
+    if out.exists():
+        if not out.is_dir():
+            raise OutputError(f"{where} is an existing file; give a new directory path")
+        foreign = _foreign_entry(out)
+        if foreign == MARKER:
+            raise OutputError(f"{where} exists and is not a needlesim result directory (it has no {MARKER}); "
+                              "needlesim replaces only its own results: give a new path, or remove it yourself")
+        if foreign is not None:
+            raise OutputError(f"{where} holds {foreign!r}, which needlesim did not write; "
+                              "move it away or give a new path")
+    ancestor = out.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputError(f"{where}: {ancestor} is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise OutputError(f"{where}: cannot write in {ancestor} (permission denied)")
+    return out
+
+
+_HELD: dict[Path, int] = {}
+"""Output directories this process has claimed: their lock file descriptors."""
+
+
+@contextlib.contextmanager
+def claim_out_dir(out_dir: str | Path, key: str = "out_dir") -> Iterator[Path]:
+    """Check ``out_dir`` (:func:`check_out_dir`) and hold it for this process until the block ends,
+    so two runs never write the same result directory: while another process holds it,
+    :class:`OutputError` at once. The lock is a file beside it, ``.<name>.needlesim-lock``, removed
+    at the end (a killed run's stale one is taken over). Re-entrant within a process."""
+    out = check_out_dir(out_dir, key)
+    if out in _HELD:
+        yield out
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lock = out.parent / f".{out.name}.needlesim-lock"
+    while True:
+        descriptor = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(descriptor)
+            raise OutputError(f"{key} {out_dir} is being written by another needlesim run; "
+                              "wait for it to finish or give another path") from None
+        try:
+            if os.stat(lock).st_ino == os.fstat(descriptor).st_ino:
+                break  # still the lock file (another run did not remove it meanwhile)
+        except FileNotFoundError:
+            pass
+        os.close(descriptor)
+    _HELD[out] = descriptor
+    for stale in out.parent.glob(f".{glob.escape(out.name)}.*-*"):  # left by a killed run of ours
+        if stale.name.startswith((f".{out.name}.partial-", f".{out.name}.replaced-")) and stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+    try:
+        yield out
+    finally:
+        del _HELD[out]
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(lock)
+        os.close(descriptor)
+
+
 def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "result.json",
-                     write_files=None) -> Path:
+                     write_files=None, key: str = "out_dir") -> Path:
     """Write ``payload`` as ``json_name`` into ``out_dir``, atomically; ``write_files``, a callable
     taking the (staging) directory, may add more files (figures, pages).
 
-    Everything is written into a temporary directory beside ``out_dir`` which replaces ``out_dir``
-    only once complete; on any error (or Ctrl-C) the temporary directory is removed.
+    Everything is written into a temporary directory beside ``out_dir``, with the :data:`MARKER`
+    listing it, which replaces ``out_dir`` only once complete; on any error (or Ctrl-C) the temporary
+    directory is removed. ``out_dir`` must pass :func:`check_out_dir` (before and after the writing)
+    and is held with :func:`claim_out_dir` meanwhile; ``key`` names it in errors.
     """
-    out = Path(out_dir).resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
-        with open(staging / json_name, "w", encoding="utf-8") as handle:
-            json.dump(_plain(payload), handle, indent=1)
-        if write_files is not None:
-            write_files(staging)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    with claim_out_dir(out_dir, key) as out:
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        try:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(staging, 0o777 & ~umask)  # an ordinary directory, not mkdtemp's private 0700
+            with open(staging / json_name, "w", encoding="utf-8") as handle:
+                json.dump(_plain(payload), handle, indent=1)
+            if write_files is not None:
+                write_files(staging)
+            marker = {"written_by": "needlesim", "files": _manifest(staging)}
+            (staging / MARKER).write_text(json.dumps(marker, indent=1), encoding="utf-8")
+            check_out_dir(out_dir, key)
+            _swap_in(staging, out)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
     return out
+
+
+def _swap_in(staging: Path, out: Path) -> None:
+    """Move ``staging`` to ``out``; a previous result there is moved aside first, then removed."""
+    if not out.exists():
+        os.rename(staging, out)
+        return
+    previous = out.parent / f".{out.name}.replaced-{uuid.uuid4().hex}"
+    os.rename(out, previous)
+    try:
+        os.rename(staging, out)
+    except BaseException:
+        os.rename(previous, out)
+        raise
+    shutil.rmtree(previous)

@@ -2,18 +2,51 @@
 
 Each experiment kind (``scenario.experiment``) has one function in :mod:`needlesim.experiments`
 that turns a validated :class:`~needlesim.scenario.Scenario` into a
-:class:`~needlesim.results.RunResult`; this module adds the published comparison, and writes
-``result.json`` plus the figure.
+:class:`~needlesim.results.RunResult`; this module adds the published comparison and the
+``warnings`` (:func:`run`), and writes ``result.json`` plus the figure.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+
+import numpy as np
 
 from needlesim.results import RunResult, build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, load_scenario
 
 ENGINES = ("model", "sim")
+
+MAX_RUNS = 100
+"""Most repeated trials of one sim-engine run (``--runs``): each is a full simulation."""
+
+SMALL_SLOPE_LIMIT = 0.2
+"""Largest needle slope ``|du/dz|`` for which the analytic models (small-deflection Euler-Bernoulli
+beams: ``du/dz`` stands for the angle, the needle's axial shortening is neglected) are trusted; at
+0.2 rad both approximations are off by about 2 %. A model-engine result beyond it carries a warning."""
+
+DIVERGENCE_SUSPECTS = ("sim.timestep_s", "tissue.tip_force_N", "tissue.layers[].stiffness_kPa",
+                       "needle.youngs_modulus_GPa", "needle.outer_diameter_mm", "needle.inner_diameter_mm",
+                       "needle.length_mm", "steering.lateral[].force_N", "insertion.speed_mm_s", "sim.n_segments")
+"""Scenario keys that make the testbed's step stiff or violent; a diverged run names those furthest
+(by factor) from their defaults."""
+
+MUJOCO_WARNINGS = {
+    "mjWARN_INERTIA": "inertia matrix too close to singular (needle too thin or too light for its segments)",
+    "mjWARN_BADQACC": "bad accelerations: the state was reset",
+    "mjWARN_BADQVEL": "bad velocities",
+    "mjWARN_BADQPOS": "bad positions",
+    "mjWARN_BADCTRL": "bad controls",
+    "mjWARN_CONTACTFULL": "contact buffer full",
+    "mjWARN_CNSTRFULL": "constraint buffer full",
+    "mjWARN_VGEOMFULL": "visual geometry buffer full",
+}
+
+
+class SimulationDiverged(ScenarioError):
+    """The testbed's simulation of a scenario diverged; the message names the step, the simulated
+    time and the scenario keys most likely at fault."""
 
 
 def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None = None, *,
@@ -33,8 +66,8 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
 
     if engine not in ENGINES:
         raise ScenarioError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
-        raise ScenarioError(f"runs must be an integer >= 1, got {runs!r}")
+    if isinstance(runs, bool) or not isinstance(runs, int) or not 1 <= runs <= MAX_RUNS:
+        raise ScenarioError(f"runs must be an integer within [1, {MAX_RUNS}], got {runs!r}")
     if engine == "model" and (runs != 1 or testbed_options or recorder is not None):
         raise ScenarioError("runs, testbed_options and recorder apply to engine 'sim' (the model engine is "
                             "deterministic; record it from its result with needlesim.recording.record_run)")
@@ -49,10 +82,10 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
             f"(available: {', '.join(sorted(runners))})"
         )
     if engine == "model":
-        result = runners[scenario.experiment](scenario)
+        result, sim_warnings = runners[scenario.experiment](scenario), []
     else:
-        result = runners[scenario.experiment](scenario, runs=runs, seed=seed, testbed_options=testbed_options,
-                                              recorder=recorder)
+        result, sim_warnings = _run_sim(runners[scenario.experiment], scenario, runs, seed, testbed_options, recorder)
+    result.warnings = model_domain_warnings(result) + sim_warnings
     result.engine = engine
     result.reference = scenario.reference
     result.settings = scenario.to_dict()
@@ -60,9 +93,100 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
     return result
 
 
-def write_run(result: RunResult, out_dir: str | Path, published: dict | None = None) -> Path:
-    """Write ``result.json`` and ``figure.png`` into ``out_dir`` (atomically, see results.py)."""
+def _run_sim(runner, scenario: Scenario, runs: int, seed: int, testbed_options: dict | None, recorder):
+    """Run a sim-engine experiment; its result and warnings: every MuJoCo warning any of its testbeds
+    raised, and a physics step that advances the tip more than the tissue path resolution. A
+    divergence becomes :class:`SimulationDiverged`."""
+    from needlesim.experiments.sim_bench import watch_testbeds
+    from needlesim.testbed import PATH_RESOLUTION_MM, SimulationDivergedError
+
+    with watch_testbeds() as benches:
+        try:
+            result = runner(scenario, runs=runs, seed=seed, testbed_options=testbed_options, recorder=recorder)
+        except SimulationDivergedError as error:
+            raise SimulationDiverged(f"{error}; the scenario keys most likely at fault: "
+                                     f"{', '.join(divergence_suspects(scenario, testbed_options))}") from error
+        except ValueError as error:
+            if isinstance(error, ScenarioError) or not str(error).startswith("Error:"):
+                raise
+            # MuJoCo's compiler ("Error: mass and inertia of moving bodies must be larger than mjMINVAL ...")
+            raise SimulationDiverged(f"the testbed cannot be built for this scenario (MuJoCo: {' '.join(str(error).split())}); "
+                                     "the scenario keys most likely at fault: "
+                                     f"{', '.join(divergence_suspects(scenario, testbed_options))}") from error
+        counts: dict[str, int] = {}
+        for bench in benches:
+            for name, count in bench.warnings().items():
+                counts[name] = counts.get(name, 0) + count
+    warnings = [f"MuJoCo warning {name} ({MUJOCO_WARNINGS.get(name, 'see the MuJoCo documentation')}) raised "
+                f"{count} times: check {', '.join(divergence_suspects(scenario, testbed_options))}"
+                for name, count in sorted(counts.items())]
+    timestep_s = (testbed_options or {}).get("timestep_s", scenario.sim.timestep_s)
+    advance_mm = scenario.insertion.speed_mm_s * timestep_s
+    if advance_mm > PATH_RESOLUTION_MM * (1 + 1e-9):
+        warnings.append(f"one physics step advances the needle {advance_mm:.3g} mm, more than the tissue path "
+                        f"resolution ({PATH_RESOLUTION_MM} mm): lower insertion.speed_mm_s or sim.timestep_s")
+    return result, warnings
+
+
+def divergence_suspects(scenario: Scenario, testbed_options: dict | None = None, count: int = 3) -> list[str]:
+    """The :data:`DIVERGENCE_SUSPECTS` furthest from their defaults (by factor; at most ``count``,
+    only those off by more than 2x), then ``sim.timestep_s`` (a smaller step is always worth a try)."""
+    values, defaults = _flat_settings(scenario), _flat_settings(Scenario())
+    values.update((f"sim.{k}", v) for k, v in (testbed_options or {}).items())
+    factors = []
+    for key in DIVERGENCE_SUSPECTS:
+        value, default = values.get(key), defaults.get(key)
+        if isinstance(value, (int, float)) and isinstance(default, (int, float)) and value and default:
+            factors.append((abs(math.log(abs(value) / abs(default))), key))
+    named = [key for factor, key in sorted(factors, reverse=True)[:count] if factor > math.log(2.0)]
+    return named + ([] if "sim.timestep_s" in named else ["sim.timestep_s"])
+
+
+def _flat_settings(scenario: Scenario) -> dict:
+    """Every key of ``scenario`` dotted, list items as ``key[]`` (the largest magnitude among them)."""
+    flat = {}
+
+    def walk(table, prefix):
+        for key, value in table.items():
+            if isinstance(value, dict):
+                walk(value, f"{prefix}{key}.")
+            elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+                for item in value:
+                    for name, number in item.items():
+                        dotted = f"{prefix}{key}[].{name}"
+                        if isinstance(number, (int, float)) and abs(number) >= abs(flat.get(dotted, 0.0)):
+                            flat[dotted] = number
+            else:
+                flat[f"{prefix}{key}"] = value
+
+    walk(scenario.to_dict(), "")
+    return flat
+
+
+def model_domain_warnings(result: RunResult) -> list[str]:
+    """Why a model-engine result may be outside its models' domain: the final needle slope beyond
+    :data:`SMALL_SLOPE_LIMIT`, or non-finite numbers (written as null)."""
+    warnings = []
+    z = np.asarray(result.final_shape.get("z_mm", []), dtype=float)
+    u = np.asarray(result.final_shape.get("u_mm", []), dtype=float)
+    if z.size > 1 and z.shape == u.shape:
+        with np.errstate(all="ignore"):
+            slope = float(np.max(np.abs(np.diff(u) / np.diff(z))))
+        if not slope <= SMALL_SLOPE_LIMIT:
+            warnings.append(f"outside small-deflection beam theory: the final needle slope |du/dz| reaches {slope:.3g} "
+                            f"(max |u| {np.max(np.abs(u)):.3g} mm over {z[-1] - z[0]:.3g} mm); the models are valid "
+                            f"for slopes up to {SMALL_SLOPE_LIMIT}")
+    bad = [key for key, values in result.series.items()
+           if not np.all(np.isfinite(np.asarray(values, dtype=float)))]
+    if bad:
+        warnings.append(f"non-finite values (written as null) in series {', '.join(sorted(bad))}")
+    return warnings
+
+
+def write_run(result: RunResult, out_dir: str | Path, published: dict | None = None, key: str = "out_dir") -> Path:
+    """Write ``result.json`` and ``figure.png`` into ``out_dir`` (atomically, see results.py; ``key``
+    names ``out_dir`` in errors)."""
     from needlesim.figures import save_run_figure
 
-    return write_result_dir(result.to_json(), out_dir,
+    return write_result_dir(result.to_json(), out_dir, key=key,
                             write_files=lambda folder: save_run_figure(result, folder / "figure.png", published))

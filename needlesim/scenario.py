@@ -34,7 +34,9 @@ class ScenarioError(ValueError):
 def _key(unit: str, doc: str, **checks) -> dict:
     """Field metadata: the unit shown in docs and errors, a description, and value checks.
 
-    ``checks`` may hold ``minimum`` (inclusive), ``positive=True``, ``choices`` or ``allow_inf=True``.
+    ``checks`` may hold ``minimum`` and ``maximum`` (inclusive), ``positive=True``, ``choices`` or
+    ``allow_inf=True``. A ``maximum`` (with a minimum) bounds a discretisation key, and so the cost
+    of a run; the schema table shows the range.
     """
     return {"unit": unit, "doc": doc, **checks}
 
@@ -106,8 +108,8 @@ class Tissue:
 @dataclass(frozen=True)
 class Insertion:
     depth_mm: float = field(default=140.0, metadata=_key("mm", "final insertion depth", positive=True))
-    speed_mm_s: float = field(default=5.0, metadata=_key("mm/s", "insertion speed", positive=True))
-    step_mm: float = field(default=1.0, metadata=_key("mm", "model-engine depth step", positive=True))
+    speed_mm_s: float = field(default=5.0, metadata=_key("mm/s", "insertion speed", minimum=0.5, maximum=100.0))
+    step_mm: float = field(default=1.0, metadata=_key("mm", "model-engine depth step", minimum=0.05, maximum=10.0))
     pre_insertion_mm: float = field(
         default=0.0, metadata=_key("mm", "inserted straight (no bevel force) before the run; thesis: 5-15 mm", minimum=0.0)
     )
@@ -137,13 +139,13 @@ class Sensors:
     moment_noise_Nm: float = field(default=0.0005, metadata=_key("N m", "base F/T sensor moment noise (std per sample)", minimum=0.0))
     filter_cutoff_Hz: float = field(default=30.0, metadata=_key("Hz", "4th-order Butterworth low-pass of the F/T sensor (Sec. 2.1)", positive=True))
     guide_noise_N: float = field(default=0.02, metadata=_key("N", "guide force sensor noise (std per sample)", minimum=0.0))
-    ultrasound_rate_Hz: float = field(default=20.0, metadata=_key("Hz", "ultrasound frame rate", positive=True))
-    ultrasound_pixel_mm: float = field(default=0.064, metadata=_key("mm", "ultrasound pixel size (Sec. 2.3.2)", positive=True))
+    ultrasound_rate_Hz: float = field(default=20.0, metadata=_key("Hz", "ultrasound frame rate", minimum=1.0, maximum=100.0))
+    ultrasound_pixel_mm: float = field(default=0.064, metadata=_key("mm", "ultrasound pixel size (Sec. 2.3.2)", minimum=0.02, maximum=1.0))
     ultrasound_speckle: bool = field(default=True, metadata=_key("", "speckle in the ultrasound images"))
     probe_mode: str = field(default="follow_tip", metadata=_key(
         "", '"follow_tip" during insertion, or "scan_back" along the shaft at the end (Sec. 5.4.1)',
         choices=("follow_tip", "scan_back")))
-    probe_speed_mm_s: float = field(default=15.0, metadata=_key("mm/s", "probe speed when scanning (Sec. 5.4.1)", positive=True))
+    probe_speed_mm_s: float = field(default=15.0, metadata=_key("mm/s", "probe speed when scanning (Sec. 5.4.1)", minimum=0.5, maximum=100.0))
 
 
 @dataclass(frozen=True)
@@ -151,8 +153,8 @@ class Simulation:
     """Numerical settings of the MuJoCo testbed (sim engine). Within the tolerances of
     tests/test_testbed.py the results do not depend on them; runs that need a finer needle say so."""
 
-    n_segments: int = field(default=40, metadata=_key("", "segments of the needle rod", minimum=4))
-    timestep_s: float = field(default=0.01, metadata=_key("s", "physics time step", positive=True))
+    n_segments: int = field(default=40, metadata=_key("", "segments of the needle rod", minimum=4, maximum=200))
+    timestep_s: float = field(default=0.01, metadata=_key("s", "physics time step", minimum=0.001, maximum=0.02))
 
 
 @dataclass(frozen=True)
@@ -177,7 +179,7 @@ class BicycleOptions:
     fit_depth_mm: float = field(default=107.0, metadata=_key("mm", "depth of the unrotated insertion used for the fit (Sec. 4.2)", positive=True))
     target_depth_mm: float = field(default=160.0, metadata=_key("mm", "depth at which the target lies", positive=True))
     target_offset_mm: float = field(default=0.0, metadata=_key("mm", "lateral target offset"))
-    grid_mm: float = field(default=2.0, metadata=_key("mm", "rotation-depth search resolution (Alg. 4.1)", positive=True))
+    grid_mm: float = field(default=2.0, metadata=_key("mm", "rotation-depth search resolution (Alg. 4.1)", minimum=0.1, maximum=50.0))
     smoothing_window_mm: float = field(default=10.0, metadata=_key("mm", "Savitzky-Golay window before the fit", positive=True))
     estimator_model: int = field(default=3, metadata=_key("", "force/torque estimator feeding the fit (Ch. 4 uses Model 3)", choices=(1, 2, 3, 4, 5)))
 
@@ -212,7 +214,7 @@ class IdentificationOptions:
 
     stiffness_depth_mm: float = field(metadata=_key("mm", "d_K: depth at which the guide displaces the needle", positive=True))
     guide_displacement_mm: float = field(default=-1.2, metadata=_key("mm", "guide displacement for the identification (Sec. 8.4.3)"))
-    scan_spacing_mm: float = field(default=1.0, metadata=_key("mm", "spacing of the shape samples along the shaft", positive=True))
+    scan_spacing_mm: float = field(default=1.0, metadata=_key("mm", "spacing of the shape samples along the shaft", minimum=0.05, maximum=20.0))
     shape_model: str = field(default="thesis", metadata=_key(
         "", '"thesis" (Sec. 8.2 polynomials) or "beam" (beam-consistent pieces)', choices=("thesis", "beam")))
     switch_depth_mm: float = field(default=0.0, metadata=_key("mm", "d_s: F_t identified from d_K to d_s, predicted beyond (0: no prediction)", minimum=0.0))
@@ -273,24 +275,43 @@ def _field_type(cls, f: dataclasses.Field):
     return typing.get_type_hints(cls)[f.name]
 
 
+def _range_text(meta: dict) -> str:
+    """``"[0.05, 10] mm"`` for a key with a minimum and a maximum, else ``""``."""
+    if "maximum" not in meta:
+        return ""
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    return f"[{meta['minimum']:g}, {meta['maximum']:g}]{unit}"
+
+
+def _shown(value) -> str:
+    """``repr`` of a value for a message, cut short (a 5000-digit integer stays one readable line)."""
+    text = repr(value) if not isinstance(value, int) or value.bit_length() < 200 else f"an integer of {value.bit_length()} bits"
+    return text if len(text) <= 80 else f"{text[:60]}... ({len(text)} characters)"
+
+
 def _check_number(key: str, value, meta: dict) -> float:
     unit = f" {meta['unit']}" if meta.get("unit") else ""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(f"{key} must be a number ({meta.get('unit') or 'no unit'}), got {value!r}")
-    value = float(value)
-    if math.isnan(value) or (math.isinf(value) and not meta.get("allow_inf")):
-        raise ScenarioError(f"{key} must be a finite number{unit}, got {value!r}")
-    if meta.get("positive") and not value > 0:
-        raise ScenarioError(f"{key} must be > 0{unit}, got {value!r}")
-    if "minimum" in meta and value < meta["minimum"]:
-        raise ScenarioError(f"{key} must be >= {meta['minimum']}{unit}, got {value!r}")
-    return value
+        raise ScenarioError(f"{key} must be a number ({meta.get('unit') or 'no unit'}), got {_shown(value)}")
+    try:
+        number = float(value)
+    except OverflowError:
+        raise ScenarioError(f"{key} must be a finite number{unit}, got {_shown(value)}") from None
+    if math.isnan(number) or (math.isinf(number) and not meta.get("allow_inf")):
+        raise ScenarioError(f"{key} must be a finite number{unit}, got {_shown(value)}")
+    if meta.get("positive") and not number > 0:
+        raise ScenarioError(f"{key} must be > 0{unit}, got {_shown(value)}")
+    if "maximum" in meta and not meta["minimum"] <= number <= meta["maximum"]:
+        raise ScenarioError(f"{key} must be within {_range_text(meta)}, got {_shown(value)}")
+    if "minimum" in meta and number < meta["minimum"]:
+        raise ScenarioError(f"{key} must be >= {meta['minimum']}{unit}, got {_shown(value)}")
+    return number
 
 
 def _build(cls, data: Any, prefix: str):
     """Instantiate dataclass ``cls`` from a TOML table, checking every key and value."""
     if not isinstance(data, dict):
-        raise ScenarioError(f"{prefix or 'scenario'} must be a table of keys, got {data!r}")
+        raise ScenarioError(f"{prefix.rstrip('.') or 'scenario'} must be a table of keys, got {_shown(data)}")
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
     known = sorted(fields)
     values = {}
@@ -298,7 +319,9 @@ def _build(cls, data: Any, prefix: str):
         key = f"{prefix}{name}"
         if name not in fields:
             hint = difflib.get_close_matches(name, known, n=1)
-            suggestion = f"; did you mean '{prefix}{hint[0]}'?" if hint else f"; known keys: {', '.join(known)}"
+            suggestion = (f"; did you mean '{prefix}{hint[0]}'?" if hint else
+                          f"; known keys: {', '.join(prefix + k for k in known)}" if known else
+                          f"; this experiment takes no [{prefix.rstrip('.')}] keys")
             raise ScenarioError(f"unknown key '{key}'{suggestion}")
         if cls is Scenario and name == "options":
             continue  # built below, once the experiment (and so the options schema) is known
@@ -413,6 +436,9 @@ def _check_consistency(s: Scenario) -> None:
             raise ScenarioError(
                 f"steering.rotations_mm[{i}] must be within [0, insertion.depth_mm={insertion.depth_mm}], got {depth}"
             )
+        if i and not depth > s.steering.rotations_mm[i - 1]:
+            raise ScenarioError(f"steering.rotations_mm must be strictly increasing (one rotation per depth), "
+                                f"got {list(s.steering.rotations_mm)}")
 
 
 def _bundled_root():
@@ -435,13 +461,35 @@ def bundled_scenarios() -> dict[str, Any]:
 
 
 def _parse_override_value(key: str, text: str):
-    """Parse the right-hand side of ``--set key=value`` as a TOML value (bare words are strings)."""
+    """Parse the right-hand side of ``--set key=value`` as one TOML value (bare words are strings);
+    anything after the value (another line, another key) is refused, not dropped."""
+    parsed = {}
     try:
-        return tomllib.loads(f"v = {text}")["v"]
+        parsed = tomllib.loads(f"v = {text}")
     except tomllib.TOMLDecodeError:
         if text and all(ch.isalnum() or ch in "_-./" for ch in text):
             return text
-        raise ScenarioError(f"--set {key}: cannot parse value {text!r} (use TOML syntax, e.g. 0.3, [], [1.0, 2.0])") from None
+    except (ValueError, RecursionError):  # integers past Python's digit limit, absurd nesting
+        pass
+    if set(parsed) == {"v"}:
+        return _within_depth(f"--set {key}", parsed["v"])
+    raise ScenarioError(f"--set {key}: cannot parse value {_shown(text)} (one TOML value, e.g. 0.3, [], [1.0, 2.0])")
+
+
+MAX_NESTING = 16
+"""Deepest nesting of tables and arrays accepted in a scenario or sweep file (the schema needs 4)."""
+
+
+def _within_depth(where: str, value):
+    """``value`` if its tables and arrays nest at most :data:`MAX_NESTING` deep (checked without
+    recursion), else :class:`ScenarioError` naming ``where``."""
+    level = [value]
+    for _ in range(MAX_NESTING + 1):
+        level = [item for v in level if isinstance(v, (dict, list))
+                 for item in (v.values() if isinstance(v, dict) else v)]
+        if not level:
+            return value
+    raise ScenarioError(f"{where}: tables and arrays nest deeper than {MAX_NESTING} levels")
 
 
 def parse_overrides(assignments: list[str]) -> dict[str, Any]:
@@ -494,8 +542,15 @@ def read_scenario_data(path_or_name: str | Path) -> tuple[dict, str]:
     candidate = Path(path_or_name)
     if candidate.suffix == ".toml" or candidate.exists():
         if not candidate.is_file():
-            raise ScenarioError(f"scenario file {str(candidate)!r} does not exist")
-        text, source = candidate.read_text(encoding="utf-8"), str(candidate)
+            raise ScenarioError(f"scenario file {str(candidate)!r} does not exist"
+                                + (" (it is a directory)" if candidate.is_dir() else ""))
+        source = str(candidate)
+        try:
+            text = candidate.read_text(encoding="utf-8")
+        except UnicodeDecodeError as error:
+            raise ScenarioError(f"scenario file {source!r} is not UTF-8 text (byte {error.start})") from None
+        except OSError as error:
+            raise ScenarioError(f"scenario file {source!r} cannot be read: {error.strerror}") from None
     else:
         bundled = bundled_scenarios()
         name = str(path_or_name)
@@ -505,9 +560,14 @@ def read_scenario_data(path_or_name: str | Path) -> tuple[dict, str]:
             raise ScenarioError(f"unknown scenario {name!r}{suggestion} (`needlesim list` shows the bundled ones)")
         text, source = bundled[name].read_text(encoding="utf-8"), name
     try:
-        return tomllib.loads(text), source
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ScenarioError(f"{source}: not valid TOML: {error}") from None
+    except ValueError as error:  # e.g. an integer longer than Python converts
+        raise ScenarioError(f"{source}: not a usable TOML file: {error}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: tables and arrays nest deeper than {MAX_NESTING} levels") from None
+    return _within_depth(source, data), source
 
 
 def scenario_from_dict(data: dict, overrides: dict[str, Any] | None = None, source: str = "") -> Scenario:
@@ -558,7 +618,9 @@ def schema_rows() -> list[tuple[str, str, str, str]]:
             if isinstance(default, tuple):
                 default = [_to_plain(dataclasses.asdict(d)) if dataclasses.is_dataclass(d) else d for d in default]
             shown = default if default == "(required)" else repr(default)
-            rows.append((f"{prefix}{f.name}", shown, f.metadata.get("unit", ""), note + f.metadata.get("doc", "")))
+            bounds = _range_text(f.metadata)
+            rows.append((f"{prefix}{f.name}", shown, f.metadata.get("unit", ""),
+                         note + f.metadata.get("doc", "") + (f"; range {bounds}" if bounds else "")))
             item = typing.get_args(kind)[0] if typing.get_origin(kind) is tuple else None
             if item is not None and dataclasses.is_dataclass(item):
                 walk(item, f"{prefix}{f.name}[].")

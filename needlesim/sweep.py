@@ -17,13 +17,15 @@ A sweep file is a TOML file with a ``[grid]`` table::
     "force_N=-3.5, start_mm=10" = 90.0
 
 Every point is validated before any process starts, so a bad value fails at once with the key
-named. The point label joins the last part of each grid key with its value
+named; so is every key's type, and the grid's size (at most :data:`MAX_POINTS` points). The metric
+is checked on the first point, which runs alone before the others start. The point label joins the last part of each grid key with its value
 (``force_N=-3.5, start_mm=10``).
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 from needlesim.parallel import map_jobs, progress_bar
@@ -31,6 +33,13 @@ from needlesim.results import build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, read_scenario_data, scenario_from_dict
 
 _SWEEP_KEYS = {"name", "description", "reference", "base", "metric", "set", "grid", "baseline", "published"}
+_SWEEP_TYPES = {"name": (str, "a string"), "description": (str, "a string"), "reference": (str, "a string"),
+                "base": (str, "a scenario name or path (a string)"), "metric": (str, "a metric name (a string)"),
+                "set": (dict, "a table of dotted keys"), "grid": (dict, "a table of dotted keys"),
+                "baseline": (dict, "a table of dotted keys"), "published": (dict, "a table of tables")}
+
+MAX_POINTS = 1000
+"""Most grid points of one sweep (each is a full run)."""
 
 
 @dataclass(frozen=True)
@@ -70,9 +79,18 @@ def load_sweep(path_or_name, overrides: dict | None = None) -> Sweep:
     for key in ("base", "grid"):
         if key not in data:
             raise ScenarioError(f"missing key '{key}' in sweep {source}")
+    for key, value in data.items():
+        kind, expected = _SWEEP_TYPES[key]
+        if not isinstance(value, kind):
+            raise ScenarioError(f"{key} in sweep {source} must be {expected}, got {type(value).__name__} {value!r:.60}")
     grid = data["grid"]
-    if not isinstance(grid, dict) or not grid or not all(isinstance(v, list) and v for v in grid.values()):
+    if not grid or not all(isinstance(v, list) and v for v in grid.values()):
         raise ScenarioError(f"grid in sweep {source} must map dotted keys to non-empty lists of values")
+    size = math.prod(len(v) for v in grid.values())
+    if size > MAX_POINTS:
+        raise ScenarioError(f"grid in sweep {source} has {size} points; at most {MAX_POINTS}")
+    if not all(isinstance(table, dict) for table in data.get("published", {}).values()):
+        raise ScenarioError(f"published in sweep {source} must hold tables keyed by point label")
     base, base_source = read_scenario_data(data["base"])
     common = {**data.get("set", {}), **(overrides or {})}
     keys = tuple(grid)
@@ -93,7 +111,8 @@ def _run_one(job):
     from needlesim.runner import run
 
     scenario, engine = job
-    return run(scenario, engine=engine).metrics
+    result = run(scenario, engine=engine)
+    return {"metrics": result.metrics, "warnings": result.warnings}
 
 
 @dataclass
@@ -102,12 +121,14 @@ class SweepResult:
     rows: list[dict]
     baseline_metrics: dict | None
     comparison: list[dict]
+    warnings: list[str] = field(default_factory=list)
+    """The points' run warnings (:attr:`needlesim.results.RunResult.warnings`), each after its point label."""
 
     def to_json(self) -> dict:
         return {
             "sweep": self.sweep.name, "reference": self.sweep.reference, "metric": self.sweep.metric,
             "keys": list(self.sweep.keys), "rows": self.rows, "baseline_metrics": self.baseline_metrics,
-            "comparison": self.comparison,
+            "comparison": self.comparison, "warnings": self.warnings,
         }
 
 
@@ -118,19 +139,27 @@ def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", p
     jobs = [(scenario, engine) for _, scenario in sweep.points]
     if sweep.baseline is not None:
         jobs.append((sweep.baseline, engine))
-    results = map_jobs(_run_one, jobs, executor=executor, workers=workers, on_done=progress_bar if progress else None)
-    baseline = results.pop() if sweep.baseline is not None else None
+    first = _run_one(jobs[0])  # alone, so that an unknown metric fails before the other runs start
+    if sweep.metric not in first["metrics"]:
+        raise ScenarioError(f"metric {sweep.metric!r} is not produced by this experiment; have: "
+                            f"{', '.join(first['metrics'])}")
+    if progress:
+        progress_bar(1, len(jobs))
+    report = (lambda done, total: progress_bar(done + 1, total + 1)) if progress else None
+    results = [first] + map_jobs(_run_one, jobs[1:], executor=executor, workers=workers, on_done=report)
+    baseline = results.pop()["metrics"] if sweep.baseline is not None else None
+    warnings = sorted({f"{sweep.label(values)}: {line}" for (values, _), run in zip(sweep.points, results)
+                       for line in run["warnings"]})
     rows = []
-    for (values, _), metrics in zip(sweep.points, results):
-        if sweep.metric not in metrics:
-            raise ScenarioError(f"metric {sweep.metric!r} is not produced by this experiment; have: {', '.join(metrics)}")
+    for (values, _), run in zip(sweep.points, results):
+        metrics = run["metrics"]
         row = {"label": sweep.label(values), **dict(zip(sweep.keys, values)), sweep.metric: metrics[sweep.metric]}
         if baseline is not None and baseline[sweep.metric]:
             row["reduction_pct"] = 100.0 * (1.0 - abs(metrics[sweep.metric]) / abs(baseline[sweep.metric]))
         rows.append(row)
     ours = {key: {row["label"]: row[key] for row in rows} for key in (sweep.metric, "reduction_pct")}
     comparison = build_comparison(_normalise_labels(sweep.published), ours)
-    return SweepResult(sweep=sweep, rows=rows, baseline_metrics=baseline, comparison=comparison)
+    return SweepResult(sweep=sweep, rows=rows, baseline_metrics=baseline, comparison=comparison, warnings=warnings)
 
 
 def _normalise_labels(published: dict) -> dict:
@@ -169,5 +198,5 @@ def print_sweep_table(result: SweepResult) -> None:
         print(f"  baseline {sweep.metric} = {result.baseline_metrics[sweep.metric]:.3f}")
 
 
-def write_sweep(result: SweepResult, out_dir):
-    return write_result_dir(result.to_json(), out_dir, json_name="sweep.json")
+def write_sweep(result: SweepResult, out_dir, key: str = "out_dir"):
+    return write_result_dir(result.to_json(), out_dir, json_name="sweep.json", key=key)

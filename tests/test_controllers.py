@@ -133,7 +133,7 @@ def test_evaluate_on_ray_gives_the_local_rows():
                      **SHORT_SIM)
     ray.init(num_cpus=2, include_dashboard=False)
     try:
-        remote = evaluate("bangbang", episodes=2, seed=3, engine="ray", verbose=False,
+        remote = evaluate("bangbang", episodes=2, seed=3, executor="ray", verbose=False,
                           env_engine="sim", **SHORT_SIM)
         assert ray.is_initialized()                  # a caller's instance is left running
     finally:
@@ -144,5 +144,5 @@ def test_evaluate_on_ray_gives_the_local_rows():
 def test_evaluate_on_ray_without_ray_says_how_to_install_it(monkeypatch):
     import sys
     monkeypatch.setitem(sys.modules, "ray", None)       # import ray now raises ImportError
-    with pytest.raises(RuntimeError, match=r"engine 'ray' needs `pip install needlesim\[ray\]`"):
-        evaluate("none", episodes=1, engine="ray", verbose=False, env_engine="sim", **SHORT_SIM)
+    with pytest.raises(RuntimeError, match=r"executor 'ray' needs `pip install needlesim\[ray\]`"):
+        evaluate("none", episodes=1, executor="ray", verbose=False, env_engine="sim", **SHORT_SIM)

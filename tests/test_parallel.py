@@ -18,7 +18,7 @@ def test_local_processes_keep_job_order_and_report_progress():
 
 
 def test_bad_executor_and_workers_are_named():
-    with pytest.raises(ValueError, match="engine must be one of local, ray"):
+    with pytest.raises(ValueError, match="executor must be one of local, ray"):
         map_jobs(math.sqrt, [1.0], executor="slurm")
     with pytest.raises(ValueError, match="workers must be a positive integer"):
         map_jobs(math.sqrt, [1.0], workers=0)

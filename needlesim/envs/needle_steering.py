@@ -76,9 +76,12 @@ also fix values. Same seed, same episode, bit for bit (parameters and noise come
 
 Rendering: ``"rgb_array"`` returns a side view (uint8, 240 x 480 x 3; lateral scale exaggerated):
 template, guide, tissue layers, the line, the true shape, the true tip (red) and the measured tip
-(green). ``"rerun"`` writes every step to a Rerun file (``rerun_path``; default a new file in a
-temporary folder, ``env.unwrapped.rerun_path``) with :class:`needlesim.recording.NeedleRecorder`;
-``render()`` then returns None.
+(green). ``"rerun"`` writes every step of each episode to its own Rerun file with
+:class:`needlesim.recording.NeedleRecorder`: the first to ``rerun_path``, episode ``n`` (from 2) to
+``<stem>-<n>.rrd`` beside it (``env.unwrapped.rerun_paths`` lists them; ``rerun_path`` is the
+newest); an existing file there is overwritten only if it is a needlesim recording. Without a
+``rerun_path`` the files go to a temporary folder (``needlesim-env-*``) made at the first reset, so
+an env that never records leaves nothing behind. ``render()`` then returns None.
 """
 
 from __future__ import annotations
@@ -167,13 +170,13 @@ class NeedleSteeringEnv(gym.Env):
         self._recorder = None
         if render_mode == "rerun":
             try:
-                from needlesim.recording import NeedleRecorder
+                from needlesim.recording import NeedleRecorder, check_record_path
             except ImportError as error:
                 raise NotImplementedError("render_mode='rerun' needs needlesim.recording "
                                           f"(not importable: {error})") from None
             self._recorder_class = NeedleRecorder
-            self.rerun_path = Path(rerun_path) if rerun_path is not None else Path(
-                tempfile.mkdtemp(prefix="needlesim-env-")) / "episode.rrd"
+            self.rerun_path = None if rerun_path is None else check_record_path(rerun_path, "rerun_path")
+            self.rerun_paths: list[Path] = []
         self._started = False
 
     # ------------------------------------------------------------------------------- API
@@ -314,8 +317,18 @@ class NeedleSteeringEnv(gym.Env):
         return image
 
     def _start_recording(self) -> None:
+        from needlesim.recording import check_record_path
+
         if self._recorder is not None:
             self._recorder.close()
+        if not self.rerun_paths:
+            first = self.rerun_path or Path(tempfile.mkdtemp(prefix="needlesim-env-")) / "episode.rrd"
+            self.rerun_paths.append(first)
+        else:
+            first = self.rerun_paths[0]
+            self.rerun_paths.append(check_record_path(first.with_name(f"{first.stem}-{len(self.rerun_paths) + 1}.rrd"),
+                                                      "rerun_path"))
+        self.rerun_path = self.rerun_paths[-1]
         self._recorder = self._recorder_class(self.rerun_path, scene_rate_hz=self.metadata["render_fps"])
         c = self._episode.template_to_tissue_mm
         self._recorder.log_scene(tissue_z_mm=(c, c + self.scenario.insertion.depth_mm + 10.0),

@@ -22,6 +22,7 @@ sensor noise scale         0.5 to 2             multiplies every noise standard 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,6 +130,9 @@ def draw_episode(scenario: Scenario, randomization: Randomization, randomize: bo
                  rng: np.random.Generator, options: dict | None) -> EpisodeParams:
     """The episode's parameters: nominal, or drawn from ``randomization`` with ``rng`` when
     ``randomize`` (``options["randomize"]`` overrides it); explicit ``options`` values win."""
+    if options is not None and not isinstance(options, Mapping):
+        raise ValueError(f"options must be a mapping of reset options (keys: {', '.join(OPTION_KEYS)}), "
+                         f"got {options!r}")
     options = dict(options or {})
     unknown = sorted(set(options) - set(OPTION_KEYS))
     if unknown:

@@ -22,6 +22,7 @@ reports the mean of every metric and its standard deviation under ``metrics["std
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -143,6 +144,22 @@ def trial_scenarios(scenario: Scenario, runs: int, seed: int) -> list[tuple[Scen
     return [(varied_scenario(scenario, rng), seed + i) for i in range(runs)]
 
 
+_WATCHED: list[list] = []
+"""The open :func:`watch_testbeds` lists, innermost last."""
+
+
+@contextlib.contextmanager
+def watch_testbeds():
+    """A list that collects every testbed :func:`make_testbed` makes inside the block (for their
+    :meth:`~needlesim.testbed.Testbed.warnings` after a run)."""
+    benches: list = []
+    _WATCHED.append(benches)
+    try:
+        yield benches
+    finally:
+        _WATCHED.remove(benches)
+
+
 def make_testbed(scenario: Scenario, seed: int, testbed_options: dict | None, recorder=None):
     """A reset :class:`~needlesim.testbed.Testbed` (``testbed_options``: its keyword arguments,
     e.g. ``n_segments``, ``timestep_s``); ``recorder``, a
@@ -150,6 +167,8 @@ def make_testbed(scenario: Scenario, seed: int, testbed_options: dict | None, re
     from needlesim.testbed import Testbed
 
     testbed = Testbed(scenario, **(testbed_options or {}))
+    if _WATCHED:
+        _WATCHED[-1].append(testbed)
     testbed.reset(seed)
     if recorder is not None:
         recorder.attach(testbed)

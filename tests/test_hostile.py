@@ -1,0 +1,391 @@
+"""Hostile input, faults and load (issue 11): never lose a user's file, never hang, never traceback.
+
+Most cases call the CLI in-process (``needlesim.cli.main``) on the model engine, so they cost
+milliseconds; the few that need a real process (signals, a concurrent run) start one.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import needlesim
+from needlesim.cli import main
+from needlesim.results import MARKER, OutputError, claim_out_dir
+from needlesim.scenario import ScenarioError
+
+QUICK = ["--engine", "model", "--set", "insertion.depth_mm=20", "--set", "steering.rotations_mm=[]"]
+SIM_QUICK = ["--engine", "sim", "--set", "insertion.depth_mm=12", "--set", "steering.rotations_mm=[]"]
+
+
+def cli(capsys, *args):
+    """Run the CLI in-process; (exit status, stdout, stderr)."""
+    code = main(list(args))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def one_line_error(code, err, fragment):
+    assert code == 2, err
+    assert "Traceback" not in err
+    assert err.count("\n") == 1 and err.startswith("needlesim: error: "), err
+    assert fragment in err, err
+
+
+# ------------------------------------------------------------------------------ data safety
+
+@pytest.mark.parametrize("out, fragment", [
+    ("bdir", "is not a needlesim result directory"),
+    ("..", "the current directory or one above it"),
+    (".", "the current directory or one above it"),
+    ("/", "the current directory or one above it"),
+    ("afile", "is an existing file"),
+    ("afile/sub", "is a file, not a directory"),
+])
+def test_out_never_deletes_what_it_did_not_write(out, fragment, tmp_path, monkeypatch, capsys):
+    work = tmp_path / "work"
+    (work / "bdir").mkdir(parents=True)
+    (work / "bdir" / "thesis.tex").write_text("years of work")
+    (work / "afile").write_text("mine")
+    monkeypatch.chdir(work)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", out)
+    one_line_error(code, err, fragment)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert (work / "bdir" / "thesis.tex").read_text() == "years of work"
+
+
+def test_out_replaces_only_its_own_result(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res")[0] == 0
+    marker = json.loads((tmp_path / "res" / MARKER).read_text())
+    assert sorted(marker["files"]) == ["figure.png", "result.json"]
+    assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res")[0] == 0   # ours: replaced
+    (tmp_path / "res" / "notes.txt").write_text("added by the user")
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res")
+    one_line_error(code, err, "holds 'notes.txt', which needlesim did not write")
+    assert (tmp_path / "res" / "notes.txt").read_text() == "added by the user"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]    # no staging, lock or trash left
+
+
+def test_a_second_run_on_the_same_out_is_refused_while_the_first_holds_it(tmp_path, capsys):
+    out = tmp_path / "res"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from needlesim.results import claim_out_dir\n"
+         f"with claim_out_dir({str(out)!r}):\n    print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", str(out))
+        one_line_error(code, err, "is being written by another needlesim run")
+    finally:
+        holder.kill()
+        holder.wait()
+    # the killed holder's lock is stale now: it is taken over, and removed at the end
+    assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", str(out))[0] == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
+
+
+def test_claim_is_reentrant_but_exclusive_between_processes(tmp_path):
+    with claim_out_dir(tmp_path / "a") as out, claim_out_dir(tmp_path / "a") as again:
+        assert out == again
+    with pytest.raises(OutputError, match="is an existing file"):
+        (tmp_path / "f").write_text("x")
+        with claim_out_dir(tmp_path / "f"):
+            pass
+
+
+@pytest.mark.parametrize("record, fragment", [
+    ("adir.rrd", "is a directory"),
+    ("res/run.rrd", "is inside the result directory"),
+    ("theirs.rrd", "exists and is not a needlesim recording"),
+    ("run.txt", "must end in .rrd"),
+])
+def test_record_paths_that_cannot_be_used(record, fragment, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "adir.rrd").mkdir()
+    (tmp_path / "theirs.rrd").write_bytes(b"someone else's data")
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res", "--record", record)
+    one_line_error(code, err, fragment)
+    assert (tmp_path / "theirs.rrd").read_bytes() == b"someone else's data"
+    assert not (tmp_path / "res").exists()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
+def test_out_in_a_read_only_directory(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", str(locked / "res"))
+        one_line_error(code, err, "cannot write in")
+    finally:
+        locked.chmod(0o755)
+
+
+def _slow_recorded_run(tmp_path):
+    return subprocess.Popen(
+        [sys.executable, "-m", "needlesim", "run", "ch6/scenario3", "--engine", "sim", "--out", "res",
+         "--record", "run.rrd", "--set", "insertion.speed_mm_s=1"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(path: Path, size: int, timeout_s: float = 60.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if path.exists() and path.stat().st_size > size:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{path} did not grow past {size} bytes")
+
+
+def test_sigterm_finalises_the_recording_and_leaves_no_result(tmp_path):
+    from rerun.chunk import RrdReader
+
+    process = _slow_recorded_run(tmp_path)
+    _wait_for(tmp_path / "run.rrd", 2_000_000)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 143, err
+    assert err.strip() == "needlesim: terminated; run.rrd holds the run so far"
+    verify = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", "run.rrd"],
+                            cwd=tmp_path, capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr          # footer written: a finalised file
+    assert [e.application_id for e in RrdReader(tmp_path / "run.rrd").recordings()] == ["needlesim"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]   # no result, staging or lock
+
+
+def test_the_recorder_flushes_every_simulated_second(tmp_path):
+    """What a kill -9 leaves: everything logged up to the last whole simulated second is on disk."""
+    import warnings
+
+    import numpy as np
+    from rerun.chunk import RrdReader
+
+    from needlesim.recording import FLUSH_PERIOD_S, NeedleRecorder
+
+    recorder = NeedleRecorder(tmp_path / "open.rrd")
+    for k in range(300):                                   # 3 s at 100 Hz, far below the row buffer
+        recorder.log_scalars(k * 0.01, k * 0.05, {"tip_mm/truth": float(k)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                    # "no footer": the file is still open
+        rows = sum(chunk.num_rows for chunk in RrdReader(tmp_path / "open.rrd").stream()
+                   if chunk.entity_path == "/plots/tip_mm/truth")
+    recorder.close()
+    assert rows >= int((3.0 - FLUSH_PERIOD_S) / 0.01), rows
+    assert np.isfinite(rows)
+
+
+# ------------------------------------------------------------------------------ one line, exit 2
+
+def test_unreadable_and_non_utf8_scenario_files_are_named(tmp_path, capsys):
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes("name = 'caf\xe9'\n".encode("latin-1"))
+    code, _, err = cli(capsys, "run", str(latin), *QUICK, "--out", str(tmp_path / "o"))
+    one_line_error(code, err, f"scenario file {str(latin)!r} is not UTF-8 text")
+    folder = tmp_path / "folder.toml"
+    folder.mkdir()
+    one_line_error(*cli(capsys, "run", str(folder), "--out", str(tmp_path / "o"))[::2], "it is a directory")
+    if os.geteuid() != 0:
+        secret = tmp_path / "secret.toml"
+        secret.write_text("name = 'x'\n")
+        secret.chmod(0)
+        one_line_error(*cli(capsys, "run", str(secret), "--out", str(tmp_path / "o"))[::2], "cannot be read")
+
+
+@pytest.mark.parametrize("assignment, fragment", [
+    ("insertion.depth_mm=1" + "0" * 400, "insertion.depth_mm must be a finite number"),
+    ("insertion.depth_mm=" + "1" * 5000, "--set insertion.depth_mm: cannot parse value"),
+    ("steering.rotations_mm=" + "[" * 40 + "1" + "]" * 40, "--set steering.rotations_mm"),
+    ("sim.n_segments=1" + "0" * 30, "sim.n_segments must be within [4, 200]"),
+    ("tissue.tip_force_N=0.3\n[insertion]\ndepth_mm = 3", "--set tissue.tip_force_N: cannot parse value"),
+    ("tissue.tip_force_N=0.3\nextra = 1", "--set tissue.tip_force_N: cannot parse value"),
+    ("options.models=[3]", "unknown key 'options.models'; this experiment takes no [options] keys"),
+    ("steering.rotations_mm=[50, 50]", "steering.rotations_mm must be strictly increasing"),
+    ("insertion.step_mm=1e-4", "insertion.step_mm must be within [0.05, 10] mm"),
+    ("insertion.speed_mm_s=1e-3", "insertion.speed_mm_s must be within [0.5, 100] mm/s"),
+    ("sensors.ultrasound_pixel_mm=1e-6", "sensors.ultrasound_pixel_mm must be within [0.02, 1] mm"),
+    ("sim.timestep_s=1e-9", "sim.timestep_s must be within [0.001, 0.02] s"),
+])
+def test_bad_values_get_one_line_naming_the_key(assignment, fragment, tmp_path, capsys):
+    code, _, err = cli(capsys, "run", "ch6/scenario3", "--engine", "model", "--set", assignment,
+                       "--out", str(tmp_path / "o"))
+    one_line_error(code, err, fragment)
+    assert not (tmp_path / "o").exists()
+
+
+def test_rotation_depths_are_validated_the_same_on_both_engines():
+    with pytest.raises(ScenarioError, match="strictly increasing"):
+        needlesim.load_scenario("ch6/scenario3", {"steering.rotations_mm": [50.0, 50.0]})
+
+
+def test_deeply_nested_file(tmp_path, capsys):
+    deep = tmp_path / "deep.toml"
+    deep.write_text("[published]\nx = " + "[" * 5000 + "]" * 5000 + "\n")
+    code, _, err = cli(capsys, "run", str(deep), *QUICK, "--out", str(tmp_path / "o"))
+    one_line_error(code, err, "nest deeper than")
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ('base = 3\n[grid]\n"tissue.tip_force_N" = [0.2]\n', "base in sweep"),
+    ('base = "ch6/scenario1"\nset = 3\n[grid]\n"tissue.tip_force_N" = [0.2]\n', "set in sweep"),
+    ('base = "ch6/scenario1"\nbaseline = [1]\n[grid]\n"tissue.tip_force_N" = [0.2]\n', "baseline in sweep"),
+    ('base = "ch6/scenario1"\npublished = 3\n[grid]\n"tissue.tip_force_N" = [0.2]\n', "published in sweep"),
+    ('base = "ch6/scenario1"\n[published]\nx = 1\n[grid]\n"tissue.tip_force_N" = [0.2]\n', "published in sweep"),
+    ('base = "ch6/scenario1"\nmetric = 7\n[grid]\n"tissue.tip_force_N" = [0.2]\n', "metric in sweep"),
+    ('base = "ch6/scenario1"\n[grid]\n' + "".join(f'"a{i}" = [1, 2, 3, 4]\n' for i in range(8)), "at most 1000"),
+])
+def test_sweep_files_of_the_wrong_shape(text, fragment, tmp_path, capsys):
+    path = tmp_path / "sweep.toml"
+    path.write_text(text)
+    code, _, err = cli(capsys, "sweep", str(path), "--engine", "model", "--out", str(tmp_path / "o"))
+    one_line_error(code, err, fragment)
+
+
+def test_an_unknown_sweep_metric_fails_after_one_run(tmp_path, capsys, monkeypatch):
+    import needlesim.sweep as sweep
+
+    calls = []
+    original = sweep._run_one
+    monkeypatch.setattr(sweep, "_run_one", lambda job: calls.append(job) or original(job))
+    path = tmp_path / "sweep.toml"
+    path.write_text('base = "ch6/scenario1"\nmetric = "tip_finl_mm"\n[set]\n"insertion.depth_mm" = 20.0\n'
+                    '[grid]\n"tissue.tip_force_N" = [0.1, 0.2, 0.3]\n')
+    code, _, err = cli(capsys, "sweep", str(path), "--engine", "model", "--workers", "1",
+                       "--out", str(tmp_path / "o"))
+    one_line_error(code.__int__(), err.splitlines()[-1] + "\n", "metric 'tip_finl_mm' is not produced")
+    assert len(calls) == 1
+
+
+def test_env_reset_with_options_that_are_not_a_mapping():
+    from needlesim.envs.needle_steering import NeedleSteeringEnv
+
+    env = NeedleSteeringEnv(engine="model")
+    for options in ("randomize", [("randomize", True)], 3):
+        with pytest.raises(ValueError, match="options must be a mapping"):
+            env.reset(seed=0, options=options)
+
+
+def test_a_diverging_simulation_names_step_time_and_keys(tmp_path, capsys):
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *SIM_QUICK, "--set", "tissue.tip_force_N=100",
+                       "--set", "insertion.depth_mm=40", "--out", str(tmp_path / "o"))
+    one_line_error(code, err, "simulation diverged at step")
+    assert "(t = " in err and "most likely at fault: tissue.tip_force_N, sim.timestep_s" in err
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *SIM_QUICK, "--set", "needle.outer_diameter_mm=1e-6",
+                       "--set", "needle.inner_diameter_mm=0", "--out", str(tmp_path / "o"))
+    one_line_error(code, err, "needle.outer_diameter_mm")
+    assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------ warnings
+
+def test_a_model_outside_small_deflection_theory_warns(tmp_path, capsys):
+    code, _, err = cli(capsys, "run", "ch6/scenario3", "--engine", "model", "--set", "tissue.tip_force_N=100",
+                       "--out", str(tmp_path / "o"))
+    assert code == 0
+    assert err.startswith("needlesim: warning: outside small-deflection beam theory"), err
+    result = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert result["metrics"]["tip_final_mm"] > 1000                      # 2 m off a 200 mm needle
+    assert len(result["warnings"]) == 1 and "slope" in result["warnings"][0]
+    plain = needlesim.run("ch6/scenario3")
+    assert plain.warnings == []                                        # the thesis's own case is inside
+
+
+def test_mujoco_warnings_and_coarse_steps_are_recorded(tmp_path, capsys, monkeypatch):
+    from needlesim.testbed import Testbed
+
+    monkeypatch.setattr(Testbed, "warnings", lambda self: {"mjWARN_INERTIA": 2})
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *SIM_QUICK, "--set", "insertion.speed_mm_s=10",
+                       "--out", str(tmp_path / "o"))
+    assert code == 0, err
+    warnings = json.loads((tmp_path / "o" / "result.json").read_text())["warnings"]
+    assert any("mjWARN_INERTIA" in w and "2 times" in w for w in warnings), warnings
+    assert any("more than the tissue path resolution" in w for w in warnings), warnings
+    assert err.count("needlesim: warning: ") == len(warnings) == 2
+
+
+# ------------------------------------------------------------------------------ promises
+
+def test_executor_switch_is_the_same_on_sweep_report_and_evaluate():
+    from needlesim.cli import build_parser
+
+    parser = build_parser()
+    for argv in (["sweep", "ch6/sensitivity"], ["report"], ["evaluate", "none"]):
+        args = parser.parse_args([*argv, "--executor", "ray", "--workers", "2"])
+        assert args.executor == "ray" and args.workers == 2
+    assert parser.parse_args(["evaluate", "none", "--engine", "model"]).engine == "model"
+
+
+def test_env_rerun_keeps_every_episode_and_leaves_no_empty_temp_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    import numpy as np
+
+    from needlesim.envs.needle_steering import NeedleSteeringEnv
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    NeedleSteeringEnv(engine="model", render_mode="rerun").close()
+    assert list(tmp_path.iterdir()) == []                       # never recorded: nothing made
+    env = NeedleSteeringEnv(engine="model", render_mode="rerun", rerun_path=tmp_path / "ep.rrd")
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        for _ in range(3):
+            env.step(np.zeros(2, np.float32))
+    env.close()
+    assert env.unwrapped.rerun_paths == [tmp_path / "ep.rrd", tmp_path / "ep-2.rrd"]
+    assert all(path.stat().st_size > 0 for path in env.unwrapped.rerun_paths)
+
+
+def test_license_and_pinned_dependencies():
+    import tomllib
+    from importlib.metadata import version
+
+    from packaging.requirements import Requirement
+
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    assert project["license"] == "MIT" and project["license-files"] == ["LICENSE"]
+    assert (root / "LICENSE").read_text().startswith("MIT License")
+    for line in project["dependencies"]:
+        requirement = Requirement(line)
+        assert any(spec.operator == "<" for spec in requirement.specifier), f"{line} has no upper bound"
+        assert requirement.specifier.contains(version(requirement.name)), f"{line} excludes the tested version"
+
+
+def test_sim_readme_says_what_assets_holds():
+    root = Path(__file__).resolve().parents[1]
+    assets = [p for p in (root / "sim" / "assets").glob("*") if p.name != ".gitkeep"] \
+        if (root / "sim" / "assets").exists() else []
+    text = (root / "sim" / "README.md").read_text()
+    if not assets:
+        assert "meshes" not in text and "textures" not in text
+
+
+def test_readme_entity_paths_exist_in_recordings(tmp_path):
+    """Every ``world/...`` entity the README promises appears in some recording the CLI makes."""
+    import re
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    from needlesim.recording import run_recorded
+
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    promised = set(re.findall(r"`(world/[a-z_]+)(?:/<[a-z]+>|_<i>)?`", readme))
+    found = set()
+    for name in ("ch6/scenario3", "ch3/sec333-tissue1"):
+        scenario = needlesim.load_scenario(name, {"insertion.depth_mm": 30.0, "steering.rotations_mm": []})
+        path = tmp_path / f"{name.replace('/', '-')}.rrd"
+        run_recorded(scenario, "model", path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            found |= {chunk.entity_path.lstrip("/") for chunk in RrdReader(path).stream()}
+    missing = [p for p in promised if not any(e == p or e.startswith(p + "/") or e.startswith(p + "_")
+                                              for e in found)]
+    assert not missing, f"README promises {missing}, recordings hold {sorted(found)}"
