@@ -285,7 +285,12 @@ def _range_text(meta: dict) -> str:
 
 def _shown(value) -> str:
     """``repr`` of a value for a message, cut short (a 5000-digit integer stays one readable line)."""
-    text = repr(value) if not isinstance(value, int) or value.bit_length() < 200 else f"an integer of {value.bit_length()} bits"
+    if isinstance(value, int) and value.bit_length() >= 200:
+        return f"an integer of {value.bit_length()} bits"
+    try:
+        text = repr(value)
+    except ValueError:  # holds an integer longer than Python converts to text
+        return f"a {type(value).__name__} holding a huge integer"
     return text if len(text) <= 80 else f"{text[:60]}... ({len(text)} characters)"
 
 
@@ -322,7 +327,7 @@ def _build(cls, data: Any, prefix: str):
             suggestion = (f"; did you mean '{prefix}{hint[0]}'?" if hint else
                           f"; known keys: {', '.join(prefix + k for k in known)}" if known else
                           f"; this experiment takes no [{prefix.rstrip('.')}] keys")
-            raise ScenarioError(f"unknown key '{key}'{suggestion}")
+            raise ScenarioError(f"unknown key {_shown(key)}{suggestion}")
         if cls is Scenario and name == "options":
             continue  # built below, once the experiment (and so the options schema) is known
         values[name] = _convert(cls, fields[name], value, key)
@@ -346,21 +351,21 @@ def _convert(cls, f: dataclasses.Field, value, key: str):
         return _convert_item(kind, key, value, meta)
     if kind is bool:
         if not isinstance(value, bool):
-            raise ScenarioError(f"{key} must be true or false, got {value!r}")
+            raise ScenarioError(f"{key} must be true or false, got {_shown(value)}")
         return value
     if kind is str:
         if not isinstance(value, str):
-            raise ScenarioError(f"{key} must be a string, got {value!r}")
+            raise ScenarioError(f"{key} must be a string, got {_shown(value)}")
         if "choices" in meta and value not in meta["choices"]:
-            raise ScenarioError(f"{key} must be one of {', '.join(repr(c) for c in meta['choices'])}, got {value!r}")
+            raise ScenarioError(f"{key} must be one of {', '.join(repr(c) for c in meta['choices'])}, got {_shown(value)}")
         return value
     if kind is dict:
         if not isinstance(value, dict):
-            raise ScenarioError(f"{key} must be a table, got {value!r}")
+            raise ScenarioError(f"{key} must be a table, got {_shown(value)}")
         return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ScenarioError(f"{key} must be a list, got {value!r}")
+            raise ScenarioError(f"{key} must be a list, got {_shown(value)}")
         item_type = typing.get_args(kind)[0]
         if dataclasses.is_dataclass(item_type):
             return tuple(_build(item_type, item, f"{key}[{i}].") for i, item in enumerate(value))
@@ -372,9 +377,9 @@ def _convert_item(kind, key: str, value, meta: dict):
     number = _check_number(key, value, meta)
     if kind is int:
         if not number.is_integer():
-            raise ScenarioError(f"{key} must be an integer, got {value!r}")
+            raise ScenarioError(f"{key} must be an integer, got {_shown(value)}")
         if "choices" in meta and int(number) not in meta["choices"]:
-            raise ScenarioError(f"{key} must be one of {', '.join(map(str, meta['choices']))}, got {value!r}")
+            raise ScenarioError(f"{key} must be one of {', '.join(map(str, meta['choices']))}, got {_shown(value)}")
         return int(number)
     return number
 
@@ -498,7 +503,7 @@ def parse_overrides(assignments: list[str]) -> dict[str, Any]:
     for item in assignments:
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
-            raise ScenarioError(f"--set expects key=value, got {item!r}")
+            raise ScenarioError(f"--set expects key=value, got {_shown(item)}")
         overrides[key.strip()] = _parse_override_value(key.strip(), text.strip())
     return overrides
 
