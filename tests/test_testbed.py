@@ -36,12 +36,12 @@ GATE_DEPTHS_MM = np.arange(10.0, 141.0, 10.0)
 GATE_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
 
 
-def fe_insertion_tip(depths_m, *, K, tip_force, element=1e-3):
+def fe_insertion_tip(depths_m, *, K, tip_force):
     """Tip deflection [m] per depth of the finite-element reference (tests/fe_beam.py: Hermite
     beam clamped at the template, consistent spring bed over z > c, linear theory) for the gate's
     insertion: pre-inserted 5 mm, no guide, the gate's physics."""
     return fe_insertion(depths_m, 0.0, tip_force, EI_Nm2=EI, layers=[(0.0, K)], tissue_z_m=C_M,
-                        pre_insertion_m=PRE_M, element_m=element,
+                        pre_insertion_m=PRE_M,
                         path_rule=GATE_PHYSICS["tissue.path_rule"],
                         bevel_length_m=GATE_PHYSICS["needle.bevel_length_mm"] * 1e-3)
 

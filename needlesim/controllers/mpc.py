@@ -1,6 +1,8 @@
 """Beyond the thesis: a model-predictive controller choosing guide force and rotations together.
 
-Model: the Chapter 6 energy model with the nominal scenario's tissue, held as one
+Model: the Chapter 6 energy model with the nominal scenario's tissue and the thesis's tissue
+physics (``tip_position``, full bevel force from entry; conventions: the engine may run other
+physics, which the model then mismatches), held as one
 :class:`needlesim.models.energy.InsertionResponse` over the env's step depths (built once per
 geometry). The tip and the final shape are affine in the loads, so a few batched replays give the
 whole prediction at every step:

@@ -1,6 +1,7 @@
 """Chapter 7 baseline: a planned lateral-force pulse tracked with the inverse model.
 
-At reset the pulse (7.1) is planned on the nominal scenario's energy model with
+At reset the pulse (7.1) is planned on the nominal scenario's energy model (the thesis's tissue
+physics, ``tip_position`` and the full bevel force from entry, whatever the engine runs) with
 :func:`needlesim.models.planning.plan_trajectory` over the env's own step depths (plans are cached
 per geometry). Each step then follows Section 7.1.2 as :func:`needlesim.models.planning.track_plan`
 does: the controller's model is set to the measured tip path (the ultrasound frames at their

@@ -14,7 +14,8 @@ Model engine
 ------------
 
 :class:`ModelBackend` (``engine="model"``, about 15x faster than the sim) runs the quasi-static Chapter 6
-energy model :class:`needlesim.models.energy.InsertionModel` of the template bench. A control period
+energy model :class:`needlesim.models.energy.InsertionModel` of the template bench, with the
+scenario's tissue physics (``tissue.path_rule``, ``needle.bevel_length_mm``; conventions). A control period
 ``T`` advances the depth by ``v T`` (``v`` the scenario's speed; the last step ends exactly at the
 final depth), in model steps of at most the scenario's ``insertion.step_mm``. The guide force
 controller is ideal (the applied force is the command for the whole period). A rotation request
@@ -27,7 +28,7 @@ it was requested and the applied sign at a model step is
 Sensors on the model engine (modelled here, not published in the thesis; ``SensorNoise`` fields):
 
 * Ultrasound tip: frames at ``k / f_us`` s (``f_us`` = 20 Hz) from the start of the insertion; a
-  frame measures the true tip deflection at the frame's depth (the tip path is piecewise linear
+  frame measures the true tip deflection at the frame's depth (the tip trajectory is piecewise linear
   between model steps) plus Gaussian noise of 0.03 mm (the tracker's accuracy, Section 2.3.2),
   rounded to the 0.064 mm pixel; the newest frame is held between frames, its age is reported.
   This stands in for the image-and-tracker chain of :mod:`needlesim.ultrasound`, which the sim
@@ -100,6 +101,7 @@ import numpy as np
 from needlesim import validation
 from needlesim.conventions import MM
 from needlesim.envs.randomization import EpisodeParams
+from needlesim.experiments.common import scenario_physics
 from needlesim.models.energy import InsertionModel, insertion_depths
 from needlesim.models.profiles import bevel_sign
 from needlesim.scenario import Layer, Scenario
@@ -170,12 +172,13 @@ class Truth(NamedTuple):
 
 class ModelBackend:
     """The energy-model engine (module docstring). ``scenario``: template-bench scenario;
-    ``control_period_s``: T; ``noise``: :class:`SensorNoise`; ``n_modes``: Rayleigh-Ritz modes."""
+    ``control_period_s``: T; ``noise``: :class:`SensorNoise`; ``n_modes``: Rayleigh-Ritz modes (None:
+    the energy model's default for the scenario's path rule)."""
 
     engine = "model"
 
     def __init__(self, scenario: Scenario, control_period_s: float, noise: SensorNoise,
-                 n_modes: int = 8):
+                 n_modes: int | None = None):
         if scenario.setup.kind != "template":
             raise ValueError(f"scenario must be a template-bench scenario (setup.kind = 'template'), "
                              f"got {scenario.setup.kind!r}")
@@ -187,6 +190,7 @@ class ModelBackend:
         self.EI_Nm2 = scenario.needle.EI_Nm2
         self.noise = noise
         self.n_modes = n_modes
+        self.physics = scenario_physics(scenario)
         self.step_depths_mm = insertion_depths(ins.depth_mm, self.speed_mm_s * self.period_s,
                                                ins.pre_insertion_mm)
         self.substeps = max(1, math.ceil(self.speed_mm_s * self.period_s / ins.step_mm - 1e-9))
@@ -197,7 +201,7 @@ class ModelBackend:
         """Start an insertion with ``params`` (pre-inserted straight); ``seed`` seeds the noise."""
         self.params = params
         self._model = InsertionModel(params.template_to_tissue_mm, params.guide_mm, params.layers,
-                                     self.EI_Nm2, self.n_modes)
+                                     self.EI_Nm2, self.n_modes, **self.physics)
         self._model.reset(self.pre_insertion_mm)
         scale = params.noise_scale
         averaged = 1.0 / math.sqrt(max(1.0, self.noise.force_sample_rate_hz * self.period_s))
@@ -270,7 +274,7 @@ class ModelBackend:
             return
         self._frame = frame
         depth = min(self.pre_insertion_mm + self.speed_mm_s * frame / rate, self._model.depth_mm)
-        path = self._model.tip_path
+        path = self._model.tip_trajectory
         tip = float(np.interp(depth, path.depth_mm, path.tip_mm))
         if self._tip_std > 0:
             tip += self._tip_std * float(self._tip_rng.standard_normal())

@@ -17,11 +17,23 @@ def layers_of(scenario: Scenario) -> list[tuple[float, float]]:
     return [(layer.start_mm, layer.stiffness_kPa) for layer in scenario.tissue.layers]
 
 
-def energy_model(scenario: Scenario, stiffness_scale: float = 1.0) -> InsertionModel:
-    """The Chapter 6 model of the scenario's template bench (optionally with scaled stiffness)."""
+def scenario_physics(scenario: Scenario) -> dict:
+    """The scenario's tissue physics (conventions, "Tissue physics") as energy-model keyword
+    arguments, ``{"path_rule": tissue.path_rule, "bevel_length_mm": needle.bevel_length_mm}``: what
+    the model engine simulates where it stands in for the bench."""
+    return {"path_rule": scenario.tissue.path_rule, "bevel_length_mm": scenario.needle.bevel_length_mm}
+
+
+def energy_model(scenario: Scenario, stiffness_scale: float = 1.0, *, bench: bool = False) -> InsertionModel:
+    """The Chapter 6 model of the scenario's template bench (optionally with scaled stiffness).
+
+    ``bench=True``: the model engine's bench, with the scenario's tissue physics
+    (:func:`scenario_physics`). Otherwise the thesis's model as controllers, estimators and the
+    lockstep models use it: ``tip_position`` and the full bevel force from entry (conventions).
+    """
     layers = [(start, k * stiffness_scale) for start, k in layers_of(scenario)]
     return InsertionModel(scenario.setup.template_to_tissue_mm, scenario.setup.guide_mm, layers,
-                          EI_Nm2=scenario.needle.EI_Nm2)
+                          EI_Nm2=scenario.needle.EI_Nm2, **(scenario_physics(scenario) if bench else {}))
 
 
 def step_depths(scenario: Scenario) -> np.ndarray:

@@ -1,6 +1,7 @@
 """``experiment = "control"`` (thesis Section 6.4): bang-bang rotation and PI lateral force in the loop.
 
-Model engine: :func:`needlesim.models.control.simulate_control` on the scenario's energy model; the
+Model engine: :func:`needlesim.models.control.simulate_control` on the scenario's energy model
+(the plant, with the scenario's tissue physics; conventions); the
 bevel sign ramps over ``steering.rotation_ramp_mm`` after each rotation (Section 6.2.1: "within
 3 seconds", 15 mm at 5 mm/s).
 """
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlesim.experiments.common import layers_of, values_at
+from needlesim.experiments.common import layers_of, scenario_physics, values_at
 from needlesim.models.control import simulate_control
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario
@@ -23,7 +24,7 @@ def run_control(scenario: Scenario) -> RunResult:
         pre_insertion_mm=ins.pre_insertion_mm, rotation_ramp_s=scenario.steering.rotation_ramp_mm / ins.speed_mm_s,
         use_rotation=options.use_rotation, use_lateral=options.use_lateral, threshold_mm=options.threshold_mm,
         kp_N_per_mm=options.kp_N_per_mm, ki_N_per_mm_s=options.ki_N_per_mm_s, saturation_N=options.saturation_N,
-        EI_Nm2=scenario.needle.EI_Nm2,
+        EI_Nm2=scenario.needle.EI_Nm2, **scenario_physics(scenario),
     )
     metrics = shape_metrics(result.shape_z_mm, result.shape_u_mm, entry_mm=setup.template_to_tissue_mm)
     metrics.update({

@@ -1,6 +1,7 @@
 """``experiment = "estimation"`` (thesis Chapter 3): force/torque estimators on the base sensor.
 
-Model engine: the base-clamped bench (:meth:`InsertionModel.base_clamped`) is the ground truth;
+Model engine: the base-clamped bench (:meth:`InsertionModel.base_clamped`, with the scenario's
+tissue physics, conventions) is the ground truth;
 after every step its base resultants are turned into what the sensor reports (moment about the
 sensor centre, ``M_R = M_b + F_b c``), the clamp-offset correction is applied
 (:func:`~needlesim.models.quasistatic.clamp_moment`) and each chosen estimator (Models 1-5)
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlesim.experiments.common import layers_of, step_depths, steering_inputs, values_at
+from needlesim.experiments.common import layers_of, scenario_physics, step_depths, steering_inputs, values_at
 from needlesim.models.energy import InsertionModel
 from needlesim.models.quasistatic import clamp_moment, estimate_tip
 from needlesim.results import RunResult, shape_metrics
@@ -25,7 +26,7 @@ def base_clamped_insertion(scenario: Scenario, depth_mm: np.ndarray, bevel: np.n
     if scenario.steering.lateral:
         raise ScenarioError("steering.lateral must be empty on the base-clamped bench (it has no guide)")
     model = InsertionModel.base_clamped(scenario.setup.free_length_mm, layers_of(scenario),
-                                        EI_Nm2=scenario.needle.EI_Nm2)
+                                        EI_Nm2=scenario.needle.EI_Nm2, **scenario_physics(scenario))
     model.reset(scenario.insertion.pre_insertion_mm)
     offset_m = scenario.setup.sensor_offset_mm * 1e-3
     tips, force, sensor_moment = [], [], []

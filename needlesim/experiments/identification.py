@@ -4,13 +4,16 @@ Identification (Section 8.2): the needle is inserted straight to ``d_K``; the ac
 lateral displacement perpendicular to the bevel plane (so the shape before it is zero, u_0 = 0); the
 needle shape inside tissue is sampled every ``scan_spacing_mm`` (the ultrasound scan), and K follows
 from the energy balance (:func:`needlesim.models.identification.identify_stiffness`). On the model
-engine the displaced shape comes from the Chapter 6 energy model of the scenario's tissue, with the
-guide force that produces the requested displacement (the model is linear in the force).
+engine the displaced shape comes from the Chapter 6 energy model of the scenario's tissue and tissue
+physics (conventions), with the guide force that produces the requested displacement (the model is
+linear in the force).
 
 Prediction (Section 8.3): K identified at ``d_K``; the tip force identified (eq. 6.16-6.18) on the
 tip trajectory from ``d_K`` to ``d_s``; the energy model with both predicts the tip beyond ``d_s``,
 starting from the trajectory measured up to ``d_s``. The "measured" trajectory is the ground truth
-insertion with the scenario's true K and F_t.
+insertion with the scenario's true K and F_t and its tissue physics; the identification and the
+predictor are the thesis's models (``tip_position``, full bevel force from entry), so with the
+default physics their errors include the model's.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ _LAST_STEP_MM = 0.05
 
 def displaced_shape(scenario: Scenario, depth_mm: float, displacement_mm: float):
     """Guide force [N] and needle (z, u) [mm] when the guide holds ``displacement_mm`` at ``depth_mm``."""
-    unit = energy_model(scenario)
+    unit = energy_model(scenario, bench=True)
     unit.reset(depth_mm - _LAST_STEP_MM)
     probe = unit.copy()
     probe.step(depth_mm, 1.0, 0.0)
@@ -88,7 +91,7 @@ def run_prediction(scenario: Scenario) -> RunResult:
         )
     stiffness, _, _ = _identify(scenario, d_k)
     # ground truth ("measured") unsteered insertion
-    truth = energy_model(scenario)
+    truth = energy_model(scenario, bench=True)
     truth.reset(scenario.insertion.pre_insertion_mm)
     depth = step_depths(scenario)
     tips = np.array([truth.step(d, 0.0, scenario.tissue.tip_force_N) for d in depth])

@@ -2,8 +2,10 @@
 
 Planning (Section 7.1.1): :func:`needlesim.models.planning.plan_trajectory` minimises eq. 7.2 over
 the pulse force F_lc and start depth d_l1 with the scenario's model. Tracking (Section 7.1.2): on the
-model engine the plant is the same energy model (no mismatch, no noise), steered step by step with
-the inverse model and the three safety criteria; the sim engine (later) replaces the plant.
+model engine the plant is the energy model with the scenario's tissue physics (no noise; with the
+default ``tip_heading`` physics it differs from the planner's thesis model, conventions), steered
+step by step with the inverse model and the three safety criteria; the sim engine replaces the
+plant.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ def plan_for(scenario: Scenario):
 def run_planned_steering(scenario: Scenario) -> RunResult:
     options, setup, ins = scenario.options, scenario.setup, scenario.insertion
     plan = plan_for(scenario)
-    plant = energy_model(scenario)
+    plant = energy_model(scenario, bench=True)
     plant.reset(ins.pre_insertion_mm)
     tracked = track_plan(plan, plant, scenario.tissue.tip_force_N, max_force_N=options.max_force_N,
                          max_force_change_N=options.max_force_step_N,

@@ -1,7 +1,9 @@
 """Closed-loop tip deflection control with the Chapter 6 energy model (thesis Section 6.4).
 
 The plant is the quasi-static insertion of :class:`needlesim.models.energy.InsertionModel` (eq. 6.1
-to 6.15); signs, axes and units follow :mod:`needlesim.conventions`. Two ad-hoc controllers act on
+to 6.15), by default with the thesis's tissue physics (``tip_position``, full bevel force from
+entry; the experiment runner passes the scenario's); the controllers use no model. Signs, axes and
+units follow :mod:`needlesim.conventions`. Two ad-hoc controllers act on
 the measured tip deflection ``u_t`` (reference 0), Figure 6.5:
 
 * :class:`BangBangRotation`: a 180-degree axial rotation (bevel sign ``s -> -s``) is commanded
@@ -47,7 +49,7 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.conventions import EI_18G_NM2
-from needlesim.models.energy import DEFAULT_N_MODES, InsertionModel, insertion_depths
+from needlesim.models.energy import InsertionModel, insertion_depths
 from needlesim.models.profiles import bevel_sign
 
 THRESHOLD_MM = 1.0
@@ -153,11 +155,12 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
                      kp_N_per_mm: float = DEFAULT_KP_N_PER_MM,
                      ki_N_per_mm_s: float = DEFAULT_KI_N_PER_MM_S,
                      saturation_N: float = SATURATION_N, EI_Nm2: float = EI_18G_NM2,
-                     n_modes: int = DEFAULT_N_MODES) -> ControlResult:
+                     n_modes: int | None = None, path_rule: str = "tip_position",
+                     bevel_length_mm: float = 0.0) -> ControlResult:
     """Simulate the Section 6.4 closed-loop insertion (loop described in the module docstring).
 
-    ``tissue_mm``, ``guide_mm``, ``layers``, ``EI_Nm2``, ``n_modes``: as
-    :class:`~needlesim.models.energy.InsertionModel`. ``tip_force_N``: the tip force magnitude
+    ``tissue_mm``, ``guide_mm``, ``layers``, ``EI_Nm2``, ``n_modes``, ``path_rule``,
+    ``bevel_length_mm``: the plant, as :class:`~needlesim.models.energy.InsertionModel`. ``tip_force_N``: the tip force magnitude
     ``F_t >= 0`` [N] (signed by the bevel). ``depth_mm``: final depth [mm]; ``step_mm``: depth step
     [mm]; ``speed_mm_s``: insertion speed [mm/s]; ``pre_insertion_mm``: straight pre-insertion [mm];
     ``rotation_ramp_s``: duration [s] of the gradual bevel sign change after a rotation.
@@ -173,7 +176,8 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
     depths = insertion_depths(depth_mm, step_mm, pre_insertion_mm)
     rotation = BangBangRotation(threshold_mm)
     lateral = PILateralForce(kp_N_per_mm, ki_N_per_mm_s, saturation_N)
-    model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes)
+    model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
+                           bevel_length_mm=bevel_length_mm)
     model.reset(pre_insertion_mm)
 
     tips = np.empty_like(depths)

@@ -4,27 +4,43 @@ Setup (template setup of :mod:`needlesim.conventions`): the needle is clamped at
 (``z = 0``); the actuated guide pushes it with the lateral point force ``F_l`` at ``z = c2``; the
 tissue surface is at ``z = c``; at insertion depth ``d`` the modelled beam has length ``l = c + d``.
 The tissue is a bed of linear springs of stiffness ``K`` [Pa] (one value per layer, each layer
-starting at a depth below the surface) that ties the inserted needle to the tip path ``u_t(z)``, the
-path the tip has cut, recorded in fixed tissue coordinates. The bevel's cutting force ``F_t``
-(signed: ``bevel_sign * |F_t|``) acts at the tip.
+starting at a depth below the surface) that ties the inserted needle to the cut path ``u_t(s)``,
+recorded in fixed tissue coordinates (depth ``s`` below the surface). The bevel's cutting force
+(signed: ``bevel_sign * |F_t|``) acts at the tip with the magnitude ``F_t(d) = F_t min(1, d / b)``
+(``b = bevel_length_mm``; 0, the default and the thesis's assumption, gives the full force from
+entry). The tissue physics, both cut-path rules included, is that of :mod:`needlesim.conventions`
+("Tissue physics"):
+
+* ``path_rule="tip_position"`` (this module's default, thesis Chapter 6, eq. 6.3): ``u_t`` is the
+  tip's path, the newest springs are tied to the line from the previous tip to the new tip;
+* ``path_rule="tip_heading"`` (the scenarios' default): the tissue is cut along the tip's heading,
+  the newest springs are tied to ``u_t(s_prev) + (s - s_prev) theta``, ``theta = u'(l)`` the tip
+  slope of the configuration being solved, and the new path point is
+  ``u_t(d) = u_t(s_prev) + (d - s_prev) theta``; the tip may sit off the path.
+
+The engines pass the scenario's ``tissue.path_rule`` and ``needle.bevel_length_mm`` where the
+model stands in for the bench; controllers, estimators and the lockstep models keep the thesis's
+``tip_position`` with the full bevel force (the defaults here).
 
 Potential, eq. (6.1) to (6.7), for any number of layers::
 
-    Pi(u) = EI/2 int_0^l u''^2 dz + sum_layers K/2 int_layer (u - u_t)^2 dz - F_l u(c2) - F_t u(l)
+    Pi(u) = EI/2 int_0^l u''^2 dz + sum_layers K/2 int_layer (u - u_t)^2 dz - F_l u(c2) - F_t(d) u(l)
 
 Rayleigh-Ritz, eq. (6.8) to (6.15): ``u(z) = sum_i g_i q_i(z)`` with the clamped-free beam modes
 (6.9) on ``[0, l]`` normalised to ``q_i(l) = 1``. Setting ``dPi/dg = 0`` gives (6.14)::
 
-    Phi g = F_l q(c2) + F_t 1 + Omega,
+    Phi g = F_l q(c2) + F_t(d) 1 + Omega,
     Phi_ij = EI int q_i'' q_j'' + sum K int q_i q_j,   Omega_j = sum K int u_t q_j.
 
 Tip force identification, (6.16) to (6.18), and the inverse model, (7.3) to (7.5), border (6.14)
 with the measured or desired tip deflection ``1^T g = u_tip`` and make one load unknown::
 
-    [ Phi  -b ] [ g      ]   [ rhs   ]        b = 1 (unknown F_t), rhs = F_l q(c2) + Omega
-    [ 1^T   0 ] [ F_load ] = [ u_tip ],       b = q(c2) (unknown F_l), rhs = F_t 1 + Omega
+    [ Phi  -b ] [ g      ]   [ rhs   ]        b = f 1 (unknown F_t), rhs = F_l q(c2) + Omega
+    [ 1^T   0 ] [ F_load ] = [ u_tip ],       b = q(c2) (unknown F_l), rhs = F_t f 1 + Omega
 
-One routine, :func:`bordered_solve`, serves both.
+(``f = min(1, d / b)``: the identified ``F_t`` is the full force). One routine,
+:func:`bordered_solve`, serves both; ``Phi`` and ``Omega`` there carry the newest segment of the
+rule in use (below), so identification and the inverse model are consistent with :meth:`step`.
 
 Implementation notes and deviations from the printed thesis:
 
@@ -41,34 +57,47 @@ Implementation notes and deviations from the printed thesis:
 * Thesis (6.13) writes ``gamma_j`` for the guide term, a name (6.10) already uses; it is
   ``F_l q_j(c2)`` as in (7.3).
 * Quasi-static insertion (not spelled out in the thesis): the depth advances in steps; each step
-  solves (6.14) at the new depth and appends the new tip deflection to the tip path, which is
-  piecewise linear between the recorded tips. The path starts at the tissue surface with ``u_t = 0``
-  and may first be pre-inserted straight (``u_t = 0``, no load).
-* Newest segment: the springs between the previous tip and the new tip are tied to the straight
-  line from the previous tip to the new, still unknown, tip ``u(l) = 1^T g``. This keeps the
-  system linear: the unknown part of ``Omega`` moves to the left, ``(Phi - w 1^T) g = ...`` with
-  ``w_j = int K t(z) q_j`` over that segment (``t`` the linear ramp from 0 to 1 along it). The
-  spring force acts on the needle only (the path is the tissue's anchor, it is not varied with
-  ``g``), so the matrix is not symmetric. The springs at the tip are thus unstretched, as for
-  tissue just cut. The stepping is first order in the step: halving 1 mm steps moves the final
-  tip of an unsteered 140 mm insertion by 0.007 mm; each jump of a load (guide force switched on
-  or off, an instant rotation) adds an O(step) error because the path ramps over the step in
-  which the tip jumps (Table 6.1 scenario 3: 0.1 mm, halving with the step; tests/test_energy.py).
+  solves (6.14) at the new depth and appends a new point to the cut path, which is piecewise
+  linear between its points. The path starts at the tissue surface with ``u_t = 0`` and may first
+  be pre-inserted straight (``u_t = 0``, no load).
+* Newest segment: the springs between the previous path point ``u_prev`` (at ``s_prev``) and the
+  new depth are tied to ``(1 - t) u_prev + t u_new`` (``t`` the linear ramp from 0 to 1 along the
+  segment), where the new point is linear in the mode weights, ``u_new = alpha u_prev + e^T g``:
+  ``tip_position``: ``alpha = 0``, ``e = 1`` (the tip, ``u(l) = 1^T g``); ``tip_heading``:
+  ``alpha = 1``, ``e = (d - s_prev) q'(1) / l`` (``u'(l) = sum g_i q_i'(1) / l``). The system
+  stays linear and implicit: the unknown part of ``Omega`` moves to the left,
+  ``(Phi - w e^T) g = F_l q(c2) + F_t(d) 1 + Omega_known + alpha u_prev w`` with
+  ``w_j = int K t q_j`` over the segment. The spring force acts on the needle only (the path is
+  the tissue's anchor, it is not varied with ``g``), so the matrix is not symmetric. Under
+  ``tip_position`` the springs at the tip are unstretched; under ``tip_heading`` they hold the tip
+  where it leaves the line of its heading. The stepping is first order in the step: halving 1 mm
+  steps moves the final tip of an unsteered 140 mm insertion by 0.007 mm (``tip_position``) or
+  0.03 mm (``tip_heading``); each jump of a load (guide force switched on or off, an instant
+  rotation) adds an O(step) error because the path ramps over the step in which the tip jumps
+  (Table 6.1 scenario 3: 0.1 mm, halving with the step; tests/test_energy.py). On the
+  base-clamped bench ``tip_position`` does not converge in the step (conventions; 1 -> 0.5 mm
+  steps change a 120 mm insertion from the surface by 50 %), ``tip_heading`` does (0.6 %).
 * Integrals: Gauss-Legendre (2 points, exact for cubics) on every piece of the path cut by the
   layer boundaries, where the integrand is smooth; a piece is further split so that none is longer
   than ``l / b_n`` at the depth where it enters the model (1 mm steps in the thesis geometries,
   with the default modes, are not split).
-* Checks (tests/test_energy.py): against an independent finite-element beam the Table 6.1
-  scenario 1, 3 and 5 trajectories agree within 0.015 mm (8 modes); the Section 6.5 sensitivity
+* Checks (tests/test_energy.py): against the independent finite-element beam of tests/fe_beam.py
+  the Table 6.1 scenario 1, 3, 5 and 6 trajectories agree within 0.015 mm under ``tip_position``
+  (8 modes) and 0.038 mm under ``tip_heading`` (10 modes, the tip slope converging more slowly in
+  the modes: :data:`DEFAULT_N_MODES_HEADING`), base-clamped insertions within 0.008 and 0.034 mm
+  (20 and 24 modes); the Section 6.5 sensitivity
   study is reproduced with c2 = c - c1 = 27 mm: F_l = -3.5 N from 10 mm reduces the final tip by
   90.6 % (thesis ~90 %), -1.5 N from 10 mm by 38.8 % (~40 %), and from 60 mm by -1.4 to -3.2 %
   (thesis: almost no reduction; here the tip even moves slightly further out).
 * Speed: a whole insertion's systems are assembled in one vectorised pass
-  (:class:`InsertionResponse`). The tip is affine in the loads and in the earlier path, so with
-  ``r_k = Phi_k^{-T} 1`` the tip at step ``k`` is
-  ``u_k = (r_k . q(c2) F_l + r_k . 1 F_t + sum_{m<k} h_km u_m) / (1 - h_kk)`` with
-  ``h_km = r_k^T W_k[:, m]`` (``W_k`` the path-to-Omega map): the coefficients do not depend on
-  the loads, and replaying an insertion with new loads is a scalar recurrence.
+  (:class:`InsertionResponse`). The new path point is affine in the loads and in the earlier
+  path, so with ``p_k = Phi_k^{-T} e_k`` the path point at step ``k`` is
+  ``u_k = (p_k . q(c2) F_l + p_k . 1 f_k F_t + alpha u_{k-1} + sum_{m<k} h_km u_m) / (1 - h_kk)``
+  with ``h_km = p_k^T W_k[:, m]`` (``W_k`` the path-to-Omega map, ``f_k`` the bevel ramp): the
+  coefficients do not depend on the loads, and replaying an insertion with new loads is a scalar
+  recurrence. Under ``tip_position`` the tip is ``u_k``; under ``tip_heading`` it is a second
+  affine function of the loads and the path up to ``u_k``, with ``r_k = Phi_k^{-T} 1`` in place of
+  ``p_k`` (one more right-hand side per step and one more dot product per step in the replay).
 
 Units: SI inside; the public API speaks mm, N, kPa and N m^2 (see :mod:`needlesim.conventions`).
 """

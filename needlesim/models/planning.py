@@ -1,7 +1,9 @@
 """Model-based needle steering with lateral actuation only (thesis Chapter 7).
 
 Two phases, both built on the Chapter 6 energy model :mod:`needlesim.models.energy` (conventions:
-:mod:`needlesim.conventions`; ``z`` from the template, tissue surface at ``z = c``).
+:mod:`needlesim.conventions`; ``z`` from the template, tissue surface at ``z = c``) with the thesis's
+tissue physics (``tip_position``, full bevel force from entry): it is the controller's internal
+model; a plant given to :func:`track_plan` may follow other physics.
 
 1. Trajectory planning (Section 7.1.1). The guide force profile is restricted to one pulse, eq. (7.1)::
 
