@@ -607,10 +607,11 @@ def _replayed_frames(scenario, series, values, estimators, time, surface, final_
     tips do not reproduce ``series["tip_mm"]``.
 
     The replay re-runs the ground-truth insertion (the Chapter 6 energy model of the template bench,
-    or its base-clamped variant) from the pre-insertion with the series' loads: guide force
+    or its base-clamped variant, with the scenario's tissue physics) from the pre-insertion with the
+    series' loads: guide force
     ``lateral_force_N`` and tip force ``bevel_sign * tissue.tip_force_N``.
     """
-    from needlesim.experiments.common import energy_model, layers_of
+    from needlesim.experiments.common import energy_model, layers_of, scenario_physics
     from needlesim.models.energy import InsertionModel
     from needlesim.models.quasistatic import estimate_shape
 
@@ -618,8 +619,9 @@ def _replayed_frames(scenario, series, values, estimators, time, surface, final_
     if depth.size < 2:
         return None
     base_clamped = scenario.setup.kind == "base_clamped"
-    model = (InsertionModel.base_clamped(scenario.setup.free_length_mm, layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2)
-             if base_clamped else energy_model(scenario))
+    model = (InsertionModel.base_clamped(scenario.setup.free_length_mm, layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
+                                         **scenario_physics(scenario))
+             if base_clamped else energy_model(scenario, bench=True))
     model.reset(scenario.insertion.pre_insertion_mm)
     tip_force = series["bevel_sign"] * scenario.tissue.tip_force_N
     tolerance = 1e-6 * max(1.0, float(np.max(np.abs(truth))))
