@@ -389,3 +389,28 @@ def test_readme_entity_paths_exist_in_recordings(tmp_path):
     missing = [p for p in promised if not any(e == p or e.startswith(p + "/") or e.startswith(p + "_")
                                               for e in found)]
     assert not missing, f"README promises {missing}, recordings hold {sorted(found)}"
+
+
+def test_sim_envs_made_and_closed_do_not_accumulate_memory():
+    import gc
+
+    import numpy as np
+
+    from needlesim.envs.needle_steering import NeedleSteeringEnv
+
+    def resident_mb():
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    def one_env():
+        env = NeedleSteeringEnv(scenario="ch6/control4", testbed_options={"n_segments": 20})
+        env.reset(seed=0)
+        env.step(np.zeros(2, np.float32))
+        env.close()
+
+    one_env()
+    gc.collect()
+    start = resident_mb()
+    for _ in range(15):
+        one_env()
+    gc.collect()
+    assert (resident_mb() - start) / 15 < 0.5       # was 1.4 to 5 MB per env (freed heap kept resident)

@@ -197,6 +197,9 @@ class ModelBackend:
         self._model = None
 
     # ------------------------------------------------------------------------ episode
+    def close(self) -> None:
+        """Nothing to free: the model's state is plain numpy arrays."""
+
     def reset(self, params: EpisodeParams, seed: int) -> None:
         """Start an insertion with ``params`` (pre-inserted straight); ``seed`` seeds the noise."""
         self.params = params
@@ -324,6 +327,19 @@ def episode_scenario(scenario: Scenario, params: EpisodeParams, sensor_noise: bo
     return dataclasses.replace(scenario, tissue=tissue, setup=setup, sensors=sensors)
 
 
+def _trim_heap() -> None:
+    """``malloc_trim(0)`` where the C library has it (glibc): MuJoCo's model and data are freed
+    into the C heap, which otherwise keeps them resident (about 3 MB per env made and closed)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError, TypeError):
+        pass  # not glibc: nothing to do
+
+
 class SimBackend:
     """The MuJoCo testbed engine (module docstring). ``scenario``: template-bench scenario;
     ``control_period_s``: T, a whole number of ``timestep_s``; ``sensor_noise``: bool;
@@ -384,6 +400,15 @@ class SimBackend:
         self._finished = False
         self._started = True
         self._read()
+
+    def close(self) -> None:
+        """Free the testbed now (not at the next garbage collection: its frame hook refers back to
+        this backend) and hand the freed heap back to the operating system (:func:`_trim_heap`)."""
+        if self.testbed is not None:
+            self.testbed.on_frame = None
+            self.testbed = None
+            self._built_for = None
+            _trim_heap()
 
     def _on_frame(self, frame) -> None:
         if frame.detected_xy_mm is not None:

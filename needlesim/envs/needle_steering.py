@@ -259,6 +259,7 @@ class NeedleSteeringEnv(gym.Env):
         if self._recorder is not None:
             self._recorder.close()
             self._recorder = None
+        self._backend.close()
 
     # ------------------------------------------------------------------------------- helpers
     def _decode(self, action) -> tuple[float, bool, bool]:
