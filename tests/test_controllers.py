@@ -17,11 +17,17 @@ import pytest
 import needlesim.envs  # noqa: F401
 from needlesim import load_scenario
 from needlesim.controllers import BangBangPI, ModelPredictive, make_controller
+from needlesim.envs.needle_steering import DEFAULT_SCENARIO
 from needlesim.evaluate import METRICS, evaluate, run_episode
 from needlesim.experiments.common import layers_of
 from needlesim.models.control import SCENARIOS, simulate_control
 
 GROUND_TRUTH_KEYS = ("tissue", "tip_mm", "bevel_sign", "lateral_force_N")
+THESIS_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
+"""The thesis's tissue physics (conventions), which the controllers' internal models assume: the
+tests of published Section 6.4 / 7.2 figures and of the MPC bound (measured with a matched model)
+run the model engine with it. With the default tip_heading physics the planned pulse removes 36 %
+of the deflection and the MPC ends up to 3.4 mm off the line (seeds 0 to 3): model mismatch."""
 
 
 def episode(env, controller, seed=0, info_filter=None):
@@ -42,9 +48,9 @@ def episode(env, controller, seed=0, info_filter=None):
     ("needlesim/NeedleSteering-v0", "ch6/control4", 4, 3),
 ])
 def test_bang_bang_pi_reproduces_section_6_4(env_id, scenario, table_row, thesis_rotations):
-    env = gymnasium.make(env_id, engine="model", scenario=scenario, sensor_noise=False).unwrapped
+    s = load_scenario(scenario, THESIS_PHYSICS)
+    env = gymnasium.make(env_id, engine="model", scenario=s, sensor_noise=False).unwrapped
     final, _ = episode(env, BangBangPI())
-    s = load_scenario(scenario)
     reference = simulate_control(
         s.setup.template_to_tissue_mm, s.setup.guide_mm, layers_of(s), s.tissue.tip_force_N,
         depth_mm=s.insertion.depth_mm, speed_mm_s=s.insertion.speed_mm_s,
@@ -65,8 +71,8 @@ def test_controllers_use_observations_only():
 
 
 def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
-    env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", engine="model", scenario="ch6/scenario1",
-                         sensor_noise=False).unwrapped
+    env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", engine="model",
+                         scenario=load_scenario("ch6/scenario1", THESIS_PHYSICS), sensor_noise=False).unwrapped
     steered, actions = episode(env, make_controller("planned"))
     free, _ = episode(env, make_controller("none"))
     reduction = 1.0 - abs(steered["tip_final_mm"]) / abs(free["tip_final_mm"])
@@ -75,7 +81,8 @@ def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
 
 
 def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():
-    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", randomize=True).unwrapped
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", randomize=True,
+                         scenario=load_scenario(DEFAULT_SCENARIO, THESIS_PHYSICS)).unwrapped
     mpc_rotations, bang_rotations = 0, 0
     for seed in range(4):
         mpc, _ = episode(env, ModelPredictive(), seed)

@@ -87,7 +87,8 @@ def test_unsteered_episode_matches_the_vectorised_model_and_ends_exactly_at_the_
     assert steps == depths.size and obs[DEPTH] == 140.0
     reference = simulate_insertion(depths, 0.0, scenario.tissue.tip_force_N, tissue_mm=36.0,
                                    guide_mm=27.0, layers=16.24, EI_Nm2=scenario.needle.EI_Nm2,
-                                   pre_insertion_mm=5.0, shape_spacing_mm=1.0)
+                                   pre_insertion_mm=5.0, path_rule=scenario.tissue.path_rule,
+                                   bevel_length_mm=scenario.needle.bevel_length_mm, shape_spacing_mm=1.0)
     np.testing.assert_allclose(tips, reference.tip_mm, atol=1e-9)
     increments = np.diff(np.concatenate(([5.0], depths)))
     assert deflection == pytest.approx(-np.sum(np.abs(reference.tip_mm) * increments), rel=1e-9)

@@ -45,9 +45,15 @@ def test_area_metric_matches_trapezoid_of_final_shape():
     assert result.metrics["tip_final_mm"] == pytest.approx(result.series["tip_mm"][-1], abs=1e-9)
 
 
+THESIS_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
+"""The thesis's tissue physics (conventions): the model engine reproduces the thesis's published
+numbers with it; the scenarios' default (``tip_heading``, bevel ramp) is other physics."""
+
+
 def test_sensitivity_sweep_reproduces_fig_6_7b():
-    """Section 6.5: about 90 % reduction for -3.5 N from 10 mm, about 40 % for -1.5 N, none from 60 mm."""
-    result = run_sweep(load_sweep("ch6/sensitivity"), workers=1)
+    """Section 6.5: about 90 % reduction for -3.5 N from 10 mm, about 40 % for -1.5 N, none from 60 mm
+    (the thesis's physics; with the default tip_heading physics -3.5 N from 10 mm removes 34 %)."""
+    result = run_sweep(load_sweep("ch6/sensitivity", THESIS_PHYSICS), workers=1)
     reduction = {row["label"]: row["reduction_pct"] for row in result.rows}
     assert reduction["force_N=-3.5, start_mm=10"] == pytest.approx(90.0, abs=5.0)
     assert reduction["force_N=-1.5, start_mm=10"] == pytest.approx(40.0, abs=5.0)
@@ -56,9 +62,10 @@ def test_sensitivity_sweep_reproduces_fig_6_7b():
 
 
 def test_control_scenarios_reproduce_section_6_4_rotation_counts():
-    assert needlesim.run("ch6/control2").metrics["rotations"] == 4
-    assert needlesim.run("ch6/control4").metrics["rotations"] == 3
-    assert needlesim.run("ch6/control3").metrics["peak_abs_force_N"] == pytest.approx(10.0)
+    """Section 6.4's counts, under the thesis's physics."""
+    assert needlesim.run("ch6/control2", overrides=THESIS_PHYSICS).metrics["rotations"] == 4
+    assert needlesim.run("ch6/control4", overrides=THESIS_PHYSICS).metrics["rotations"] == 3
+    assert needlesim.run("ch6/control3", overrides=THESIS_PHYSICS).metrics["peak_abs_force_N"] == pytest.approx(10.0)
 
 
 def test_every_experiment_kind_runs_on_both_engines_and_unknown_engines_are_errors():
@@ -70,18 +77,21 @@ def test_every_experiment_kind_runs_on_both_engines_and_unknown_engines_are_erro
 
 
 def test_chapter_3_estimators_rank_as_in_table_3_4():
-    """Section 3.3.3: Model 5 tracks the tip best, Model 3 worst; Model 5 stays below 1 mm MAE."""
-    mae = needlesim.run("ch3/sec333-tissue1").metrics["estimate_mae_mm"]
+    """Section 3.3.3: Model 5 tracks the tip best, Model 3 worst; Model 5 stays below 1 mm MAE
+    (the thesis's physics, as Table 3.4's insertions)."""
+    mae = needlesim.run("ch3/sec333-tissue1", overrides=THESIS_PHYSICS).metrics["estimate_mae_mm"]
     assert mae["model5"] < mae["model4"] < mae["model3"]
     assert mae["model5"] < 1.0
 
 
 def test_chapter_4_bicycle_fit_and_rotation():
     """The fitted bicycle follows the unrotated insertion, and the chosen rotation depth is the
-    candidate on the grid that brings the bicycle prediction closest to the target."""
+    candidate on the grid that brings the bicycle prediction closest to the target. The bounds
+    were measured under the thesis's physics, which the test keeps (with the default tip_heading
+    physics the fit's rms is 0.75 mm)."""
     from needlesim.models.bicycle import tip_trajectory
 
-    result = needlesim.run("ch4/sec42-tissue1")
+    result = needlesim.run("ch4/sec42-tissue1", overrides=THESIS_PHYSICS)
     metrics = result.metrics
     assert metrics["bicycle"]["fit_rms_mm"] < 0.2
     assert metrics["prediction_mae_mm"]["before_rotation"] < 0.5
