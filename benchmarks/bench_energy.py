@@ -6,22 +6,27 @@ Target (task brief): a full 140 mm insertion at 1 mm steps in under 20 ms, cold 
 step's system). Also timed: a replay with new loads on a held InsertionResponse (what sweeps and
 planners use, and what simulate_insertion does on a cache hit), one InsertionModel.step late in
 an insertion, predict / lateral_force_for_tip there, and identify_tip_force on 140 samples.
+Every case runs under both cut-path rules (conventions), each with its default modes (8 and 10)
+and the 3.5 mm bevel ramp under tip_heading; the last table gives tip_heading / tip_position.
 """
 
 
 import numpy as np
 
-from needlesim.models.energy import (InsertionModel, InsertionResponse, identify_tip_force,
+from needlesim.models.energy import (PATH_RULES, InsertionModel, InsertionResponse, identify_tip_force,
                                      insertion_depths, simulate_insertion)
 from needlesim.models.profiles import bevel_sign, lateral_force_profile
 from timing import median_seconds
 
-SETUP = dict(tissue_mm=36.0, guide_mm=27.0, layers=16.24)  # Table 6.1, scenarios 1-4
+GEOMETRY = dict(tissue_mm=36.0, guide_mm=27.0, layers=16.24)  # Table 6.1, scenarios 1-4
+PHYSICS = {"tip_position": dict(path_rule="tip_position"),
+           "tip_heading": dict(path_rule="tip_heading", bevel_length_mm=3.5)}
 TARGET_S = 20e-3
 
 
-
-def main():
+def timings(rule: str) -> dict[str, float]:
+    """Median wall time [s] of every case under ``rule``."""
+    SETUP = dict(GEOMETRY, **PHYSICS[rule])
     depth = insertion_depths(140.0)
     lateral = lateral_force_profile(depth, [(20.0, 100.0, -2.5)])
     tip_force = 0.29 * bevel_sign(depth, [100.0])
@@ -61,16 +66,25 @@ def main():
     cases["140 mm insertion through InsertionModel.step (140 calls)"] = (whole_by_steps, 20)
 
     results = {}
+    print(f"path_rule = {rule}")
     for name, (call, repeats) in cases.items():
         call()  # warm-up
         results[name] = median_seconds(call, repeats)
-        print(f"{name:68s} median {results[name] * 1e3:8.3f} ms")
+        print(f"  {name:68s} median {results[name] * 1e3:8.3f} ms")
     cold = results["140 mm insertion, 1 mm steps, cold (InsertionResponse + simulate)"]
     per_step = results["140 mm insertion through InsertionModel.step (140 calls)"] / depth.size
-    print(f"\ntarget: cold 140 mm insertion < {TARGET_S * 1e3:.0f} ms -> "
+    print(f"  target: cold 140 mm insertion < {TARGET_S * 1e3:.0f} ms -> "
           f"{cold * 1e3:.2f} ms ({'met' if cold < TARGET_S else 'MISSED'}, {TARGET_S / cold:.1f} x margin)")
-    print(f"mean InsertionModel.step over a 140 mm insertion: {per_step * 1e6:.0f} us; "
-          f"replay / cold = {results['140 mm insertion, replay on a held InsertionResponse'] / cold:.3f}")
+    print(f"  mean InsertionModel.step over a 140 mm insertion: {per_step * 1e6:.0f} us; "
+          f"replay / cold = {results['140 mm insertion, replay on a held InsertionResponse'] / cold:.3f}\n")
+    return results
+
+
+def main():
+    results = {rule: timings(rule) for rule in PATH_RULES}
+    print("tip_heading / tip_position")
+    for name, position in results["tip_position"].items():
+        print(f"  {name:68s} {results['tip_heading'][name] / position:6.2f}")
 
 
 if __name__ == "__main__":
