@@ -954,7 +954,9 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     ``path_rule``: under the thesis's ``"tip_position"`` it is the measured trajectory (piecewise
     linear; it starts at the surface with 0 when ``depth_mm[0] > 0``), and every sample is solved
     at once; under ``"tip_heading"`` it is rebuilt sample by sample from the solved
-    configurations' tip headings (from the surface, at 0), as :meth:`InsertionModel.step` cuts it.
+    configurations' tip headings (from the surface, at 0), as :meth:`InsertionModel.step` cuts it
+    (one bordered solve per sample: about 5x the time of the vectorised ``tip_position`` case, 44 ms
+    for 140 samples; benchmarks/bench_energy.py).
     ``lateral_force_N`` and ``bevel_sign``: None (0 and +1), scalars, or arrays like
     ``depth_mm``. The average uses the samples with ``from_depth_mm <= depth <= to_depth_mm``
     (``to_depth_mm`` None: to the end); Section 6.3.1 averages beyond 30 mm, Chapter 8 from d_K
