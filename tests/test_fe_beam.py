@@ -101,7 +101,7 @@ def test_stiff_bed_steady_state_curvature(rule, factor):
     for step in (1.0, 0.5):
         beam = FEBeam(EI_Nm2=EI, layers=[(0.0, stiff)], tissue_z_m=0.036, guide_z_m=0.027, path_rule=rule)
         slopes = {}
-        for n, d in enumerate(np.arange(step, 140.0 + 1e-9, step)):
+        for d in np.arange(step, 140.0 + 1e-9, step):
             beam.step(d * 1e-3, 0.0, FT)
             slopes[round(d, 6)] = beam.tip_slope
         rates.append((slopes[140.0] - slopes[100.0]) / 0.04)
