@@ -338,7 +338,9 @@ def test_sim_applies_the_episode_tissue_and_bench(options):
     reference = simulate_insertion(depths, 0.0, tissue["tip_force_N"],
                                    tissue_mm=tissue["template_to_tissue_mm"], guide_mm=tissue["guide_mm"],
                                    layers=[tuple(layer) for layer in tissue["layers"]],
-                                   EI_Nm2=env.scenario.needle.EI_Nm2, pre_insertion_mm=5.0)
+                                   EI_Nm2=env.scenario.needle.EI_Nm2, pre_insertion_mm=5.0,
+                                   path_rule=env.scenario.tissue.path_rule,
+                                   bevel_length_mm=env.scenario.needle.bevel_length_mm)
     # 20 segments: the testbed's discretisation (tests/test_testbed.py) leaves about 0.08 mm here
     assert step_info["final"]["tip_final_mm"] == pytest.approx(reference.tip_mm[-1], abs=0.12)
     testbed_scenario = env._backend.testbed.scenario
