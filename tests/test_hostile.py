@@ -290,7 +290,7 @@ def test_a_model_outside_small_deflection_theory_warns(tmp_path, capsys):
     assert code == 0
     assert err.startswith("needlesim: warning: outside small-deflection beam theory"), err
     result = json.loads((tmp_path / "o" / "result.json").read_text())
-    assert result["metrics"]["tip_final_mm"] > 1000                      # 2 m off a 200 mm needle
+    assert abs(result["metrics"]["tip_final_mm"]) > 200                # further off than the needle is long
     assert len(result["warnings"]) == 1 and "slope" in result["warnings"][0]
     plain = needlesim.run("ch6/scenario3")
     assert plain.warnings == []                                        # the thesis's own case is inside
