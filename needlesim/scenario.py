@@ -154,7 +154,7 @@ class Simulation:
     tests/test_testbed.py the results do not depend on them; runs that need a finer needle say so."""
 
     n_segments: int = field(default=40, metadata=_key("", "segments of the needle rod", minimum=4, maximum=200))
-    timestep_s: float = field(default=0.01, metadata=_key("s", "physics time step", minimum=0.001, maximum=0.02))
+    timestep_s: float = field(default=0.01, metadata=_key("s", "physics time step", minimum=0.0005, maximum=0.02))
 
 
 @dataclass(frozen=True)

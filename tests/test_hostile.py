@@ -210,7 +210,7 @@ def test_unreadable_and_non_utf8_scenario_files_are_named(tmp_path, capsys):
     ("insertion.step_mm=1e-4", "insertion.step_mm must be within [0.05, 10] mm"),
     ("insertion.speed_mm_s=1e-3", "insertion.speed_mm_s must be within [0.5, 100] mm/s"),
     ("sensors.ultrasound_pixel_mm=1e-6", "sensors.ultrasound_pixel_mm must be within [0.02, 1] mm"),
-    ("sim.timestep_s=1e-9", "sim.timestep_s must be within [0.001, 0.02] s"),
+    ("sim.timestep_s=1e-9", "sim.timestep_s must be within [0.0005, 0.02] s"),
 ])
 def test_bad_values_get_one_line_naming_the_key(assignment, fragment, tmp_path, capsys):
     code, _, err = cli(capsys, "run", "ch6/scenario3", "--engine", "model", "--set", assignment,
