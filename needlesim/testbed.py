@@ -21,8 +21,8 @@ springs are implicit and stable however stiff):
   direction, which is the last edge's DER material director ``d1 = u cos(theta) + (t x u) sin(theta)``
   (``t, u``: the edge's parallel-transported reference frame in ``mjData.plastic``, ``theta``: its
   twist angle), which is ``+y`` at the start. It follows the tip's actual orientation when the
-  needle is rotated; it acts while the tip is in the tissue (depth > 0) and builds up over
-  ``needle.bevel_length_mm`` of depth (conventions).
+  needle is rotated; it acts while the tip is in the tissue (depth > 0) and builds up over the
+  first ``needle.bevel_length_mm`` of depth cut after the pre-insertion (conventions).
 * Fixed template (20 mm, Section 2.2): stiff springs (:data:`TEMPLATE_STIFFNESS_N_M`) anchored on
   the axis hold the vertices inside it, laterally and against pivoting, while the needle slides
   axially. A DER held up to vertex ``j`` is clamped at ``z_j - h/2`` (:mod:`needlesim.scene`), so a
@@ -319,6 +319,7 @@ class Testbed:
         self._clamp_k = np.zeros(n + 1)
         self._clamp_k[:2] = CLAMP_STIFFNESS_N_M
         self._heading_rule = self.scenario.tissue.path_rule == "tip_heading"
+        self._pre_insertion_m = self.scenario.insertion.pre_insertion_mm * MM
         layer_lo = g.surface_z_m + g.layer_start_m
         layer_hi = np.append(layer_lo[1:], np.inf)
         self._layers = [(float(a), float(b), float(K)) for a, b, K in zip(layer_lo, layer_hi, g.layer_K_Pa)]
@@ -472,8 +473,8 @@ class Testbed:
         force = self._tip_force
         if self._tip_force_on and depth > 0 and g.tip_force_N > 0:
             dx, dy, dz = self._bevel_xyz(x, y, z)
-            bevel = g.bevel_length_m
-            F = g.tip_force_N * (min(1.0, depth / bevel) if bevel > 0 else 1.0)
+            bevel, cut = g.bevel_length_m, depth - self._pre_insertion_m
+            F = g.tip_force_N * (min(1.0, max(cut, 0.0) / bevel) if bevel > 0 else 1.0)
             force[0], force[1], force[2] = F * dx, F * dy, F * dz
         else:
             force[:] = 0.0

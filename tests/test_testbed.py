@@ -81,7 +81,8 @@ def test_cantilever_in_air_matches_euler_bernoulli():
     """Base-clamped needle in air (K = 0), small tip load normal to the needle: P L^3 / 3 EI."""
     load = 0.02
     scenario = load_scenario("ch3/sec333-tissue1", {"tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": 0.0}],
-                                                     "tissue.tip_force_N": load})
+                                                     "tissue.tip_force_N": load,
+                                                     "needle.bevel_length_mm": 0.0})  # full load at rest
     testbed = Bench(scenario)
     testbed.step(400)  # 2 s: the needle's lowest mode is damped in well under 0.5 s
     length = scenario.setup.free_length_mm * 1e-3
@@ -216,7 +217,7 @@ def test_guide_holds_a_commanded_displacement():
 
 
 def test_rotation_turns_the_bevel_and_its_force():
-    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed = Bench(load_scenario("ch6/scenario1", {"needle.bevel_length_mm": 0.0}))  # full force at rest
     assert testbed.bevel_direction[1] == pytest.approx(1.0, abs=1e-6)
     testbed.rotate(180.0)
     testbed.step(200)
@@ -256,7 +257,9 @@ PIXEL_MM = 0.064  # ultrasound pixel, thesis Section 2.3.2
 def clean_insertion():
     """A full Chapter 6 insertion on clean images (no speckle), then a scan back at 15 mm/s; every
     frame with the plane's true crossing and the tip z, computed here from the vertices."""
-    testbed = Bench(load_scenario("ch6/scenario1", {"sensors.ultrasound_speckle": False}))
+    # the thesis's cut-path rule: its tip crosses more than 8 mm of the image (the default rule 5.4 mm)
+    testbed = Bench(load_scenario("ch6/scenario1", {"sensors.ultrasound_speckle": False,
+                                                    "tissue.path_rule": "tip_position"}))
     seen = []
 
     def keep(frame):
@@ -281,8 +284,8 @@ def test_tracker_finds_the_needle_within_two_pixels_on_clean_images(clean_insert
         errors.append(np.hypot(frame.detected_xy_mm[0] - crossing[0], frame.detected_xy_mm[1] - crossing[1]))
     assert max(abs(frame.true_xy_mm[1]) for frame, *_ in inserted) > 8.0  # the needle moved across the image
     assert max(errors) < 2 * PIXEL_MM
-    # 20 Hz over the insertion's 27.35 s, frame 0 at reset
-    assert len(inserted) == pytest.approx(27.35 * 20, abs=2)
+    # 20 Hz over the insertion's (140 - 5) mm / 5 mm/s = 27 s (the stage's servo adds ~0.1 s), frame 0 at reset
+    assert len(inserted) == pytest.approx(27.0 * 20 + 1, abs=3)
 
 
 def test_probe_follows_the_tip_and_scans_back_at_the_set_speed(clean_insertion):
@@ -356,13 +359,29 @@ def test_guide_force_control_on_the_measured_force():
     testbed = Bench(load_scenario("ch6/scenario1"), guide_feedback="measured", ultrasound=False)
     testbed.reset(seed=1)
     testbed.set_guide_force(-1.5)
-    forces = []
-    for _ in range(400):
+    forces, positions = [], []
+    for _ in range(1200):
         testbed.step()
         forces.append(testbed.sensors["guide_force_N"][1])
-    assert np.mean(forces[200:]) == pytest.approx(-1.5, abs=0.01)
-    # the loop passes the 0.02 N sensor noise into the true force at about its own level
-    assert 0.005 < np.std(forces[200:]) < 0.04
+        positions.append(testbed.sensors["guide_position_mm"][1] * 1e-3)
+    forces, positions = np.array(forces[200:]), np.array(positions[200:])
+    assert np.mean(forces) == pytest.approx(-1.5, abs=0.01)
+    # The loop passes the sensor noise into the true force. Reference: the same velocity-form PI on
+    # a scalar plant f = k_s g (k_s: the needle's stiffness at the guide in series with the contact,
+    # regressed from this run), fed the previous step's reading with the sensor's white noise.
+    k_s = np.polyfit(positions, forces, 1)[0]
+    kp, ki, _ = testbed.guide_gains
+    dt, noise = testbed.model.opt.timestep, testbed.scenario.sensors.guide_noise_N
+    rng = np.random.default_rng(0)
+    f, g, e_prev, reading, plant = 0.0, 0.0, 0.0, 0.0, []
+    for n in rng.normal(0.0, noise, 20000):
+        e = -reading
+        g += kp * (e - e_prev) + ki * dt * e
+        e_prev, f = e, k_s * g
+        reading = f + n
+        plant.append(f)
+    assert 2e3 < k_s < 2e4
+    assert np.std(forces) == pytest.approx(np.std(plant[1000:]), rel=0.2)
 
 
 def test_filter_cut_off_must_be_below_the_physics_nyquist_frequency():
