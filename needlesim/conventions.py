@@ -79,11 +79,17 @@ the testbed's physics and the finite-element beams of the tests are a third impl
   to the straight line from the deepest cut point to the current tip, so they are unstretched
   wherever the tip goes. Nothing but the springs behind the tip restrains it; on the base-clamped
   bench this is ill-posed (the result depends on the insertion step and does not converge).
-* Bevel force: magnitude ``F_t(d) = F_t min(1, d / b)`` (``b = needle.bevel_length_mm``; 0 gives the
-  full force from entry, the thesis's assumption), zero for ``d <= 0``; it acts at the tip, normal to
-  the needle, along the bevel direction (``+y`` before any rotation). The force builds up while the
-  bevel face embeds in the tissue (the tissue's reaction on the bevel face, Misra et al., IJRR
-  29(13), 2010); ``b`` is the bevel's axial length, ``D / tan(bevel angle)``.
+* Bevel force: magnitude ``F_t(d) = F_t min(1, max(0, d - d_pre) / b)`` (``b =
+  needle.bevel_length_mm``; 0 gives the full force from entry, the thesis's assumption; ``d_pre =
+  insertion.pre_insertion_mm``), zero for ``d <= 0``; it acts at the tip, normal to the needle,
+  along the bevel direction (``+y`` before any rotation). The force builds up while the bevel face
+  embeds in the tissue (the tissue's reaction on the bevel face, Misra et al., IJRR 29(13), 2010);
+  ``b`` is the bevel's axial length, ``D / tan(bevel angle)``. The pre-insertion is cut straight
+  without load (above), so at the start of the run the bevel face has not yet loaded the tissue:
+  its force builds up as it cuts the first bevel length of new tissue, from ``d_pre`` to
+  ``d_pre + b`` (previously a pre-inserted needle got the full force as a step at the start of
+  the run, which on the long base-clamped needle produced a dynamic swing). With ``d_pre = 0``
+  this is ``F_t min(1, d / b)``.
 * The thesis's analytic models running in lockstep with the testbed keep the thesis's own
   assumptions (``tip_position``, full bevel force from entry): with the default physics their
   errors against the testbed are model errors, as Table 6.2's are against the experiment.

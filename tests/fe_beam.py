@@ -31,8 +31,10 @@ deepest recorded point ``s_max`` and the tip (only when ``d > s_max``) are ancho
   u_t(s_max))`` (the thesis's Chapter 6 rule: coupled to the tip-deflection dof); after the step
   the point ``(d, w(tip))`` is appended.
 
-Bevel force: ``F_t(d) = F_t min(1, d / b)`` (``b = bevel_length_m``; 0: full force), zero for
-``d <= 0``, a lateral point load at the tip (linear theory: normal to the needle = lateral).
+Bevel force: ``F_t(d) = F_t min(1, max(0, d - d_pre) / b)`` (``b = bevel_length_m``; 0: full
+force; ``d_pre = pre_insertion_m``, the straight unloaded pre-insertion, after which the force
+builds up over the first ``b`` of newly cut tissue), zero for ``d <= 0``, a lateral point load at
+the tip (linear theory: normal to the needle = lateral).
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ class FEBeam:
         if self.starts[0] != 0.0 or np.any(np.diff(self.starts) <= 0):
             raise ValueError("layers must start at 0 and be strictly increasing")
         self._path_s, self._path_u = [0.0], [0.0]
+        self.pre = max(0.0, float(pre_insertion_m))
         if pre_insertion_m > 0:
             self._path_s.append(float(pre_insertion_m))
             self._path_u.append(0.0)
@@ -106,10 +109,13 @@ class FEBeam:
         return np.unique(np.concatenate(pieces)), entry
 
     def bevel_force(self, depth, tip_force):
-        """The bevel force acting at depth ``depth``: ``F_t min(1, d / b)``, 0 for ``d <= 0``."""
+        """The bevel force acting at depth ``depth``: ``F_t min(1, max(0, d - d_pre) / b)`` (full
+        for ``b = 0``), 0 for ``d <= 0``."""
         if depth <= 0:
             return 0.0
-        return tip_force * (min(1.0, depth / self.bevel) if self.bevel > 0 else 1.0)
+        if not self.bevel > 0:
+            return tip_force
+        return tip_force * min(1.0, max(0.0, depth - self.pre) / self.bevel)
 
     # assembly -----------------------------------------------------------------------------
     def _system(self, depth, guide_force, tip_force):

@@ -152,6 +152,51 @@ def test_bevel_force_builds_up_over_the_bevel_length(rule):
     assert np.allclose(estimate.tip_force_N, FT_SINGLE, rtol=1e-9)
 
 
+@pytest.mark.parametrize("rule", RULES)
+def test_bevel_force_builds_up_after_the_pre_insertion(rule):
+    """The pre-insertion is cut straight without load: the force builds up over the first bevel
+    length of tissue the run cuts, ``F_t min(1, (d - d_pre) / b)`` (conventions, "Bevel force")."""
+    full = InsertionModel(**SINGLE, path_rule=rule)
+    ramped = InsertionModel(**SINGLE, path_rule=rule, bevel_length_mm=3.5)
+    full.reset(10.0)
+    ramped.reset(10.0)
+    first = full.step(11.0, 0.0, FT_SINGLE)
+    assert ramped.step(11.0, 0.0, FT_SINGLE) == pytest.approx(first / 3.5, rel=1e-12)
+    assert ramped.base_resultants()[0] == pytest.approx(full.base_resultants()[0] / 3.5, rel=1e-9)
+    tip = ramped.predict(12.0, -0.5, FT_SINGLE)
+    assert float(ramped.tip_force_for_tip(12.0, tip, -0.5)) == pytest.approx(FT_SINGLE, rel=1e-9)
+    assert float(ramped.lateral_force_for_tip(12.0, tip, FT_SINGLE)) == pytest.approx(-0.5, rel=1e-9)
+    ramped.reset(path_depth_mm=[0.0, 10.0], path_tip_mm=[0.0, 0.0])  # a recorded path: from the surface
+    full.reset(path_depth_mm=[0.0, 10.0], path_tip_mm=[0.0, 0.0])
+    assert ramped.step(11.0, 0.0, FT_SINGLE) == pytest.approx(full.step(11.0, 0.0, FT_SINGLE), rel=1e-12)
+    # the replay, stepping and identification share the rule
+    depth = insertion_depths(140.0, 1.0, start_mm=10.0)
+    physics = dict(path_rule=rule, bevel_length_mm=3.5)
+    replay = simulate_insertion(depth, 0.0, FT_SINGLE, **SINGLE, **physics, pre_insertion_mm=10.0)
+    model = InsertionModel(**SINGLE, **physics)
+    model.reset(10.0)
+    stepped = [model.step(d, 0.0, FT_SINGLE) for d in depth]
+    assert np.max(np.abs(np.array(stepped) - replay.tip_mm)) < 1e-9
+    estimate = identify_tip_force(depth, replay.tip_mm, **SINGLE, from_depth_mm=11.0, **physics,
+                                  pre_insertion_mm=10.0)
+    assert np.allclose(estimate.tip_force_N, FT_SINGLE, rtol=1e-9)
+    with pytest.raises(ValueError, match="^depth_mm must be > pre_insertion_mm"):
+        identify_tip_force(depth, replay.tip_mm, **SINGLE, **physics, pre_insertion_mm=11.0)
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_pre_inserted_bevel_ramp_matches_fe(rule):
+    """Pre-inserted 10 mm, bevel 3.5 mm, guide force -2 N from 20 to 80 mm. Measured max |error|
+    [mm], single / two layers: tip_position 0.012 / 0.015, tip_heading (10 modes) 0.027 / 0.035."""
+    depth = insertion_depths(140.0, 1.0, start_mm=10.0)
+    lateral = lateral_force_profile(depth, [(20.0, 80.0, -2.0)])
+    physics = dict(path_rule=rule, bevel_length_mm=3.5, pre_insertion_mm=10.0)
+    for setup, tip_force in ((SINGLE, FT_SINGLE), (TWO_LAYER, FT_TWO)):
+        fe = fe_insertion(depth, lateral, tip_force, **setup, **physics)
+        result = simulate_insertion(depth, lateral, tip_force, **setup, **physics)
+        assert np.max(np.abs(result.tip_mm - fe)) < 0.05
+
+
 def test_heading_rule_identifies_the_tip_force_of_the_fe_trajectory():
     """Measured: mean 0.2921 N (+0.7 %), every sample within 1.8 % (10 modes)."""
     physics = dict(path_rule="tip_heading", bevel_length_mm=3.5)
@@ -487,8 +532,9 @@ def test_agreement_with_fe_tightens_with_more_modes(fe_scenario_3):
 @pytest.mark.parametrize("rule", RULES)
 @pytest.mark.parametrize("stiffness, tip_force", [(45.0, 0.42), (10.0, 0.3)])
 def test_base_clamped_insertion_matches_fe(stiffness, tip_force, rule):
-    """Pre-inserted 10 mm (past the bevel length). Measured max |error| [mm] with the default
-    modes: tip_position 0.007 / 0.003, tip_heading 0.033 / 0.017 (45 / 10 kPa)."""
+    """Pre-inserted 10 mm; the bevel force builds up from 10 to 13.5 mm (both implementations).
+    Measured max |error| [mm] with the default modes: tip_position 0.007 / 0.003, tip_heading
+    0.033 / 0.017 (45 / 10 kPa)."""
     depths = insertion_depths(140.0, 1.0, 10.0)
     model = InsertionModel.base_clamped(190.0, stiffness, path_rule=rule, bevel_length_mm=3.5)
     model.reset(10.0)

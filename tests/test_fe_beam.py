@@ -42,6 +42,13 @@ def test_bevel_force_builds_up_over_the_bevel_length():
     ramped = FEBeam(EI_Nm2=EI, layers=[(0.0, 0.0)], tissue_z_m=0.036, bevel_length_m=3.5e-3)
     assert ramped.solve(1e-3, 0.0, FT) == pytest.approx(full.solve(1e-3, 0.0, FT) / 3.5, rel=1e-12)
     assert ramped.solve(5e-3, 0.0, FT) == pytest.approx(full.solve(5e-3, 0.0, FT), rel=1e-12)
+    # after a pre-insertion the force builds up over the first bevel length the run cuts
+    full = FEBeam(EI_Nm2=EI, layers=[(0.0, K)], tissue_z_m=0.036, pre_insertion_m=10e-3)
+    ramped = FEBeam(EI_Nm2=EI, layers=[(0.0, K)], tissue_z_m=0.036, pre_insertion_m=10e-3,
+                    bevel_length_m=3.5e-3)
+    assert ramped.bevel_force(10e-3, FT) == 0.0
+    assert ramped.solve(11e-3, 0.0, FT) == pytest.approx(full.solve(11e-3, 0.0, FT) / 3.5, rel=1e-12)
+    assert ramped.solve(13.5e-3, 0.0, FT) == pytest.approx(full.solve(13.5e-3, 0.0, FT), rel=1e-12)
 
 
 @pytest.mark.parametrize("rule", RULES)

@@ -6,10 +6,11 @@ tissue surface is at ``z = c``; at insertion depth ``d`` the modelled beam has l
 The tissue is a bed of linear springs of stiffness ``K`` [Pa] (one value per layer, each layer
 starting at a depth below the surface) that ties the inserted needle to the cut path ``u_t(s)``,
 recorded in fixed tissue coordinates (depth ``s`` below the surface). The bevel's cutting force
-(signed: ``bevel_sign * |F_t|``) acts at the tip with the magnitude ``F_t(d) = F_t min(1, d / b)``
-(``b = bevel_length_mm``; 0, the default and the thesis's assumption, gives the full force from
-entry). The tissue physics, both cut-path rules included, is that of :mod:`needlesim.conventions`
-("Tissue physics"):
+(signed: ``bevel_sign * |F_t|``) acts at the tip with the magnitude
+``F_t(d) = F_t min(1, max(0, d - d_pre) / b)`` (``b = bevel_length_mm``; 0, the default and the
+thesis's assumption, gives the full force from entry; ``d_pre = pre_insertion_mm``, the straight,
+unloaded pre-insertion, after which the run's own cut builds the force up). The tissue physics,
+both cut-path rules included, is that of :mod:`needlesim.conventions` ("Tissue physics"):
 
 * ``path_rule="tip_position"`` (this module's default, thesis Chapter 6, eq. 6.3): ``u_t`` is the
   tip's path, the newest springs are tied to the line from the previous tip to the new tip;
@@ -38,7 +39,7 @@ with the measured or desired tip deflection ``1^T g = u_tip`` and make one load 
     [ Phi  -b ] [ g      ]   [ rhs   ]        b = f 1 (unknown F_t), rhs = F_l q(c2) + Omega
     [ 1^T   0 ] [ F_load ] = [ u_tip ],       b = q(c2) (unknown F_l), rhs = F_t f 1 + Omega
 
-(``f = min(1, d / b)``: the identified ``F_t`` is the full force). One routine,
+(``f = min(1, max(0, d - d_pre) / b)``: the identified ``F_t`` is the full force). One routine,
 :func:`bordered_solve`, serves both; ``Phi`` and ``Omega`` there carry the newest segment of the
 rule in use (below), so identification and the inverse model are consistent with :meth:`step`.
 
@@ -59,7 +60,8 @@ Implementation notes and deviations from the printed thesis:
 * Quasi-static insertion (not spelled out in the thesis): the depth advances in steps; each step
   solves (6.14) at the new depth and appends a new point to the cut path, which is piecewise
   linear between its points. The path starts at the tissue surface with ``u_t = 0`` and may first
-  be pre-inserted straight (``u_t = 0``, no load).
+  be pre-inserted straight (``u_t = 0``, no load) to ``d_pre``; the bevel force then builds up
+  over the first ``b`` of the run, ``F_t min(1, (d - d_pre) / b)``.
 * Newest segment: the springs between the previous path point ``u_prev`` (at ``s_prev``) and the
   new depth are tied to ``(1 - t) u_prev + t u_new`` (``t`` the linear ramp from 0 to 1 along the
   segment), where the new point is linear in the mode weights, ``u_new = alpha u_prev + e^T g``:
@@ -307,10 +309,14 @@ class _Setup:
         self.heading = validation.one_of("path_rule", path_rule, PATH_RULES) == "tip_heading"
         self.bevel = float(validation.nonnegative("bevel_length_mm", bevel_length_mm)) * MM
 
-    def bevel_factor(self, depth):
-        """``min(1, d / b)`` at depths ``depth`` [m] (> 0): the part of the bevel force acting."""
+    def bevel_factor(self, depth, pre_insertion=0.0):
+        """``min(1, max(0, d - d_pre) / b)`` at depths ``depth`` [m] (> 0) after a pre-insertion
+        to ``pre_insertion`` [m] (``d_pre``): the part of the bevel force acting (conventions,
+        "Bevel force"; ``b = 0``: 1, the full force)."""
         depth = np.asarray(depth, dtype=float)
-        return np.minimum(1.0, depth / self.bevel) if self.bevel > 0 else np.ones_like(depth)
+        if not self.bevel > 0:
+            return np.ones_like(depth)
+        return np.minimum(1.0, np.maximum(0.0, depth - pre_insertion) / self.bevel)
 
     def anchor(self, length, advance):
         """``(alpha, e)`` of the newest path point ``u_new = alpha u_prev + e^T g`` for steps to
@@ -462,7 +468,7 @@ class _Step(NamedTuple):
     alpha: float          # u_new = alpha * u_prev + anchor @ g (the path rule, _Setup.anchor)
     anchor: np.ndarray
     u_prev: float         # the deepest path point before the step [m]
-    bevel: float          # part of the tip force acting at this depth, min(1, d / b)
+    bevel: float          # part of the tip force acting, min(1, max(0, d - d_pre) / b)
     points: _Points       # the newest segment's Gauss points
 
     def _system(self) -> tuple[np.ndarray, np.ndarray]:
@@ -503,7 +509,8 @@ class InsertionModel:
     flexural rigidity; ``n_modes``: number of Rayleigh-Ritz modes (None: :func:`default_n_modes`
     of the rule and bench); ``path_rule``: the cut-path rule
     (:data:`PATH_RULES`, conventions "Tissue physics"; default the thesis's ``"tip_position"``);
-    ``bevel_length_mm``: the depth over which the bevel force builds up (0: full from entry, the
+    ``bevel_length_mm``: the length of newly cut tissue over which the bevel force builds up,
+    from the surface or from the pre-insertion depth of :meth:`reset` (0: full from entry, the
     thesis's assumption). The engines pass the scenario's ``tissue.path_rule`` and
     ``needle.bevel_length_mm``; the controllers' internal models keep the thesis's defaults.
 
@@ -541,16 +548,19 @@ class InsertionModel:
         """Start a new insertion.
 
         Either pre-inserted straight to ``pre_insertion_mm`` (path ``u_t = 0`` there, needle
-        straight), or from a recorded cut path (``path_depth_mm`` strictly increasing from 0, the
-        surface; ``path_tip_mm`` the path there: under ``"tip_position"`` the tip deflections, e.g.
-        measured before a prediction). After a path reset the shape is unknown until the next
-        ``step``, and the path stands for the tip's trajectory so far.
+        straight, no load; the bevel force then builds up over the first ``bevel_length_mm`` of
+        the run: ``F_t(d) = F_t min(1, (d - d_pre) / b)``), or from a recorded cut path
+        (``path_depth_mm`` strictly increasing from 0, the surface; ``path_tip_mm`` the path
+        there: under ``"tip_position"`` the tip deflections, e.g. measured before a prediction). After a path reset the shape is unknown until the next
+        ``step``, and the path stands for the tip's trajectory so far (its bevel force as from
+        the surface, ``d_pre = 0``).
         """
         if path_depth_mm is None and path_tip_mm is None:
             depth = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
             depths = np.array([0.0, depth]) if depth > 0 else np.zeros(1)
             tips = np.zeros_like(depths)
             self._g = np.zeros(self.n_modes)
+            self._pre = depth * MM
         else:
             if path_depth_mm is None or path_tip_mm is None:
                 raise ValueError("path_depth_mm and path_tip_mm must be given together")
@@ -562,6 +572,7 @@ class InsertionModel:
             if depths[0] != 0.0:
                 raise ValueError(f"path_depth_mm must start at 0 (the tissue surface), got {depths[0]}")
             self._g = None
+            self._pre = 0.0
         self._node_s = depths * MM
         self._node_u = tips * MM
         self._tips = self._node_u
@@ -634,7 +645,7 @@ class InsertionModel:
         alpha, anchor = setup.anchor(systems.length[0], s_new - node_s[-2])
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
                      qw[self._path.size:].T @ new.t, alpha, anchor, u_prev,
-                     float(setup.bevel_factor(s_new)), new)
+                     float(setup.bevel_factor(s_new, self._pre)), new)
 
     def _commit(self, step: _Step, g: np.ndarray) -> float:
         tip, cut = float(g.sum()), step.path_point(g)
@@ -802,7 +813,7 @@ class InsertionResponse:
         node = np.arange(len(start), node_s.size)
         points = setup.points(node_s)
         self._node_s, self._node, self._points = node_s, node, points
-        self._bevel = setup.bevel_factor(depth * MM)
+        self._bevel = setup.bevel_factor(depth * MM, pre * MM)
         # per functional (the newest path point; under tip_heading also the tip): coefficients of
         # F_l and F_t, and per step h_k over the path nodes 0..node[k] (module notes)
         functionals = 2 if setup.heading else 1
@@ -899,9 +910,11 @@ def simulate_insertion(depth_mm, lateral_force_N, tip_force_N, *, tissue_mm: flo
     """Simulate a whole insertion (same model and result as stepping :class:`InsertionModel`).
 
     ``depth_mm``: the step depths (strictly increasing, all > ``pre_insertion_mm``; see
-    :func:`insertion_depths`). ``lateral_force_N`` and ``tip_force_N`` (signed, full: the bevel
-    ramp is applied inside): scalars, arrays like ``depth_mm``, or callables of the depth array
-    (e.g. built from :mod:`needlesim.models.profiles`). The other arguments are those of
+    :func:`insertion_depths`). ``pre_insertion_mm``: the depth [mm] pre-inserted straight without
+    load before the first step; the bevel force builds up from there,
+    ``F_t(d) = F_t min(1, (d - d_pre) / b)``. ``lateral_force_N`` and ``tip_force_N`` (signed, full:
+    the bevel ramp is applied inside): scalars, arrays like ``depth_mm``, or callables of the
+    depth array (e.g. built from :mod:`needlesim.models.profiles`). The other arguments are those of
     :class:`InsertionModel`. The load-independent :class:`InsertionResponse` of the last few
     geometries is cached, so repeated calls that change only the loads are fast.
     """
@@ -946,17 +959,22 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
                        lateral_force_N=None, bevel_sign=None, from_depth_mm: float = 30.0,
                        to_depth_mm: float | None = None, *, EI_Nm2: float = EI_18G_NM2,
                        n_modes: int | None = None, path_rule: str = "tip_position",
-                       bevel_length_mm: float = 0.0) -> TipForceEstimate:
+                       bevel_length_mm: float = 0.0, pre_insertion_mm: float = 0.0) -> TipForceEstimate:
     """Identify the tip force from a measured tip trajectory (Sections 6.2.3, 6.3.1; eq. 6.16-6.18).
 
     At each sample (6.14), bordered with the measured tip, gives the signed full tip force there
-    (before the bevel ramp of ``bevel_length_mm``). The cut path up to the sample follows
+    (before the bevel ramp of ``bevel_length_mm``, ``min(1, max(0, d - d_pre) / b)``).
+    ``pre_insertion_mm`` (``d_pre``, default 0: the samples run from the surface): the depth [mm]
+    pre-inserted straight without load before the samples (all ``depth_mm`` must then exceed it);
+    the cut path is 0 up to it and the bevel force builds up from it, as after
+    :meth:`InsertionModel.reset`. The cut path up to the sample follows
     ``path_rule``: under the thesis's ``"tip_position"`` it is the measured trajectory (piecewise
-    linear; it starts at the surface with 0 when ``depth_mm[0] > 0``), and every sample is solved
-    at once; under ``"tip_heading"`` it is rebuilt sample by sample from the solved
-    configurations' tip headings (from the surface, at 0), as :meth:`InsertionModel.step` cuts it
-    (one bordered solve per sample: about 5x the time of the vectorised ``tip_position`` case, 44 ms
-    for 140 samples; benchmarks/bench_energy.py).
+    linear; it starts at the surface with 0 when ``depth_mm[0] > 0``, straight to the
+    pre-insertion depth if any), and every sample is solved at once; under ``"tip_heading"`` it is
+    rebuilt sample by sample from the solved configurations' tip headings (from the surface, at 0,
+    or from the straight pre-insertion), as :meth:`InsertionModel.step` cuts it (one bordered
+    solve per sample: about 5x the time of the vectorised ``tip_position`` case, 44 ms for 140
+    samples; benchmarks/bench_energy.py).
     ``lateral_force_N`` and ``bevel_sign``: None (0 and +1), scalars, or arrays like
     ``depth_mm``. The average uses the samples with ``from_depth_mm <= depth <= to_depth_mm``
     (``to_depth_mm`` None: to the end); Section 6.3.1 averages beyond 30 mm, Chapter 8 from d_K
@@ -970,6 +988,9 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     upper = math.inf if to_depth_mm is None else float(validation.finite("to_depth_mm", to_depth_mm))
     if not upper >= lower:
         raise ValueError(f"to_depth_mm must be >= from_depth_mm, got {upper} and {lower}")
+    pre = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
+    if pre > 0 and not depth[0] > pre:
+        raise ValueError(f"depth_mm must be > pre_insertion_mm {pre}, got {depth[0]}")
     setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
                    bevel_length_mm=bevel_length_mm)
 
@@ -979,17 +1000,19 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     if setup.heading:
         model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
                                bevel_length_mm=bevel_length_mm)
+        model.reset(pre)
         for i in samples:
             step = model._next(depth[i])
             g, signed[i] = step.bordered("tip", lateral[i], tip[i] * MM)
             model._commit(step, g)
     elif samples.size:
-        node_s = (np.concatenate(([0.0], depth)) if surface else depth) * MM
-        node_u = (np.concatenate(([0.0], tip)) if surface else tip) * MM
+        start = np.array([0.0, pre] if pre > 0 else [0.0] if surface else [])
+        node_s = np.concatenate((start, depth)) * MM
+        node_u = np.concatenate((np.zeros_like(start), tip)) * MM
         points = setup.points(node_s)
         path = _path_at(points, node_u)
-        node = samples + (1 if surface else 0)
-        bevel = setup.bevel_factor(node_s[node])
+        node = samples + start.size
+        bevel = setup.bevel_factor(node_s[node], pre * MM)
         for part, systems in _assemble_all(setup, points, node_s, node):
             rhs = lateral[samples[part], None] * systems.guide + systems.omega(path)
             _, signed[samples[part]] = bordered_solve(systems.phi, rhs, bevel[part, None],
