@@ -295,12 +295,15 @@ def test_sim_same_seed_same_episode_bit_for_bit_reused_or_rebuilt_testbed():
     assert info_a[0]["tissue"] == info_b[0]["tissue"]
     obs_e, _, info_e = rollout(env, seed=9)
     assert info_e[0]["tissue"] != info_a[0]["tissue"] and not np.array_equal(obs_a, obs_e)
-    # noise alone (nominal tissue, same testbed, other seed) changes the readings, not the physics
+    # noise alone (nominal tissue, same testbed, other seed) changes the readings; the physics only
+    # through the guide's force loop, which is fed by its noisy sensor as on the bench (a few
+    # thousandths of a newton in the true guide force, see test_testbed)
     nominal = sim_env()
     obs_f, _, info_f = rollout(nominal, seed=1)
     obs_g, _, info_g = rollout(nominal, seed=2)
     assert not np.array_equal(obs_f[:, TIP], obs_g[:, TIP])
-    assert [i["tip_mm"] for i in info_f] == [i["tip_mm"] for i in info_g]
+    true_f, true_g = (np.array([i["tip_mm"] for i in info]) for info in (info_f, info_g))
+    assert np.max(np.abs(true_f - true_g)) < 0.02 < np.max(np.abs(obs_f[:, TIP] - obs_g[:, TIP]))
 
 
 def test_sim_episode_has_the_nominal_steps_and_ends_at_the_final_depth():

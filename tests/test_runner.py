@@ -91,7 +91,9 @@ def test_chapter_4_bicycle_fit_and_rotation():
     physics the fit's rms is 0.75 mm)."""
     from needlesim.models.bicycle import tip_trajectory
 
-    result = needlesim.run("ch4/sec42-tissue1", overrides=THESIS_PHYSICS)
+    # the thesis's physics with the tip force chosen for it (9.4 mm at 107 mm; the scenario's 0.625 N
+    # is calibrated for the default physics)
+    result = needlesim.run("ch4/sec42-tissue1", overrides={**THESIS_PHYSICS, "tissue.tip_force_N": 0.154})
     metrics = result.metrics
     assert metrics["bicycle"]["fit_rms_mm"] < 0.2
     assert metrics["prediction_mae_mm"]["before_rotation"] < 0.5
