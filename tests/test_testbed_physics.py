@@ -65,7 +65,7 @@ def fe_reference(record: dict) -> tuple[np.ndarray, np.ndarray]:
     pre = scenario.insertion.pre_insertion_mm
     depth = np.arange(pre + FE_STEP_MM, record["depth_mm"][-1] + 1e-9, FE_STEP_MM)
     bevel_mm = needle.bevel_length_mm
-    ramp = np.minimum(1.0, depth / bevel_mm) if bevel_mm > 0 else np.ones_like(depth)
+    ramp = np.minimum(1.0, (depth - pre) / bevel_mm) if bevel_mm > 0 else np.ones_like(depth)  # conventions
     tip_force = np.interp(depth, record["depth_mm"], record["bevel_y_N"]) / ramp
     beam = dict(EI_Nm2=needle.EI_Nm2, layers=[(layer.start_mm * 1e-3, layer.stiffness_kPa * 1e3) for layer in tissue.layers],
                 path_rule=tissue.path_rule, bevel_length_m=bevel_mm * 1e-3, pre_insertion_m=pre * 1e-3)
