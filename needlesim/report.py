@@ -75,6 +75,11 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
         "where its experiment kind has a runner). For each, the numbers the thesis publishes (the scenario's",
         "`[published]` table) beside ours and the difference (ours - thesis). Errors the thesis gives between its",
         "model and its experiment (Table 6.2) are matched on the sim engine by the model against the simulation.",
+        "Both engines simulate the scenario's tissue physics (default: the tissue cut along the tip's heading,",
+        "needlesim.conventions); the thesis's models in lockstep on the sim engine keep the thesis's own",
+        "assumptions, so their errors there are model errors, as the thesis's against its experiments are.",
+        "Scenarios whose published numbers were produced under the thesis's physics (Chapter 6 sensitivity,",
+        "control and planned steering) differ by that physics; each section's notes say where and why.",
         "`-`: not produced by that engine.",
         "",
         "| scenario | experiment | thesis reference | published numbers | "

@@ -72,7 +72,7 @@ def test_controllers_use_observations_only():
 
 def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
     env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", engine="model",
-                         scenario=load_scenario("ch6/scenario1", THESIS_PHYSICS), sensor_noise=False).unwrapped
+                         scenario=load_scenario("ch6/scenario1", {**THESIS_PHYSICS, "tissue.tip_force_N": 0.29}), sensor_noise=False).unwrapped
     steered, actions = episode(env, make_controller("planned"))
     free, _ = episode(env, make_controller("none"))
     reduction = 1.0 - abs(steered["tip_final_mm"]) / abs(free["tip_final_mm"])

@@ -79,7 +79,7 @@ def test_every_experiment_kind_runs_on_both_engines_and_unknown_engines_are_erro
 def test_chapter_3_estimators_rank_as_in_table_3_4():
     """Section 3.3.3: Model 5 tracks the tip best, Model 3 worst; Model 5 stays below 1 mm MAE
     (the thesis's physics, as Table 3.4's insertions)."""
-    mae = needlesim.run("ch3/sec333-tissue1", overrides=THESIS_PHYSICS).metrics["estimate_mae_mm"]
+    mae = needlesim.run("ch3/sec333-tissue1", overrides={**THESIS_PHYSICS, "tissue.tip_force_N": 0.42}).metrics["estimate_mae_mm"]
     assert mae["model5"] < mae["model4"] < mae["model3"]
     assert mae["model5"] < 1.0
 

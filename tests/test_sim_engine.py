@@ -27,6 +27,18 @@ physics and the difference is numerics and sensing. With the default physics (ti
 same differences are model errors; test_default_physics_model_errors_are_model_errors and the
 report measure those."""
 
+THESIS_TIP_FORCE_N = {"ch6/scenario1": 0.29, "ch6/scenario3": 0.29, "ch8/identification-30mm": 0.29,
+                      "ch8/prediction-50mm": 0.25, "ch7/steering": 0.25}
+"""The thesis's own bevel forces (each scenario file names it; the files' tip_force_N is calibrated for
+the default physics)."""
+
+
+def thesis(name: str) -> dict:
+    """Overrides that run ``name`` on the thesis's physics with the thesis's bevel force."""
+    return {**THESIS_PHYSICS, "tissue.tip_force_N": THESIS_TIP_FORCE_N[name]} if name in THESIS_TIP_FORCE_N \
+        else THESIS_PHYSICS
+
+
 FINE = {"n_segments": 80}
 """Scenario 3's needle turns 180 degrees; 40 segments leave a segment-periodic ripple of about
 0.3 mm in the rotated needle's tip (see the report), 80 segments bound it to about 0.1 mm."""
@@ -46,7 +58,7 @@ def test_energy_model_follows_the_simulated_tip_over_the_whole_insertion(name):
     stays within 0.5 mm of the testbed's tip from the pre-insertion to 140 mm, away from the single
     1 mm step at each switch (scenario 3 at 20 and 100 mm: the model's step jumps the load, the
     testbed's guide and rotation servo take a few tenths of a second)."""
-    result = needlesim.run(name, engine="sim", overrides=THESIS_PHYSICS, testbed_options=FINE)
+    result = needlesim.run(name, engine="sim", overrides=thesis(name), testbed_options=FINE)
     tip = np.asarray(result.series["tip_mm"])
     model = np.asarray(result.series["model_tip_mm"])
     depth = np.asarray(result.series["depth_mm"])
@@ -58,7 +70,7 @@ def test_energy_model_follows_the_simulated_tip_over_the_whole_insertion(name):
     assert result.metrics["model_max_error_mm"] == pytest.approx(np.max(np.abs(model - tip)))
     assert set(result.metrics["model_error_mm_at"]) == {"30", "60", "90", "120", "140"}
     # the published Table 6.2 errors are compared under the same key
-    assert {row["quantity"] for row in result.comparison} >= {"model_error_mm_at.140"}
+    assert {row["quantity"] for row in result.comparison} >= {"model_identified_error_mm_at.140"}
     # Section 6.3.1: the tip force identified on the run's own ultrasound tip is the simulated one
     assert result.metrics["identified_tip_force_N"] == pytest.approx(0.29, rel=0.05)
     identified = np.asarray(result.series["model_identified_tip_mm"])
@@ -149,7 +161,7 @@ def test_stiffness_identified_on_the_testbed_within_10_percent():
     detected ultrasound shape at d_K = 30 mm is within 10 % of the simulation's K with either shape
     model ("beam", the default, and the thesis's polynomials; measured -6 % and -2 %; the thesis's
     own Table 8.1 gives 14.0 kPa against K_REF 16.23 at this depth)."""
-    result = needlesim.run("ch8/identification-30mm", engine="sim", overrides=THESIS_PHYSICS)
+    result = needlesim.run("ch8/identification-30mm", engine="sim", overrides=thesis("ch8/identification-30mm"))
     metrics = result.metrics
     assert metrics["true_stiffness_kPa"] == K_REF_SAMPLE_1_KPA
     assert metrics["stiffness_kPa"] == pytest.approx(K_REF_SAMPLE_1_KPA, rel=0.10)
@@ -166,7 +178,7 @@ def test_prediction_on_the_testbed_follows_the_true_tip():
     """Table 8.2 setup (d_K = 30 mm, d_s = 50 mm): F_t identified on the ultrasound tip is within
     10 % of the simulation's, and the prediction beyond d_s stays within 0.5 mm (MAE) of the
     testbed's true tip, whose deflection grows to several mm."""
-    result = needlesim.run("ch8/prediction-50mm", engine="sim", overrides=THESIS_PHYSICS, testbed_options={"n_segments": 40})
+    result = needlesim.run("ch8/prediction-50mm", engine="sim", overrides=thesis("ch8/prediction-50mm"), testbed_options={"n_segments": 40})
     metrics = result.metrics
     assert metrics["tip_force_N"] == pytest.approx(metrics["true_tip_force_N"], rel=0.10)
     assert metrics["tip_mm_at"]["140"] > 5.0
@@ -183,7 +195,7 @@ def test_control_closes_the_loop_on_the_simulated_ultrasound():
     """Table 6.3 control scenario 4 (bang-bang rotation and PI lateral force): on the testbed, fed
     by the detected ultrasound tip, three rotations bring the tip below 1 mm at 140 mm, as the
     thesis reports; the unsteered needle (control scenario 1) ends at more than 10 mm."""
-    result = needlesim.run("ch6/control4", engine="sim", overrides=THESIS_PHYSICS)
+    result = needlesim.run("ch6/control4", engine="sim", overrides=thesis("ch6/control4"))
     metrics = result.metrics
     assert metrics["rotations"] == 3  # Section 6.4: three rotations
     assert abs(metrics["tip_mm_at"]["140"]) < 1.0
@@ -194,7 +206,7 @@ def test_control_closes_the_loop_on_the_simulated_ultrasound():
     assert np.max(np.abs(ultrasound - tip)) < 0.3 and not np.allclose(ultrasound, tip, atol=1e-3)
     sign = np.asarray(result.series["bevel_sign"])
     assert sign[0] == pytest.approx(1.0) and sign[-1] < 0  # odd number of turns (the last still turning)
-    unsteered = needlesim.run("ch6/control1", engine="sim", overrides=THESIS_PHYSICS, testbed_options=COARSE)
+    unsteered = needlesim.run("ch6/control1", engine="sim", overrides=thesis("ch6/control1"), testbed_options=COARSE)
     assert unsteered.metrics["rotations"] == 0 and unsteered.metrics["tip_mm_at"]["140"] > 10.0
 
 
@@ -205,7 +217,7 @@ def test_planned_steering_on_the_testbed_reduces_the_deflection():
     reduces the final deflection against an unsteered run of the same tissue by about the thesis's
     80 % (here > 60 %) and tracks the plan within the thesis's 2 mm; the model plan and its
     safety criteria are used (the force is removed, at the latest beyond d_l2 = 100 mm)."""
-    result = needlesim.run("ch7/steering", engine="sim", overrides=THESIS_PHYSICS)
+    result = needlesim.run("ch7/steering", engine="sim", overrides=thesis("ch7/steering"))
     metrics = result.metrics
     assert metrics["unsteered_tip_final_mm"] > 8.0
     assert metrics["reduction_pct"] > 60.0

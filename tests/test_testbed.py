@@ -33,7 +33,8 @@ GATE_DEPTHS_MM = np.arange(10.0, 141.0, 10.0)
 
 # The gate runs the thesis's Chapter 6 physics (conventions, "Tissue physics"): springs tied to the
 # tip's path, the full bevel force from entry; the reference is the same physics.
-GATE_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
+GATE_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0, "tissue.tip_force_N": 0.29}
+"""(0.29 N: the thesis's identified bevel force; the scenario's own is calibrated for the default physics)"""
 
 
 def fe_insertion_tip(depths_m, *, K, tip_force):
@@ -217,7 +218,8 @@ def test_guide_holds_a_commanded_displacement():
 
 
 def test_rotation_turns_the_bevel_and_its_force():
-    testbed = Bench(load_scenario("ch6/scenario1", {"needle.bevel_length_mm": 0.0}))  # full force at rest
+    testbed = Bench(load_scenario("ch6/scenario1", {"needle.bevel_length_mm": 0.0,  # full force at rest
+                                                    "tissue.tip_force_N": TIP_FORCE_N}))
     assert testbed.bevel_direction[1] == pytest.approx(1.0, abs=1e-6)
     testbed.rotate(180.0)
     testbed.step(200)
@@ -257,9 +259,9 @@ PIXEL_MM = 0.064  # ultrasound pixel, thesis Section 2.3.2
 def clean_insertion():
     """A full Chapter 6 insertion on clean images (no speckle), then a scan back at 15 mm/s; every
     frame with the plane's true crossing and the tip z, computed here from the vertices."""
-    # the thesis's cut-path rule: its tip crosses more than 8 mm of the image (the default rule 5.4 mm)
+    # the thesis's cut-path rule and bevel force: its tip crosses more than 8 mm of the image
     testbed = Bench(load_scenario("ch6/scenario1", {"sensors.ultrasound_speckle": False,
-                                                    "tissue.path_rule": "tip_position"}))
+                                                    "tissue.path_rule": "tip_position", "tissue.tip_force_N": 0.29}))
     seen = []
 
     def keep(frame):

@@ -120,6 +120,8 @@ TWO_LAYERS = {"tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": 21.59}, {"sta
 def test_template_bench_matches_the_fe_beam_fed_the_applied_loads(name, rule):
     base, _, variant = name.partition("+")
     overrides = {"tissue.path_rule": rule}
+    if rule == "tip_position":  # the thesis's physics with its identified bevel forces (Table 6.1)
+        overrides["tissue.tip_force_N"] = 0.29 if load_scenario(base).tissue.layers[0].stiffness_kPa == 16.24 else 0.33
     if variant:
         overrides.update(TWO_LAYERS)
     record = simulate(base, overrides)
