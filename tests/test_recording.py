@@ -318,7 +318,8 @@ def test_sim_run_truth_per_step_matches_result_json(sim_insertion):
                                atol=1e-12)
     # before any rotation the bevel pushes along +y (conventions), normal to the tip: the final arrow
     # (10 mm) is normal to the last segment of result.json's final shape
-    np.testing.assert_allclose(scalars(entities["plots/bevel_sign/truth"]), 1.0, atol=1e-3)
+    bevel_y = scalars(entities["plots/bevel_sign/truth"])  # cos of the tip's slope (a few degrees)
+    assert np.all((bevel_y > 0.99) & (bevel_y <= 1.0 + 1e-12))
     arrow = np.array(entities["world/bevel"]["Arrows3D:vectors"][-1][0])
     z, u = (np.array(saved["final_shape"][key][-2:]) for key in ("z_mm", "u_mm"))
     tangent = np.array([0.0, u[1] - u[0], z[1] - z[0]]) / np.hypot(u[1] - u[0], z[1] - z[0])
