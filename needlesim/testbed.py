@@ -68,8 +68,9 @@ Sensor chain (all seeded by :meth:`Testbed.reset`; same seed, same numbers and i
 * Guide force sensor: :class:`needlesim.sensors.GuideForceSensor` (noise ``sensors.guide_noise_N``,
   unfiltered as in the thesis), one sample per step. The guide PID is fed by that sensor by default
   (``guide_feedback="measured"``: the previous step's reading, as on the bench, through
-  :attr:`Testbed.guide_force_feedback`): the sensor noise then passes into the true guide force at
-  about its own level (the loop gain ``kp k_contact`` is 0.4 per step; 0.02 N std by default).
+  :attr:`Testbed.guide_force_feedback`): part of the sensor noise then passes into the true guide
+  force (0.004 to 0.009 N std for the default 0.02 N on the Chapter 6 bench, as a scalar PI on the
+  needle's stiffness at the guide predicts; tests/test_testbed.py).
   ``guide_feedback="true"`` feeds it the true contact force instead, for physics gates that want
   force control exact.
 * Ultrasound (Sections 2.3.2, 5.4.1): a transverse probe on a linear stage along ``z`` (the mocap body
@@ -506,9 +507,7 @@ class Testbed:
         s_last = float(s_buf[n - 1])
         if depth > s_last:
             if self._heading_rule:
-                tz = float(z[-1] - z[-2])
-                heading = complex(float(x[-1] - x[-2]) / tz, float(y[-1] - y[-2]) / tz)
-                tentative = (depth, c_buf[n - 1] + (depth - s_last) * heading)
+                tentative = (depth, c_buf[n - 1] + (depth - s_last) * _heading(x, y, z))
             else:
                 tentative = (depth, complex(x[-1], y[-1]))
             s_buf[n], c_buf[n] = tentative
@@ -663,11 +662,9 @@ class Testbed:
             if n + 1 == self._path_s.size:  # keep a free slot for the newest segment's end
                 self._path_s = np.concatenate((self._path_s, np.zeros(n + 1)))
                 self._path_c = np.concatenate((self._path_c, np.zeros(n + 1, dtype=complex)))
-            x, y, z = self._qx, self._qy, self._qz
+            x, y = self._qx, self._qy
             if self._heading_rule:  # cut along the tip's heading from the deepest cut point
-                tz = float(self._z0[-1] + z[-1] - self._z0[-2] - z[-2])
-                heading = complex(float(x[-1] - x[-2]) / tz, float(y[-1] - y[-2]) / tz)
-                point = self._path_c[n - 1] + (depth - self._path_s[n - 1]) * heading
+                point = self._path_c[n - 1] + (depth - self._path_s[n - 1]) * _heading(x, y, self._z0 + self._qz)
             else:  # the tip's own position
                 point = complex(x[-1], y[-1])
             self._path_s[n], self._path_c[n] = depth, point
@@ -1077,6 +1074,12 @@ class Testbed:
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""
         counts = self._warning_counts() - self._warnings0
         return {mujoco.mjtWarning(i).name: int(c) for i, c in enumerate(counts) if c}
+
+
+def _heading(x, y, z) -> complex:
+    """The tip's heading, the lateral slope ``(dx/dz, dy/dz)`` of the last edge, as ``x + iy``."""
+    tz = float(z[-1] - z[-2])
+    return complex(float(x[-1] - x[-2]) / tz, float(y[-1] - y[-2]) / tz)
 
 
 def _pair(name: str, value: np.ndarray) -> np.ndarray:
