@@ -243,3 +243,18 @@ def test_no_segment_sawtooth_in_any_bundled_scenario(bundled_runs):
 
 def test_no_mujoco_warning_in_any_bundled_scenario(bundled_runs):
     assert {name: record["warnings"] for name, record in bundled_runs.items() if record["warnings"]} == {}
+
+
+def test_chapter_3_benches_reach_the_table_3_1_mean_deflections(bundled_runs):
+    """The calibrated Section 3.2.2 tissues (scenario [tissue] comments) on the testbed: the
+    unsteered tip at 60 and 120 mm within 25 % of the Table 3.1 mean deflections (published)."""
+    checked = 0
+    for name, record in bundled_runs.items():
+        published = record["scenario"].published.get("tip_mm_at")
+        if not name.startswith("ch3/") or published is None:
+            continue
+        for depth, value in published.items():
+            tip = np.interp(float(depth), record["depth_mm"], record["tip_y_mm"])
+            assert tip == pytest.approx(value, rel=0.25), (name, depth, tip, value)
+        checked += 1
+    assert checked == 4
