@@ -987,7 +987,10 @@ class Testbed:
         return np.array(self._bevel_xyz(*self._vertices()))
 
     def tip_path_mm(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The path the tip has cut: depth, x and y [mm] of the recorded points."""
+        """The cut path (conventions): depth, x and y [mm] of the recorded points. Under
+        ``tissue.path_rule = "tip_position"`` these are the tip's own positions; under
+        ``"tip_heading"`` the path follows the tip's heading and the tip may sit off it (held by the
+        springs), so the tip's trajectory is :attr:`tip_mm` against :attr:`depth_mm` instead."""
         n = self._path_n
         c = self._path_c[:n]
         return self._path_s[:n] / MM, c.real / MM, c.imag / MM
