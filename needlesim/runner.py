@@ -85,7 +85,7 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
         result, sim_warnings = runners[scenario.experiment](scenario), []
     else:
         result, sim_warnings = _run_sim(runners[scenario.experiment], scenario, runs, seed, testbed_options, recorder)
-    result.warnings = model_domain_warnings(result) + sim_warnings
+    result.warnings = physics_warnings(scenario) + model_domain_warnings(result) + sim_warnings
     result.engine = engine
     result.reference = scenario.reference
     result.settings = scenario.to_dict()
@@ -161,6 +161,17 @@ def _flat_settings(scenario: Scenario) -> dict:
 
     walk(scenario.to_dict(), "")
     return flat
+
+
+def physics_warnings(scenario: Scenario) -> list[str]:
+    """Scenario physics known to be ill-posed (conventions, "Tissue physics"): the thesis's
+    ``tip_position`` rule on the base-clamped bench leaves the tip unrestrained, so the result
+    depends on the discretisation and does not converge."""
+    if scenario.setup.kind == "base_clamped" and scenario.tissue.path_rule == "tip_position":
+        return ["tissue.path_rule = 'tip_position' on the base_clamped bench is ill-posed: nothing restrains the tip, "
+                "so the result depends on insertion.step_mm and sim.n_segments without converging (conventions); "
+                "use 'tip_heading'"]
+    return []
 
 
 def model_domain_warnings(result: RunResult) -> list[str]:
