@@ -98,11 +98,21 @@ class Tissue:
         default=(Layer(),), metadata=_key("", "list of {start_mm, stiffness_kPa}; the first starts at 0")
     )
     tip_force_N: float = field(default=0.29, metadata=_key("N", "bevel tip force F_t magnitude (Sec. 6.3.1)", minimum=0.0))
+    model_tip_force_N: float = field(
+        default=0.0, metadata=_key("N", "bevel force the thesis's models assume (lockstep models, planner, MPC); "
+                                        "0: tip_force_N. Set where the bench's physics needs another force than the thesis's", minimum=0.0))
     path_rule: str = field(
         default="tip_heading",
         metadata=_key("", '"tip_heading": the tissue is cut along the tip\'s heading (default, well-posed); "tip_position": '
                           "springs tied to the tip's path, eq. 6.3 (thesis Ch. 6); see conventions",
                       choices=("tip_heading", "tip_position")))
+
+
+    @property
+    def models_tip_force_N(self) -> float:
+        """The bevel force [N] the thesis's models assume: ``model_tip_force_N``, or the bench's
+        ``tip_force_N`` when that is 0."""
+        return self.model_tip_force_N if self.model_tip_force_N > 0 else self.tip_force_N
 
 
 @dataclass(frozen=True)

@@ -105,3 +105,17 @@ def test_chapter_4_bicycle_fit_and_rotation():
     depth = np.asarray(result.series["depth_mm"])
     assert np.all(bevel[depth < metrics["rotation_depth_mm"]] == 1.0)
     assert np.all(bevel[depth >= metrics["rotation_depth_mm"]] == -1.0)
+
+
+def test_the_thesis_models_use_their_own_bevel_force():
+    """tissue.model_tip_force_N (0: the bench's tip_force_N) is what the planner and the lockstep
+    models assume; the bench keeps tissue.tip_force_N."""
+    from needlesim.experiments.planned import plan_for
+
+    scenario = load_scenario("ch7/steering")
+    assert scenario.tissue.models_tip_force_N == 0.25 != scenario.tissue.tip_force_N
+    same_force = load_scenario("ch7/steering", {"tissue.tip_force_N": 0.25, "tissue.model_tip_force_N": 0.0})
+    assert same_force.tissue.models_tip_force_N == 0.25
+    plan, reference = plan_for(scenario), plan_for(same_force)
+    assert plan.tip_force_N == reference.tip_force_N == 0.25
+    assert plan.lateral_force_N == reference.lateral_force_N and plan.start_depth_mm == reference.start_depth_mm

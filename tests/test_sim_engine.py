@@ -70,7 +70,7 @@ def test_energy_model_follows_the_simulated_tip_over_the_whole_insertion(name):
     assert result.metrics["model_max_error_mm"] == pytest.approx(np.max(np.abs(model - tip)))
     assert set(result.metrics["model_error_mm_at"]) == {"30", "60", "90", "120", "140"}
     # the published Table 6.2 errors are compared under the same key
-    assert {row["quantity"] for row in result.comparison} >= {"model_identified_error_mm_at.140"}
+    assert {row["quantity"] for row in result.comparison} >= {"model_error_mm_at.140"}
     # Section 6.3.1: the tip force identified on the run's own ultrasound tip is the simulated one
     assert result.metrics["identified_tip_force_N"] == pytest.approx(0.29, rel=0.05)
     identified = np.asarray(result.series["model_identified_tip_mm"])

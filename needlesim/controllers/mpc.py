@@ -82,7 +82,7 @@ class ModelPredictive(Controller):
         self.depths = depths
         self.pre_mm = float(info["pre_insertion_mm"])
         self.entry_mm = setup.template_to_tissue_mm
-        self.nominal_tip_force_N = scenario.tissue.tip_force_N
+        self.nominal_tip_force_N = scenario.tissue.models_tip_force_N
         self.ramp_mm = float(info["rotation_ramp_mm"])
         self.increments = np.diff(np.concatenate(([self.pre_mm], depths)))
         self.forces = np.zeros(depths.size)

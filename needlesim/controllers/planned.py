@@ -43,7 +43,7 @@ class PlannedTrajectory(Controller):
             setup = scenario.setup
             self._plans[key] = plan_trajectory(
                 setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                scenario.tissue.tip_force_N, depth_mm=float(depths[-1]),
+                scenario.tissue.models_tip_force_N, depth_mm=float(depths[-1]),
                 step_mm=self.speed_mm_s * self.period_s, pre_insertion_mm=float(info["pre_insertion_mm"]),
                 release_depth_mm=self.release_depth_mm, line_start_mm=self.line_start_mm,
                 force_bounds_N=self.force_bounds_N, start_bounds_mm=self.start_bounds_mm,

@@ -20,7 +20,7 @@ def plan_for(scenario: Scenario):
     """The Section 7.1.1 plan on the scenario's nominal model (both engines steer along it)."""
     options, setup, ins = scenario.options, scenario.setup, scenario.insertion
     return plan_trajectory(
-        setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario), scenario.tissue.tip_force_N,
+        setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario), scenario.tissue.models_tip_force_N,
         depth_mm=ins.depth_mm, step_mm=ins.step_mm, pre_insertion_mm=ins.pre_insertion_mm,
         release_depth_mm=options.release_depth_mm, line_start_mm=options.line_start_mm,
         force_bounds_N=options.force_bounds_N, start_bounds_mm=options.start_bounds_mm,

@@ -56,7 +56,7 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
     model = energy_model(nominal)
     model.reset(nominal.insertion.pre_insertion_mm)
     predicted, measured = np.zeros_like(depth), np.zeros_like(depth)
-    tip_force = nominal.tissue.tip_force_N
+    tip_force = nominal.tissue.models_tip_force_N  # the thesis's model keeps its own bevel force
 
     def lockstep(k, sample):
         predicted[k] = model.step(sample["depth_mm"], sample["guide_force_N"], sample["bevel_sign"] * tip_force)
