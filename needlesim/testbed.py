@@ -376,7 +376,6 @@ class Testbed:
         pre = self.scenario.insertion.pre_insertion_mm * MM
         self._path_s[1] = pre
         self._path_n = 2 if pre > 0 else 1
-        self._path_used = (self._path_n, None)
         self._depth_target = g.tip_z0_m - g.surface_z_m
         self._stage = 0.0
         self._rotation_target = 0.0
@@ -501,18 +500,14 @@ class Testbed:
         k.fill(0.0)
         u = x + 1j * y
         ax[:], ay[:] = x, y
-        n = self._path_n
+        used = n = self._path_n
         s_buf, c_buf = self._path_s, self._path_c
-        used, tentative = n, None
         s_last = float(s_buf[n - 1])
-        if depth > s_last:
-            if self._heading_rule:
-                tentative = (depth, c_buf[n - 1] + (depth - s_last) * _heading(x, y, z))
-            else:
-                tentative = (depth, complex(x[-1], y[-1]))
-            s_buf[n], c_buf[n] = tentative
+        if depth > s_last:  # the newest segment, in the free slot after the recorded points
+            s_buf[n] = depth
+            c_buf[n] = (c_buf[n - 1] + (depth - s_last) * _heading(x, y, z) if self._heading_rule
+                        else complex(x[-1], y[-1]))
             used = n + 1
-        self._path_used = (n, tentative)
         if depth <= 0:
             return
         z_tip = float(z[-1])
