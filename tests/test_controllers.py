@@ -21,13 +21,14 @@ from needlesim.envs.needle_steering import DEFAULT_SCENARIO
 from needlesim.evaluate import METRICS, evaluate, run_episode
 from needlesim.experiments.common import layers_of
 from needlesim.models.control import SCENARIOS, simulate_control
+from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
+
+# The thesis's tissue physics (conventions), which the controllers' internal models assume: the
+# tests of published Section 6.4 / 7.2 figures and of the MPC bound (measured with a matched model)
+# run the model engine with it. With the default tip_heading physics the planned pulse removes 36 %
+# of the deflection and the MPC ends up to 3.4 mm off the line (seeds 0 to 3): model mismatch.
 
 GROUND_TRUTH_KEYS = ("tissue", "tip_mm", "bevel_sign", "lateral_force_N")
-THESIS_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
-"""The thesis's tissue physics (conventions), which the controllers' internal models assume: the
-tests of published Section 6.4 / 7.2 figures and of the MPC bound (measured with a matched model)
-run the model engine with it. With the default tip_heading physics the planned pulse removes 36 %
-of the deflection and the MPC ends up to 3.4 mm off the line (seeds 0 to 3): model mismatch."""
 
 
 def episode(env, controller, seed=0, info_filter=None):

@@ -10,6 +10,10 @@ from needlesim.experiments import EXPERIMENTS
 from needlesim.runner import write_run
 from needlesim.scenario import ScenarioError, bundled_scenarios, load_scenario
 from needlesim.sweep import is_sweep_file, load_sweep, run_sweep
+from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
+
+# The thesis's tissue physics (conventions): the model engine reproduces the thesis's published
+# numbers with it; the scenarios' default (``tip_heading``, bevel ramp) is other physics.
 
 RUNNABLE = [n for n in bundled_scenarios()
             if not is_sweep_file(n) and load_scenario(n).experiment in EXPERIMENTS]
@@ -45,9 +49,6 @@ def test_area_metric_matches_trapezoid_of_final_shape():
     assert result.metrics["tip_final_mm"] == pytest.approx(result.series["tip_mm"][-1], abs=1e-9)
 
 
-THESIS_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
-"""The thesis's tissue physics (conventions): the model engine reproduces the thesis's published
-numbers with it; the scenarios' default (``tip_heading``, bevel ramp) is other physics."""
 
 
 def test_sensitivity_sweep_reproduces_fig_6_7b():

@@ -19,13 +19,14 @@ import needlesim
 from needlesim.experiments.sim_bench import run_sampled, trial_scenarios, varied_scenario
 from needlesim.runner import write_run
 from needlesim.scenario import ScenarioError, load_scenario
+from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
 
-THESIS_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0}
-"""The thesis's own tissue physics (conventions): the tests below that check the lockstep machinery
-against the thesis's accuracy targets run the testbed on it, so that model and testbed share the
-physics and the difference is numerics and sensing. With the default physics (tip_heading) the
-same differences are model errors; test_default_physics_model_errors_are_model_errors and the
-report measure those."""
+# The thesis's own tissue physics (conventions): the tests below that check the lockstep machinery
+# against the thesis's accuracy targets run the testbed on it, so that model and testbed share the
+# physics and the difference is numerics and sensing. With the default physics (tip_heading) the
+# same differences are model errors; the report and the scenarios'
+# notes measure those.
+
 
 THESIS_TIP_FORCE_N = {"ch6/scenario1": 0.29, "ch6/scenario3": 0.29, "ch8/identification-30mm": 0.29,
                       "ch8/prediction-50mm": 0.25, "ch7/steering": 0.25}

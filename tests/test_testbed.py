@@ -12,10 +12,12 @@ import mujoco
 import numpy as np
 import pytest
 
+from thesis_physics import THESIS_PHYSICS
 from fe_beam import fe_insertion
 from needlesim import load_scenario
 from needlesim import testbed as testbed_module
-from needlesim.scenario import bundled_scenarios, read_scenario_data
+from needlesim.scenario import bundled_scenarios
+from needlesim.sweep import is_sweep_file
 from needlesim.scene import DEFAULT_SEGMENTS, DEFAULT_TIMESTEP_S, GUIDE_CONTACT_N_M, build_scene, scene_path
 from needlesim.testbed import SimulationDivergedError
 
@@ -33,7 +35,7 @@ GATE_DEPTHS_MM = np.arange(10.0, 141.0, 10.0)
 
 # The gate runs the thesis's Chapter 6 physics (conventions, "Tissue physics"): springs tied to the
 # tip's path, the full bevel force from entry; the reference is the same physics.
-GATE_PHYSICS = {"tissue.path_rule": "tip_position", "needle.bevel_length_mm": 0.0, "tissue.tip_force_N": 0.29}
+GATE_PHYSICS = {**THESIS_PHYSICS, "tissue.tip_force_N": 0.29}
 """(0.29 N: the thesis's identified bevel force; the scenario's own is calibrated for the default physics)"""
 
 
@@ -125,7 +127,7 @@ def test_bundled_scene_file_steps_one_second_without_warnings():
     assert np.all(np.isfinite(data.qpos))
 
 
-SCENARIOS = sorted(name for name in bundled_scenarios() if "base" not in read_scenario_data(name)[0])  # no sweeps
+SCENARIOS = sorted(name for name in bundled_scenarios() if not is_sweep_file(name))
 
 
 @pytest.mark.parametrize("name", SCENARIOS)

@@ -27,7 +27,8 @@ import pytest
 import needlesim.testbed as testbed_module
 from fe_beam import fe_insertion
 from needlesim import load_scenario
-from needlesim.scenario import bundled_scenarios, read_scenario_data
+from needlesim.scenario import bundled_scenarios
+from needlesim.sweep import is_sweep_file
 from needlesim.testbed import Testbed as Bench
 
 FE_STEP_MM = 0.25
@@ -121,7 +122,7 @@ def test_template_bench_matches_the_fe_beam_fed_the_applied_loads(name, rule):
     base, _, variant = name.partition("+")
     overrides = {"tissue.path_rule": rule}
     if rule == "tip_position":  # the thesis's physics with its identified bevel forces (Table 6.1)
-        overrides["tissue.tip_force_N"] = 0.29 if load_scenario(base).tissue.layers[0].stiffness_kPa == 16.24 else 0.33
+        overrides["tissue.tip_force_N"] = load_scenario(base).tissue.models_tip_force_N
     if variant:
         overrides.update(TWO_LAYERS)
     record = simulate(base, overrides)
@@ -210,7 +211,7 @@ def test_halving_the_cut_path_resolution_moves_the_tip_little(default_runs, benc
 
 @pytest.fixture(scope="module")
 def bundled_runs():
-    names = sorted(name for name in bundled_scenarios() if "base" not in read_scenario_data(name)[0])  # no sweeps
+    names = sorted(name for name in bundled_scenarios() if not is_sweep_file(name))
     return {name: simulate(name) for name in names}
 
 
