@@ -55,7 +55,7 @@ def model_tips(name: str, overrides: dict | None = None) -> np.ndarray:
 
 def table(title: str, rows: dict[str, np.ndarray], base_clamped: bool) -> str:
     default = rows["default"]
-    depths = [d for d in DEPTHS_MM][:default.size]
+    depths = DEPTHS_MM[:default.size]
     lines = [f"**{title}**", "", "| run | " + " | ".join(f"{d:g} mm" for d in depths) + " | max change |",
              "|---|" + "---|" * (len(depths) + 1)]
     for label, tips in rows.items():
