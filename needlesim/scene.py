@@ -110,6 +110,20 @@ component of a few hundredths of a newton (independent of ``solref``, ``solimp``
 regularised (``R > 0``) and makes the rod inextensible: 0.0002 % at 160 segments, no MuJoCo warning,
 no change in speed (tests/test_testbed.py measures the length in every bundled scenario)."""
 
+NEEDLE_MASS_SCALE = 10.0
+"""Default factor on the needle's mass in the scene (mass scaling of a quasi-static problem).
+
+The insertion is quasi-static: at the bench's speeds the needle's inertial forces are below a
+micronewton, so its mass only conditions MuJoCo's step. Under the ``discrete`` integrator the
+smooth part of the step is an iterative solve in the metric ``M + h^2 K`` preconditioned by the
+vertices' 3x3 mass-and-stiffness blocks; the rod's bending ``K`` couples the vertices far more
+strongly than their mass (``h^2 EI / l^3`` is about 1e5 times a vertex's mass at 40 segments), and
+heavier vertices cut the iterations: ``mj_step`` costs about 15 % less at 10 times the mass (the
+speed-up flattens beyond). Against the real mass, scaling by 10 moved the tips of the gated
+template benches by at most 1.4e-4 mm (3e-3 mm with the sensor-fed guide) and the base-clamped
+bench's by at most 0.11 % (tests/test_testbed_physics.py bounds it on every bench kind); the scaled needle
+(7.6 g) is still 4 % of the insertion carriage. ``mass_scale = 1`` gives the real 18G needle's mass."""
+
 TISSUE_HALF_WIDTH_MM = 40.0
 """Half the lateral width of the (visual) tissue block, on x and y."""
 
@@ -178,7 +192,8 @@ def needle_vertices_z(scenario: Scenario, n_segments: int) -> tuple[np.ndarray, 
     return tip - h * np.arange(n_segments, -1, -1), h
 
 
-def geometry(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, mass_scale: float = 1.0) -> SceneGeometry:
+def geometry(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS,
+             mass_scale: float = NEEDLE_MASS_SCALE) -> SceneGeometry:
     """The :class:`SceneGeometry` of a scenario (no MuJoCo involved)."""
     n = _segments(n_segments)
     scale = float(validation.positive("mass_scale", mass_scale))
@@ -227,11 +242,11 @@ def _flexcomp_xml(root: ET.Element, scenario: Scenario, geo: SceneGeometry) -> N
 
 
 def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep_s: float = DEFAULT_TIMESTEP_S,
-                mass_scale: float = 1.0, elastic_damping_s: float | None = None) -> Scene:
+                mass_scale: float = NEEDLE_MASS_SCALE, elastic_damping_s: float | None = None) -> Scene:
     """Compile the testbed model of ``scenario``.
 
     ``n_segments``: rod edges (>= 4). ``timestep_s``: physics time step [s]. ``mass_scale``: factor on
-    the needle's mass (1: the real 18G needle). ``elastic_damping_s``: Rayleigh damping of the rod's
+    the needle's mass (:data:`NEEDLE_MASS_SCALE` by default; 1: the real 18G needle's mass). ``elastic_damping_s``: Rayleigh damping of the rod's
     elasticity [s] (None: the value in the MJCF file).
     """
     if not isinstance(scenario, Scenario):

@@ -119,6 +119,7 @@ from needlesim.scene import (
     GUIDE_MAX_FORCE_N,
     GUIDE_MAX_SPEED_MM_S,
     INSERTION_SERVO_KP_N_M,
+    NEEDLE_MASS_SCALE,
     ROTATION_SERVO_KP_NM_RAD,
     Scene,
     build_scene,
@@ -249,7 +250,7 @@ class Testbed:
     """
 
     def __init__(self, scenario: Scenario, *, n_segments: int | None = None,
-                 timestep_s: float | None = None, mass_scale: float = 1.0,
+                 timestep_s: float | None = None, mass_scale: float = NEEDLE_MASS_SCALE,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
                  rotation_speed_deg_s: float | None = None, guide_feedback: str = "measured",
                  ultrasound: bool = True):

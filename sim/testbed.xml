@@ -10,15 +10,17 @@
   tissue, template, guide contact, clamp and servo forces are joint springs on the needle's
   vertices that needlesim.testbed updates every step; every geom here is visual only.
 
-  Needle: 18G (EI = 0.01572 N m^2) as a discrete elastic rod of solid radius 0.635 mm, so
+  Needle: 18G (EI = 0.01572 N m^2; the real mass here, scaled by needlesim.scene.NEEDLE_MASS_SCALE
+  in the generated scenes) as a discrete elastic rod of solid radius 0.635 mm, so
   young = EI / (pi r^4 / 4) = 1.2308e11 Pa; inextensible through the edge equality.
 
-  Solver tolerance 1e-4: the tip of a Table 6.1 scenario 3 insertion is the same to 1e-5 mm as
-  with 1e-6 and 1e-3, and a step costs about 12 % less than at 1e-6 (benchmarks/bench_testbed.py).
+  Solver tolerance 1e-2: on every gated bench kind (Table 6.1 scenarios 1, 2, 3, 5 and the Chapter 3
+  base-clamped bench) the tip is the same to 3e-5 mm as with 1e-6, and a step costs about 25 % less
+  (it bounds both the Newton solve and MuJoCo's iterative solve of the rod's stiffness).
 -->
 <mujoco model="needle_testbed">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.01" integrator="discrete" solver="Newton" tolerance="1e-4" iterations="400"
+  <option timestep="0.01" integrator="discrete" solver="Newton" tolerance="1e-2" iterations="400"
           gravity="0 0 0"/>
   <visual>
     <global offwidth="1280" offheight="960"/>

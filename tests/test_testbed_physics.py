@@ -39,7 +39,10 @@ def simulate(name: str, overrides: dict | None = None, **knobs) -> dict:
     """Run a bundled scenario on the testbed with its own steering (guide PID on the true force,
     no ultrasound) and return per-step arrays, the applied bevel force and the rod's worst strain."""
     scenario = load_scenario(name, overrides or {})
+    tolerance = knobs.pop("solver_tolerance", None)
     bench = Bench(scenario, ultrasound=False, guide_feedback="true", **knobs)
+    if tolerance is not None:
+        bench.model.opt.tolerance = tolerance
     bench.reset(seed=0)
     rest = float(np.linalg.norm(np.diff(bench.polyline_m(), axis=0), axis=1).sum())
     bevel, strain = [], [0.0]
@@ -196,6 +199,25 @@ def test_refining_the_discretisation_moves_the_tip_little(default_runs, bench, k
     refined = simulate(name, overrides, **KNOBS[knob](default["scenario"]))
     base_tips, refined_tips = thesis_depth_tips(default), thesis_depth_tips(refined)
     assert np.all(np.abs(refined_tips - base_tips) <= _limit(default, base_tips))
+
+
+SOLVER_KNOBS = {
+    "real needle mass": {"mass_scale": 1.0},
+    "solver tolerance 1e-6": {"solver_tolerance": 1e-6},
+}
+"""Choices made for speed (needlesim.scene.NEEDLE_MASS_SCALE, the tolerance in sim/testbed.xml):
+undoing them must change the tip five times less than the discretisation targets allow (measured:
+real mass 1.4e-4 mm on the template benches, 0.11 % on the base-clamped one; tolerance 3e-5 mm)."""
+
+
+@pytest.mark.parametrize("knob", sorted(SOLVER_KNOBS))
+@pytest.mark.parametrize("bench", sorted(BENCHES))
+def test_the_speed_settings_do_not_move_the_tip(default_runs, bench, knob):
+    name, overrides = BENCHES[bench]
+    default = default_runs[bench]
+    exact = simulate(name, overrides, **SOLVER_KNOBS[knob])
+    base_tips = thesis_depth_tips(default)
+    assert np.all(np.abs(thesis_depth_tips(exact) - base_tips) <= _limit(default, base_tips) / 5)
 
 
 @pytest.mark.parametrize("bench", sorted(BENCHES))
