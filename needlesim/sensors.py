@@ -82,6 +82,9 @@ THESIS_FILTER = "thesis"
 
 _SCALAR_TYPES = (float, int, np.floating, np.integer)
 
+_NOISE_BLOCK = 256
+"""Noise samples a sensor draws from its generator at a time."""
+
 
 def _integer(name: str, value, minimum: int) -> int:
     """``value`` as an ``int`` if it is an integer ``>= minimum``; ValueError naming ``name``."""
@@ -242,20 +245,35 @@ class _NoisySensor:
         if seed is not None:
             self._seed_sequence = self._seed_sequence_for(seed)
         self._rng = np.random.default_rng(self._seed_sequence)
+        self._pending: list[list[float]] = []  # drawn noise samples not used yet, next last
         if self.filter is not None:
             self.filter.reset()
         self.raw = None
 
     def sense_sample(self, true: list[float]) -> list[float]:
-        """One sample (checked floats, one per channel): add noise, keep the raw, filter."""
-        noise = self._rng.standard_normal(len(true)).tolist()
+        """One sample (checked floats, one per channel): add noise, keep the raw, filter.
+
+        The noise is drawn :data:`_NOISE_BLOCK` samples at a time (one generator call instead of
+        one per sample): numpy's generator gives the same stream either way."""
+        if not self._pending:
+            block = self._rng.standard_normal((_NOISE_BLOCK, len(self._noise_std))).tolist()
+            block.reverse()
+            self._pending = block
+        noise = self._pending.pop()
         raw = [t + sd * n for t, sd, n in zip(true, self._noise_std, noise)]
         self.raw = raw
         return raw if self.filter is None else self.filter._step(raw)
 
     def sense_block(self, true: np.ndarray) -> np.ndarray:
         """``(n, channels)`` samples in a row: the numbers of ``n`` :meth:`sense_sample` calls."""
-        raw = true + np.asarray(self._noise_std) * self._rng.standard_normal(true.shape)
+        n = true.shape[0]
+        drawn = self._pending[::-1][:n]
+        del self._pending[max(len(self._pending) - n, 0):]
+        noise = np.empty(true.shape)
+        if drawn:
+            noise[:len(drawn)] = drawn
+        noise[len(drawn):] = self._rng.standard_normal((n - len(drawn), true.shape[1]))
+        raw = true + np.asarray(self._noise_std) * noise
         self.raw = raw
         return raw.copy() if self.filter is None else self.filter.process(raw)
 
@@ -320,9 +338,7 @@ class ForceTorqueSensor:
             raise ValueError(f"moment_Nm must have the shape of force_N {np.shape(force_N)}, "
                              f"got {np.shape(moment_Nm)}")
         if single:
-            fx, fy = _finite_floats("force_N", force_N)
-            mx, my = _finite_floats("moment_Nm", moment_Nm)
-            out = self._core.sense_sample([fx, fy, mx + fx * c, my + fy * c])
+            out = self.measure_sample(*_finite_floats("force_N", force_N), *_finite_floats("moment_Nm", moment_Nm))
             return np.array(out[:2]), np.array(out[2:])
         F = _lateral_block("force_N", force_N)
         M = _lateral_block("moment_Nm", moment_Nm)
@@ -330,6 +346,14 @@ class ForceTorqueSensor:
             raise ValueError(f"moment_Nm must have the shape of force_N {F.shape}, got {M.shape}")
         out = self._core.sense_block(np.concatenate((F, M + F * c), axis=1))
         return out[:, :2], out[:, 2:]
+
+    def measure_sample(self, fx: float, fy: float, mx: float, my: float) -> list[float]:
+        """One sample from plain floats, for per-step loops: :meth:`measure` of ``(fx, fy)``,
+        ``(mx, my)`` as the list ``[F_x, F_y, M_Rx, M_Ry]`` (N, N m about the sensor centre)."""
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(mx) and math.isfinite(my)):
+            raise ValueError(f"force and moment must be finite, got {(fx, fy)}, {(mx, my)}")
+        c = self._offset_m
+        return self._core.sense_sample([fx, fy, mx + fx * c, my + fy * c])
 
     @property
     def raw(self):
@@ -366,8 +390,15 @@ class GuideForceSensor:
     def measure(self, force_N) -> np.ndarray:
         """Reading (N) for the true guide force ``force_N`` (N, shape ``(2,)`` or ``(n, 2)``)."""
         if _is_pair(force_N):
-            return np.array(self._core.sense_sample(_finite_floats("force_N", force_N)))
+            return np.array(self.measure_sample(*_finite_floats("force_N", force_N)))
         return self._core.sense_block(_lateral_block("force_N", force_N))
+
+    def measure_sample(self, fx: float, fy: float) -> list[float]:
+        """One sample from plain floats, for per-step loops: :meth:`measure` of ``(fx, fy)`` as the
+        list ``[F_x, F_y]`` (N)."""
+        if not (math.isfinite(fx) and math.isfinite(fy)):
+            raise ValueError(f"force_N must be finite, got {(fx, fy)}")
+        return self._core.sense_sample([fx, fy])
 
     @property
     def raw(self) -> np.ndarray | None:

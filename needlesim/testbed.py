@@ -102,6 +102,7 @@ with every new ultrasound frame) and :attr:`Testbed.on_step` (called after every
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Callable
@@ -212,9 +213,10 @@ class UltrasoundFrame:
 
     ``frame``: frame counter since reset (0 at reset); ``time_s``; ``probe_z_mm``: the imaging plane's
     world z; ``probe_depth_mm``: its depth below the tissue surface; ``mode``: the probe mode;
-    ``image``: float32 (rows along x, columns along y) in [0, 1] (:mod:`needlesim.ultrasound`);
     ``detected_xy_mm``: the tracker's needle centre (None: lost); ``true_xy_mm``: the needle's true
-    centre in the plane (None: the plane misses the needle).
+    centre in the plane (None: the plane misses the needle); :attr:`image`: the frame's image.
+    ``render``: makes that image (the tracker reads only its ROI, so the whole image is made on
+    first access, not at every frame).
     """
 
     frame: int
@@ -222,9 +224,14 @@ class UltrasoundFrame:
     probe_z_mm: float
     probe_depth_mm: float
     mode: str
-    image: np.ndarray
     detected_xy_mm: tuple[float, float] | None
     true_xy_mm: tuple[float, float] | None
+    render: Callable[[], np.ndarray] = field(repr=False, compare=False)
+
+    @functools.cached_property
+    def image(self) -> np.ndarray:
+        """float32 (rows along x, columns along y) in [0, 1] (:mod:`needlesim.ultrasound`)."""
+        return self.render()
 
 
 def _strided(name: str, indices) -> slice:
@@ -331,10 +338,14 @@ class Testbed:
         self._rot_dof = int(m.jnt_dofadr[s.rotation_jnt])
         self._has_guide = s.guide_mocap >= 0
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
+        self._badqacc_warning = d.warning[self._badqacc]
         # live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout)
         xs, ys, zs = (_strided(f"vertex_qadr[:, {k}]", s.vertex_qadr[:, k]) for k in range(3))
         self._qpos, self._qpos_spring = d.qpos, m.qpos_spring
         self._qx, self._qy, self._qz = d.qpos[xs], d.qpos[ys], d.qpos[zs]
+        if xs.step != 3 or ys.start != xs.start + 1 or zs.start != xs.start + 2:
+            raise RuntimeError("scene layout: each vertex's x, y, z joints must be consecutive")
+        self._qxy = d.qpos[xs.start:xs.start + 3 * (n + 1)].reshape(n + 1, 3)[:, :2]  # (N+1, 2) view
         self._vz = d.qvel[_strided("z dofs", m.jnt_dofadr[s.vertex_jnt[:, 2]])]
         self._kx = m.jnt_stiffness[_strided("x joints", s.vertex_jnt[:, 0])]
         self._ky = m.jnt_stiffness[_strided("y joints", s.vertex_jnt[:, 1])]
@@ -346,10 +357,11 @@ class Testbed:
         self._x0q, self._x1q = int(self._xq[0]), int(self._xq[1])
         self._y0q, self._y1q = int(self._yq[0]), int(self._yq[1])
         self._z0q, self._z1q, self._ztq = int(self._zq[0]), int(self._zq[1]), int(self._zq[-1])
-        buffers = ("_z_next", "_tmp", "_k_tissue", "_k_total", "_ax", "_ay", "_tissue_ax", "_tissue_ay")
+        buffers = ("_z_next", "_tmp", "_k_tissue", "_k_total", "_ax", "_ay")
         for name in buffers:
             setattr(self, name, np.zeros(n + 1))
         self._tissue_force = np.zeros(n + 1, dtype=complex)
+        self._tissue_u = np.zeros(n + 1, dtype=complex)  # the needle u = x + iy the reaction was taken at
         self._tip_force = np.zeros(3)
         self._polyline = np.zeros((n + 1, 3))
         self._abs = np.zeros((n + 1, 2))
@@ -393,6 +405,7 @@ class Testbed:
         self._guide_anchor = ((0.0, 0.0), (0.0, 0.0))
         self._e1 = self._e2 = (0.0, 0.0)
         self._warnings0 = self._warning_counts()
+        self._badqacc0 = int(self._warnings0[self._badqacc])
         self._probe_mode = "follow_tip"
         self._probe_speed = self.scenario.sensors.probe_speed_mm_s
         self._scan_start = 0.0
@@ -437,8 +450,10 @@ class Testbed:
         k_total[:2] += CLAMP_STIFFNESS_N_M
         if g.template_z_m is not None:
             self._add_template_stiffness(z, k_total)
-        np.multiply(k_tissue, self._tissue_ax, out=ax)
-        np.multiply(k_tissue, self._tissue_ay, out=ay)
+        np.multiply(k_tissue, x, out=ax)  # k a = k u + F: the tissue's share of the anchors
+        ax += self._tissue_force.real
+        np.multiply(k_tissue, y, out=ay)
+        ay += self._tissue_force.imag
         # guide contact: a spring on the needle point at z = c2, shared by the two vertices around it
         # with their interpolation weights; each vertex is anchored at the guide plus its offset from
         # that point, so the pair carries the point force k (g - u(c2)) and no moment
@@ -483,7 +498,8 @@ class Testbed:
 
     def _tissue_springs(self, x, y, z, depth: float) -> None:
         """The spring bed's reaction, distributed along the rod (conventions, eq. 6.3), as one
-        implicit spring per vertex: ``k_i`` and the anchor ``(a_x, a_y)_i`` for the coming step.
+        implicit spring per vertex: the stiffness ``k_i`` and the reaction ``F_i`` (``x + iy``) at
+        the current state, so that the spring's anchor is ``a_i = u_i + F_i / k_i``.
 
         The needle's lateral position is the rod's linear interpolation ``u_h`` between vertices,
         and the reaction on vertex ``i`` is ``F_i = int K N_i (u_t - u_h) dz`` over the inserted part
@@ -497,10 +513,11 @@ class Testbed:
         The cut path ``u_t`` (``tissue.path_rule``) ends at the tip's depth with the newest segment
         of the rule: the extension along the tip's heading, or the straight line to the tip.
         """
-        k, ax, ay = self._k_tissue, self._tissue_ax, self._tissue_ay
+        k, force = self._k_tissue, self._tissue_force
         k.fill(0.0)
+        force.fill(0.0)
         u = x + 1j * y
-        ax[:], ay[:] = x, y
+        self._tissue_u = u
         used = n = self._path_n
         s_buf, c_buf = self._path_s, self._path_c
         s_last = float(s_buf[n - 1])
@@ -512,35 +529,36 @@ class Testbed:
         if depth <= 0:
             return
         z_tip = float(z[-1])
-        force = self._tissue_force
-        force.fill(0.0)
+        path_s, path_c = s_buf[:used], c_buf[:used]
         for start, end, K in self._layers:
             if start >= z_tip or K == 0:
                 continue
             # the edges overlapping [start, min(end, tip)]: one index range (z increases to the tip)
-            first = max(int(np.searchsorted(z, start, side="right")) - 1, 0)
-            last = min(int(np.searchsorted(z, min(end, z_tip), side="left")), self._n)
+            first = max(int(z.searchsorted(start, side="right")) - 1, 0)
+            last = min(int(z.searchsorted(min(end, z_tip), side="left")), self._n)
             if last <= first:
                 continue
             za, zb = z[first:last], z[first + 1:last + 1]
+            ua, ub = u[first:last], u[first + 1:last + 1]
             p = np.maximum(za, start)
-            length = np.minimum(zb, end) - p
+            length = np.minimum(zb, end)
+            length -= p
             np.maximum(length, 0.0, out=length)
-            zg = p[:, None] + length[:, None] * _GAUSS_T          # (edges, 2)
-            nb = (zg - za[:, None]) / (zb - za)[:, None]
-            na = 1.0 - nb
-            weight = (0.5 * K) * length[:, None]
-            gap = np.interp(zg - self._surface, s_buf[:used], c_buf[:used])
-            gap -= na * u[first:last, None] + nb * u[first + 1:last + 1, None]
-            wa, wb = weight * na, weight * nb
-            k[first:last] += wa.sum(axis=1)
-            k[first + 1:last + 1] += wb.sum(axis=1)
-            force[first:last] += (wa * gap).sum(axis=1)
-            force[first + 1:last + 1] += (wb * gap).sum(axis=1)
-        held = k > 0
-        shift = force[held] / k[held]
-        ax[held] += shift.real
-        ay[held] += shift.imag
+            zg = np.multiply.outer(length, _GAUSS_T)                 # (edges, 2) Gauss points
+            zg += p[:, None]
+            nb = zg - za[:, None]                                    # hat function of the upper vertex
+            nb /= (zb - za)[:, None]
+            zg -= self._surface
+            gap = np.interp(zg, path_s, path_c)
+            gap -= ua[:, None]
+            gap -= nb * (ub - ua)[:, None]
+            wb = nb * ((0.5 * K) * length)[:, None]                 # weight x hat, per Gauss point
+            kb = wb.sum(axis=1)
+            fb = (wb * gap).sum(axis=1)
+            k[first:last] += K * length - kb                         # the two weights sum to K length
+            k[first + 1:last + 1] += kb
+            force[first:last] += gap.sum(axis=1) * ((0.5 * K) * length) - fb
+            force[first + 1:last + 1] += fb
 
     def _add_template_stiffness(self, z, k) -> None:
         """Add the template's lateral stiffness on each vertex [N/m] to ``k`` (module docstring).
@@ -606,7 +624,8 @@ class Testbed:
         mx, my = self._fx, self._fy
         if self._guide_mode == "force":
             if self.guide_force_feedback is not None:
-                mx, my = (float(v) for v in self.guide_force_feedback(self))
+                feedback = self.guide_force_feedback(self)
+                mx, my = float(feedback[0]), float(feedback[1])
             kp, ki, kd = self.guide_gains
             (e1x, e1y), (e2x, e2y) = self._e1, self._e2
             ex, ey = self._setpoint[0] - mx, self._setpoint[1] - my
@@ -648,8 +667,9 @@ class Testbed:
     def _measure_sensors(self) -> None:
         """One sample of the base F/T sensor and the guide sensor (module docstring)."""
         fx, fy, mx, my = self._clamp_resultants()
-        self._ft_force, self._ft_moment = self._ft_sensor.measure((fx, fy), (mx, my))
-        self._guide_reading = self._guide_sensor.measure((self._fx, self._fy)) if self._has_guide else None
+        reading = self._ft_sensor.measure_sample(fx, fy, mx, my)
+        self._ft_force, self._ft_moment = reading[:2], reading[2:]
+        self._guide_reading = self._guide_sensor.measure_sample(self._fx, self._fy) if self._has_guide else None
 
     def _record_path(self) -> None:
         depth = self._z0_tip + self._qpos[self._ztq] - self._surface
@@ -667,12 +687,10 @@ class Testbed:
             self._path_n = n + 1
 
     def _check(self) -> None:
-        d = self.data
         lateral = self._abs
-        np.abs(self._qx, out=lateral[:, 0])
-        np.abs(self._qy, out=lateral[:, 1])
+        np.abs(self._qxy, out=lateral)
         worst = float(lateral.max())
-        if d.warning[self._badqacc].number > self._warnings0[self._badqacc]:
+        if self._badqacc_warning.number > self._badqacc0:
             reason = "MuJoCo reported bad accelerations and reset the state"
         elif not (math.isfinite(worst) and math.isfinite(self._qpos[self._ztq])
                   and math.isfinite(self._qpos[self._twist_tip])):
@@ -681,7 +699,8 @@ class Testbed:
             reason = f"a needle vertex is {worst / MM:.1f} mm off the axis (limit {DIVERGENCE_LIMIT_MM} mm)"
         else:
             return
-        raise SimulationDivergedError(f"simulation diverged at step {self._step_count} (t = {d.time:.4f} s): {reason}")
+        raise SimulationDivergedError(
+            f"simulation diverged at step {self._step_count} (t = {self.data.time:.4f} s): {reason}")
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps (each ``timestep_s``): controls, springs, ``mj_step``, then
@@ -779,15 +798,16 @@ class Testbed:
         np.add(self._z0, self._qz, out=polyline[:, 2])
         section = needle_cross_section_m(polyline, z_mm * MM)
         true_xy = None if section is None else (section[0] / MM, section[1] / MM)
-        image = self._probe.image(true_xy, self._speckle_base + self._frame_count)
+        probe, index = self._probe, self._speckle_base + self._frame_count
         if self._tracker is None:  # at reset: the user's initial ROI on the needle
-            self._tracker = NeedleTracker(self._probe.geometry, (0.0, 0.0) if true_xy is None else true_xy)
-        detected = self._tracker.update(image)
+            self._tracker = NeedleTracker(probe.geometry, (0.0, 0.0) if true_xy is None else true_xy)
+        window = self._tracker.roi_window()  # the tracker reads only its ROI: make only those pixels
+        detected = self._tracker.update(probe.image(true_xy, index, window=window), window=window)
         self._frame = UltrasoundFrame(
             frame=self._frame_count, time_s=t, probe_z_mm=z_mm, probe_depth_mm=z_mm - surface_mm,
-            mode=self._probe_mode, image=image,
+            mode=self._probe_mode,
             detected_xy_mm=None if detected is None else (float(detected[0]), float(detected[1])),
-            true_xy_mm=true_xy)
+            true_xy_mm=true_xy, render=functools.partial(probe.image, true_xy, index))
         self._frame_count += 1
         if self.on_frame is not None:
             self.on_frame(self._frame)
@@ -998,7 +1018,7 @@ class Testbed:
         of shape (N+1, 2), and the bevel force ``tip_N`` (x, y, z) on the tip vertex."""
         x, y, _ = self._vertices()
         lateral = np.stack((x, y), axis=1)
-        tissue_anchor = np.stack((self._tissue_ax, self._tissue_ay), axis=1)
+        tissue = self._tissue_force + self._k_tissue * (self._tissue_u - (x + 1j * y))
         guide = np.zeros_like(lateral)
         k_guide = np.zeros(self._n + 1)
         if self._guide_active:
@@ -1008,7 +1028,7 @@ class Testbed:
             k_guide[i:i + 2] = GUIDE_CONTACT_N_M * np.array(self._guide_weight)
         k_template = self._k_total - self._k_tissue - self._clamp_k - k_guide
         return {
-            "tissue_N": self._k_tissue[:, None] * (tissue_anchor - lateral),
+            "tissue_N": np.stack((tissue.real, tissue.imag), axis=1),
             "template_N": -k_template[:, None] * lateral,
             "guide_N": guide,
             "clamp_N": -self._clamp_k[:, None] * lateral,

@@ -77,6 +77,7 @@ tracker described in Section 2.3.2 serves all chapters.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -242,18 +243,22 @@ class UltrasoundProbe:
                 stamps[i, j] = block.reshape(size[0], size[1], q).mean(axis=2)
         return stamps, (above, side)
 
-    def image(self, needle_xy_mm=None, frame_index=0) -> np.ndarray:
+    def image(self, needle_xy_mm=None, frame_index=0, window=None) -> np.ndarray:
         """The float32 image (rows, cols) in [0, 1] with the needle centred at ``needle_xy_mm``.
 
         ``needle_xy_mm``: (x, y) [mm] of the cross-section, or ``None`` for speckle only.
         ``frame_index`` (integer >= 0) selects the speckle window; equal arguments give equal images.
+        ``window``: None (the whole image) or pixel bounds ``(row_lo, row_hi, col_lo, col_hi)``
+        with ``0 <= lo <= hi <= size``: only the pixels ``[row_lo:row_hi, col_lo:col_hi]`` of the
+        same image are made (e.g. a tracker's region of interest).
         """
         frame = validation.nonnegative("frame_index", frame_index)
         if frame != np.round(frame):
             raise ValueError(f"frame_index must be a nonnegative integer, got {frame_index!r}")
         rows, cols = self.geometry.shape_px
+        w_r0, w_r1, w_c0, w_c1 = (0, rows, 0, cols) if window is None else _window(window, rows, cols)
         r0, c0 = self._offsets[int(frame) % _OFFSET_TABLE]
-        image = self._background[r0:r0 + rows, c0:c0 + cols].copy()
+        image = self._background[r0 + w_r0:r0 + w_r1, c0 + w_c0:c0 + w_c1].copy()
         if needle_xy_mm is None:
             return image
         centre = validation.finite("needle_xy_mm", needle_xy_mm)
@@ -263,18 +268,18 @@ class UltrasoundProbe:
         pixel = self.geometry.pixel_of(float(centre[0]), float(centre[1]))
         index, phase = [], []
         for position in pixel:
-            whole = int(np.floor(position))
-            fraction = int(round((position - whole) * q))
+            whole = math.floor(position)
+            fraction = round((position - whole) * q)
             index.append(whole + fraction // q)
             phase.append(fraction % q)
         stamp = self._stamps[phase[0], phase[1]]
         top, left = index[0] - self._anchor[0], index[1] - self._anchor[1]
-        r_lo, r_hi = max(top, 0), min(top + stamp.shape[0], rows)
-        c_lo, c_hi = max(left, 0), min(left + stamp.shape[1], cols)
+        r_lo, r_hi = max(top, w_r0), min(top + stamp.shape[0], w_r1)
+        c_lo, c_hi = max(left, w_c0), min(left + stamp.shape[1], w_c1)
         if r_lo < r_hi and c_lo < c_hi:
-            window = image[r_lo:r_hi, c_lo:c_hi]
-            window += stamp[r_lo - top:r_hi - top, c_lo - left:c_hi - left]
-            np.minimum(window, 1.0, out=window)
+            pixels = image[r_lo - w_r0:r_hi - w_r0, c_lo - w_c0:c_hi - w_c0]
+            pixels += stamp[r_lo - top:r_hi - top, c_lo - left:c_hi - left]
+            np.minimum(pixels, 1.0, out=pixels)
         return image
 
     def image_of_needle(self, centreline_m, z_mm, frame_index=0):
@@ -319,20 +324,37 @@ class NeedleTracker:
         self.position_mm = (float(start[0]), float(start[1]))
         self.lost = False
 
-    def update(self, image) -> tuple[float, float] | None:
+    def roi_window(self) -> tuple[int, int, int, int]:
+        """Pixel bounds ``(row_lo, row_hi, col_lo, col_hi)`` of the ROI the next :meth:`update`
+        searches: ``roi_half_mm`` around the last detection, clipped to the image."""
+        row, col = self.geometry.pixel_of(*self.position_mm)
+        rows, cols = self.geometry.shape_px
+        half, r, c = self.roi_half_px, int(round(row)), int(round(col))
+        r_lo, c_lo = min(max(r - half, 0), rows), min(max(c - half, 0), cols)
+        return r_lo, max(min(r + half + 1, rows), r_lo), c_lo, max(min(c + half + 1, cols), c_lo)
+
+    def update(self, image, window=None) -> tuple[float, float] | None:
         """Detect the needle in ``image``; ``(x_mm, y_mm)`` or ``None`` when lost.
 
         ``image``: (rows, cols) of :attr:`geometry`, on the 0..1 scale of
-        :meth:`UltrasoundProbe.image` (``min_peak`` is on that scale).
+        :meth:`UltrasoundProbe.image` (``min_peak`` is on that scale); or, with ``window`` (the
+        current :meth:`roi_window`), only those pixels (``UltrasoundProbe.image(..., window=...)``).
 
         On a detection the ROI moves there; when lost it stays at the last detection.
         """
-        if np.shape(image) != self.geometry.shape_px:
-            raise ValueError(f"image must have shape {self.geometry.shape_px}, got {np.shape(image)}")
-        row, col = self.geometry.pixel_of(*self.position_mm)
-        half = self.roi_half_px
-        r_lo, c_lo = max(int(round(row)) - half, 0), max(int(round(col)) - half, 0)
-        roi = image[r_lo:int(round(row)) + half + 1, c_lo:int(round(col)) + half + 1]
+        bounds = self.roi_window()
+        r_lo, r_hi, c_lo, c_hi = bounds
+        if window is None:
+            if np.shape(image) != self.geometry.shape_px:
+                raise ValueError(f"image must have shape {self.geometry.shape_px}, got {np.shape(image)}")
+            roi = image[r_lo:r_hi, c_lo:c_hi]
+        else:
+            if tuple(window) != bounds:
+                raise ValueError(f"window must be the tracker's roi_window() {bounds}, got {window!r}")
+            if np.shape(image) != (r_hi - r_lo, c_hi - c_lo):
+                raise ValueError(f"image must have the window's shape {(r_hi - r_lo, c_hi - c_lo)}, "
+                                 f"got {np.shape(image)}")
+            roi = image
         self.lost = True
         if roi.size == 0:
             return None
@@ -349,6 +371,20 @@ class NeedleTracker:
         self.position_mm = self.geometry.mm_of(r_lo + blob_row, c_lo + blob_col)
         self.lost = False
         return self.position_mm
+
+
+def _window(window, rows: int, cols: int) -> tuple[int, int, int, int]:
+    """``window`` checked as pixel bounds ``(row_lo, row_hi, col_lo, col_hi)`` of a (rows, cols) image."""
+    try:
+        bounds = tuple(int(v) for v in window)
+        whole = all(v == int(v) for v in window)
+    except (TypeError, ValueError):
+        bounds, whole = (), False
+    if not whole or len(bounds) != 4 or not (0 <= bounds[0] <= bounds[1] <= rows
+                                             and 0 <= bounds[2] <= bounds[3] <= cols):
+        raise ValueError(f"window must be integers (row_lo, row_hi, col_lo, col_hi) with "
+                         f"0 <= lo <= hi <= {(rows, cols)}, got {window!r}")
+    return bounds
 
 
 def _area_median(counts: np.ndarray, total: int) -> float:

@@ -229,6 +229,37 @@ def test_seed_determinism_reset_and_block_equivalence():
     np.testing.assert_array_equal(unseeded.measure(F, M)[0], first)
 
 
+def test_interleaved_samples_and_blocks_read_one_noise_stream():
+    """Samples and blocks in any order (across the sensors' batched noise draws) read the same
+    noise stream as one block, for both sensors and for the plain-float path."""
+    rng = np.random.default_rng(3)
+    F = rng.normal(0.0, 0.5, (700, 2))
+    M = rng.normal(0.0, 0.02, (700, 2))
+    whole_ft, whole_guide = ForceTorqueSensor(seed=5), GuideForceSensor(noise_N=0.1, seed=5)
+    F_ref, M_ref = whole_ft.measure(F, M)
+    G_ref = whole_guide.measure(F)
+    ft, guide = ForceTorqueSensor(seed=5), GuideForceSensor(noise_N=0.1, seed=5)
+    pieces_F, pieces_M, pieces_G, k = [], [], [], 0
+    for size in (1, 255, 1, 3, 300, 1, 1, 138):  # crosses the draws of 256 samples
+        if size == 1:
+            out = ft.measure_sample(*F[k], *M[k])
+            pieces_F.append([out[:2]])
+            pieces_M.append([out[2:]])
+            pieces_G.append([guide.measure_sample(*F[k])])
+        else:
+            f, m = ft.measure(F[k:k + size], M[k:k + size])
+            pieces_F.append(f)
+            pieces_M.append(m)
+            pieces_G.append(guide.measure(F[k:k + size]))
+        k += size
+    assert k == len(F)
+    np.testing.assert_allclose(np.concatenate(pieces_F), F_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.concatenate(pieces_M), M_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.concatenate(pieces_G), G_ref, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="finite"):
+        ft.measure_sample(0.0, float("nan"), 0.0, 0.0)
+
+
 @pytest.mark.parametrize(
     "kwargs, name",
     [
