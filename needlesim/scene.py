@@ -111,18 +111,30 @@ regularised (``R > 0``) and makes the rod inextensible: 0.0002 % at 160 segments
 no change in speed (tests/test_testbed.py measures the length in every bundled scenario)."""
 
 NEEDLE_MASS_SCALE = 10.0
-"""Default factor on the needle's mass in the scene (mass scaling of a quasi-static problem).
+"""Factor on the needle's mass on the template bench by default (mass scaling of a quasi-static
+problem; the base-clamped bench keeps the real mass, see below).
 
-The insertion is quasi-static: at the bench's speeds the needle's inertial forces are below a
-micronewton, so its mass only conditions MuJoCo's step. Under the ``discrete`` integrator the
-smooth part of the step is an iterative solve in the metric ``M + h^2 K`` preconditioned by the
-vertices' 3x3 mass-and-stiffness blocks; the rod's bending ``K`` couples the vertices far more
-strongly than their mass (``h^2 EI / l^3`` is about 1e5 times a vertex's mass at 40 segments), and
-heavier vertices cut the iterations: ``mj_step`` costs about 15 % less at 10 times the mass (the
-speed-up flattens beyond). Against the real mass, scaling by 10 moved the tips of the gated
-template benches by at most 1.4e-4 mm (3e-3 mm with the sensor-fed guide) and the base-clamped
-bench's by at most 0.11 % (tests/test_testbed_physics.py bounds it on every bench kind); the scaled needle
-(7.6 g) is still 4 % of the insertion carriage. ``mass_scale = 1`` gives the real 18G needle's mass."""
+On the template bench the insertion is quasi-static: the template and the tissue hold the needle
+along its length, and its inertial forces are negligible, so its mass only conditions MuJoCo's
+step. Under the ``discrete`` integrator the smooth part of the step is an iterative solve in the
+metric ``M + h^2 K`` preconditioned by the vertices' 3x3 mass-and-stiffness blocks; the rod's
+bending ``K`` couples the vertices far more strongly than their mass (``h^2 EI / l^3`` is about
+1e5 times a vertex's mass at 40 segments), and heavier vertices cut the iterations: ``mj_step``
+costs about 15 % less at 10 times the mass (the speed-up flattens beyond). Against the real mass,
+scaling by 10 moved the tips of the gated template benches by at most 1.4e-4 mm (3e-3 mm with the
+sensor-fed guide); tests/test_testbed_physics.py bounds it on every template bench kind. The scaled
+needle (7.6 g) is still 4 % of the insertion carriage.
+
+The base-clamped bench is not quasi-static at entry: the long free needle's tip jumps as the bevel
+force builds up in the first millimetres (the entry excursion, README), a transient whose size
+depends on the needle's inertia (3.6 mm apart at 1 mm depth at 60 mm/s between the scaled and the
+real mass, 0.12 mm at 20 mm/s; within 0.02 mm beyond 10 mm). It therefore keeps the real mass."""
+
+
+def default_mass_scale(scenario: Scenario) -> float:
+    """:data:`NEEDLE_MASS_SCALE` on the template bench, 1 (the real needle) on the base-clamped one."""
+    return NEEDLE_MASS_SCALE if scenario.setup.kind == "template" else 1.0
+
 
 TISSUE_HALF_WIDTH_MM = 40.0
 """Half the lateral width of the (visual) tissue block, on x and y."""
@@ -193,10 +205,12 @@ def needle_vertices_z(scenario: Scenario, n_segments: int) -> tuple[np.ndarray, 
 
 
 def geometry(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS,
-             mass_scale: float = NEEDLE_MASS_SCALE) -> SceneGeometry:
-    """The :class:`SceneGeometry` of a scenario (no MuJoCo involved)."""
+             mass_scale: float | None = None) -> SceneGeometry:
+    """The :class:`SceneGeometry` of a scenario (no MuJoCo involved); ``mass_scale`` as in
+    :func:`build_scene`."""
     n = _segments(n_segments)
-    scale = float(validation.positive("mass_scale", mass_scale))
+    scale = float(validation.positive("mass_scale", default_mass_scale(scenario) if mass_scale is None
+                                      else mass_scale))
     needle, setup, insertion, tissue = scenario.needle, scenario.setup, scenario.insertion, scenario.tissue
     z, h = needle_vertices_z(scenario, n)
     pre = insertion.pre_insertion_mm * MM
@@ -242,12 +256,13 @@ def _flexcomp_xml(root: ET.Element, scenario: Scenario, geo: SceneGeometry) -> N
 
 
 def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep_s: float = DEFAULT_TIMESTEP_S,
-                mass_scale: float = NEEDLE_MASS_SCALE, elastic_damping_s: float | None = None) -> Scene:
+                mass_scale: float | None = None, elastic_damping_s: float | None = None) -> Scene:
     """Compile the testbed model of ``scenario``.
 
-    ``n_segments``: rod edges (>= 4). ``timestep_s``: physics time step [s]. ``mass_scale``: factor on
-    the needle's mass (:data:`NEEDLE_MASS_SCALE` by default; 1: the real 18G needle's mass). ``elastic_damping_s``: Rayleigh damping of the rod's
-    elasticity [s] (None: the value in the MJCF file).
+    ``n_segments``: rod edges (>= 4). ``timestep_s``: physics time step [s]. ``mass_scale``: factor
+    on the needle's mass (None: :func:`default_mass_scale`; 1: the real 18G needle's mass).
+    ``elastic_damping_s``: Rayleigh damping of the rod's elasticity [s] (None: the value in the MJCF
+    file).
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")  # noqa: TRY004

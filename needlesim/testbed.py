@@ -120,7 +120,6 @@ from needlesim.scene import (
     GUIDE_MAX_FORCE_N,
     GUIDE_MAX_SPEED_MM_S,
     INSERTION_SERVO_KP_N_M,
-    NEEDLE_MASS_SCALE,
     ROTATION_SERVO_KP_NM_RAD,
     Scene,
     build_scene,
@@ -252,12 +251,12 @@ class Testbed:
     ``rotation_speed_deg_s``: speed of the rotation servo's command; None: 180 degrees over
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0.
     ``guide_feedback``: ``"measured"`` (default) or ``"true"``, see :data:`GUIDE_FEEDBACK`.
-    ``ultrasound``: False skips the probe (no frames; saves its ~0.1 s build and ~5 % of a run).
+    ``ultrasound``: False skips the probe (no frames; saves its ~0.1 s build and ~7 % of a run).
     ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
     """
 
     def __init__(self, scenario: Scenario, *, n_segments: int | None = None,
-                 timestep_s: float | None = None, mass_scale: float = NEEDLE_MASS_SCALE,
+                 timestep_s: float | None = None, mass_scale: float | None = None,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
                  rotation_speed_deg_s: float | None = None, guide_feedback: str = "measured",
                  ultrasound: bool = True):

@@ -111,7 +111,7 @@ def test_segment_doubling_moves_final_tip_little(gate_tip_mm):
 
 
 def test_mass_scaling_does_not_matter(gate_tip_mm):
-    heavier = _gate_run(mass_scale=10.0)
+    heavier = _gate_run(mass_scale=100.0)
     assert abs(heavier[-1] - gate_tip_mm[-1]) < 0.1
 
 

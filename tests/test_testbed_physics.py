@@ -205,9 +205,9 @@ SOLVER_KNOBS = {
     "real needle mass": {"mass_scale": 1.0},
     "solver tolerance 1e-6": {"solver_tolerance": 1e-6},
 }
-"""Choices made for speed (needlesim.scene.NEEDLE_MASS_SCALE, the tolerance in sim/testbed.xml):
-undoing them must change the tip five times less than the discretisation targets allow (measured:
-real mass 1.4e-4 mm on the template benches, 0.11 % on the base-clamped one; tolerance 3e-5 mm)."""
+"""Choices made for speed (needlesim.scene.NEEDLE_MASS_SCALE on the template bench, the tolerance in
+sim/testbed.xml): undoing them must change the tip five times less than the discretisation targets
+allow (measured: real mass 1.4e-4 mm on the template benches; tolerance 3e-5 mm)."""
 
 
 @pytest.mark.parametrize("knob", sorted(SOLVER_KNOBS))
@@ -218,6 +218,17 @@ def test_the_speed_settings_do_not_move_the_tip(default_runs, bench, knob):
     exact = simulate(name, overrides, **SOLVER_KNOBS[knob])
     base_tips = thesis_depth_tips(default)
     assert np.all(np.abs(thesis_depth_tips(exact) - base_tips) <= _limit(default, base_tips) / 5)
+
+
+def test_only_the_template_bench_scales_the_needle_mass():
+    """The base-clamped entry is a transient whose size depends on the needle's inertia
+    (needlesim.scene.NEEDLE_MASS_SCALE): that bench keeps the real mass."""
+    real = {kind: Bench(load_scenario(name), ultrasound=False, mass_scale=1.0).scene.geometry.mass_kg
+            for kind, name in (("template", "ch6/scenario1"), ("base_clamped", "ch3/sec322-tissue1-20mm_s"))}
+    assert Bench(load_scenario("ch3/sec322-tissue1-20mm_s"), ultrasound=False).scene.geometry.mass_kg == \
+        pytest.approx(real["base_clamped"], rel=1e-12)
+    assert Bench(load_scenario("ch6/scenario1"), ultrasound=False).scene.geometry.mass_kg == \
+        pytest.approx(10.0 * real["template"], rel=1e-12)
 
 
 @pytest.mark.parametrize("bench", sorted(BENCHES))
