@@ -29,14 +29,14 @@ def insertion(n_segments: int, ultrasound: bool = True) -> tuple[float, float, i
     testbed.reset(seed=0)
     in_frames = [0.0]
     if ultrasound:
-        frame = testbed._ultrasound_frame
+        frame = testbed._chain._ultrasound_frame
 
-        def timed() -> None:
+        def timed(source) -> None:
             start = time.perf_counter()
-            frame()
+            frame(source)
             in_frames[0] += time.perf_counter() - start
 
-        testbed._ultrasound_frame = timed
+        testbed._chain._ultrasound_frame = timed
     start = time.perf_counter()
     record = testbed.run()
     return time.perf_counter() - start, in_frames[0], len(record.time_s), testbed.time_s

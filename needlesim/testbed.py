@@ -57,33 +57,17 @@ convergence tests (time step, segment count, mass scaling) bound what remains, s
 tests/test_testbed.py. Gravity is off (the Chapter 6 model has none). A diverging step raises
 :class:`SimulationDivergedError` naming the step and time.
 
-Sensor chain (all seeded by :meth:`Testbed.reset`; same seed, same numbers and images):
-
-* Base force/torque sensor: :class:`needlesim.sensors.ForceTorqueSensor` on the true clamp
-  resultants ``F_b, M_b`` of :attr:`Testbed.sensors` (noise ``sensors.force_noise_N`` /
-  ``moment_noise_Nm``, offset ``setup.sensor_offset_mm``, a 4th-order Butterworth at
-  ``sensors.filter_cutoff_Hz`` sampled at the physics rate ``1 / timestep_s``), one sample per step.
-  It reports ``F`` and ``M_R = M_b + F_b c`` (conventions). In the template setup it sits on the
-  insertion stage's chuck, ``c`` behind the midpoint of the two held vertices.
-* Guide force sensor: :class:`needlesim.sensors.GuideForceSensor` (noise ``sensors.guide_noise_N``,
-  unfiltered as in the thesis), one sample per step. The guide PID is fed by that sensor by default
-  (``guide_feedback="measured"``: the previous step's reading, as on the bench, through
-  :attr:`Testbed.guide_force_feedback`): part of the sensor noise then passes into the true guide
-  force (0.004 to 0.009 N std for the default 0.02 N on the Chapter 6 bench, as a scalar PI on the
-  needle's stiffness at the guide predicts; tests/test_testbed.py).
-  ``guide_feedback="true"`` feeds it the true contact force instead, for physics gates that want
-  force control exact.
-* Ultrasound (Sections 2.3.2, 5.4.1): a transverse probe on a linear stage along ``z`` (the mocap body
-  ``probe`` of the scene). At ``sensors.ultrasound_rate_Hz`` (frame ``k`` at ``t = k / rate``, frame
-  0 at reset) the stage moves to :func:`needlesim.ultrasound.probe_z_mm` of its mode (follow the tip
-  :data:`PROBE_OFFSET_MM` behind it, or scan back along the shaft at a set speed, the tip frozen at
-  the scan's start), the needle's cross-section in that plane is imaged by one
-  :class:`~needlesim.ultrasound.UltrasoundProbe` built per Testbed (field :data:`ULTRASOUND_FIELD_MM`,
-  pixel ``sensors.ultrasound_pixel_mm``, speckle ``sensors.ultrasound_speckle``; the speckle tile is
-  drawn once, the reset seed picks its sequence of windows) and tracked by a
-  :class:`~needlesim.ultrasound.NeedleTracker` started at the needle's true position at reset (the
-  user's initial ROI). The stage moves at the frame rate (between frames it holds; :meth:`render`
-  shows the current plane). See :attr:`Testbed.ultrasound`.
+Sensor chain: :class:`needlesim.sensor_chain.SensorChain` (written once for every engine; the base
+F/T sensor on the clamp resultants, the guide sensor, the ultrasound probe and tracker; seeded by
+:meth:`Testbed.reset`, same seed, same numbers and images), sampled once per physics step with the
+testbed as its :class:`~needlesim.sensor_chain.BenchSource`; the ultrasound stage is the scene's mocap
+body ``probe``. In the template setup the F/T sensor sits on the insertion stage's chuck, ``c``
+behind the midpoint of the two held vertices. The guide PID is fed by the guide sensor by default
+(``guide_feedback="measured"``: the previous step's reading, as on the bench, through
+:attr:`Testbed.guide_force_feedback`): part of the sensor noise then passes into the true guide
+force (0.004 to 0.009 N std for the default 0.02 N on the Chapter 6 bench, as a scalar PI on the
+needle's stiffness at the guide predicts; tests/test_testbed.py). ``guide_feedback="true"`` feeds
+it the true contact force instead, for physics gates that want force control exact.
 
 Rendering: :meth:`Testbed.render` draws the ``"side"`` or ``"probe"`` camera with
 :class:`mujoco.Renderer` (needs an OpenGL backend: ``MUJOCO_GL=egl``, or ``osmesa``).
@@ -102,7 +86,6 @@ with every new ultrasound frame) and :attr:`Testbed.on_step` (called after every
 
 from __future__ import annotations
 
-import functools
 import math
 import os
 from collections.abc import Callable
@@ -124,15 +107,8 @@ from needlesim.scene import (
     Scene,
     build_scene,
 )
-from needlesim.sensors import ForceTorqueSensor, GuideForceSensor, StreamingButterworth
-from needlesim.ultrasound import (
-    PROBE_MODES,
-    NeedleTracker,
-    UltrasoundProbe,
-    needle_cross_section_m,
-    probe_z_mm,
-    scan_duration_s,
-)
+from needlesim.sensor_chain import SensorChain, UltrasoundFrame
+from needlesim.ultrasound import needle_cross_section_m
 
 TEMPLATE_STIFFNESS_N_M = 1e7
 """Lateral stiffness holding each needle vertex inside the template (1 N moves it 0.1 um). The cost of
@@ -158,16 +134,6 @@ GUIDE_MODES = ("force", "displacement", "off")
 
 GUIDE_FEEDBACK = ("true", "measured")
 """What the guide's force PID uses: the true contact force or the guide sensor's reading."""
-
-FILTER_ORDER = 4
-"""Order of the base F/T sensor's Butterworth low-pass (Section 2.1)."""
-
-PROBE_OFFSET_MM = 1.0
-"""How far behind the tip the imaging plane follows it (the plane "just behind the tip")."""
-
-ULTRASOUND_FIELD_MM = (8.0, 32.0)
-"""Field of view of the transverse image, (x: along the beam, y: across), centred on the insertion
-axis; wide in y for the steering plane's deflections (the thesis's 0.064 mm pixels give 125 x 500)."""
 
 _TINY = 1e-300  # stands in for a zero stiffness when dividing out the spring anchors
 
@@ -204,33 +170,6 @@ class RunRecord:
     def arrays(self) -> dict[str, np.ndarray]:
         """The record as numpy arrays."""
         return {key: np.asarray(value, dtype=float) for key, value in self.__dict__.items()}
-
-
-@dataclass(frozen=True)
-class UltrasoundFrame:
-    """One transverse ultrasound frame (mm, s; world frame of :mod:`needlesim.scene`).
-
-    ``frame``: frame counter since reset (0 at reset); ``time_s``; ``probe_z_mm``: the imaging plane's
-    world z; ``probe_depth_mm``: its depth below the tissue surface; ``mode``: the probe mode;
-    ``detected_xy_mm``: the tracker's needle centre (None: lost); ``true_xy_mm``: the needle's true
-    centre in the plane (None: the plane misses the needle); :attr:`image`: the frame's image.
-    ``render``: makes that image (the tracker reads only its ROI, so the whole image is made on
-    first access, not at every frame).
-    """
-
-    frame: int
-    time_s: float
-    probe_z_mm: float
-    probe_depth_mm: float
-    mode: str
-    detected_xy_mm: tuple[float, float] | None
-    true_xy_mm: tuple[float, float] | None
-    render: Callable[[], np.ndarray] = field(repr=False, compare=False)
-
-    @functools.cached_property
-    def image(self) -> np.ndarray:
-        """float32 (rows along x, columns along y) in [0, 1] (:mod:`needlesim.ultrasound`)."""
-        return self.render()
 
 
 def _strided(name: str, indices) -> slice:
@@ -278,40 +217,19 @@ class Testbed:
         self.insertion_speed_mm_s = speed
         validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK)
         self.guide_force_feedback: Callable[[Testbed], np.ndarray] | None = \
-            (lambda testbed: testbed._guide_reading) if guide_feedback == "measured" else None
+            (lambda testbed: testbed._chain.guide_reading) if guide_feedback == "measured" else None
         """Optional hook: returns the (x, y) guide force [N] the PID uses (e.g. a filtered, noisy
         reading); None: the true guide force."""
-        self.on_frame: Callable[[UltrasoundFrame], None] | None = None
-        """Optional hook, called with every new :class:`UltrasoundFrame`."""
         self.on_step: Callable[[Testbed], None] | None = None
         """Optional hook, called with the testbed at the end of every physics step (after the
         sensors and any ultrasound frame of that step)."""
-        self.probe_offset_mm = PROBE_OFFSET_MM
-        self._build_sensors(scenario, bool(ultrasound))
+        self._chain = SensorChain(scenario.sensors, scenario.setup.sensor_offset_mm, self.model.opt.timestep,
+                                  has_guide=self.scene.guide_mocap >= 0, ultrasound=bool(ultrasound))
         self._prepare_indices()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.reset()
 
     # ------------------------------------------------------------------ setup and state
-
-    def _build_sensors(self, scenario: Scenario, ultrasound: bool) -> None:
-        sensors, dt = scenario.sensors, self.model.opt.timestep
-        nyquist = 0.5 / dt
-        if not sensors.filter_cutoff_Hz < nyquist:
-            raise ValueError(
-                f"sensors.filter_cutoff_Hz must be below the physics Nyquist frequency 1 / (2 timestep_s) = "
-                f"{nyquist:g} Hz, got {sensors.filter_cutoff_Hz:g} Hz (lower it or shorten timestep_s)")
-        self._ft_sensor = ForceTorqueSensor(
-            sensors.force_noise_N, sensors.moment_noise_Nm, scenario.setup.sensor_offset_mm,
-            StreamingButterworth(FILTER_ORDER, sensors.filter_cutoff_Hz, 1.0 / dt, channels=4), seed=0)
-        self._guide_sensor = GuideForceSensor(sensors.guide_noise_N, filter=None, seed=0)
-        self._frame_period = 1.0 / sensors.ultrasound_rate_Hz
-        self._probe = None
-        if ultrasound:
-            field_mm = np.asarray(ULTRASOUND_FIELD_MM)
-            shape = tuple(int(v) for v in np.maximum(np.round(field_mm / sensors.ultrasound_pixel_mm), 8))
-            self._probe = UltrasoundProbe(shape_px=shape, pixel_mm=sensors.ultrasound_pixel_mm,
-                                          speckle=sensors.ultrasound_speckle, seed=0)
 
     def _prepare_indices(self) -> None:
         s, m, d = self.scene, self.model, self.data
@@ -377,11 +295,7 @@ class Testbed:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         self.rng = np.random.default_rng(seed)
-        ft_seed, guide_seed, speckle_seed = (int(c.generate_state(1, np.uint64)[0] >> np.uint64(1))
-                                             for c in np.random.SeedSequence(seed).spawn(3))
-        self._ft_sensor.reset(ft_seed)
-        self._guide_sensor.reset(guide_seed)
-        self._speckle_base = speckle_seed % 4096
+        self._chain.reset(seed)
         self._step_count = 0
         g = self.scene.geometry
         self._path_s, self._path_c = np.zeros(1024), np.zeros(1024, dtype=complex)
@@ -405,19 +319,10 @@ class Testbed:
         self._e1 = self._e2 = (0.0, 0.0)
         self._warnings0 = self._warning_counts()
         self._badqacc0 = int(self._warnings0[self._badqacc])
-        self._probe_mode = "follow_tip"
-        self._probe_speed = self.scenario.sensors.probe_speed_mm_s
-        self._scan_start = 0.0
-        self._scan_tip_z_mm = 0.0
-        self._frame = None
-        self._frame_count = 0
         mujoco.mj_forward(m, d)
         self._update_springs()
         self._measure_guide()
-        self._measure_sensors()
-        if self._probe is not None:
-            self._tracker = None
-            self._ultrasound_frame()
+        self._chain.sample(self)
 
     def _warning_counts(self) -> np.ndarray:
         return np.array([w.number for w in self.data.warning])
@@ -655,20 +560,40 @@ class Testbed:
         self._fx = GUIDE_CONTACT_N_M * (self._gx - float(w0 * x[i] + w1 * x[i + 1]))
         self._fy = GUIDE_CONTACT_N_M * (self._gy - float(w0 * y[i] + w1 * y[i + 1]))
 
-    def _clamp_resultants(self) -> tuple[float, float, float, float]:
-        """True ``F_b`` (x, y) and ``M_b`` (x, y) of the two clamp springs (see :attr:`sensors`)."""
+    # ------------------------------------------------------------------ what the sensor chain reads
+    # (the needlesim.sensor_chain.BenchSource protocol)
+
+    def guide_contact_force(self) -> tuple[float, float] | None:
+        """True force (x, y) [N] the guide applies to the needle (None without a guide)."""
+        return (self._fx, self._fy) if self._has_guide else None
+
+    def tip_z_mm(self) -> float:
+        """World z of the tip [mm]."""
+        return (self._z0_tip + self._qpos[self._ztq]) / MM
+
+    def surface_z_mm(self) -> float:
+        """World z of the tissue surface [mm]."""
+        return self._surface / MM
+
+    def cross_section_mm(self, z_mm: float) -> tuple[float, float] | None:
+        """Centre (x, y) [mm] of the needle (its vertex polyline) in the plane ``z = z_mm``."""
+        polyline = self._polyline
+        polyline[:, 0], polyline[:, 1] = self._qx, self._qy
+        np.add(self._z0, self._qz, out=polyline[:, 2])
+        section = needle_cross_section_m(polyline, z_mm * MM)
+        return None if section is None else (section[0] / MM, section[1] / MM)
+
+    def move_probe(self, z_mm: float) -> None:
+        """Put the probe body (the ultrasound stage) at the imaging plane ``z_mm``."""
+        self._probe_mocap_pos[2] = z_mm * MM
+
+    def clamp_resultants(self) -> tuple[float, float, float, float]:
+        """True ``F_b`` (x, y) [N] and ``M_b`` (x, y) [N m] of the two clamp springs (see :attr:`sensors`)."""
         q = self._qpos
         x0, x1, y0, y1 = q[self._x0q], q[self._x1q], q[self._y0q], q[self._y1q]
         half = 0.5 * CLAMP_STIFFNESS_N_M * ((self._z0[1] + q[self._z1q]) - (self._z0[0] + q[self._z0q]))
         return (float(CLAMP_STIFFNESS_N_M * (x0 + x1)), float(CLAMP_STIFFNESS_N_M * (y0 + y1)),
                 float(half * (x1 - x0)), float(half * (y1 - y0)))
-
-    def _measure_sensors(self) -> None:
-        """One sample of the base F/T sensor and the guide sensor (module docstring)."""
-        fx, fy, mx, my = self._clamp_resultants()
-        reading = self._ft_sensor.measure_sample(fx, fy, mx, my)
-        self._ft_force, self._ft_moment = reading[:2], reading[2:]
-        self._guide_reading = self._guide_sensor.measure_sample(self._fx, self._fy) if self._has_guide else None
 
     def _record_path(self) -> None:
         depth = self._z0_tip + self._qpos[self._ztq] - self._surface
@@ -707,7 +632,7 @@ class Testbed:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         m, d = self.model, self.data
-        imaging = self._probe is not None
+        chain = self._chain
         for _ in range(int(n)):
             self._controls()
             self._update_springs()
@@ -716,9 +641,7 @@ class Testbed:
             self._check()
             self._record_path()
             self._measure_guide()
-            self._measure_sensors()
-            if imaging and d.time >= self._frame_count * self._frame_period - 1e-9:
-                self._ultrasound_frame()
+            chain.sample(self)
             if self.on_step is not None:
                 self.on_step(self)
 
@@ -756,9 +679,9 @@ class Testbed:
                 raise SimulationDivergedError(
                     f"insertion stalled at step {self._step_count} (t = {self.data.time:.4f} s): "
                     f"depth {self.depth_mm:.2f} mm, target {final} mm")
-        if until_depth_mm is None and self.scenario.sensors.probe_mode == "scan_back" and self._probe is not None:
+        if until_depth_mm is None and self.scenario.sensors.probe_mode == "scan_back" and self._chain.has_ultrasound:
             self.start_scan_back()
-            for _ in range(self._scan_steps()):
+            for _ in range(self._chain.scan_samples(self)):
                 self.step()
                 self._append(record)
         return record
@@ -772,93 +695,73 @@ class Testbed:
         record.guide_force_N.append(self._fy)
         record.guide_setpoint_N.append(self._setpoint[1])
         record.rotation_deg.append(math.degrees(q[self._rot_qadr]))
-        record.base_force_N.append(self._ft_force[1])
-        record.base_moment_about_sensor_Nm.append(self._ft_moment[1])
-        record.measured_guide_force_N.append(math.nan if self._guide_reading is None else self._guide_reading[1])
-        frame = self._frame
+        chain = self._chain
+        record.base_force_N.append(chain.ft_force[1])
+        record.base_moment_about_sensor_Nm.append(chain.ft_moment[1])
+        record.measured_guide_force_N.append(math.nan if chain.guide_reading is None else chain.guide_reading[1])
+        frame = chain.frame
         record.probe_z_mm.append(math.nan if frame is None else frame.probe_z_mm)
         record.tracked_y_mm.append(math.nan if frame is None or frame.detected_xy_mm is None
                                    else frame.detected_xy_mm[1])
 
     # ------------------------------------------------------------------ ultrasound
 
-    def _ultrasound_frame(self) -> None:
-        """Move the probe stage to this frame's plane, image the needle there and track it."""
-        t = float(self.data.time)
-        surface_mm = self._surface / MM
-        tip_mm = (self._z0_tip + self._qpos[self._ztq]) / MM
-        scanning = self._probe_mode != "follow_tip"
-        z_mm = float(probe_z_mm(t, self._scan_tip_z_mm if scanning else tip_mm, mode=self._probe_mode,
-                                entry_z_mm=surface_mm, offset_mm=self.probe_offset_mm,
-                                speed_mm_s=self._probe_speed, scan_start_s=self._scan_start))
-        self._probe_mocap_pos[2] = z_mm * MM
-        polyline = self._polyline
-        polyline[:, 0], polyline[:, 1] = self._qx, self._qy
-        np.add(self._z0, self._qz, out=polyline[:, 2])
-        section = needle_cross_section_m(polyline, z_mm * MM)
-        true_xy = None if section is None else (section[0] / MM, section[1] / MM)
-        probe, index = self._probe, self._speckle_base + self._frame_count
-        if self._tracker is None:  # at reset: the user's initial ROI on the needle
-            self._tracker = NeedleTracker(probe.geometry, (0.0, 0.0) if true_xy is None else true_xy)
-        window = self._tracker.roi_window()  # the tracker reads only its ROI: make only those pixels
-        detected = self._tracker.update(probe.image(true_xy, index, window=window), window=window)
-        self._frame = UltrasoundFrame(
-            frame=self._frame_count, time_s=t, probe_z_mm=z_mm, probe_depth_mm=z_mm - surface_mm,
-            mode=self._probe_mode,
-            detected_xy_mm=None if detected is None else (float(detected[0]), float(detected[1])),
-            true_xy_mm=true_xy, render=functools.partial(probe.image, true_xy, index))
-        self._frame_count += 1
-        if self.on_frame is not None:
-            self.on_frame(self._frame)
+    @property
+    def on_frame(self) -> Callable[[UltrasoundFrame], None] | None:
+        """Optional hook, called with every new :class:`~needlesim.sensor_chain.UltrasoundFrame`."""
+        return self._chain.on_frame
+
+    @on_frame.setter
+    def on_frame(self, hook: Callable[[UltrasoundFrame], None] | None) -> None:
+        self._chain.on_frame = hook
+
+    @property
+    def probe_offset_mm(self) -> float:
+        """How far behind the tip the imaging plane follows it [mm]."""
+        return self._chain.probe_offset_mm
+
+    @probe_offset_mm.setter
+    def probe_offset_mm(self, value: float) -> None:
+        self._chain.probe_offset_mm = float(validation.nonnegative("probe_offset_mm", value))
 
     @property
     def ultrasound(self) -> UltrasoundFrame | None:
         """The latest ultrasound frame (None when built with ``ultrasound=False``)."""
-        return self._frame
+        return self._chain.frame
 
     @property
     def ultrasound_geometry(self):
         """The images' :class:`needlesim.ultrasound.ImageGeometry` (None without ultrasound)."""
-        return None if self._probe is None else self._probe.geometry
+        return self._chain.ultrasound_geometry
 
     @property
     def probe_mode(self) -> str:
         """The probe's mode: ``"follow_tip"``, ``"scan_back"`` or ``"scan_forward"``."""
-        return self._probe_mode
+        return self._chain.probe_mode
 
     def set_probe_mode(self, mode: str, speed_mm_s: float | None = None) -> None:
-        """Set the probe stage's mode from now on (:func:`needlesim.ultrasound.probe_z_mm`):
-        ``"follow_tip"``, or a scan starting now, ``"scan_back"`` (tip to entry point) or
-        ``"scan_forward"`` (entry point to tip), at ``speed_mm_s`` (None: ``sensors.probe_speed_mm_s``)
-        with the tip's position frozen at the scan's start (hold the insertion while scanning)."""
-        validation.one_of("mode", mode, PROBE_MODES)
-        if speed_mm_s is not None:
-            self._probe_speed = float(validation.positive("speed_mm_s", speed_mm_s))
-        self._probe_mode = mode
-        self._scan_start = self.time_s
-        self._scan_tip_z_mm = (self._z0_tip + self._qpos[self._ztq]) / MM
+        """Set the probe stage's mode from now on (:meth:`SensorChain.set_probe_mode
+        <needlesim.sensor_chain.SensorChain.set_probe_mode>`): ``"follow_tip"``, or a scan
+        starting now, ``"scan_back"`` or ``"scan_forward"``, at ``speed_mm_s`` (None: the current
+        speed, ``sensors.probe_speed_mm_s`` after reset); hold the insertion while scanning."""
+        self._chain.set_probe_mode(mode, speed_mm_s, self)
 
     def start_scan_back(self, speed_mm_s: float | None = None) -> None:
         """Scan the probe back from the tip to the entry point at ``speed_mm_s`` (None:
         ``sensors.probe_speed_mm_s``, 15 mm/s by default as in Section 5.4.1), starting now."""
         self.set_probe_mode("scan_back", speed_mm_s)
 
-    def _scan_steps(self) -> int:
-        duration = float(scan_duration_s(self._scan_tip_z_mm, entry_z_mm=self._surface / MM,
-                                         offset_mm=self.probe_offset_mm, speed_mm_s=self._probe_speed))
-        return math.ceil((duration + self._frame_period) / self._dt)
-
     def scan_back(self, speed_mm_s: float | None = None) -> list[UltrasoundFrame]:
         """Hold the needle, scan back to the entry point (:meth:`start_scan_back`) and return the
         frames taken on the way (the last one at the entry point)."""
-        if self._probe is None:
+        if not self._chain.has_ultrasound:
             raise ValueError("ultrasound: this Testbed was built with ultrasound=False")
         self.set_depth_command(self.depth_mm)
         self.start_scan_back(speed_mm_s)
         frames, hook = [], self.on_frame
         self.on_frame = lambda frame: (frames.append(frame), hook is not None and hook(frame))
         try:
-            self.step(self._scan_steps())
+            self.step(self._chain.scan_samples(self))
         finally:
             self.on_frame = hook
         return frames
@@ -1047,7 +950,7 @@ class Testbed:
         angle.
         """
         d = self.data
-        fx, fy, mx, my = self._clamp_resultants()
+        fx, fy, mx, my = self.clamp_resultants()
         servo = -ROTATION_SERVO_KP_NM_RAD * (d.qpos[self._rot_qadr] - self._rotation_cmd)
         damper = -self.model.dof_damping[self._rot_dof] * d.qvel[self._rot_dof]
         torque = d.qfrc_passive[self._rot_dof] - servo - damper
@@ -1072,10 +975,10 @@ class Testbed:
         """
         return {
             "time_s": self.time_s,
-            "base_force_N": np.array(self._ft_force),
-            "base_moment_about_sensor_Nm": np.array(self._ft_moment),
-            "base_sensor_offset_mm": self._ft_sensor.offset_mm,
-            "guide_force_N": None if self._guide_reading is None else np.array(self._guide_reading),
+            "base_force_N": np.array(self._chain.ft_force),
+            "base_moment_about_sensor_Nm": np.array(self._chain.ft_moment),
+            "base_sensor_offset_mm": self._chain.sensor_offset_mm,
+            "guide_force_N": None if self._chain.guide_reading is None else np.array(self._chain.guide_reading),
         }
 
     @property

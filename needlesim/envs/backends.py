@@ -69,7 +69,7 @@ gives one episode bit for bit.
 * Observations, read at the end of the period: ``depth_mm`` the tip's depth (the stage encoder's
   reading; it differs from the carriage travel only by the needle's axial shortening, < 0.1 mm);
   ``tip_mm`` the ultrasound tracker's needle ``y`` in the newest frame where it found the needle
-  (the probe follows the tip :data:`needlesim.testbed.PROBE_OFFSET_MM` behind it), held between
+  (the probe follows the tip :data:`needlesim.sensor_chain.PROBE_OFFSET_MM` behind it), held between
   frames, and ``tip_age_s`` that frame's age; ``base_force_N`` and ``base_moment_Nm``: the base F/T
   sensor on the insertion stage's chuck (Butterworth-filtered ``F`` and the clamp moment
   ``M_b = M_R - F c``, :attr:`Testbed.measurements`). On the template bench the chuck carries only

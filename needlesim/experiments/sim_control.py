@@ -2,7 +2,7 @@
 
 The controllers of :mod:`needlesim.models.control` (:class:`BangBangRotation`,
 :class:`PILateralForce`, the scenario's gains and threshold) close the loop on the testbed's
-*simulated ultrasound*: the probe follows the tip (:data:`~needlesim.testbed.PROBE_OFFSET_MM`
+*simulated ultrasound*: the probe follows the tip (:data:`~needlesim.sensor_chain.PROBE_OFFSET_MM`
 behind it) and the tracker's detected y of the latest frame, held between frames (20 Hz), is the
 measured tip ``u_t``. At every control period ``T = insertion.step_mm / insertion.speed_mm_s``
 (the model engine's, at each model step depth of

@@ -34,7 +34,7 @@ between template, guide and tissue, and K_beam was -29 % at 20 segments, -6 % at
 Prediction (Section 8.3), in the same insertion: K identified at ``d_K`` as above; the guide is
 freed again, the probe follows the tip, and the insertion goes on from ``d_K``. The tip trajectory
 the models use is the ultrasound's: the latest frame's detected y (held between frames; the
-plane runs :data:`~needlesim.testbed.PROBE_OFFSET_MM` behind the tip). F_t is identified on it from
+plane runs :data:`~needlesim.sensor_chain.PROBE_OFFSET_MM` behind the tip). F_t is identified on it from
 ``d_K`` to ``d_s`` (:func:`~needlesim.models.energy.identify_tip_force`, eqs. 6.16-6.18) with the
 identified K, and the energy model with both, started from the ultrasound path up to ``d_s``,
 predicts the tip beyond ``d_s``; the testbed's true tip judges it. Metrics under the model
