@@ -858,6 +858,11 @@ class Testbed:
     # ------------------------------------------------------------------ ground truth
 
     @property
+    def timestep_s(self) -> float:
+        """The physics time step (one :meth:`step`, one sensor sample) [s]."""
+        return self._dt
+
+    @property
     def time_s(self) -> float:
         """Simulated time [s]."""
         return float(self.data.time)

@@ -1,0 +1,298 @@
+"""The energy-model bench: the Chapter 6 energy model driven in time like the MuJoCo testbed.
+
+:class:`ModelBench` is the fast engine behind the same bench interface as
+:class:`needlesim.testbed.Testbed` (reset, commands, ``step(n)`` of ``timestep_s`` each, the true
+state, :attr:`measurements`, :attr:`ultrasound`, the ``on_step`` / ``on_frame`` hooks), and it
+feeds the same sensor chain (:class:`needlesim.sensor_chain.SensorChain`, once per time step), so a
+reading means the same on both engines. Units: mm, N, N m, s, degrees; world frame and signs of
+:mod:`needlesim.conventions` (``z`` from the template's tissue-side face; the tissue surface at
+``z = c``). Template bench only (``setup.kind = "template"``).
+
+Physics (what differs from the testbed, by design):
+
+* The needle is the quasi-static energy model :class:`needlesim.models.energy.InsertionModel` with
+  the scenario's tissue physics (``tissue.path_rule``, ``needle.bevel_length_mm``), planar (the
+  steering plane ``y``; ``x`` stays 0). It is solved every ``insertion.step_mm`` of depth and at the
+  end of every :meth:`ModelBench.step` call; the sensor samples in between see the state
+  interpolated linearly in time between the two solutions around them (the commands are constant
+  within a ``step`` call, so the interval's end is solved before its samples are read).
+* Insertion stage and rotation servo are ideal: the depth follows the command at the scenario's
+  speed; the base angle follows its command at :attr:`rotation_speed_deg_s` (as the testbed's servo
+  command), and the bevel acts with its in-plane component ``F_t cos(theta)`` at the base angle
+  ``theta`` (no torsion lag; the out-of-plane component ``-F_t sin(theta)`` is dropped).
+* The guide is force-controlled ideally: the force it applies is its set-point (clipped to the
+  guide's force limit) at once, where the testbed's PID settles in about 0.2 s. Displacement
+  control is not modelled (ValueError).
+* Base F/T sensor: the model's needle is held rigidly by the template, so the part behind it is
+  unloaded and the chuck carries nothing: the true clamp resultants are 0 (the testbed's are small,
+  what its compliant template lets through).
+* Ultrasound: the needle's cross-section in the imaging plane from the model's shape, imaged and
+  tracked by the same chain as on the testbed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from needlesim import validation
+from needlesim.conventions import MM
+from needlesim.experiments.common import layers_of, scenario_physics
+from needlesim.models.energy import InsertionModel
+from needlesim.scenario import Scenario
+from needlesim.scene import GUIDE_MAX_FORCE_N
+from needlesim.sensor_chain import SensorChain, UltrasoundFrame
+
+
+class ModelBench:
+    """The energy-model bench for one template-bench scenario (module docstring).
+
+    ``timestep_s``: the time step of :meth:`step` and of the sensor samples (None: the scenario's
+    ``sim.timestep_s``, the testbed's); ``n_modes``: Rayleigh-Ritz modes (None: the energy model's
+    default for the path rule); ``rotation_speed_deg_s``: as for the testbed (None: 180 degrees over
+    ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0); ``ultrasound``:
+    False leaves the probe out.
+    """
+
+    engine = "model"
+
+    def __init__(self, scenario: Scenario, *, timestep_s: float | None = None, n_modes: int | None = None,
+                 rotation_speed_deg_s: float | None = None, ultrasound: bool = True):
+        if not isinstance(scenario, Scenario):
+            raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")  # noqa: TRY004
+        if scenario.setup.kind != "template":
+            raise ValueError(f"scenario: the model bench runs the template bench (setup.kind = 'template'), "
+                             f"got {scenario.setup.kind!r}")
+        self.scenario = scenario
+        self.timestep_s = float(validation.positive(
+            "timestep_s", scenario.sim.timestep_s if timestep_s is None else timestep_s))
+        speed = scenario.insertion.speed_mm_s
+        if rotation_speed_deg_s is None:
+            ramp = scenario.steering.rotation_ramp_mm
+            rotation_speed_deg_s = 180.0 * speed / ramp if ramp > 0 else 720.0
+        self.rotation_speed_deg_s = float(validation.positive("rotation_speed_deg_s", rotation_speed_deg_s))
+        self.insertion_speed_mm_s = speed
+        setup = scenario.setup
+        self._surface_mm = setup.template_to_tissue_mm
+        self._model_args = (setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
+                            scenario.needle.EI_Nm2, n_modes)
+        self._physics = scenario_physics(scenario)
+        self._solve_mm = scenario.insertion.step_mm
+        self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
+                                  has_guide=True, ultrasound=bool(ultrasound))
+        self.on_step: Callable[[ModelBench], None] | None = None
+        """Optional hook, called with the bench at the end of every time step (after the sensors)."""
+        self.reset()
+
+    # ------------------------------------------------------------------ episode
+
+    def reset(self, seed: int | None = None) -> None:
+        """Back to the start: straight needle at the pre-insertion depth, guide in force mode at
+        0 N, no rotation; ``seed`` (None: fresh entropy) seeds the sensor chain and :attr:`rng`."""
+        self.rng = np.random.default_rng(seed)
+        self._model = InsertionModel(*self._model_args, **self._physics)
+        pre = self.scenario.insertion.pre_insertion_mm
+        self._model.reset(pre)
+        self._previous = self._model         # the solution at the start of the current interval
+        self._interval = (0.0, 0.0)          # its start and end time [s]
+        self._time_s = 0.0
+        self._depth_mm = pre                 # the stage's depth now (the model's after the next solve)
+        self._depth_target_mm = pre
+        self._next_solve_mm = pre + self._solve_mm
+        self._rotation_target_deg = 0.0
+        self._rotation_deg = 0.0
+        self._setpoint_N = 0.0
+        self._guide_on = True
+        self._chain.reset(seed)
+        self._chain.sample(self)
+
+    # ------------------------------------------------------------------ commands
+
+    def set_depth_command(self, depth_mm: float) -> None:
+        """Insert (at the scenario speed) until the tip is ``depth_mm`` deep; the bench does not
+        retract (a command below the current depth holds it)."""
+        self._depth_target_mm = float(validation.finite("depth_mm", depth_mm))
+
+    def set_guide_force(self, force_N) -> None:
+        """Force-control the guide: the lateral force [N] it applies to the needle, a scalar (y) or
+        (x, y) with x = 0 (the model is planar), clipped to the guide's force limit."""
+        force = validation.finite("force_N", force_N)
+        if force.ndim == 1 and force.shape == (2,):
+            if force[0] != 0.0:
+                raise ValueError(f"force_N: the model bench is planar, its x component must be 0, got {force.tolist()}")
+            force = force[1]
+        elif force.ndim != 0:
+            raise ValueError(f"force_N must be a scalar or (x, y), got shape {force.shape}")
+        self._setpoint_N = float(np.clip(float(force), -GUIDE_MAX_FORCE_N, GUIDE_MAX_FORCE_N))
+        self._guide_on = True
+
+    def set_guide_displacement(self, displacement_mm) -> None:
+        """Not modelled on this engine (module docstring): ValueError."""
+        raise ValueError("set_guide_displacement: the model bench force-controls its guide only "
+                         "(use the sim engine for displacement control)")
+
+    def release_guide(self) -> None:
+        """Retract the guide from the needle (no contact force)."""
+        self._guide_on = False
+
+    def rotate(self, delta_deg: float = 180.0) -> None:
+        """Turn the needle base by ``delta_deg`` more, a multiple of 180 (the model is planar)."""
+        delta = float(validation.finite("delta_deg", delta_deg))
+        if delta % 180.0 != 0.0:
+            raise ValueError(f"delta_deg: the planar model bench turns by multiples of 180 degrees, got {delta}")
+        self._rotation_target_deg += delta
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` time steps (each ``timestep_s``) with the current commands: the model is
+        solved every ``insertion.step_mm`` of depth and at the end; one sensor sample per step."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n must be an integer >= 1, got {n!r}")
+        dt, n = self.timestep_s, int(n)
+        t0, depth0, angle0 = self._time_s, self._depth_mm, self._rotation_deg
+        move = self.insertion_speed_mm_s * dt
+        turn = self.rotation_speed_deg_s * dt
+        times = t0 + dt * np.arange(1, n + 1)
+        depths = np.minimum(depth0 + move * np.arange(1, n + 1), max(self._depth_target_mm, depth0))
+        angles = angle0 + np.clip(self._rotation_target_deg - angle0, -turn * np.arange(1, n + 1),
+                                  turn * np.arange(1, n + 1))
+        lateral = self._setpoint_N if self._guide_on else 0.0
+        tip_force = self.scenario.tissue.tip_force_N
+        i = 0
+        while i < n:
+            # the samples up to the next solve: the next grid depth, or the end of this call
+            end = n - 1
+            if depths[-1] > self._next_solve_mm:
+                end = int(np.searchsorted(depths, self._next_solve_mm, side="left"))
+            end_depth = float(depths[end])
+            if end_depth > self._model.depth_mm:
+                self._previous = self._model.copy()
+                theta = math.radians(float(angles[end]))
+                self._model.step(end_depth, lateral, tip_force * math.cos(theta))
+                self._interval = (self._time_s if i == 0 else float(times[i - 1]), float(times[end]))
+                while self._next_solve_mm <= end_depth + 1e-9:
+                    self._next_solve_mm += self._solve_mm
+            else:
+                self._previous = self._model
+                self._interval = (float(times[i]), float(times[end]))
+            for k in range(i, end + 1):
+                self._time_s, self._depth_mm = float(times[k]), float(depths[k])
+                self._rotation_deg = float(angles[k])
+                self._chain.sample(self)
+                if self.on_step is not None:
+                    self.on_step(self)
+            i = end + 1
+
+    def _weight(self) -> float:
+        """Where the current sample lies in the solved interval (0: its start, 1: its end)."""
+        start, end = self._interval
+        return 1.0 if end <= start else min(max((self._time_s - start) / (end - start), 0.0), 1.0)
+
+    # ------------------------------------------------------------------ true state
+
+    @property
+    def time_s(self) -> float:
+        return self._time_s
+
+    @property
+    def depth_mm(self) -> float:
+        """Tip depth below the tissue surface."""
+        return self._depth_mm
+
+    @property
+    def tip_mm(self) -> float:
+        """True tip deflection ``y`` [mm] (interpolated between the solutions around now)."""
+        w = self._weight()
+        return (1.0 - w) * self._previous.tip_mm + w * self._model.tip_mm
+
+    def tip_position_mm(self) -> np.ndarray:
+        """True tip (x, y, z) [mm], world frame."""
+        return np.array([0.0, self.tip_mm, self._surface_mm + self._depth_mm])
+
+    def shape_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """True needle shape ``(z_mm from the template, y_mm)`` from the template face to the tip,
+        sampled every 1 mm (and at the tip)."""
+        length = self._surface_mm + self._depth_mm
+        z = np.union1d(np.arange(0.0, length, 1.0), [length])
+        return z, self._shape(z)
+
+    def _shape(self, z_mm: np.ndarray) -> np.ndarray:
+        w = self._weight()
+        now = self._model.shape(np.minimum(z_mm, self._model.length_mm))
+        if w >= 1.0 or self._previous is self._model:
+            return now
+        return (1.0 - w) * self._previous.shape(np.minimum(z_mm, self._previous.length_mm)) + w * now
+
+    @property
+    def bevel_direction(self) -> np.ndarray:
+        """Unit bevel direction at the tip (x, y, z): the base angle's (no torsion lag)."""
+        theta = math.radians(self._rotation_deg)
+        return np.array([-math.sin(theta), math.cos(theta), 0.0])
+
+    @property
+    def sensors(self) -> dict:
+        """True values before noise, as :attr:`Testbed.sensors <needlesim.testbed.Testbed.sensors>`
+        names them: ``base_force_N`` (x, y, z), ``base_moment_Nm`` (x, y, z), ``base_Mb_Nm`` (x, y),
+        ``guide_force_N`` (x, y), ``carriage_mm`` (stage travel since reset), ``rotation_deg``."""
+        _, guide_y = self.guide_contact_force()
+        return {"base_force_N": np.zeros(3), "base_moment_Nm": np.zeros(3), "base_Mb_Nm": np.zeros(2),
+                "guide_force_N": np.array([0.0, guide_y]),
+                "carriage_mm": self._depth_mm - self.scenario.insertion.pre_insertion_mm,
+                "rotation_deg": self._rotation_deg}
+
+    @property
+    def measurements(self) -> dict:
+        """The latest sensor readings, as :attr:`Testbed.measurements
+        <needlesim.testbed.Testbed.measurements>` names them."""
+        chain = self._chain
+        return {"time_s": self._time_s, "base_force_N": np.array(chain.ft_force),
+                "base_moment_about_sensor_Nm": np.array(chain.ft_moment),
+                "base_sensor_offset_mm": chain.sensor_offset_mm,
+                "guide_force_N": None if chain.guide_reading is None else np.array(chain.guide_reading)}
+
+    @property
+    def guide_setpoint_N(self) -> np.ndarray:
+        return np.array([0.0, self._setpoint_N])
+
+    @property
+    def ultrasound(self) -> UltrasoundFrame | None:
+        """The latest ultrasound frame (None when built with ``ultrasound=False``)."""
+        return self._chain.frame
+
+    @property
+    def on_frame(self) -> Callable[[UltrasoundFrame], None] | None:
+        """Optional hook, called with every new ultrasound frame."""
+        return self._chain.on_frame
+
+    @on_frame.setter
+    def on_frame(self, hook: Callable[[UltrasoundFrame], None] | None) -> None:
+        self._chain.on_frame = hook
+
+    # ------------------------------------------------------------------ what the sensor chain reads
+    # (the needlesim.sensor_chain.BenchSource protocol)
+
+    def clamp_resultants(self) -> tuple[float, float, float, float]:
+        """The chuck's true load: 0 (module docstring)."""
+        return 0.0, 0.0, 0.0, 0.0
+
+    def guide_contact_force(self) -> tuple[float, float]:
+        """The force (x, y) [N] the guide applies: its set-point, 0 when released."""
+        return 0.0, (self._setpoint_N if self._guide_on else 0.0)
+
+    def tip_z_mm(self) -> float:
+        return self._surface_mm + self._depth_mm
+
+    def surface_z_mm(self) -> float:
+        return self._surface_mm
+
+    def cross_section_mm(self, z_mm: float) -> tuple[float, float] | None:
+        """The needle's centre (x = 0, y) in the plane ``z = z_mm`` (None beyond the tip)."""
+        if not 0.0 <= z_mm <= self.tip_z_mm():
+            return None if z_mm > self.tip_z_mm() else (0.0, 0.0)
+        return 0.0, float(self._shape(np.array([z_mm]))[0])
+
+    def move_probe(self, z_mm: float) -> None:
+        """No scene to show the probe stage in."""

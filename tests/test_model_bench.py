@@ -1,0 +1,187 @@
+"""The energy-model bench (needlesim.model_bench): the energy model stepped in time like the testbed,
+read through the shared sensor chain (needlesim.sensor_chain).
+
+References: the energy model run directly at the same depths (the bench adds time, interpolation and
+the sensors, not physics); the MuJoCo testbed driven with the same commands (the same sensor chain
+on another engine: readings must agree to the engines' physics differences).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needlesim import load_scenario
+from needlesim.experiments.common import energy_model
+from needlesim.model_bench import ModelBench
+from needlesim.testbed import Testbed as SimBench
+
+NOISE_OFF = {"sensors.force_noise_N": 0.0, "sensors.moment_noise_Nm": 0.0, "sensors.guide_noise_N": 0.0,
+             "sensors.ultrasound_speckle": False}
+
+
+def test_constant_force_insertion_is_the_energy_model_at_its_steps():
+    scenario = load_scenario("ch6/scenario2", NOISE_OFF)
+    bench = ModelBench(scenario, ultrasound=False)
+    bench.reset(seed=0)
+    bench.set_guide_force(-1.0)
+    bench.set_depth_command(60.0)
+    reference = energy_model(scenario, bench=True)
+    reference.reset(scenario.insertion.pre_insertion_mm)
+    step = scenario.insertion.step_mm
+    tips, depths = [], []
+    while bench.depth_mm < 60.0 - 1e-9:
+        bench.step(int(round(step / (scenario.insertion.speed_mm_s * bench.timestep_s))))
+        depths.append(bench.depth_mm)
+        tips.append(bench.tip_mm)
+    for depth, tip in zip(depths, tips):
+        assert tip == pytest.approx(reference.step(depth, -1.0, scenario.tissue.tip_force_N), abs=1e-9)
+    assert depths[-1] == pytest.approx(60.0, abs=1e-9)
+    assert bench.time_s == pytest.approx((60.0 - scenario.insertion.pre_insertion_mm) / scenario.insertion.speed_mm_s)
+
+
+def test_samples_between_solutions_interpolate_in_time():
+    scenario = load_scenario("ch6/scenario1", NOISE_OFF)
+    bench = ModelBench(scenario, ultrasound=False)
+    bench.reset(seed=0)
+    bench.set_depth_command(40.0)
+    bench.step(400)
+    seen = []
+    bench.on_step = lambda b: seen.append((b.time_s, b.tip_mm))
+    before = bench.tip_mm
+    per_solve = int(round(scenario.insertion.step_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    bench.step(per_solve)
+    after = bench.tip_mm
+    times, tips = np.array(seen).T
+    np.testing.assert_allclose(tips, before + (after - before) * np.arange(1, per_solve + 1) / per_solve,
+                               rtol=0, atol=1e-12)
+    assert np.allclose(np.diff(times), bench.timestep_s)
+
+
+def test_rotation_turns_the_bevel_at_the_servo_speed_and_flips_its_force():
+    scenario = load_scenario("ch6/scenario1", NOISE_OFF)
+    bench = ModelBench(scenario, ultrasound=False)
+    bench.reset(seed=0)
+    bench.set_depth_command(140.0)
+    bench.step(500)
+    bench.rotate(180.0)
+    bench.step(100)
+    expected = min(180.0, bench.rotation_speed_deg_s * 100 * bench.timestep_s)
+    assert bench.sensors["rotation_deg"] == pytest.approx(expected)
+    assert bench.bevel_direction[1] == pytest.approx(math.cos(math.radians(expected)))
+    unrotated = ModelBench(scenario, ultrasound=False)
+    unrotated.reset(seed=0)
+    unrotated.set_depth_command(140.0)
+    unrotated.step(1500)
+    bench.step(900)
+    assert bench.sensors["rotation_deg"] == pytest.approx(180.0)
+    assert bench.tip_mm < unrotated.tip_mm - 1.0  # the flipped bevel bends the needle back
+    with pytest.raises(ValueError, match="^delta_deg"):
+        bench.rotate(90.0)
+
+
+def test_ultrasound_tracks_the_model_needle():
+    scenario = load_scenario("ch6/scenario2", NOISE_OFF)
+    bench = ModelBench(scenario)
+    frames = []
+    bench.on_frame = frames.append
+    bench.reset(seed=3)
+    bench.set_guide_force(-2.0)
+    bench.set_depth_command(100.0)
+    bench.step(1900)
+    assert len(frames) == 1900 * bench.timestep_s * scenario.sensors.ultrasound_rate_Hz + 1
+    errors = [abs(f.detected_xy_mm[1] - f.true_xy_mm[1]) for f in frames if f.detected_xy_mm is not None]
+    assert len(errors) == len(frames) and max(errors) < 0.1
+    last = frames[-1]
+    assert last.probe_z_mm == pytest.approx(bench.tip_z_mm() - 1.0, abs=0.05)
+    assert last.image.shape == bench._chain.ultrasound_geometry.shape_px
+
+
+def test_chuck_carries_no_load_and_the_guide_is_ideal():
+    scenario = load_scenario("ch6/scenario2")
+    bench = ModelBench(scenario, ultrasound=False)
+    bench.reset(seed=1)
+    bench.set_guide_force(1.5)
+    bench.set_depth_command(50.0)
+    readings = []
+    bench.on_step = lambda b: readings.append(b.measurements["guide_force_N"][1])
+    bench.step(300)
+    assert bench.sensors["guide_force_N"][1] == 1.5 and not np.any(bench.sensors["base_force_N"])
+    np.testing.assert_allclose(np.std(readings), scenario.sensors.guide_noise_N, rtol=0.25)
+    bench.set_guide_force(50.0)
+    assert bench.guide_setpoint_N[1] == pytest.approx(10.0)  # the guide's force limit
+    bench.release_guide()
+    assert bench.guide_contact_force() == (0.0, 0.0)
+
+
+def test_same_seed_same_readings():
+    scenario = load_scenario("ch6/scenario3")
+    runs = []
+    for _ in range(2):
+        bench = ModelBench(scenario)
+        bench.reset(seed=7)
+        bench.set_depth_command(30.0)
+        log = []
+        bench.on_step = lambda b, log=log: log.append(
+            (*b.measurements["base_force_N"], *b.measurements["guide_force_N"],
+             np.nan if b.ultrasound.detected_xy_mm is None else b.ultrasound.detected_xy_mm[1]))
+        bench.step(200)
+        runs.append(np.array(log))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_same_commands_on_both_engines_give_the_same_readings():
+    """The shared sensor chain on both engines (noise off): what the sensors report differs only by
+    the engines' physics (tolerances of the issue: 0.1 mm, 0.05 N, 0.005 N m), here away from the
+    guide force's switches (the testbed's PID settles in about 0.2 s; the model bench's guide is
+    ideal, see needlesim.model_bench)."""
+    scenario = load_scenario("ch6/control4", NOISE_OFF)
+    logs = {}
+    for name, bench in (("model", ModelBench(scenario)), ("sim", SimBench(scenario))):
+        bench.reset(seed=0)
+        bench.set_depth_command(100.0)
+        log = []
+
+        def sample(b, log=log):
+            reading = b.measurements
+            frame = b.ultrasound
+            log.append((b.time_s, b.tip_mm, frame.detected_xy_mm[1], reading["guide_force_N"][1],
+                        reading["base_force_N"][1], reading["base_moment_about_sensor_Nm"][1],
+                        math.cos(math.radians(b.sensors["rotation_deg"]))))
+
+        bench.on_step = sample
+        bench.set_guide_force(0.5)
+        bench.step(700)
+        bench.set_guide_force(-1.0)
+        bench.rotate(180.0)
+        bench.step(1200)
+        logs[name] = np.array(log)
+    model, sim = logs["model"], logs["sim"]
+    assert model.shape == sim.shape
+    np.testing.assert_allclose(model[:, 0], sim[:, 0], atol=1e-9)
+    time = model[:, 0]
+    settled = (time > 0.5) & ((time < 7.0) | (time > 7.5))
+    assert np.max(np.abs(model[settled, 1] - sim[settled, 1])) < 0.1      # true tip [mm]
+    assert np.max(np.abs(model[settled, 2] - sim[settled, 2])) < 0.1      # tracked tip [mm]
+    assert np.max(np.abs(model[settled, 3] - sim[settled, 3])) < 0.05     # guide sensor [N]
+    assert np.max(np.abs(model[:, 4] - sim[:, 4])) < 0.05                 # base force [N]
+    assert np.max(np.abs(model[:, 5] - sim[:, 5])) < 0.005                # base moment [N m]
+    assert np.max(np.abs(model[:, 6] - sim[:, 6])) < 0.01                 # rotation encoder
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda b: b.set_guide_force((0.5, 1.0)), "^force_N"),
+    (lambda b: b.set_guide_displacement(1.0), "^set_guide_displacement"),
+    (lambda b: b.step(0), "^n must"),
+])
+def test_bad_commands_name_what_is_wrong(call, match):
+    bench = ModelBench(load_scenario("ch6/scenario1"), ultrasound=False)
+    with pytest.raises(ValueError, match=match):
+        call(bench)
+
+
+def test_base_clamped_scenarios_are_refused():
+    with pytest.raises(ValueError, match="^scenario: the model bench runs the template bench"):
+        ModelBench(load_scenario("ch3/sec322-tissue1-20mm_s"))
