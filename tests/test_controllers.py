@@ -16,7 +16,7 @@ import pytest
 
 import needlesim.envs  # noqa: F401
 from needlesim import load_scenario
-from needlesim.controllers import BangBangPI, ModelPredictive, make_controller
+from needlesim.controllers import DEFAULT_ENV, BangBangPI, ModelPredictive, make_controller
 from needlesim.envs.needle_steering import DEFAULT_SCENARIO
 from needlesim.evaluate import METRICS, evaluate, run_episode
 from needlesim.experiments.common import layers_of
@@ -71,6 +71,24 @@ def test_controllers_use_observations_only():
         assert np.array_equal(with_truth, without)
 
 
+@pytest.mark.parametrize("name", ["bangbang", "mpc", "planned"])
+def test_controllers_act_alike_in_either_units_convention(name):
+    # reference: the physical convention (N and 0..1 actions, mm/s/N observations), in which the
+    # controllers compute; normalized envs must get the same commands through the published scales
+    env_id = DEFAULT_ENV[name]
+    runs = {}
+    for units in ("physical", "normalized"):
+        env = gymnasium.make(env_id, engine="model", randomize=True, action_units=units,
+                             observation_units=units).unwrapped
+        final, actions = episode(env, make_controller(name), seed=1)
+        runs[units] = final, env.action_offset + env.action_scale * actions
+    (final_p, physical), (final_n, converted) = runs["physical"], runs["normalized"]
+    assert final_n["rotations"] == final_p["rotations"]
+    assert final_n["tip_final_mm"] == pytest.approx(final_p["tip_final_mm"], abs=1e-6)
+    np.testing.assert_allclose(converted, physical, atol=1e-5)
+    assert np.abs(physical[:, 0]).max() > 1.0                # the force row is exercised
+
+
 def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
     env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", engine="model",
                          scenario=load_scenario("ch6/scenario1", {**THESIS_PHYSICS, "tissue.tip_force_N": 0.29}), sensor_noise=False).unwrapped
@@ -78,7 +96,8 @@ def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
     free, _ = episode(env, make_controller("none"))
     reduction = 1.0 - abs(steered["tip_final_mm"]) / abs(free["tip_final_mm"])
     assert reduction > 0.7                       # thesis Section 7.2: about 80 %
-    assert np.all(actions[:, 0] <= 1e-9) and steered["rotations"] == 0
+    force_N = env.action_offset[0] + env.action_scale[0] * actions[:, 0]     # normalized actions
+    assert np.all(force_N <= 1e-6) and steered["rotations"] == 0
 
 
 def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():

@@ -8,6 +8,7 @@ unsteered trajectory and the area term; closed-form statistics of the noise mode
 from __future__ import annotations
 
 import math
+import os
 import warnings
 
 import gymnasium
@@ -16,14 +17,22 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from needlesim import load_scenario
-from needlesim.envs import ENV_IDS, NeedleSteeringEnv, Randomization
-from needlesim.envs.needle_steering import OBSERVATIONS, REWARD_TERMS
+from needlesim.envs import ENV_IDS, MAX_EPISODE_STEPS, NeedleSteeringEnv, Randomization
+from needlesim.envs.needle_steering import (
+    CAMERAS,
+    GUIDE_FORCE_LIMIT_N,
+    OBSERVATIONS,
+    REWARD_TERMS,
+    TIP_RANGE_MM,
+)
 from needlesim.models.energy import insertion_depths, simulate_insertion
 from needlesim.results import shape_metrics
 
 TIP = OBSERVATIONS.index("tip_mm")
 AGE = OBSERVATIONS.index("tip_age_s")
 DEPTH = OBSERVATIONS.index("depth_mm")
+PHYSICAL = {"action_units": "physical", "observation_units": "physical"}
+"""Today's physical units (N and 0..1 actions, mm, s, N, N m observations) for tests that read them."""
 
 
 def rollout(env, seed, actions_seed=0, options=None):
@@ -40,12 +49,22 @@ def rollout(env, seed, actions_seed=0, options=None):
     return np.array(observations), np.array(rewards), infos
 
 
+def has_opengl() -> bool:
+    """Whether MuJoCo can render here (tests/test_testbed.py's rule: MUJOCO_GL selects a backend)."""
+    return bool(os.environ.get("MUJOCO_GL"))
+
+
+def check_without_warnings(env, skip_render_check=False):
+    """Gymnasium's checker with every warning an error."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=skip_render_check)
+
+
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
 def test_check_env_passes_for_every_variant(env_id, tmp_path):
     env = gymnasium.make(env_id, engine="model", rerun_path=tmp_path / "check.rrd")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*(infinity|symmetric and normalized).*")
-        check_env(env.unwrapped)
+    check_without_warnings(env.unwrapped)
     assert env.unwrapped.action_space.shape == (len(env.unwrapped.inputs),)
 
 
@@ -72,7 +91,8 @@ def test_same_seed_same_episode_bit_for_bit_and_another_seed_differs():
 
 def test_unsteered_episode_matches_the_vectorised_model_and_ends_exactly_at_the_final_depth():
     # 0.07 s at 5 mm/s: 0.35 mm steps, 135 / 0.35 is not an integer, so the last step is shorter
-    env = NeedleSteeringEnv("ch6/scenario1", engine="model", control_period_s=0.07, sensor_noise=False)
+    env = NeedleSteeringEnv("ch6/scenario1", engine="model", control_period_s=0.07, sensor_noise=False,
+                            **PHYSICAL)
     scenario = load_scenario("ch6/scenario1")
     obs, info = env.reset(seed=0)
     depths = insertion_depths(140.0, 0.35, 5.0)
@@ -99,7 +119,7 @@ def test_unsteered_episode_matches_the_vectorised_model_and_ends_exactly_at_the_
 
 
 def test_ultrasound_tip_is_noisy_quantised_and_held_between_frames():
-    env = NeedleSteeringEnv(engine="model", control_period_s=0.1)
+    env = NeedleSteeringEnv(engine="model", control_period_s=0.1, **PHYSICAL)
     obs, _ = env.reset(seed=1)
     errors = []
     for _ in range(250):
@@ -109,7 +129,7 @@ def test_ultrasound_tip_is_noisy_quantised_and_held_between_frames():
     # frames at the step ends (0.1 s is two 20 Hz frames): noise 0.03 mm plus rounding 0.064^2/12
     assert np.std(errors) == pytest.approx(math.sqrt(0.03**2 + 0.064**2 / 12), rel=0.2)
     assert abs(np.mean(errors)) < 0.01
-    fast = NeedleSteeringEnv(engine="model", control_period_s=0.02)
+    fast = NeedleSteeringEnv(engine="model", control_period_s=0.02, **PHYSICAL)
     obs, _ = fast.reset(seed=1)
     tips, ages = [], []
     for _ in range(50):
@@ -120,11 +140,16 @@ def test_ultrasound_tip_is_noisy_quantised_and_held_between_frames():
     assert changes <= 50 * 0.02 * 20 + 1        # at most one new frame per 0.05 s
 
 
-def test_rotation_request_is_edge_triggered():
-    env = NeedleSteeringEnv(engine="model", sensor_noise=False)
+@pytest.mark.parametrize("units, requests", [
+    ("physical", [0, 1, 1, 0.5, 0.49, 1, 0, 0]),            # a request: >= 0.5
+    ("normalized", [-1, 1, 1, 0.01, 0, 1, -1, -1]),         # a request: > 0 (zero: none)
+])
+def test_rotation_request_is_edge_triggered(units, requests):
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False, action_units=units,
+                            observation_units="physical")
     env.reset(seed=0)
     rotations = []
-    for request in [0, 1, 1, 1, 0, 1, 0, 0]:
+    for request in requests:
         obs, _, _, _, info = env.step(np.array([0.0, request], np.float32))
         rotations.append((obs[OBSERVATIONS.index("rotations")], obs[OBSERVATIONS.index("bevel_sign")]))
     assert [r for r, _ in rotations] == [0, 1, 1, 1, 1, 2, 2, 2]
@@ -134,8 +159,8 @@ def test_rotation_request_is_edge_triggered():
 
 
 def test_invalid_actions_raise_or_are_clipped_without_touching_the_state():
-    env = NeedleSteeringEnv(engine="model", sensor_noise=False)
-    twin = NeedleSteeringEnv(engine="model", sensor_noise=False)
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False, **PHYSICAL)
+    twin = NeedleSteeringEnv(engine="model", sensor_noise=False, **PHYSICAL)
     env.reset(seed=0), twin.reset(seed=0)
     for bad, match in (([math.nan, 0.0], "finite"), ([0.0, math.inf], "finite"), ([1.0], "shape"),
                        ("left", "shape")):
@@ -208,6 +233,10 @@ def test_rendering_and_engine_errors(tmp_path):
     ({"engine": "fem"}, "engine"), ({"render_mode": "human"}, "render_mode"),
     ({"randomization": {"tip_force_N": (0.5, 0.1)}}, "tip_force_N"),
     ({"randomization": {"stiffness": (1, 2)}}, "randomization"), ({"scenario": "ch3/sec333-tissue1"}, "scenario"),
+    ({"action_units": "newtons"}, "action_units"), ({"observation_units": "raw"}, "observation_units"),
+    ({"width": 0}, "width"), ({"height": 2.5}, "height"), ({"camera_id": 2}, "camera_id"),
+    ({"camera_name": "top"}, "camera_name"), ({"camera_name": "probe"}, "camera_name"),   # model: side only
+    ({"engine": "sim", "camera_name": "side", "camera_id": 0}, "camera_name, camera_id"),
 ])
 def test_invalid_constructor_arguments_name_the_argument(kwargs, name):
     with pytest.raises(ValueError, match=name):
@@ -227,7 +256,7 @@ def test_vector_env_steps_both_workers_alike():
 def test_applied_bevel_sign_follows_the_ramped_profile():
     # reference: profiles.bevel_sign over all rotation depths (the env passes only the ramping ones)
     from needlesim.models.profiles import bevel_sign
-    env = NeedleSteeringEnv(engine="model", sensor_noise=False)            # 15 mm ramp
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False, **PHYSICAL)   # 15 mm ramp
     obs, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
     depths, signs, rotations = [], [], []
@@ -264,11 +293,10 @@ def test_default_engine_is_the_sim():
 
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
-def test_sim_check_env_passes_for_every_variant(env_id):
-    env = sim_env(env_id)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*(infinity|symmetric and normalized).*")
-        check_env(env)
+def test_sim_check_env_passes_for_every_variant(env_id, tmp_path):
+    # the rgb_array mode renders a MuJoCo camera: checked where an OpenGL backend is selected
+    env = sim_env(env_id, rerun_path=tmp_path / "check.rrd")
+    check_without_warnings(env, skip_render_check=not has_opengl())
 
 
 def test_sim_reward_is_the_sum_of_the_info_terms():
@@ -283,11 +311,11 @@ def test_sim_reward_is_the_sum_of_the_info_terms():
 
 
 def test_sim_same_seed_same_episode_bit_for_bit_reused_or_rebuilt_testbed():
-    env = sim_env(randomize=True)
+    env = sim_env(randomize=True, **PHYSICAL)
     obs_a, rew_a, info_a = rollout(env, seed=7)
     rollout(env, seed=8)                                   # another tissue: the testbed is rebuilt
     obs_b, rew_b, info_b = rollout(env, seed=7)
-    fresh = sim_env(randomize=True)
+    fresh = sim_env(randomize=True, **PHYSICAL)
     obs_c, rew_c, _ = rollout(fresh, seed=7)
     obs_d, rew_d, _ = rollout(fresh, seed=7)               # same tissue: the testbed is reused
     for obs, rew in ((obs_b, rew_b), (obs_c, rew_c), (obs_d, rew_d)):
@@ -298,7 +326,7 @@ def test_sim_same_seed_same_episode_bit_for_bit_reused_or_rebuilt_testbed():
     # noise alone (nominal tissue, same testbed, other seed) changes the readings; the physics only
     # through the guide's force loop, which is fed by its noisy sensor as on the bench (a few
     # thousandths of a newton in the true guide force, see test_testbed)
-    nominal = sim_env()
+    nominal = sim_env(**PHYSICAL)
     obs_f, _, info_f = rollout(nominal, seed=1)
     obs_g, _, info_g = rollout(nominal, seed=2)
     assert not np.array_equal(obs_f[:, TIP], obs_g[:, TIP])
@@ -307,7 +335,7 @@ def test_sim_same_seed_same_episode_bit_for_bit_reused_or_rebuilt_testbed():
 
 
 def test_sim_episode_has_the_nominal_steps_and_ends_at_the_final_depth():
-    env = sim_env(sensor_noise=False)
+    env = sim_env(sensor_noise=False, **PHYSICAL)
     obs, info = env.reset(seed=0)
     depths = insertion_depths(SIM_DEPTH_MM, 0.5, 5.0)
     assert np.array_equal(info["step_depths_mm"], depths) and obs[DEPTH] == pytest.approx(5.0, abs=1e-6)
@@ -318,7 +346,7 @@ def test_sim_episode_has_the_nominal_steps_and_ends_at_the_final_depth():
         assert not truncated and steps <= depths.size
     assert steps == depths.size
     assert SIM_DEPTH_MM - 1e-3 <= obs[DEPTH] <= SIM_DEPTH_MM + 1e-3
-    assert env._backend.testbed.depth_mm == obs[DEPTH]
+    assert obs[DEPTH] == min(env._backend.testbed.depth_mm, SIM_DEPTH_MM)   # saturated at the range
     assert info["time_s"] >= (SIM_DEPTH_MM - 5.0) / 5.0
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(2, np.float32))
@@ -353,7 +381,8 @@ def test_sim_applies_the_episode_tissue_and_bench(options):
 
 def test_sim_observations_are_the_testbed_sensors():
     # 2.5 mm ramp: the rotation servo turns 180 degrees in 0.5 s (five steps)
-    env = sim_env(scenario=sim_scenario(**{"steering.rotation_ramp_mm": 2.5}), sensor_noise=False)
+    env = sim_env(scenario=sim_scenario(**{"steering.rotation_ramp_mm": 2.5}), sensor_noise=False,
+                  **PHYSICAL)
     obs, _ = env.reset(seed=0)
     rotations, bevel, truth_bevel = OBSERVATIONS.index("rotations"), OBSERVATIONS.index("bevel_sign"), []
     for k in range(20):
@@ -369,7 +398,7 @@ def test_sim_observations_are_the_testbed_sensors():
         if k == 9:
             assert -1.0 < obs[bevel] < 1.0 and obs[rotations] == 1         # the encoder is turning
     assert obs[bevel] == pytest.approx(-1.0, abs=1e-6) and truth_bevel[-1] < -0.99
-    noisy = sim_env()
+    noisy = sim_env(**PHYSICAL)
     obs, _ = noisy.reset(seed=0)
     obs, _, _, _, info = noisy.step(np.array([-2.0, 0.0], np.float32))
     assert obs[OBSERVATIONS.index("guide_force_N")] != info["lateral_force_N"]
@@ -385,3 +414,130 @@ def test_sim_invalid_arguments_name_the_argument():
         sim_env(testbed_options=[("n_segments", 20)])
     with pytest.raises(ValueError, match="n_segments"):
         NeedleSteeringEnv(sim_scenario(), testbed_options={"n_segments": 2}).reset(seed=0)
+
+
+# ------------------------------------------------------------------ units, ranges, registration
+def test_normalized_and_physical_units_run_the_same_episode():
+    # reference: the physical convention (today's N / 0..1 actions, mm/s/N observations)
+    physical = NeedleSteeringEnv(engine="model", randomize=True, **PHYSICAL)
+    normalized = NeedleSteeringEnv(engine="model", randomize=True)
+    assert np.array_equal(normalized.action_space.low, [-1, -1]) and np.array_equal(normalized.action_space.high, [1, 1])
+    assert np.array_equal(physical.action_space.low, [-10, 0]) and np.array_equal(physical.action_space.high, [10, 1])
+    assert np.array_equal(normalized.observation_space.low, [0, -1, 0, -1, -1, -1, -1, 0])
+    assert np.all(normalized.observation_space.high == 1.0)
+    scale = normalized.observation_scale                 # d_final, 16 mm, 1 s, 20 N, 1 N m, 20 N, 1, 135
+    np.testing.assert_array_equal(scale, [140.0, 16.0, 1.0, 20.0, 1.0, 20.0, 1.0, 135.0])
+    np.testing.assert_allclose(physical.observation_space.high, scale)
+    obs_p, info_p = physical.reset(seed=4)
+    obs_n, info_n = normalized.reset(seed=4)
+    assert info_n["action_units"] == "normalized" and info_p["action_units"] == "physical"
+    np.testing.assert_array_equal(info_n["action_scale"], [10.0, 0.5])
+    np.testing.assert_array_equal(info_n["action_offset"], [0.0, 0.5])
+    rng = np.random.default_rng(0)
+    for _ in range(120):
+        force, request = rng.uniform(-8.0, 8.0), bool(rng.random() < 0.2)
+        obs_p, reward_p, *_, step_p = physical.step(np.array([force, float(request)], np.float32))
+        obs_n, reward_n, *_, step_n = normalized.step(np.array([force / 10.0, 1.0 if request else -1.0], np.float32))
+        np.testing.assert_allclose(info_n["observation_offset"] + info_n["observation_scale"] * obs_n, obs_p,
+                                   rtol=1e-6, atol=1e-9)
+        assert step_n["rotated"] == step_p["rotated"]
+        assert step_n["lateral_force_N"] == pytest.approx(step_p["lateral_force_N"], rel=1e-6)
+        assert reward_n == pytest.approx(reward_p, rel=1e-5)
+    assert physical.action_from_command(-3.0, True).tolist() == [-3.0, 1.0]
+    assert normalized.action_from_command(-3.0, True).tolist() == pytest.approx([-0.3, 1.0])
+    assert normalized.action_from_command(2.0, False).tolist() == pytest.approx([0.2, -1.0])
+
+
+def test_readings_saturate_at_the_documented_ranges():
+    # a soft tissue pushed toward +y by the full guide force: the tip leaves the 16 mm field of view
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False)
+    obs, info = env.reset(seed=0, options={"layers": [(0.0, 8.0)]})
+    assert not info["observation_clipped"] and np.all(env.observation_space.contains(obs))
+    done, seen = False, []
+    while not done:
+        obs, _, done, _, info = env.step(np.array([1.0, -1.0], np.float32))
+        assert env.observation_space.contains(obs)
+        seen.append((info["tip_mm"], obs[TIP], info["observation_clipped"]))
+    beyond = [(tip, reading, clipped) for tip, reading, clipped in seen if tip > TIP_RANGE_MM + 0.1]
+    assert beyond and all(reading == 1.0 and clipped for _, reading, clipped in beyond)
+    inside = [(tip, reading, clipped) for tip, reading, clipped in seen if abs(tip) < 10.0]
+    assert inside and not any(clipped for *_, clipped in inside)
+    assert obs[DEPTH] == 1.0                                   # the final depth is the depth row's scale
+
+
+def test_ranges_follow_the_testbed_they_describe():
+    from needlesim.scene import GUIDE_MAX_FORCE_N
+    from needlesim.sensor_chain import ULTRASOUND_FIELD_MM
+    import mujoco
+    assert TIP_RANGE_MM == ULTRASOUND_FIELD_MM[1] / 2 and GUIDE_FORCE_LIMIT_N == GUIDE_MAX_FORCE_N
+    env = sim_env()
+    env.reset(seed=0)
+    model = env._backend.testbed.model
+    assert [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name) for name in CAMERAS] == [0, 1]
+    assert NeedleSteeringEnv(engine="model", max_force_N=15.0).observation_scale[5] == 30.0
+
+
+FRESH_INTERPRETER = """
+import sys, gymnasium, numpy as np
+assert not any(name.startswith("needlesim") for name in sys.modules)
+env = gymnasium.make("needlesim.envs:needlesim/NeedleSteering-v0", engine="model", sensor_noise=False)
+print(env.spec.max_episode_steps)
+env.reset(seed=0)
+steps, done = 0, False
+while not done:
+    _, _, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
+    steps, done = steps + 1, terminated or truncated
+print(steps, terminated, truncated)
+short = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", max_episode_steps=10)
+short.reset(seed=0)
+for _ in range(10):
+    *_, terminated, truncated, _ = short.step(np.zeros(2, np.float32))
+print(terminated, truncated)
+"""
+
+
+def test_ids_are_made_in_a_fresh_interpreter_with_a_time_limit_that_never_cuts_a_default_episode():
+    import subprocess
+    import sys
+    result = subprocess.run([sys.executable, "-c", FRESH_INTERPRETER], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == [str(MAX_EPISODE_STEPS), "270", "True", "False", "False", "True"]
+    assert all(gymnasium.spec(env_id).max_episode_steps == MAX_EPISODE_STEPS for env_id in ENV_IDS)
+
+
+def test_sim_renders_the_testbed_cameras():
+    if not has_opengl():
+        pytest.skip("no OpenGL backend selected (set MUJOCO_GL=egl)")
+    images = {}
+    for key, camera in (("side", {}), ("probe", {"camera_name": "probe"}), ("probe_id", {"camera_id": 1})):
+        env = sim_env(render_mode="rgb_array", width=160, height=96, **camera)
+        env.reset(seed=0)
+        for _ in range(10):
+            env.step(np.zeros(2, np.float32))
+        try:
+            images[key] = env.render()
+        except RuntimeError as error:
+            pytest.skip(f"OpenGL unavailable: {error}")
+    for image in images.values():
+        assert image.shape == (96, 160, 3) and image.dtype == np.uint8 and image.std() > 1.0
+    assert np.array_equal(images["probe"], images["probe_id"]) and not np.array_equal(images["side"], images["probe"])
+    with pytest.raises(RuntimeError, match="reset"):
+        sim_env(render_mode="rgb_array").render()
+
+
+def test_model_engine_draws_its_side_view_at_the_asked_size():
+    env = NeedleSteeringEnv(engine="model", render_mode="rgb_array", width=300, height=100)
+    env.reset(seed=0)
+    image = env.render()
+    assert image.shape == (100, 300, 3) and image.dtype == np.uint8 and len(np.unique(image.reshape(-1, 3), axis=0)) > 4
+
+
+@pytest.mark.parametrize("engine", ["model", "sim"])
+def test_stable_baselines3_checker_passes_without_warnings(engine):
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker",
+                                      reason="stable-baselines3 is not installed")
+    env = sim_env() if engine == "sim" else gymnasium.make("needlesim/NeedleSteering-v0", engine="model").unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3_checker.check_env(env)

@@ -19,36 +19,59 @@ F_l < 0, corrects an unsteered needle).
 Variants (``inputs``): ``NeedleSteering-v0`` both inputs, ``NeedleSteeringLateral-v0`` lateral
 force only, ``NeedleSteeringRotation-v0`` rotation only (Table 6.3 control scenarios 4, 3, 2).
 
+Units (``action_units``, ``observation_units``): ``"normalized"`` (default) or ``"physical"``.
+Either way the relation is ``physical = offset + scale * value`` per row, with the env's
+``action_scale``, ``action_offset``, ``observation_scale``, ``observation_offset`` (float64 arrays,
+also in the reset ``info``; :class:`needlesim.controllers.base.Controller` converts through them, so
+a controller works with either convention).
+
 Action space (``Box``, float32; the variants keep the rows of their inputs, in this order)
 
-===  ==============================================  =========  ======  ======  ====
-row  action                                          ctrl       min     max     unit
-===  ==============================================  =========  ======  ======  ====
-0    guide force command F_l, held for the period    lateral    -F_max  F_max   N
-1    180-degree rotation request (>= 0.5 = request)  rotation   0       1       -
-===  ==============================================  =========  ======  ======  ====
+===  ==============================================  ========  ==========  ===============  =====  ======  ====
+row  action                                          ctrl      normalized  physical         scale  offset  unit
+===  ==============================================  ========  ==========  ===============  =====  ======  ====
+0    guide force command F_l, held for the period    lateral   -1 .. 1     -F_max .. F_max  F_max  0       N
+1    180-degree rotation request (module text)       rotation  -1 .. 1     0 .. 1           0.5    0.5     -
+===  ==============================================  ========  ==========  ===============  =====  ======  ====
 
 ``F_max`` is ``max_force_N`` (default: the scenario's ``options.saturation_N``, else 10 N,
-Section 6.4). The rotation is edge-triggered: a rotation happens when the request rises to >= 0.5
-from < 0.5 at the previous step (a request held high rotates once). Out-of-bounds actions are
+Section 6.4). The rotation is edge-triggered: a rotation happens when the request rises (from
+no request at the previous step; a request held high rotates once). A request is a normalized
+value > 0 (so the all-zero action is "no force, no rotation") or a physical value >= 0.5; the
+built-in controllers send -1 / +1 (normalized) or 0 / 1 (physical). Out-of-bounds actions are
 clipped to the box (``info["action_clipped"]``); NaN, infinite or wrongly shaped actions raise
 ``ValueError``, and the state is left untouched.
 
-Observation space (``Box`` of 8, float64, unbounded; measured, with sensor noise,
-:mod:`needlesim.envs.backends`, which says how rows 1, 3, 4 and 6 differ between the engines)
+Observation space (``Box`` of 8, float64; measured, with sensor noise,
+:mod:`needlesim.envs.backends`, which says how rows 1, 3, 4 and 6 differ between the engines).
+Normalized rows are the physical reading divided by the row's scale (offset 0), so the normalized
+box is ``[0, 1]`` or ``[-1, 1]`` per row and the physical box is ``scale`` times it. A reading
+beyond its range reads the range's end, as a saturated sensor does (``info["observation_clipped"]``)
 
-===  =============================================================  =====
-row  observation                                                    unit
-===  =============================================================  =====
-0    insertion depth (stage encoder)                                mm
-1    ultrasound tip deflection, newest frame (20 Hz, held)          mm
-2    age of that frame                                              s
-3    base force F_b (model: about the template; sim: at the chuck)  N
-4    base moment M_b (likewise)                                     N m
-5    measured guide force                                           N
-6    bevel orientation (rotation encoder): +1 / -1 (sim: cosine)    -
-7    rotations used                                                 -
-===  =============================================================  =====
+===  =============================================================  ========  ====================  =====
+row  observation                                                    range     scale                 unit
+===  =============================================================  ========  ====================  =====
+0    insertion depth (stage encoder)                                0 .. 1    d_final               mm
+1    ultrasound tip deflection, newest frame (20 Hz, held)          -1 .. 1   16 mm                 mm
+2    age of that frame                                              0 .. 1    1 s                   s
+3    base force F_b (model: about the template; sim: at the chuck)  -1 .. 1   F_fs                  N
+4    base moment M_b (likewise)                                     -1 .. 1   F_fs x 0.05 m         N m
+5    measured guide force                                           -1 .. 1   F_fs                  N
+6    bevel orientation (rotation encoder): +1 / -1 (sim: cosine)    -1 .. 1   1                     -
+7    rotations used                                                 0 .. 1    R_max                 -
+===  =============================================================  ========  ====================  =====
+
+``d_final``: the scenario's final depth (mm). 16 mm (:data:`TIP_RANGE_MM`): half the width of
+the sim's ultrasound image (``needlesim.sensor_chain.ULTRASOUND_FIELD_MM``), beyond which the probe
+does not see the needle; the model engine saturates there too. 1 s (:data:`TIP_AGE_RANGE_S`): a
+frame is 0 to 0.05 s old while the tracker follows the needle (the sim's oldest in random-action
+episodes: 0.15 s). ``F_fs = 2 max(F_max, 10 N)`` (:data:`GUIDE_FORCE_LIMIT_N`, the guide's force
+limit): the guide reading is the applied force plus noise and the template's reaction carries
+about the guide force (peaks measured over episodes of random +-10 N pushing: 10.4 N guide, 10.1 N
+base force and 0.29 N m base moment on the model engine; 10.4 N, 4.0 N and 0.02 N m on the sim);
+0.05 m (:data:`MOMENT_ARM_M`) bounds the lever of those loads about the template (the guide sits
+27 mm from it by default). ``R_max = ceil(n / 2)`` for the episode's ``n`` steps: the
+edge-triggered request rotates at most every other step.
 
 Reward (the thesis's objective: the needle on the straight line ``y = 0``; Sections 6.4, 7.1.1),
 each term in ``info`` and ``reward == reward_deflection + reward_area + reward_rotation +
@@ -62,11 +85,13 @@ reward_force`` (summed in that order):
 * ``reward_force = -force_weight * F_l^2 * dd`` [N^2 mm].
 
 ``info`` (ground truth lives only here): the reward terms; ``tip_mm``, ``bevel_sign`` (applied,
-ramped), ``lateral_force_N`` (applied), ``time_s``; ``rotated``, ``action_clipped``; at reset
-``tissue`` (the episode's :class:`~needlesim.envs.randomization.EpisodeParams`) and the bench
-facts a controller may use (``control_period_s``, ``speed_mm_s``, ``pre_insertion_mm``,
-``final_depth_mm``, ``step_depths_mm``, ``max_force_N``, ``inputs``, ``rotation_ramp_mm``,
-``scenario``, the nominal :class:`~needlesim.scenario.Scenario`); at the last step ``final``:
+ramped), ``lateral_force_N`` (applied), ``time_s``; ``rotated``, ``action_clipped``,
+``observation_clipped`` (also at reset); at reset ``tissue`` (the episode's
+:class:`~needlesim.envs.randomization.EpisodeParams`) and the bench facts a controller may use
+(``control_period_s``, ``speed_mm_s``, ``pre_insertion_mm``, ``final_depth_mm``,
+``step_depths_mm``, ``max_force_N``, ``inputs``, ``rotation_ramp_mm``, ``scenario``, the nominal
+:class:`~needlesim.scenario.Scenario`; ``action_units``, ``action_scale``, ``action_offset``,
+``observation_units``, ``observation_scale``, ``observation_offset``); at the last step ``final``:
 ``tip_final_mm``, ``area_mm2``, ``max_abs_shape_mm``, ``rotations``, ``peak_abs_force_N``.
 
 Domain randomization: ``randomize=True`` (or ``reset(options={"randomize": True})``) draws the
@@ -74,9 +99,12 @@ tissue per episode from ``randomization`` (:mod:`needlesim.envs.randomization`);
 also fix values. Same seed, same episode, bit for bit (parameters and noise come from the seeded
 ``np_random``).
 
-Rendering: ``"rgb_array"`` returns a side view (uint8, 240 x 480 x 3; lateral scale exaggerated):
-template, guide, tissue layers, the line, the true shape, the true tip (red) and the measured tip
-(green). ``"rerun"`` writes every step of each episode to its own Rerun file with
+Rendering: ``"rgb_array"`` returns a uint8 image (``height`` x ``width`` x 3, default 240 x 480).
+The sim engine renders a MuJoCo camera of the testbed (``camera_name`` ``"side"``, the default,
+or ``"probe"``, or ``camera_id`` 0 or 1, as Gymnasium's MuJoCo envs take them;
+:meth:`needlesim.testbed.Testbed.render`, which needs an OpenGL backend: ``MUJOCO_GL=egl``). The
+model engine draws a side view (lateral scale exaggerated): template, guide, tissue layers, the
+line, the true shape, the true tip (red) and the measured tip (green). ``"rerun"`` writes every step of each episode to its own Rerun file with
 :class:`needlesim.recording.NeedleRecorder`: the first to ``rerun_path``, episode ``n`` (from 2) to
 ``<stem>-<n>.rrd`` beside it (``env.unwrapped.rerun_paths`` lists them; ``rerun_path`` is the
 newest); an existing file there is overwritten only if it is a needlesim recording. Without a
@@ -86,6 +114,7 @@ an env that never records leaves nothing behind. ``render()`` then returns None.
 
 from __future__ import annotations
 
+import math
 import tempfile
 from pathlib import Path
 
@@ -112,10 +141,45 @@ OBSERVATIONS = ("depth_mm", "tip_mm", "tip_age_s", "base_force_N", "base_moment_
 
 REWARD_TERMS = ("reward_deflection", "reward_area", "reward_rotation", "reward_force")
 
-ROTATION_THRESHOLD = 0.5
-"""A rotation row at or above this value is a request."""
+UNITS = ("normalized", "physical")
+"""Conventions of ``action_units`` and ``observation_units`` (module docstring)."""
 
-_IMAGE_SHAPE = (240, 480)
+ROTATION_THRESHOLD = 0.5
+"""A physical rotation row at or above this value is a request (a normalized one: above 0)."""
+
+TIP_RANGE_MM = 16.0
+"""Half the width of the sim's ultrasound image (``needlesim.sensor_chain.ULTRASOUND_FIELD_MM``) [mm]:
+the tip row's range and scale."""
+
+TIP_AGE_RANGE_S = 1.0
+"""The frame-age row's range and scale [s]."""
+
+GUIDE_FORCE_LIMIT_N = 10.0
+"""The guide's force limit (``needlesim.scene.GUIDE_MAX_FORCE_N``) [N]; the force rows' scale is
+twice the larger of it and ``max_force_N``."""
+
+MOMENT_ARM_M = 0.05
+"""Lever [m] bounding the loads' moment about the template: the base-moment row's scale is the
+force scale times it."""
+
+CAMERAS = ("side", "probe")
+"""The testbed's cameras (``sim/testbed.xml``), in MuJoCo camera-id order."""
+
+
+def command_action(lateral_force_N: float, rotate: bool, inputs, scale, offset) -> np.ndarray:
+    """The action (float32, the rows of ``inputs``) for a guide force [N] and a rotation request
+    in the convention of ``scale`` and ``offset`` (``physical = offset + scale * action``, per
+    row; the env's ``action_scale`` and ``action_offset``). A request is the physical 1, no
+    request 0 (normalized: +1 and -1)."""
+    physical = {"lateral": float(lateral_force_N), "rotation": 1.0 if rotate else 0.0}
+    values = np.array([physical[name] for name in inputs])
+    return ((values - np.asarray(offset)) / np.asarray(scale)).astype(np.float32)
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
 
 
 class NeedleSteeringEnv(gym.Env):
@@ -129,7 +193,9 @@ class NeedleSteeringEnv(gym.Env):
     :class:`Randomization` or a dict of its fields), ``sensor_noise`` (True, False or a
     :class:`SensorNoise`, model engine only), ``testbed_options`` (sim engine only: a dict of
     :class:`~needlesim.testbed.Testbed` keyword arguments, e.g. ``{"n_segments": 20}``),
-    ``render_mode`` and ``rerun_path``.
+    ``action_units`` and ``observation_units`` (:data:`UNITS`), ``render_mode``, ``rerun_path``,
+    and for ``"rgb_array"`` the image ``width`` and ``height`` [px] and (sim engine)
+    ``camera_name`` (:data:`CAMERAS`) or ``camera_id`` (its index), not both.
     """
 
     metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 10}
@@ -140,7 +206,10 @@ class NeedleSteeringEnv(gym.Env):
                  area_weight: float = 1.0, rotation_weight: float = 10.0,
                  force_weight: float = 0.01, randomize: bool = False, randomization=None,
                  sensor_noise: bool | SensorNoise = True, testbed_options: dict | None = None,
-                 render_mode: str | None = None, rerun_path: str | Path | None = None):
+                 action_units: str = "normalized", observation_units: str = "normalized",
+                 render_mode: str | None = None, rerun_path: str | Path | None = None,
+                 width: int = 480, height: int = 240, camera_name: str | None = None,
+                 camera_id: int | None = None):
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         self.inputs = INPUTS[validation.one_of("inputs", inputs, set(INPUTS))]
         if max_force_N is None:
@@ -161,11 +230,34 @@ class NeedleSteeringEnv(gym.Env):
         self.control_period_s = self._backend.period_s
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.control_period_s}
 
-        low = np.array([-self.max_force_N, 0.0], dtype=np.float32)
-        high = np.array([self.max_force_N, 1.0], dtype=np.float32)
+        self.width, self.height = _positive_int("width", width), _positive_int("height", height)
+        self.camera_name = self._camera(camera_name, camera_id)
+
+        self.action_units = validation.one_of("action_units", action_units, UNITS)
         rows = [("lateral", "rotation").index(name) for name in self.inputs]
-        self.action_space = spaces.Box(low[rows], high[rows], dtype=np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, (len(OBSERVATIONS),), dtype=np.float64)
+        low = np.array([-self.max_force_N, 0.0])[rows]
+        high = np.array([self.max_force_N, 1.0])[rows]
+        if self.action_units == "normalized":
+            self.action_scale, self.action_offset = (high - low) / 2.0, (high + low) / 2.0
+        else:
+            self.action_scale, self.action_offset = np.ones(len(rows)), np.zeros(len(rows))
+        self.action_space = spaces.Box(((low - self.action_offset) / self.action_scale).astype(np.float32),
+                                       ((high - self.action_offset) / self.action_scale).astype(np.float32),
+                                       dtype=np.float32)
+
+        self.observation_units = validation.one_of("observation_units", observation_units, UNITS)
+        force_N = 2.0 * max(self.max_force_N, GUIDE_FORCE_LIMIT_N)
+        max_rotations = math.ceil(self._backend.step_depths_mm.size / 2)
+        full_scale = np.array([float(self._backend.step_depths_mm[-1]), TIP_RANGE_MM, TIP_AGE_RANGE_S,
+                               force_N, force_N * MOMENT_ARM_M, force_N, 1.0, max_rotations])
+        one_sided = np.isin(OBSERVATIONS, ("depth_mm", "tip_age_s", "rotations"))
+        self._observation_low = np.where(one_sided, 0.0, -full_scale)
+        self._observation_high = full_scale
+        self.observation_scale = full_scale if self.observation_units == "normalized" else np.ones(full_scale.size)
+        self.observation_offset = np.zeros(full_scale.size)
+        self.observation_space = spaces.Box(self._observation_low / self.observation_scale,
+                                            self._observation_high / self.observation_scale,
+                                            dtype=np.float64)
 
         self._recorder = None
         if render_mode == "rerun":
@@ -195,12 +287,17 @@ class NeedleSteeringEnv(gym.Env):
             "final_depth_mm": float(self._backend.step_depths_mm[-1]),
             "step_depths_mm": self._backend.step_depths_mm.copy(), "max_force_N": self.max_force_N,
             "inputs": self.inputs, "rotation_ramp_mm": self._backend.ramp_mm, "scenario": self.scenario,
+            "action_units": self.action_units, "action_scale": self.action_scale.copy(),
+            "action_offset": self.action_offset.copy(), "observation_units": self.observation_units,
+            "observation_scale": self.observation_scale.copy(),
+            "observation_offset": self.observation_offset.copy(),
             **self._truth_info(),
         }
+        observation, info["observation_clipped"] = self._observation()
         if self.render_mode == "rerun":
             self._start_recording()
             self._record()
-        return self._observation(), info
+        return observation, info
 
     def step(self, action):
         if not self._started or self._backend.done:
@@ -221,7 +318,9 @@ class NeedleSteeringEnv(gym.Env):
             "reward_force": -w["force_weight"] * force * force * advanced,
         }
         terminated = self._backend.done
-        info = {"rotated": rotate, "action_clipped": clipped, **self._truth_info()}
+        observation, observation_clipped = self._observation()
+        info = {"rotated": rotate, "action_clipped": clipped, "observation_clipped": observation_clipped,
+                **self._truth_info()}
         if terminated:
             final = self.final_metrics()
             terms["reward_area"] = -w["area_weight"] * final["area_mm2"]
@@ -233,7 +332,7 @@ class NeedleSteeringEnv(gym.Env):
             self._record()
             if terminated:
                 self._recorder.close()
-        return self._observation(), float(reward), terminated, False, info
+        return observation, float(reward), terminated, False, info
 
     def final_metrics(self) -> dict:
         """Metrics of the needle now (meant for the final depth): ``tip_final_mm``, ``area_mm2``,
@@ -245,15 +344,20 @@ class NeedleSteeringEnv(gym.Env):
         return metrics
 
     def action_from_command(self, lateral_force_N: float, rotate: bool) -> np.ndarray:
-        """The action of this variant for a guide force [N] and a rotation request (inputs the
-        variant lacks are dropped)."""
-        command = {"lateral": float(lateral_force_N), "rotation": 1.0 if rotate else 0.0}
-        return np.array([command[name] for name in self.inputs], dtype=np.float32)
+        """The action of this variant, in its ``action_units``, for a guide force [N] and a
+        rotation request (inputs the variant lacks are dropped; :func:`command_action`)."""
+        return command_action(lateral_force_N, rotate, self.inputs, self.action_scale, self.action_offset)
 
     def render(self):
-        if self.render_mode == "rgb_array":
-            return self._image()
-        return None
+        """``"rgb_array"``: the image of the module docstring (uint8, ``height`` x ``width`` x 3);
+        otherwise None."""
+        if self.render_mode != "rgb_array":
+            return None
+        if not self._started:
+            raise RuntimeError("render: call reset() first")
+        if self.engine == "sim":
+            return self._backend.testbed.render(self.camera_name, self.width, self.height)
+        return self._image()
 
     def close(self):
         if self._recorder is not None:
@@ -262,6 +366,21 @@ class NeedleSteeringEnv(gym.Env):
         self._backend.close()
 
     # ------------------------------------------------------------------------------- helpers
+    def _camera(self, camera_name, camera_id) -> str:
+        """The camera to render from ``camera_name`` or ``camera_id`` (default ``"side"``)."""
+        if camera_name is not None and camera_id is not None:
+            raise ValueError(f"camera_name, camera_id: give one of them, not both (got {camera_name!r}, {camera_id!r})")
+        if camera_id is not None:
+            if isinstance(camera_id, bool) or not isinstance(camera_id, (int, np.integer)) \
+                    or not 0 <= camera_id < len(CAMERAS):
+                raise ValueError(f"camera_id must be an integer in [0, {len(CAMERAS) - 1}] "
+                                 f"({', '.join(CAMERAS)}), got {camera_id!r}")
+            camera_name = CAMERAS[camera_id]
+        camera = validation.one_of("camera_name", "side" if camera_name is None else camera_name, CAMERAS)
+        if self.engine == "model" and camera != "side":
+            raise ValueError(f"camera_name: engine='model' draws only the 'side' view, got {camera!r}")
+        return camera
+
     def _decode(self, action) -> tuple[float, bool, bool]:
         try:
             values = np.asarray(action, dtype=np.float64)
@@ -278,11 +397,22 @@ class NeedleSteeringEnv(gym.Env):
         clipped_values = np.clip(values, low, high)
         clipped = bool(np.any(clipped_values != values))
         command = dict(zip(self.inputs, clipped_values.tolist()))
-        return (command.get("lateral", 0.0), command.get("rotation", 0.0) >= ROTATION_THRESHOLD,
-                clipped)
+        physical = dict(zip(self.inputs, (self.action_offset + self.action_scale * clipped_values).tolist()))
+        if "rotation" not in command:
+            request = False
+        elif self.action_units == "normalized":
+            request = command["rotation"] > 0.0
+        else:
+            request = command["rotation"] >= ROTATION_THRESHOLD
+        return physical.get("lateral", 0.0), request, clipped
 
-    def _observation(self) -> np.ndarray:
-        return np.array(self._backend.measurement(), dtype=np.float64)
+    def _observation(self) -> tuple[np.ndarray, bool]:
+        """The observation in ``observation_units`` (readings saturated at their ranges) and
+        whether a reading was saturated."""
+        reading = np.array(self._backend.measurement(), dtype=np.float64)
+        saturated = np.clip(reading, self._observation_low, self._observation_high)
+        clipped = bool(np.any(saturated != reading))
+        return (saturated - self.observation_offset) / self.observation_scale, clipped
 
     def _truth_info(self) -> dict:
         truth = self._backend.truth()
@@ -291,7 +421,7 @@ class NeedleSteeringEnv(gym.Env):
 
     # ------------------------------------------------------------------------------- rendering
     def _image(self) -> np.ndarray:
-        rows, cols = _IMAGE_SHAPE
+        rows, cols = self.height, self.width
         image = np.full((rows, cols, 3), 255, dtype=np.uint8)
         c = self._episode.template_to_tissue_mm
         z, u = self._backend.shape(0.5)
