@@ -20,9 +20,16 @@ Physics (what differs from the testbed, by design):
   speed; the base angle follows its command at :attr:`rotation_speed_deg_s` (as the testbed's servo
   command), and the bevel acts with its in-plane component ``F_t cos(theta)`` at the base angle
   ``theta`` (no torsion lag; the out-of-plane component ``-F_t sin(theta)`` is dropped).
-* The guide is force-controlled ideally: the force it applies is its set-point (clipped to the
-  guide's force limit) at once, where the testbed's PID settles in about 0.2 s. Displacement
-  control is not modelled (ValueError).
+* The guide is the testbed's: the same stage and controller (:class:`needlesim.guide.GuideStage`,
+  fed by the guide sensor by default) pressing through the same contact spring
+  (:data:`~needlesim.scene.GUIDE_CONTACT_N_M`) on the needle, whose deflection at the guide is the
+  model's quasi-static response, affine in the guide force (``InsertionModel.guide_response``): the
+  contact force is ``F = k (g - a) / (1 + k c)`` for the stage at ``g`` and the needle at
+  ``u(c2) = a + c F``. Within a solve interval the stage and the force evolve every time step
+  against the interval's end response; the model is then solved with the interval's last force. In
+  ``x`` (out of the model's plane) the needle point has the same compliance and no offset. While the
+  insertion holds (no new depth to solve at) the needle's state is frozen; the guide force still
+  follows the stage.
 * Base F/T sensor: the model's needle is held rigidly by the template, so the part behind it is
   unloaded and the chuck carries nothing: the true clamp resultants are 0 (the testbed's are small,
   what its compliant template lets through).
@@ -40,10 +47,14 @@ import numpy as np
 from needlesim import validation
 from needlesim.conventions import MM
 from needlesim.experiments.common import layers_of, scenario_physics
+from needlesim.guide import DEFAULT_GUIDE_GAINS, GuideStage
 from needlesim.models.energy import InsertionModel
 from needlesim.scenario import Scenario
-from needlesim.scene import GUIDE_MAX_FORCE_N
+from needlesim.scene import GUIDE_CONTACT_N_M
 from needlesim.sensor_chain import SensorChain, UltrasoundFrame
+
+GUIDE_FEEDBACK = ("true", "measured")
+"""What the guide's force PID uses, as on the testbed: the true contact force or the sensor's reading."""
 
 
 class ModelBench:
@@ -52,14 +63,17 @@ class ModelBench:
     ``timestep_s``: the time step of :meth:`step` and of the sensor samples (None: the scenario's
     ``sim.timestep_s``, the testbed's); ``n_modes``: Rayleigh-Ritz modes (None: the energy model's
     default for the path rule); ``rotation_speed_deg_s``: as for the testbed (None: 180 degrees over
-    ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0); ``ultrasound``:
-    False leaves the probe out.
+    ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0); ``guide_gains``
+    and ``guide_feedback`` (``"measured"`` or ``"true"``): the guide's PID, as for the testbed;
+    ``ultrasound``: False leaves the probe out.
     """
 
     engine = "model"
 
     def __init__(self, scenario: Scenario, *, timestep_s: float | None = None, n_modes: int | None = None,
-                 rotation_speed_deg_s: float | None = None, ultrasound: bool = True):
+                 rotation_speed_deg_s: float | None = None,
+                 guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
+                 guide_feedback: str = "measured", ultrasound: bool = True):
         if not isinstance(scenario, Scenario):
             raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")  # noqa: TRY004
         if scenario.setup.kind != "template":
@@ -74,6 +88,8 @@ class ModelBench:
             rotation_speed_deg_s = 180.0 * speed / ramp if ramp > 0 else 720.0
         self.rotation_speed_deg_s = float(validation.positive("rotation_speed_deg_s", rotation_speed_deg_s))
         self.insertion_speed_mm_s = speed
+        self._guide = GuideStage(guide_gains)
+        self._measured_feedback = validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK) == "measured"
         setup = scenario.setup
         self._surface_mm = setup.template_to_tissue_mm
         self._model_args = (setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
@@ -103,8 +119,9 @@ class ModelBench:
         self._next_solve_mm = pre + self._solve_mm
         self._rotation_target_deg = 0.0
         self._rotation_deg = 0.0
-        self._setpoint_N = 0.0
-        self._guide_on = True
+        self._guide.reset()
+        self._guide_line = (0.0, 0.0)        # the needle at the guide: u(c2) = a + c F [mm, mm/N]
+        self._fx = self._fy = 0.0            # the guide's contact force now [N]
         self._chain.reset(seed)
         self._chain.sample(self)
 
@@ -118,24 +135,17 @@ class ModelBench:
     def set_guide_force(self, force_N) -> None:
         """Force-control the guide: the lateral force [N] it applies to the needle, a scalar (y) or
         (x, y) with x = 0 (the model is planar), clipped to the guide's force limit."""
-        force = validation.finite("force_N", force_N)
-        if force.ndim == 1 and force.shape == (2,):
-            if force[0] != 0.0:
-                raise ValueError(f"force_N: the model bench is planar, its x component must be 0, got {force.tolist()}")
-            force = force[1]
-        elif force.ndim != 0:
-            raise ValueError(f"force_N must be a scalar or (x, y), got shape {force.shape}")
-        self._setpoint_N = float(np.clip(float(force), -GUIDE_MAX_FORCE_N, GUIDE_MAX_FORCE_N))
-        self._guide_on = True
+        self._guide.set_force((0.0, _planar("force_N", force_N)), (self._fx, self._fy))
 
     def set_guide_displacement(self, displacement_mm) -> None:
-        """Not modelled on this engine (module docstring): ValueError."""
-        raise ValueError("set_guide_displacement: the model bench force-controls its guide only "
-                         "(use the sim engine for displacement control)")
+        """Hold the guide at a lateral displacement [mm] from the axis: a scalar (y) or (x, y) with
+        x = 0."""
+        self._guide.set_displacement((0.0, _planar("displacement_mm", displacement_mm)))
 
     def release_guide(self) -> None:
         """Retract the guide from the needle (no contact force)."""
-        self._guide_on = False
+        self._guide.release()
+        self._fx = self._fy = 0.0
 
     def rotate(self, delta_deg: float = 180.0) -> None:
         """Turn the needle base by ``delta_deg`` more, a multiple of 180 (the model is planar)."""
@@ -153,13 +163,11 @@ class ModelBench:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         dt, n = self.timestep_s, int(n)
         t0, depth0, angle0 = self._time_s, self._depth_mm, self._rotation_deg
-        move = self.insertion_speed_mm_s * dt
-        turn = self.rotation_speed_deg_s * dt
-        times = t0 + dt * np.arange(1, n + 1)
-        depths = np.minimum(depth0 + move * np.arange(1, n + 1), max(self._depth_target_mm, depth0))
-        angles = angle0 + np.clip(self._rotation_target_deg - angle0, -turn * np.arange(1, n + 1),
-                                  turn * np.arange(1, n + 1))
-        lateral = self._setpoint_N if self._guide_on else 0.0
+        counts = np.arange(1, n + 1)
+        times = t0 + dt * counts
+        depths = np.minimum(depth0 + self.insertion_speed_mm_s * dt * counts, max(self._depth_target_mm, depth0))
+        turn = self.rotation_speed_deg_s * dt * counts
+        angles = angle0 + np.clip(self._rotation_target_deg - angle0, -turn, turn)
         tip_force = self.scenario.tissue.tip_force_N
         i = 0
         while i < n:
@@ -168,23 +176,53 @@ class ModelBench:
             if depths[-1] > self._next_solve_mm:
                 end = int(np.searchsorted(depths, self._next_solve_mm, side="left"))
             end_depth = float(depths[end])
-            if end_depth > self._model.depth_mm:
+            signed_tip_force = tip_force * math.cos(math.radians(float(angles[end])))
+            advancing = end_depth > self._model.depth_mm
+            if advancing:
+                self._guide_line = self._model.guide_response(end_depth, signed_tip_force)
+            # the guide over the interval, against the needle's response at its end
+            forces, readings = [], []
+            for _ in range(i, end + 1):
+                self._move_guide()
+                forces.append((self._fx, self._fy))
+                self._chain.sample_forces(self)
+                chain = self._chain
+                readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
+            start_time = self._time_s if i == 0 else float(times[i - 1])
+            if advancing:
                 self._previous = self._model.copy()
-                theta = math.radians(float(angles[end]))
-                self._model.step(end_depth, lateral, tip_force * math.cos(theta))
-                self._interval = (self._time_s if i == 0 else float(times[i - 1]), float(times[end]))
+                self._model.step(end_depth, self._fy, signed_tip_force)
                 while self._next_solve_mm <= end_depth + 1e-9:
                     self._next_solve_mm += self._solve_mm
+                self._interval = (start_time, float(times[end]))
             else:
                 self._previous = self._model
-                self._interval = (float(times[i]), float(times[end]))
+                self._interval = (start_time, start_time)
             for k in range(i, end + 1):
                 self._time_s, self._depth_mm = float(times[k]), float(depths[k])
                 self._rotation_deg = float(angles[k])
-                self._chain.sample(self)
+                self._fx, self._fy = forces[k - i]
+                chain.ft_force, chain.ft_moment, chain.guide_reading = readings[k - i]
+                chain.sample_frame(self)
                 if self.on_step is not None:
                     self.on_step(self)
             i = end + 1
+
+    def _move_guide(self) -> None:
+        """One time step of the guide stage (fed by the sensor's last reading or the true force),
+        then its contact force on the needle ``F = k (g - a) / (1 + k c)`` (module docstring)."""
+        guide = self._guide
+        if not guide.active:
+            self._fx = self._fy = 0.0
+            return
+        reading = self._chain.guide_reading
+        feedback = (self._fx, self._fy) if (guide.mode != "force" or not self._measured_feedback
+                                            or reading is None) else reading
+        guide.update(feedback, self.timestep_s)
+        offset_mm, compliance_mm_per_N = self._guide_line
+        scale = GUIDE_CONTACT_N_M / (1.0 + GUIDE_CONTACT_N_M * compliance_mm_per_N * MM)
+        self._fx = scale * guide.x_m
+        self._fy = scale * (guide.y_m - offset_mm * MM)
 
     def _weight(self) -> float:
         """Where the current sample lies in the solved interval (0: its start, 1: its end)."""
@@ -237,9 +275,9 @@ class ModelBench:
         """True values before noise, as :attr:`Testbed.sensors <needlesim.testbed.Testbed.sensors>`
         names them: ``base_force_N`` (x, y, z), ``base_moment_Nm`` (x, y, z), ``base_Mb_Nm`` (x, y),
         ``guide_force_N`` (x, y), ``carriage_mm`` (stage travel since reset), ``rotation_deg``."""
-        _, guide_y = self.guide_contact_force()
         return {"base_force_N": np.zeros(3), "base_moment_Nm": np.zeros(3), "base_Mb_Nm": np.zeros(2),
-                "guide_force_N": np.array([0.0, guide_y]),
+                "guide_force_N": np.array([self._fx, self._fy]),
+                "guide_position_mm": np.array([self._guide.x_m, self._guide.y_m]) / MM,
                 "carriage_mm": self._depth_mm - self.scenario.insertion.pre_insertion_mm,
                 "rotation_deg": self._rotation_deg}
 
@@ -255,7 +293,13 @@ class ModelBench:
 
     @property
     def guide_setpoint_N(self) -> np.ndarray:
-        return np.array([0.0, self._setpoint_N])
+        """The guide's force set-point (x, y) [N] (meaningful in ``"force"`` mode)."""
+        return np.array(self._guide.setpoint_N, dtype=float)
+
+    @property
+    def guide_mode(self) -> str:
+        """``"force"``, ``"displacement"`` or ``"off"``."""
+        return self._guide.mode
 
     @property
     def ultrasound(self) -> UltrasoundFrame | None:
@@ -279,8 +323,8 @@ class ModelBench:
         return 0.0, 0.0, 0.0, 0.0
 
     def guide_contact_force(self) -> tuple[float, float]:
-        """The force (x, y) [N] the guide applies: its set-point, 0 when released."""
-        return 0.0, (self._setpoint_N if self._guide_on else 0.0)
+        """The force (x, y) [N] the guide applies to the needle."""
+        return self._fx, self._fy
 
     def tip_z_mm(self) -> float:
         return self._surface_mm + self._depth_mm
@@ -296,3 +340,15 @@ class ModelBench:
 
     def move_probe(self, z_mm: float) -> None:
         """No scene to show the probe stage in."""
+
+
+def _planar(name: str, value) -> float:
+    """The y component of a scalar (y) or an (x, y) pair whose x is 0; ValueError naming ``name``."""
+    array = validation.finite(name, value)
+    if array.ndim == 0:
+        return float(array)
+    if array.shape != (2,):
+        raise ValueError(f"{name} must be a scalar or (x, y), got shape {array.shape}")
+    if array[0] != 0.0:
+        raise ValueError(f"{name}: the model bench is planar, its x component must be 0, got {array.tolist()}")
+    return float(array[1])

@@ -170,14 +170,22 @@ class SensorChain:
         self._frame_count = 0
 
     def sample(self, source: BenchSource) -> None:
-        """One sample period's readings: the F/T and guide sensors, and the ultrasound frame when
-        one is due (frame ``k`` at ``t >= k / rate``)."""
+        """One sample period's readings: :meth:`sample_forces`, then :meth:`sample_frame`."""
+        self.sample_forces(source)
+        self.sample_frame(source)
+
+    def sample_forces(self, source: BenchSource) -> None:
+        """One sample of the F/T and guide sensors (:attr:`ft_force`, :attr:`ft_moment`,
+        :attr:`guide_reading`)."""
         fx, fy, mx, my = source.clamp_resultants()
         reading = self._ft_sensor.measure_sample(fx, fy, mx, my)
         self.ft_force, self.ft_moment = reading[:2], reading[2:]
         if self.has_guide:
             gx, gy = source.guide_contact_force()
             self.guide_reading = self._guide_sensor.measure_sample(gx, gy)
+
+    def sample_frame(self, source: BenchSource) -> None:
+        """The ultrasound frame, when one is due (frame ``k`` at ``t >= k / rate``)."""
         if self._probe is not None and source.time_s >= self._frame_count * self._frame_period - 1e-9:
             self._ultrasound_frame(source)
 

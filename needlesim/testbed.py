@@ -43,9 +43,8 @@ springs are implicit and stable however stiff):
   shared by the two vertices around it with their interpolation weights (joint springs, implicit;
   each anchored at the guide plus its offset from that point, so the pair carries the point force
   and no moment). Its force sensor reads the contact force, the force the guide applies to the
-  needle. Modes: ``"force"`` (a PID in
-  velocity form moves the stage to track the force set-point, admittance control),
-  ``"displacement"`` (holds a commanded displacement) and ``"off"`` (retracted, no contact).
+  needle. The stage and its controller (modes ``"force"``, ``"displacement"``, ``"off"``) are
+  :class:`needlesim.guide.GuideStage`, shared with the energy-model bench.
 
 The implicit springs act at the end-of-step positions, so the spring geometry (tributaries, path
 depths, template zone) is evaluated at the vertices' z predicted one step ahead; anchors at the
@@ -96,12 +95,10 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.conventions import MM
+from needlesim.guide import DEFAULT_GUIDE_GAINS, GuideStage
 from needlesim.scenario import Scenario
 from needlesim.scene import (
     GUIDE_CONTACT_N_M,
-    GUIDE_MAX_DISPLACEMENT_MM,
-    GUIDE_MAX_FORCE_N,
-    GUIDE_MAX_SPEED_MM_S,
     INSERTION_SERVO_KP_N_M,
     ROTATION_SERVO_KP_NM_RAD,
     Scene,
@@ -123,14 +120,6 @@ PATH_RESOLUTION_MM = 0.05
 
 DIVERGENCE_LIMIT_MM = 50.0
 """A lateral vertex displacement beyond this is treated as divergence."""
-
-DEFAULT_GUIDE_GAINS = (2e-5, 3e-3, 0.0)
-"""Default guide force PID gains (kp [m/N], ki [m/(N s)], kd [m s/N]) acting on the stage position.
-The loop sees the needle's lateral stiffness at the guide in series with the contact spring, at most
-:data:`~needlesim.scene.GUIDE_CONTACT_N_M`, so these gains are stable for time steps up to about
-15 ms; the force settles within about 0.2 s."""
-
-GUIDE_MODES = ("force", "displacement", "off")
 
 GUIDE_FEEDBACK = ("true", "measured")
 """What the guide's force PID uses: the true contact force or the guide sensor's reading."""
@@ -186,7 +175,7 @@ class Testbed:
 
     ``scenario``: from :func:`needlesim.load_scenario`. ``n_segments``, ``timestep_s``,
     ``mass_scale``: discretisation knobs (see :func:`needlesim.scene.build_scene`).
-    ``guide_gains``: the force PID, see :data:`DEFAULT_GUIDE_GAINS`.
+    ``guide_gains``: the force PID, see :data:`needlesim.guide.DEFAULT_GUIDE_GAINS`.
     ``rotation_speed_deg_s``: speed of the rotation servo's command; None: 180 degrees over
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0.
     ``guide_feedback``: ``"measured"`` (default) or ``"true"``, see :data:`GUIDE_FEEDBACK`.
@@ -205,10 +194,7 @@ class Testbed:
         self.scene: Scene = build_scene(scenario, n_segments, timestep_s, mass_scale)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
-        gains = validation.nonnegative("guide_gains", guide_gains)
-        if gains.shape != (3,):
-            raise ValueError(f"guide_gains must be (kp, ki, kd), got {guide_gains!r}")
-        self.guide_gains = tuple(float(g) for g in gains)
+        self._guide = GuideStage(guide_gains)
         speed = scenario.insertion.speed_mm_s
         if rotation_speed_deg_s is None:
             ramp = scenario.steering.rotation_ramp_mm
@@ -307,16 +293,13 @@ class Testbed:
         self._rotation_target = 0.0
         self._rotation_cmd = 0.0
         self._tip_force_on = True
-        self._guide_mode = "force" if self._has_guide else "off"
-        self._guide_active = self._has_guide
-        self._setpoint = (0.0, 0.0)
-        self._displacement = (0.0, 0.0)
-        self._gx = self._gy = 0.0
+        self._guide.reset()
+        if not self._has_guide:
+            self._guide.release()
         self._fx = self._fy = 0.0
         self._guide_index = 0
         self._guide_weight = (0.0, 0.0)
         self._guide_anchor = ((0.0, 0.0), (0.0, 0.0))
-        self._e1 = self._e2 = (0.0, 0.0)
         self._warnings0 = self._warning_counts()
         self._badqacc0 = int(self._warnings0[self._badqacc])
         mujoco.mj_forward(m, d)
@@ -361,7 +344,8 @@ class Testbed:
         # guide contact: a spring on the needle point at z = c2, shared by the two vertices around it
         # with their interpolation weights; each vertex is anchored at the guide plus its offset from
         # that point, so the pair carries the point force k (g - u(c2)) and no moment
-        if self._guide_active:
+        guide = self._guide
+        if guide.active:
             gz = g.guide_z_m
             i = int(np.searchsorted(z, gz)) - 1
             if 0 <= i < self._n:
@@ -370,8 +354,8 @@ class Testbed:
                 w0 = 1.0 - w
                 xi, xj, yi, yj = float(x[i]), float(x[i + 1]), float(y[i]), float(y[i + 1])
                 px, py = w0 * xi + w * xj, w0 * yi + w * yj
-                a0 = (self._gx + xi - px, self._gy + yi - py)
-                a1 = (self._gx + xj - px, self._gy + yj - py)
+                a0 = (guide.x_m + xi - px, guide.y_m + yi - py)
+                a1 = (guide.x_m + xj - px, guide.y_m + yj - py)
                 k0, k1 = GUIDE_CONTACT_N_M * w0, GUIDE_CONTACT_N_M * w
                 k_total[i] += k0
                 k_total[i + 1] += k1
@@ -523,42 +507,27 @@ class Testbed:
         turn = math.radians(self.rotation_speed_deg_s) * dt
         self._rotation_cmd += min(max(self._rotation_target - self._rotation_cmd, -turn), turn)
         self._qpos_spring[self._rot_qadr] = self._rotation_cmd
-        if not self._guide_active:
+        guide = self._guide
+        if not guide.active:
             return
-        mx, my = self._fx, self._fy
-        if self._guide_mode == "force":
-            if self.guide_force_feedback is not None:
-                feedback = self.guide_force_feedback(self)
-                mx, my = float(feedback[0]), float(feedback[1])
-            kp, ki, kd = self.guide_gains
-            (e1x, e1y), (e2x, e2y) = self._e1, self._e2
-            ex, ey = self._setpoint[0] - mx, self._setpoint[1] - my
-            dx = kp * (ex - e1x) + ki * ex * dt + kd * (ex - 2 * e1x + e2x) / dt
-            dy = kp * (ey - e1y) + ki * ey * dt + kd * (ey - 2 * e1y + e2y) / dt
-            self._e2, self._e1 = self._e1, (ex, ey)
-        else:
-            dx, dy = self._displacement[0] - self._gx, self._displacement[1] - self._gy
-            # the force limit: the stage stops rather than push harder
-            if abs(mx) >= GUIDE_MAX_FORCE_N and dx * mx > 0:
-                dx = 0.0
-            if abs(my) >= GUIDE_MAX_FORCE_N and dy * my > 0:
-                dy = 0.0
-        step = GUIDE_MAX_SPEED_MM_S * MM * dt
-        travel = GUIDE_MAX_DISPLACEMENT_MM * MM
-        self._gx = min(max(self._gx + min(max(dx, -step), step), -travel), travel)
-        self._gy = min(max(self._gy + min(max(dy, -step), step), -travel), travel)
-        self._guide_mocap_pos[0] = self._gx
-        self._guide_mocap_pos[1] = self._gy
+        feedback = (self._fx, self._fy)
+        if guide.mode == "force" and self.guide_force_feedback is not None:
+            reading = self.guide_force_feedback(self)
+            feedback = (float(reading[0]), float(reading[1]))
+        guide.update(feedback, dt)
+        self._guide_mocap_pos[0] = guide.x_m
+        self._guide_mocap_pos[1] = guide.y_m
 
     def _measure_guide(self) -> None:
         """The guide's contact force on the needle after the step (its true value)."""
         i, (w0, w1) = self._guide_index, self._guide_weight
-        if not self._guide_active or w0 == w1 == 0.0:
+        guide = self._guide
+        if not guide.active or w0 == w1 == 0.0:
             self._fx = self._fy = 0.0
             return
         x, y = self._qx, self._qy
-        self._fx = GUIDE_CONTACT_N_M * (self._gx - float(w0 * x[i] + w1 * x[i + 1]))
-        self._fy = GUIDE_CONTACT_N_M * (self._gy - float(w0 * y[i] + w1 * y[i + 1]))
+        self._fx = GUIDE_CONTACT_N_M * (guide.x_m - float(w0 * x[i] + w1 * x[i + 1]))
+        self._fy = GUIDE_CONTACT_N_M * (guide.y_m - float(w0 * y[i] + w1 * y[i + 1]))
 
     # ------------------------------------------------------------------ what the sensor chain reads
     # (the needlesim.sensor_chain.BenchSource protocol)
@@ -667,7 +636,7 @@ class Testbed:
             depth = self.depth_mm
             if self._has_guide and segments:
                 wanted = sum(f for lo, hi, f in segments if lo <= depth < hi)
-                if wanted != force or self._guide_mode != "force":
+                if wanted != force or self._guide.mode != "force":
                     self.set_guide_force(wanted)
                     force = wanted
             while done < len(rotations) and depth >= rotations[done]:
@@ -693,7 +662,7 @@ class Testbed:
         record.tip_x_mm.append(q[self._xq[-1]] / MM)
         record.tip_y_mm.append(q[self._yq[-1]] / MM)
         record.guide_force_N.append(self._fy)
-        record.guide_setpoint_N.append(self._setpoint[1])
+        record.guide_setpoint_N.append(self._guide.setpoint_N[1])
         record.rotation_deg.append(math.degrees(q[self._rot_qadr]))
         chain = self._chain
         record.base_force_N.append(chain.ft_force[1])
@@ -808,29 +777,19 @@ class Testbed:
         self._require_guide()
         force = validation.finite("force_N", force_N)
         force = np.array([0.0, float(force)]) if force.ndim == 0 else _pair("force_N", force)
-        force = np.clip(force, -GUIDE_MAX_FORCE_N, GUIDE_MAX_FORCE_N)
-        self._setpoint = (float(force[0]), float(force[1]))
-        if self._guide_mode != "force":
-            self._e1 = self._e2 = (self._setpoint[0] - self._fx, self._setpoint[1] - self._fy)
-        self._guide_mode = "force"
-        self._guide_active = True
+        self._guide.set_force((float(force[0]), float(force[1])), (self._fx, self._fy))
 
     def set_guide_displacement(self, displacement_mm) -> None:
         """Hold the guide at a lateral displacement [mm] from the axis: scalar (y) or (x, y)."""
         self._require_guide()
         value = validation.finite("displacement_mm", displacement_mm)
         value = np.array([0.0, float(value)]) if value.ndim == 0 else _pair("displacement_mm", value)
-        validation.at_most("displacement_mm", np.abs(value), GUIDE_MAX_DISPLACEMENT_MM,
-                           f"the guide travel {GUIDE_MAX_DISPLACEMENT_MM} mm in magnitude")
-        self._displacement = (float(value[0]) * MM, float(value[1]) * MM)
-        self._guide_mode = "displacement"
-        self._guide_active = True
+        self._guide.set_displacement((float(value[0]), float(value[1])))
 
     def release_guide(self) -> None:
         """Retract the guide from the needle (no contact force)."""
         self._require_guide()
-        self._guide_mode = "off"
-        self._guide_active = False
+        self._guide.release()
         self._fx = self._fy = 0.0
 
     def _require_guide(self) -> None:
@@ -856,6 +815,11 @@ class Testbed:
         self._tip_force_on = bool(value)
 
     # ------------------------------------------------------------------ ground truth
+
+    @property
+    def guide_gains(self) -> tuple[float, float, float]:
+        """The guide force PID's (kp, ki, kd) (:data:`needlesim.guide.DEFAULT_GUIDE_GAINS`)."""
+        return self._guide.gains
 
     @property
     def timestep_s(self) -> float:
@@ -928,7 +892,7 @@ class Testbed:
         tissue = self._tissue_force + self._k_tissue * (self._tissue_u - (x + 1j * y))
         guide = np.zeros_like(lateral)
         k_guide = np.zeros(self._n + 1)
-        if self._guide_active:
+        if self._guide.active:
             i, (w0, w1) = self._guide_index, self._guide_weight
             guide[i] = GUIDE_CONTACT_N_M * w0 * (np.array(self._guide_anchor[0]) - lateral[i])
             guide[i + 1] = GUIDE_CONTACT_N_M * w1 * (np.array(self._guide_anchor[1]) - lateral[i + 1])
@@ -964,7 +928,7 @@ class Testbed:
             "base_moment_Nm": np.array([-my, mx, torque]),
             "base_Mb_Nm": np.array([mx, my]),
             "guide_force_N": np.array([self._fx, self._fy]),
-            "guide_position_mm": np.array([self._gx, self._gy]) / MM,
+            "guide_position_mm": np.array([self._guide.x_m, self._guide.y_m]) / MM,
             "carriage_mm": self._stage / MM,
             "rotation_deg": math.degrees(d.qpos[self._rot_qadr]),
         }
@@ -989,12 +953,12 @@ class Testbed:
     @property
     def guide_setpoint_N(self) -> np.ndarray:
         """The guide's force set-point (x, y) [N] (meaningful in ``"force"`` mode)."""
-        return np.array(self._setpoint, dtype=float)
+        return np.array(self._guide.setpoint_N, dtype=float)
 
     @property
     def guide_mode(self) -> str:
         """``"force"``, ``"displacement"`` or ``"off"``."""
-        return self._guide_mode
+        return self._guide.mode
 
     def warnings(self) -> dict[str, int]:
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""

@@ -577,6 +577,7 @@ class InsertionModel:
         self._node_u = tips * MM
         self._tips = self._node_u
         self._loads = None
+        self._pending = None
         if depths.size > 1:
             self._points = self._setup.points(self._node_s)
             self._path = _path_at(self._points, self._node_u)
@@ -626,13 +627,20 @@ class InsertionModel:
 
     # one step ------------------------------------------------------------------------------
     def _next(self, depth_mm) -> _Step:
+        """The step to ``depth_mm`` (kept until the state changes: a response asked for first and
+        the step then committed assemble it once)."""
         depth = float(validation.finite("depth_mm", depth_mm))
+        pending = self._pending
+        if pending is not None and pending[0] == depth:
+            return pending[1]
         if not depth > self.depth_mm:
             raise ValueError(f"depth_mm must be > the current depth {self.depth_mm}, got {depth}")
         free = self._setup.free_length
         if free is not None and not depth * MM < free:
             raise ValueError(f"depth_mm must be < free_length_mm {free / MM:g}, got {depth}")
-        return self._step_at(depth * MM)
+        step = self._step_at(depth * MM)
+        self._pending = (depth, step)
+        return step
 
     def _step_at(self, s_new: float) -> _Step:
         setup, k = self._setup, self._node_s.size
@@ -648,6 +656,7 @@ class InsertionModel:
                      float(setup.bevel_factor(s_new, self._pre)), new)
 
     def _commit(self, step: _Step, g: np.ndarray) -> float:
+        self._pending = None
         tip, cut = float(g.sum()), step.path_point(g)
         new = step.points
         self._path = np.concatenate((self._path, (1.0 - new.t) * step.u_prev + new.t * cut))
@@ -684,6 +693,17 @@ class InsertionModel:
         force = float(spring.sum()) + tip_force + lateral
         moment = float(spring @ z) + tip_force * length + lateral * setup.guide
         return force, moment
+
+    def guide_response(self, depth_mm: float, tip_force_N: float) -> tuple[float, float]:
+        """The needle's deflection at the guide (``z = c2``) after the next step to ``depth_mm``,
+        affine in the guide force ``F_l``: ``(offset_mm, compliance_mm_per_N)`` with
+        ``u(c2) = offset + compliance F_l`` (the signed full tip force ``tip_force_N`` given; nothing
+        committed). What a guide stage pressing on the needle through a contact spring works
+        against (:mod:`needlesim.model_bench`)."""
+        tip_force = float(validation.finite("tip_force_N", tip_force_N))
+        step = self._next(depth_mm)
+        per_load = step.guide @ step.forward()
+        return float(per_load[1] * tip_force + per_load[2]) / MM, float(per_load[0]) / MM
 
     def predict(self, depth_mm: float, lateral_force_N, tip_force_N) -> np.ndarray:
         """Tip deflection [mm] the next step to ``depth_mm`` would give, without committing it.
