@@ -140,7 +140,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from needlesim.evaluate import evaluate
 
     env_kwargs = {"scenario": args.scenario} if args.scenario else {}
-    evaluate(args.controller, episodes=args.episodes, seed=args.seed, workers=args.workers,
+    evaluate(args.controller, episodes=args.episodes, seed=args.seed, env_id=args.env, workers=args.workers,
              executor=args.executor, env_engine=args.engine, **env_kwargs)
     return 0
 
@@ -215,8 +215,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write a Rerun recording of every run into DIR/recordings (sim ones ~30 MB each)")
     report.set_defaults(handler=_cmd_report)
     evaluation = commands.add_parser(
-        "evaluate", help="run a baseline controller on the steering env over a fixed seed set; print a table")
-    evaluation.add_argument("controller", metavar="CONTROLLER", help="none, bangbang, planned or mpc")
+        "evaluate", help="run a controller (a baseline or your own) on the steering env over a fixed seed set; print a table")
+    evaluation.add_argument("controller", metavar="CONTROLLER",
+                            help="a baseline (none, bangbang, planned, mpc, ...: needlesim.controllers.CONTROLLERS) "
+                                 "or an outside policy module:attribute, a callable returning an object with "
+                                 "act(obs) (and optionally reset(obs, info)), e.g. mypackage.policies:make_policy")
+    evaluation.add_argument("--env", default=None, metavar="ENV_ID",
+                            help="the env variant (default: the baseline's; needlesim/NeedleSteering-v0 for "
+                                 "an outside policy)")
     evaluation.add_argument("--episodes", type=int, default=10, help="episodes (seeds SEED, SEED+1, ...)")
     evaluation.add_argument("--seed", type=int, default=0, help="first seed")
     evaluation.add_argument("--scenario", default=None, help="scenario configuring the env (default: the controller's)")

@@ -1,8 +1,23 @@
-"""Evaluate a baseline controller on the steering env over a fixed seed set (a table of metrics).
+"""Evaluate a controller on the steering env over a fixed seed set (a table of metrics).
 
 ``evaluate("mpc", episodes=10, seed=0)`` runs episodes with seeds ``seed, seed + 1, ...`` of the
 controller's default env variant (:data:`needlesim.controllers.DEFAULT_ENV`, or ``env_id``), with
 domain randomization on unless ``randomize=False`` is passed among the env keyword arguments.
+
+The controller is a built-in name (:data:`needlesim.controllers.CONTROLLERS`) or an outside
+policy named ``"module:attribute"`` (``needlesim evaluate mypackage.policies:make_policy``): the
+attribute (a dotted path inside the module is allowed) is a callable, called with the
+``controller_kwargs`` once per episode, that returns an object with ``act(observation) ->
+action`` and optionally ``reset(observation, info)`` (called after each ``env.reset``); a
+:class:`needlesim.controllers.base.Controller` subclass is such a callable. The policy sees the
+env's own conventions (normalized by default: the reset ``info`` carries the scales, and
+``Controller`` converts through them). Its default env is ``needlesim/NeedleSteering-v0``. Every
+episode imports the policy by that string in the process that runs it (a local worker or a Ray
+task), so nothing live is pickled: the module must be importable there (installed, on
+``PYTHONPATH``, or on Ray shipped with the job's ``runtime_env``). Same seeds, metrics and table
+as the baselines. A bad name, a module or attribute that is missing, an object without ``act``,
+or an action of the wrong shape or not finite (naming the episode's seed and step) raise
+``ValueError``.
 
 Where the episodes run (``executor``, as for sweeps and the report): ``"local"``, local processes (:mod:`concurrent.futures`;
 ``workers=1`` runs in this process), or ``"ray"``, one Ray task per episode
@@ -23,6 +38,9 @@ The result holds the rows and their mean and standard deviation (population, ``d
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import importlib
+import re
 
 import gymnasium
 import numpy as np
@@ -57,19 +75,65 @@ class Evaluation:
         return "\n".join(lines)
 
 
+OUTSIDE_ENV = "needlesim/NeedleSteering-v0"
+"""The env variant an outside policy is evaluated on by default."""
+
+_POLICY_NAME = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
+
+
+def make_policy(controller: str, **kwargs):
+    """The policy ``controller`` names: a built-in controller (with ``kwargs``) or the object an
+    outside ``"module:attribute"`` callable returns (called with ``kwargs``; module docstring)."""
+    if not isinstance(controller, str) or ":" not in controller:
+        if controller not in CONTROLLERS:
+            raise ValueError(f"controller_name must be one of {sorted(CONTROLLERS)} or module:attribute "
+                             f"(an outside policy), got {controller!r}")
+        return make_controller(controller, **kwargs)
+    if not _POLICY_NAME.match(controller):
+        raise ValueError(f"controller_name: an outside policy is module:attribute (e.g. "
+                         f"mypackage.policies:make_policy), got {controller!r}")
+    module_name, attribute = controller.split(":")
+    try:
+        target = importlib.import_module(module_name)
+    except ImportError as error:
+        raise ValueError(f"controller_name {controller!r}: cannot import {module_name!r} ({error}; is its "
+                         "folder on PYTHONPATH?)") from None
+    for part in attribute.split("."):
+        if not hasattr(target, part):
+            raise ValueError(f"controller_name {controller!r}: {module_name!r} has no attribute {attribute!r}")
+        target = getattr(target, part)
+    if not callable(target):
+        raise ValueError(f"controller_name {controller!r}: {attribute!r} must be a callable returning a "
+                         f"policy (a function or class), got {type(target).__name__}")
+    policy = target(**kwargs)
+    if not callable(getattr(policy, "act", None)):
+        raise ValueError(f"controller_name {controller!r}: {attribute}() returned "
+                         f"{type(policy).__name__}, which has no act(observation) method")
+    return policy
+
+
 def run_episode(controller: str, seed: int, env_id: str, env_kwargs: dict,
                 controller_kwargs: dict) -> dict:
-    """One episode of ``controller`` on ``env_id`` with ``seed``; the metrics of :data:`METRICS`."""
-    env = gymnasium.make(env_id, **env_kwargs)
-    agent = make_controller(controller, **controller_kwargs)
-    observation, info = env.reset(seed=seed)
-    agent.reset(observation, info)
-    total, done = 0.0, False
-    while not done:
-        observation, reward, terminated, truncated, info = env.step(agent.act(observation))
-        total += reward
-        done = terminated or truncated
-    env.close()
+    """One episode of ``controller`` (a built-in name or ``module:attribute``) on ``env_id`` with
+    ``seed``, run to the final depth (no time limit); the metrics of :data:`METRICS`."""
+    agent = make_policy(controller, **controller_kwargs)
+    env = gymnasium.make(env_id, max_episode_steps=-1, **env_kwargs)
+    try:
+        observation, info = env.reset(seed=seed)
+        if callable(getattr(agent, "reset", None)):
+            agent.reset(observation, info)
+        total, done, step = 0.0, False, 0
+        while not done:
+            action = agent.act(observation)
+            step += 1
+            try:
+                observation, reward, terminated, truncated, info = env.step(action)
+            except ValueError as error:
+                raise ValueError(f"{controller} on {env_id}, episode seed {seed}, step {step}: {error}") from None
+            total += reward
+            done = terminated or truncated
+    finally:
+        env.close()
     final = info["final"]
     row = {name: float(final[name]) for name in ("tip_final_mm", "area_mm2", "max_abs_shape_mm",
                                                  "rotations", "peak_abs_force_N")}
@@ -85,26 +149,26 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
              workers: int | None = None, controller_kwargs: dict | None = None, verbose: bool = True,
              executor: str = "local", ray_address: str | None = None, env_engine: str | None = None,
              **env_kwargs) -> Evaluation:
-    """Run ``controller_name`` (:data:`needlesim.controllers.CONTROLLERS`) for ``episodes`` seeds
-    from ``seed``; print the table when ``verbose``; return the :class:`Evaluation`.
+    """Run ``controller_name`` (a name of :data:`needlesim.controllers.CONTROLLERS` or an outside
+    policy's ``"module:attribute"``, module docstring) for ``episodes`` seeds from ``seed``; print
+    the table when ``verbose``; return the :class:`Evaluation`.
 
     ``env_kwargs`` go to ``gymnasium.make`` (``scenario=...``, ``sensor_noise=...``; ``randomize``
     defaults to True here); ``env_engine``: the env's ``engine`` (None: its default).
     ``executor``: ``"local"`` or ``"ray"`` (module docstring); ``workers``: local processes (default
     ``min(episodes, cpu count)``); ``ray_address``: for ``ray.init`` (executor ``"ray"`` only).
     """
-    if controller_name not in CONTROLLERS:
-        raise ValueError(f"controller_name must be one of {sorted(CONTROLLERS)}, got {controller_name!r}")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     validation.one_of("executor", executor, EXECUTORS)
-    env_id = env_id or DEFAULT_ENV[controller_name]
+    controller_kwargs = dict(controller_kwargs or {})
+    make_policy(controller_name, **controller_kwargs)          # a bad name fails here, before any job
+    env_id = env_id or DEFAULT_ENV.get(controller_name, OUTSIDE_ENV)
     env_kwargs = {"randomize": True, **env_kwargs}
     if env_engine is not None:
         env_kwargs["engine"] = env_engine
-    controller_kwargs = dict(controller_kwargs or {})
     seeds = tuple(range(seed, seed + episodes))
     jobs = [(controller_name, s, env_id, env_kwargs, controller_kwargs) for s in seeds]
     rows = map_jobs(_run_job, jobs, executor=executor, workers=workers, ray_address=ray_address)

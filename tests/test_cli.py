@@ -1,18 +1,20 @@
 """The ``needlesim`` console command, run as a user would (a subprocess of the installed script)."""
 
+import os
 import shutil
 import subprocess
 import sys
 
 import pytest
+from outside_policy import write_policy_module  # see tests/outside_policy.py
 
 import needlesim
 
 
-def needlesim_cmd(*args, cwd=None):
+def needlesim_cmd(*args, cwd=None, env=None):
     exe = shutil.which("needlesim") or None
     command = [exe, *args] if exe else [sys.executable, "-m", "needlesim", *args]
-    return subprocess.run(command, capture_output=True, text=True, cwd=cwd, timeout=300)
+    return subprocess.run(command, capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
 
 
 def test_version_and_help():
@@ -62,3 +64,26 @@ def test_evaluate_prints_the_baseline_table():
         assert metric in result.stdout
     bad = needlesim_cmd("evaluate", "magic")
     assert bad.returncode == 2 and "controller_name must be one of" in bad.stderr
+
+
+def test_evaluate_runs_an_outside_policy_by_module_and_attribute(tmp_path):
+    module = write_policy_module(tmp_path)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    args = ("--engine", "model", "--episodes", "2", "--seed", "4", "--workers", "2")
+    outside = needlesim_cmd("evaluate", f"{module}:wrapped_bangbang", *args, env=env)
+    builtin = needlesim_cmd("evaluate", "bangbang", *args)
+    assert outside.returncode == 0, outside.stderr
+    assert outside.stdout.splitlines()[0] == (f"{module}:wrapped_bangbang on needlesim/NeedleSteering-v0, "
+                                              "2 episodes (seeds 4..5)")
+    assert outside.stdout.splitlines()[1:] == builtin.stdout.splitlines()[1:]      # the same table
+    lateral = needlesim_cmd("evaluate", f"{module}:ConstantPush", "--env", "needlesim/NeedleSteeringLateral-v0",
+                            "--engine", "model", "--episodes", "1", "--workers", "1", env=env)
+    assert lateral.returncode == 0 and "on needlesim/NeedleSteeringLateral-v0, 1 episodes" in lateral.stdout
+    for name, fragment in ((f"{module}:nan_on_fifth_step", "episode seed 4, step 5: action must be finite"),
+                           (f"{module}:no_act", "has no act(observation) method"),
+                           (f"{module}:missing", f"'{module}' has no attribute 'missing'"),
+                           ("no_such_module_here:make", "cannot import 'no_such_module_here'"),
+                           (f"{module}:", "an outside policy is module:attribute")):
+        bad = needlesim_cmd("evaluate", name, *args, env=env)
+        assert bad.returncode == 2 and fragment in bad.stderr, bad.stderr
+        assert bad.stderr.startswith("needlesim: error: ") and bad.stderr.strip().count("\n") == 0

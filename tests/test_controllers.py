@@ -10,6 +10,8 @@ the bang-bang baseline.
 
 from __future__ import annotations
 
+import os
+
 import gymnasium
 import numpy as np
 import pytest
@@ -21,6 +23,7 @@ from needlesim.envs.needle_steering import DEFAULT_SCENARIO
 from needlesim.evaluate import METRICS, evaluate, run_episode
 from needlesim.experiments.common import layers_of
 from needlesim.models.control import SCENARIOS, simulate_control
+from outside_policy import write_policy_module  # see tests/outside_policy.py
 from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
 
 # The thesis's tissue physics (conventions), which the controllers' internal models assume: the
@@ -168,8 +171,74 @@ def test_evaluate_on_ray_gives_the_local_rows():
     assert remote.rows == local.rows and remote.seeds == (3, 4)
 
 
+def test_outside_policy_on_ray_is_imported_in_the_workers_by_name(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install needlesim[ray])")
+    module = write_policy_module(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", f"{tmp_path}:{os.environ.get('PYTHONPATH', '')}")   # the workers'
+    local = evaluate("bangbang", episodes=2, seed=3, workers=1, verbose=False, env_engine="model")
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        remote = evaluate(f"{module}:wrapped_bangbang", episodes=2, seed=3, executor="ray", verbose=False,
+                          env_engine="model")
+    finally:
+        ray.shutdown()
+    assert remote.rows == local.rows
+
+
 def test_evaluate_on_ray_without_ray_says_how_to_install_it(monkeypatch):
     import sys
     monkeypatch.setitem(sys.modules, "ray", None)       # import ray now raises ImportError
     with pytest.raises(RuntimeError, match=r"executor 'ray' needs `pip install needlesim\[ray\]`"):
         evaluate("none", episodes=1, executor="ray", verbose=False, env_engine="sim", **SHORT_SIM)
+
+
+# ------------------------------------------------------------------ outside policies (module:attribute)
+@pytest.fixture
+def outside(tmp_path, monkeypatch):
+    """The module name of tests/outside_policy.py's policies, importable from tmp_path only."""
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return write_policy_module(tmp_path)
+
+
+def test_outside_policies_give_the_baselines_rows(outside):
+    # reference: the built-in bang-bang baseline on the same seeds, run by its name
+    builtin = evaluate("bangbang", episodes=2, seed=5, workers=1, verbose=False, env_engine="model")
+    wrapped = evaluate(f"{outside}:wrapped_bangbang", episodes=2, seed=5, workers=2, verbose=False,
+                       env_engine="model")
+    assert wrapped.rows == builtin.rows and wrapped.env_id == "needlesim/NeedleSteering-v0"
+    assert wrapped.table().startswith(f"{outside}:wrapped_bangbang on needlesim/NeedleSteering-v0, 2 episodes")
+    # a bare act() object in the normalized convention and a Controller subclass in newtons agree
+    bare = evaluate(f"{outside}:make_push", episodes=1, seed=0, workers=1, verbose=False, env_engine="model")
+    subclass = evaluate(f"{outside}:ConstantPush", episodes=1, seed=0, workers=1, verbose=False,
+                        env_engine="model")
+    assert bare.rows == subclass.rows and bare.rows[0]["peak_abs_force_N"] == pytest.approx(2.0)
+
+
+def test_outside_policy_runs_on_the_sim_engine(outside):
+    wrapped = evaluate(f"{outside}:wrapped_bangbang", episodes=1, seed=3, workers=1, verbose=False,
+                       env_engine="sim", **SHORT_SIM)
+    assert wrapped.rows == evaluate("bangbang", episodes=1, seed=3, workers=1, verbose=False,
+                                    env_engine="sim", **SHORT_SIM).rows
+
+
+@pytest.mark.parametrize("attribute, message", [
+    ("nan_on_fifth_step", r"nan_on_fifth_step on needlesim/NeedleSteering-v0, episode seed 7, step 5: action must be finite"),
+    ("three_rows", r"episode seed 7, step 1: action must have shape \(2,\)"),
+    ("no_act", r"no_act\(\) returned object, which has no act\(observation\) method"),
+    ("NOT_CALLABLE", r"'NOT_CALLABLE' must be a callable returning a policy"),
+    ("missing", r"has no attribute 'missing'"),
+])
+def test_outside_policy_errors_name_what_is_wrong(outside, attribute, message):
+    with pytest.raises(ValueError, match=message):
+        evaluate(f"{outside}:{attribute}", episodes=1, seed=7, workers=1, verbose=False, env_engine="model")
+
+
+@pytest.mark.parametrize("name, message", [
+    ("no_such_module_here:make", r"cannot import 'no_such_module_here' \(No module named"),
+    ("outside_policies:", r"an outside policy is module:attribute"),
+    ("a:b:c", r"an outside policy is module:attribute"),
+])
+def test_outside_policy_names_are_checked_before_any_episode(name, message):
+    with pytest.raises(ValueError, match=message):
+        evaluate(name, episodes=1, verbose=False, env_engine="model")
