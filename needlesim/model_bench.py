@@ -181,13 +181,14 @@ class ModelBench:
             if advancing:
                 self._guide_line = self._model.guide_response(end_depth, signed_tip_force)
             # the guide over the interval, against the needle's response at its end
-            forces, readings = [], []
+            chain = self._chain
+            forces, guide_readings = [], []
             for _ in range(i, end + 1):
                 self._move_guide()
                 forces.append((self._fx, self._fy))
-                self._chain.sample_forces(self)
-                chain = self._chain
-                readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
+                chain.sample_guide(self)
+                guide_readings.append(chain.guide_reading)
+            ft_readings = chain.ft_block(np.zeros((end + 1 - i, 4))).tolist()  # the chuck carries nothing
             start_time = self._time_s if i == 0 else float(times[i - 1])
             if advancing:
                 self._previous = self._model.copy()
@@ -202,7 +203,8 @@ class ModelBench:
                 self._time_s, self._depth_mm = float(times[k]), float(depths[k])
                 self._rotation_deg = float(angles[k])
                 self._fx, self._fy = forces[k - i]
-                chain.ft_force, chain.ft_moment, chain.guide_reading = readings[k - i]
+                reading = ft_readings[k - i]
+                chain.ft_force, chain.ft_moment, chain.guide_reading = reading[:2], reading[2:], guide_readings[k - i]
                 chain.sample_frame(self)
                 if self.on_step is not None:
                     self.on_step(self)
@@ -319,7 +321,8 @@ class ModelBench:
     # (the needlesim.sensor_chain.BenchSource protocol)
 
     def clamp_resultants(self) -> tuple[float, float, float, float]:
-        """The chuck's true load: 0 (module docstring)."""
+        """The chuck's true load: 0 (module docstring; :meth:`step` feeds the F/T sensor these zeros
+        a solve interval at a time)."""
         return 0.0, 0.0, 0.0, 0.0
 
     def guide_contact_force(self) -> tuple[float, float]:

@@ -639,8 +639,18 @@ class InsertionModel:
         if free is not None and not depth * MM < free:
             raise ValueError(f"depth_mm must be < free_length_mm {free / MM:g}, got {depth}")
         step = self._step_at(depth * MM)
-        self._pending = (depth, step)
+        self._pending = (depth, step, None)
         return step
+
+    def _forward(self, depth_mm) -> tuple[_Step, np.ndarray]:
+        """The step to ``depth_mm`` and its mode weights per load (:meth:`_Step.forward`), kept
+        with the step."""
+        step = self._next(depth_mm)
+        depth, _, weights = self._pending
+        if weights is None:
+            weights = step.forward()
+            self._pending = (depth, step, weights)
+        return step, weights
 
     def _step_at(self, s_new: float) -> _Step:
         setup, k = self._setup, self._node_s.size
@@ -673,8 +683,8 @@ class InsertionModel:
         point of the rule in use; return the tip [mm]."""
         lateral = float(validation.finite("lateral_force_N", lateral_force_N))
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
-        step = self._next(depth_mm)
-        tip = self._commit(step, step.forward() @ np.array([lateral, tip_force, 1.0]))
+        step, weights = self._forward(depth_mm)
+        tip = self._commit(step, weights @ np.array([lateral, tip_force, 1.0]))
         self._loads = (lateral, tip_force * step.bevel)
         return tip
 
@@ -701,8 +711,8 @@ class InsertionModel:
         committed). What a guide stage pressing on the needle through a contact spring works
         against (:mod:`needlesim.model_bench`)."""
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
-        step = self._next(depth_mm)
-        per_load = step.guide @ step.forward()
+        step, weights = self._forward(depth_mm)
+        per_load = step.guide @ weights
         return float(per_load[1] * tip_force + per_load[2]) / MM, float(per_load[0]) / MM
 
     def predict(self, depth_mm: float, lateral_force_N, tip_force_N) -> np.ndarray:
@@ -714,7 +724,7 @@ class InsertionModel:
         lateral = validation.finite("lateral_force_N", lateral_force_N)
         tip_force = validation.finite("tip_force_N", tip_force_N)
         validation.same_shape(lateral_force_N=lateral, tip_force_N=tip_force)
-        per_load = self._next(depth_mm).forward().sum(axis=0)
+        per_load = self._forward(depth_mm)[1].sum(axis=0)
         return (per_load[0] * lateral + per_load[1] * tip_force + per_load[2]) / MM
 
     def lateral_force_for_tip(self, depth_mm: float, desired_tip_mm, tip_force_N) -> np.ndarray:
