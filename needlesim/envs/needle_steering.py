@@ -44,22 +44,21 @@ clipped to the box (``info["action_clipped"]``); NaN, infinite or wrongly shaped
 
 Observation space (``Box`` of 8, float64; measured, with sensor noise,
 :mod:`needlesim.envs.backends`, which says how rows 1, 3, 4 and 6 differ between the engines).
-Normalized rows are the physical reading divided by the row's scale (offset 0), so the normalized
-box is ``[0, 1]`` or ``[-1, 1]`` per row and the physical box is ``scale`` times it. A reading
-beyond its range reads the range's end, as a saturated sensor does (``info["observation_clipped"]``)
+Normalized rows are the physical reading divided by the row's scale (offset 0). A reading beyond
+its range reads the range's end, as a saturated sensor does (``info["observation_clipped"]``).
 
-===  =============================================================  ========  ====================  =====
-row  observation                                                    range     scale                 unit
-===  =============================================================  ========  ====================  =====
-0    insertion depth (stage encoder)                                0 .. 1    d_final               mm
-1    ultrasound tip deflection, newest frame (20 Hz, held)          -1 .. 1   16 mm                 mm
-2    age of that frame                                              0 .. 1    1 s                   s
-3    base force F_b (model: about the template; sim: at the chuck)  -1 .. 1   F_fs                  N
-4    base moment M_b (likewise)                                     -1 .. 1   F_fs x 0.05 m         N m
-5    measured guide force                                           -1 .. 1   F_fs                  N
-6    bevel orientation (rotation encoder): +1 / -1 (sim: cosine)    -1 .. 1   1                     -
-7    rotations used                                                 0 .. 1    R_max                 -
-===  =============================================================  ========  ====================  =====
+===  =============================================================  ==========  =============  ==========  =====
+row  observation                                                    normalized  physical       scale       unit
+===  =============================================================  ==========  =============  ==========  =====
+0    insertion depth (stage encoder)                                0 .. 1      0 .. d_final   d_final     mm
+1    ultrasound tip deflection, newest frame (20 Hz, held)          -1 .. 1     -16 .. 16      16          mm
+2    age of that frame                                              0 .. 1      0 .. 1         1           s
+3    base force F_b (model: about the template; sim: at the chuck)  -1 .. 1     -F_fs .. F_fs  F_fs        N
+4    base moment M_b (likewise)                                     -1 .. 1     -M_fs .. M_fs  M_fs        N m
+5    measured guide force                                           -1 .. 1     -F_fs .. F_fs  F_fs        N
+6    bevel orientation (rotation encoder): +1 / -1 (sim: cosine)    -1 .. 1     -1 .. 1        1           -
+7    rotations used                                                 0 .. 1      0 .. R_max     R_max       -
+===  =============================================================  ==========  =============  ==========  =====
 
 ``d_final``: the scenario's final depth (mm). 16 mm (:data:`TIP_RANGE_MM`): half the width of
 the sim's ultrasound image (``needlesim.sensor_chain.ULTRASOUND_FIELD_MM``), beyond which the probe
@@ -68,10 +67,11 @@ frame is 0 to 0.05 s old while the tracker follows the needle (the sim's oldest 
 episodes: 0.15 s). ``F_fs = 2 max(F_max, 10 N)`` (:data:`GUIDE_FORCE_LIMIT_N`, the guide's force
 limit): the guide reading is the applied force plus noise and the template's reaction carries
 about the guide force (peaks measured over episodes of random +-10 N pushing: 10.4 N guide, 10.1 N
-base force and 0.29 N m base moment on the model engine; 10.4 N, 4.0 N and 0.02 N m on the sim);
-0.05 m (:data:`MOMENT_ARM_M`) bounds the lever of those loads about the template (the guide sits
-27 mm from it by default). ``R_max = ceil(n / 2)`` for the episode's ``n`` steps: the
-edge-triggered request rotates at most every other step.
+base force and 0.29 N m base moment on the model engine; 10.4 N, 4.0 N and 0.02 N m on the sim).
+``M_fs = F_fs x 0.05 m`` (:data:`MOMENT_ARM_M`, a bound on the lever of those loads about the
+template; the guide sits 27 mm from it by default). ``R_max = ceil(n / 2)`` for the episode's
+``n`` steps: the edge-triggered request rotates at most every other step. With the defaults
+(ch6/control4, 10 N, 0.1 s): d_final = 140 mm, F_fs = 20 N, M_fs = 1 N m, R_max = 135.
 
 Reward (the thesis's objective: the needle on the straight line ``y = 0``; Sections 6.4, 7.1.1),
 each term in ``info`` and ``reward == reward_deflection + reward_area + reward_rotation +
