@@ -1,0 +1,137 @@
+"""The Section 9.1 controllers: the adaptive MPC (on-line K and F_t) and on-line Chapter 4 steering.
+
+References: the episode's true tissue (the identification must find it on a noise-free episode
+whose physics the controller's model matches: the thesis's tissue physics, the nominal geometry,
+one layer), the offline Chapter 4 procedure on the true unrotated trajectory
+(``fit_bicycle`` + ``optimal_rotation_depth``, as :mod:`needlesim.experiments.bicycle` does), the
+unsteered insertion and the non-adaptive MPC. Bounds set after measuring (noise-free): K within
+0.5 % and F_t within 0.3 % at the final depth for K = 30 and 8 kPa (the first identification, at
+15 mm, is 47 % and 88 % off in K); the online rotation depth 2 mm from the offline one for the
+three tissues below; the MPC ends 1.45 mm off on the stiff tissue, the adaptive MPC 0.64 mm.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import needlesim.envs  # noqa: F401
+from needlesim import load_scenario
+from needlesim.controllers import (
+    DEFAULT_ENV,
+    AdaptiveModelPredictive,
+    ModelPredictive,
+    NoSteering,
+    OnlineBicycle,
+    make_controller,
+)
+from needlesim.envs.needle_steering import DEFAULT_SCENARIO
+from needlesim.evaluate import evaluate
+from needlesim.experiments.bicycle import start_reference
+from needlesim.models.bicycle import fit_bicycle, optimal_rotation_depth
+from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
+
+GROUND_TRUTH_KEYS = ("tissue", "tip_mm", "bevel_sign", "lateral_force_N")
+SCENARIO = load_scenario(DEFAULT_SCENARIO, THESIS_PHYSICS)
+
+
+def make_env(env_id="needlesim/NeedleSteering-v0", **kwargs):
+    return gymnasium.make(env_id, engine="model", scenario=SCENARIO, **kwargs).unwrapped
+
+
+def episode(env, controller, seed=0, options=None, hide_truth=False):
+    """Run one episode; the final metrics, the actions and the true tips [mm] (reset, each step)."""
+    observation, info = env.reset(seed=seed, options=options)
+    tips = [info["tip_mm"]]
+    if hide_truth:
+        info = {k: v for k, v in info.items() if k not in GROUND_TRUTH_KEYS}
+    controller.reset(observation, info)
+    actions, done = [], False
+    while not done:
+        action = controller.act(observation)
+        actions.append(action)
+        observation, _, done, _, step_info = env.step(action)
+        tips.append(step_info["tip_mm"])
+    return step_info["final"], np.array(actions), np.array(tips)
+
+
+@pytest.mark.parametrize("stiffness_kPa, tip_force_N", [(30.0, 0.45), (8.0, 0.15)])
+def test_adaptive_mpc_identifies_the_episodes_stiffness_and_tip_force(stiffness_kPa, tip_force_N):
+    env = make_env(sensor_noise=False)
+    controller = AdaptiveModelPredictive()
+    episode(env, controller, options={"layers": [(0.0, stiffness_kPa)], "tip_force_N": tip_force_N})
+    first, last = controller.identifications[0], controller.identifications[-1]
+    K_first, K_last = first.layers[0][1], last.layers[0][1]
+    assert abs(K_first - stiffness_kPa) > 0.3 * stiffness_kPa       # it starts off (nominal 16.24)
+    assert abs(K_last - stiffness_kPa) < 0.02 * stiffness_kPa
+    assert controller.layers_estimate == last.layers
+    assert abs(last.tip_force_N - tip_force_N) < 0.01 * tip_force_N
+    assert abs(controller.tip_force_estimate_N - tip_force_N) < 0.03 * tip_force_N   # on the model
+    assert last.rms_mm < 0.01 and last.depth_mm > 130.0
+    assert len(controller.identifications) == 25                    # every 5 mm from 15 mm
+
+
+def test_adaptive_mpc_beats_the_mpc_on_a_mismatched_tissue():
+    env = make_env(sensor_noise=False)
+    options = {"layers": [(0.0, 30.0)], "tip_force_N": 0.45}
+    adaptive, _, _ = episode(env, AdaptiveModelPredictive(), options=options)
+    fixed, _, _ = episode(env, ModelPredictive(), options=options)
+    assert abs(adaptive["tip_final_mm"]) < 0.6 * abs(fixed["tip_final_mm"])
+    assert adaptive["area_mm2"] < fixed["area_mm2"] and adaptive["rotations"] <= 2
+
+
+def offline_rotation_depth(depth_mm, tip_mm):
+    """Chapter 4 offline: bicycle fit to the whole unrotated trajectory, Algorithm 4.1 [mm]."""
+    start = start_reference(depth_mm, tip_mm)
+    fit = fit_bicycle(depth_mm - depth_mm[0], tip_mm - start)
+    return depth_mm[0] + optimal_rotation_depth(fit.l_mm, fit.phi_rad, fit.theta0_rad,
+                                                depth_mm[-1] - depth_mm[0], -start)
+
+
+@pytest.mark.parametrize("options", [{}, {"layers": [(0.0, 30.0)], "tip_force_N": 0.45},
+                                     {"layers": [(0.0, 8.0)], "tip_force_N": 0.15}])
+def test_online_bicycle_rotates_once_near_the_offline_optimal_depth(options):
+    env = make_env("needlesim/NeedleSteeringRotation-v0", sensor_noise=False)
+    unsteered, _, tips = episode(env, NoSteering(), options=options)
+    _, info = env.reset(seed=0, options=options)
+    depth = np.concatenate(([info["pre_insertion_mm"]], info["step_depths_mm"]))
+    offline = offline_rotation_depth(depth, tips)
+    controller = OnlineBicycle()
+    steered, _, _ = episode(env, controller, options=options)
+    assert steered["rotations"] == 1 and controller.rotation_depth_mm is not None
+    assert abs(controller.rotation_depth_mm - offline) <= 4.0        # two Algorithm 4.1 grid steps
+    assert controller.predictions[-1][1] <= controller.rotation_depth_mm + 1e-9
+    assert controller.predictions[0][0] >= controller.first_fit_mm
+    assert abs(steered["tip_final_mm"]) < 0.15 * abs(unsteered["tip_final_mm"])
+
+
+@pytest.mark.parametrize("name", ["adaptive_mpc", "online_bicycle"])
+def test_new_controllers_beat_no_steering_from_observations_only(name):
+    env = make_env(DEFAULT_ENV[name], randomize=True)
+    controller = make_controller(name)          # one instance: a reset starts afresh
+    for seed in (0, 1):
+        free, _, _ = episode(env, NoSteering(), seed=seed)
+        steered, actions, _ = episode(env, controller, seed=seed)
+        assert abs(steered["tip_final_mm"]) < 0.25 * abs(free["tip_final_mm"])
+    _, without_truth, _ = episode(env, make_controller(name), seed=1, hide_truth=True)
+    assert np.array_equal(actions, without_truth)
+
+
+def test_evaluate_runs_the_new_controllers_and_their_arguments_are_checked():
+    result = evaluate("online_bicycle", episodes=1, seed=3, workers=1, verbose=False,
+                      env_engine="model")
+    assert result.env_id == "needlesim/NeedleSteeringRotation-v0" and result.rows[0]["rotations"] == 1
+    for kwargs, name in (({"stiffness_scales": (0.5, 1.0, 2.0)}, "stiffness_scales"),
+                         ({"stiffness_scales": (1.0, 0.5, 2.0)}, "stiffness_scales"),
+                         ({"identify_every_mm": 0.0}, "identify_every_mm"),
+                         ({"first_identification_mm": -1.0}, "first_identification_mm"),
+                         ({"stiffness_prior_weight": -1.0}, "stiffness_prior_weight"),
+                         ({"rotation_budget": -1}, "rotation_budget")):
+        with pytest.raises(ValueError, match=name):
+            AdaptiveModelPredictive(**kwargs)
+    for kwargs, name in (({"grid_mm": 0.0}, "grid_mm"), ({"refit_every_mm": -1.0}, "refit_every_mm"),
+                         ({"reset_heading": "yes"}, "reset_heading"),
+                         ({"target_offset_mm": np.nan}, "target_offset_mm")):
+        with pytest.raises(ValueError, match=name):
+            OnlineBicycle(**kwargs)
