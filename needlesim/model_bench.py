@@ -40,25 +40,22 @@ Physics (what differs from the testbed, by design):
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import numpy as np
 
 from needlesim import validation
+from needlesim.bench import Bench
 from needlesim.conventions import MM
 from needlesim.experiments.common import layers_of, scenario_physics
-from needlesim.guide import DEFAULT_GUIDE_GAINS, GuideStage
+from needlesim.guide import DEFAULT_GUIDE_GAINS
 from needlesim.models.energy import InsertionModel
 from needlesim.scenario import Scenario
 from needlesim.scene import GUIDE_CONTACT_N_M
-from needlesim.sensor_chain import SensorChain, UltrasoundFrame
+from needlesim.sensor_chain import SensorChain
 
-GUIDE_FEEDBACK = ("true", "measured")
-"""What the guide's force PID uses, as on the testbed: the true contact force or the sensor's reading."""
-
-
-class ModelBench:
-    """The energy-model bench for one template-bench scenario (module docstring).
+class ModelBench(Bench):
+    """The energy-model bench for one template-bench scenario (module docstring), the ``"model"``
+    engine of :mod:`needlesim.bench`.
 
     ``timestep_s``: the time step of :meth:`step` and of the sensor samples (None: the scenario's
     ``sim.timestep_s``, the testbed's); ``n_modes``: Rayleigh-Ritz modes (None: the energy model's
@@ -82,14 +79,7 @@ class ModelBench:
         self.scenario = scenario
         self.timestep_s = float(validation.positive(
             "timestep_s", scenario.sim.timestep_s if timestep_s is None else timestep_s))
-        speed = scenario.insertion.speed_mm_s
-        if rotation_speed_deg_s is None:
-            ramp = scenario.steering.rotation_ramp_mm
-            rotation_speed_deg_s = 180.0 * speed / ramp if ramp > 0 else 720.0
-        self.rotation_speed_deg_s = float(validation.positive("rotation_speed_deg_s", rotation_speed_deg_s))
-        self.insertion_speed_mm_s = speed
-        self._guide = GuideStage(guide_gains)
-        self._measured_feedback = validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK) == "measured"
+        self._init_drives(scenario, rotation_speed_deg_s, guide_gains, guide_feedback)
         setup = scenario.setup
         self._surface_mm = setup.template_to_tissue_mm
         self._model_args = (setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
@@ -98,8 +88,7 @@ class ModelBench:
         self._solve_mm = scenario.insertion.step_mm
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
                                   has_guide=True, ultrasound=bool(ultrasound))
-        self.on_step: Callable[[ModelBench], None] | None = None
-        """Optional hook, called with the bench at the end of every time step (after the sensors)."""
+        self.on_step = None
         self.reset()
 
     # ------------------------------------------------------------------ episode
@@ -217,10 +206,7 @@ class ModelBench:
         if not guide.active:
             self._fx = self._fy = 0.0
             return
-        reading = self._chain.guide_reading
-        feedback = (self._fx, self._fy) if (guide.mode != "force" or not self._measured_feedback
-                                            or reading is None) else reading
-        guide.update(feedback, self.timestep_s)
+        guide.update(self._guide_feedback_now((self._fx, self._fy)), self.timestep_s)
         offset_mm, compliance_mm_per_N = self._guide_line
         scale = GUIDE_CONTACT_N_M / (1.0 + GUIDE_CONTACT_N_M * compliance_mm_per_N * MM)
         self._fx = scale * guide.x_m
@@ -282,40 +268,6 @@ class ModelBench:
                 "guide_position_mm": np.array([self._guide.x_m, self._guide.y_m]) / MM,
                 "carriage_mm": self._depth_mm - self.scenario.insertion.pre_insertion_mm,
                 "rotation_deg": self._rotation_deg}
-
-    @property
-    def measurements(self) -> dict:
-        """The latest sensor readings, as :attr:`Testbed.measurements
-        <needlesim.testbed.Testbed.measurements>` names them."""
-        chain = self._chain
-        return {"time_s": self._time_s, "base_force_N": np.array(chain.ft_force),
-                "base_moment_about_sensor_Nm": np.array(chain.ft_moment),
-                "base_sensor_offset_mm": chain.sensor_offset_mm,
-                "guide_force_N": None if chain.guide_reading is None else np.array(chain.guide_reading)}
-
-    @property
-    def guide_setpoint_N(self) -> np.ndarray:
-        """The guide's force set-point (x, y) [N] (meaningful in ``"force"`` mode)."""
-        return np.array(self._guide.setpoint_N, dtype=float)
-
-    @property
-    def guide_mode(self) -> str:
-        """``"force"``, ``"displacement"`` or ``"off"``."""
-        return self._guide.mode
-
-    @property
-    def ultrasound(self) -> UltrasoundFrame | None:
-        """The latest ultrasound frame (None when built with ``ultrasound=False``)."""
-        return self._chain.frame
-
-    @property
-    def on_frame(self) -> Callable[[UltrasoundFrame], None] | None:
-        """Optional hook, called with every new ultrasound frame."""
-        return self._chain.on_frame
-
-    @on_frame.setter
-    def on_frame(self, hook: Callable[[UltrasoundFrame], None] | None) -> None:
-        self._chain.on_frame = hook
 
     # ------------------------------------------------------------------ what the sensor chain reads
     # (the needlesim.sensor_chain.BenchSource protocol)

@@ -87,15 +87,15 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 
 from needlesim import validation
+from needlesim.bench import Bench
 from needlesim.conventions import MM
-from needlesim.guide import DEFAULT_GUIDE_GAINS, GuideStage
+from needlesim.guide import DEFAULT_GUIDE_GAINS
 from needlesim.scenario import Scenario
 from needlesim.scene import (
     GUIDE_CONTACT_N_M,
@@ -120,9 +120,6 @@ PATH_RESOLUTION_MM = 0.05
 
 DIVERGENCE_LIMIT_MM = 50.0
 """A lateral vertex displacement beyond this is treated as divergence."""
-
-GUIDE_FEEDBACK = ("true", "measured")
-"""What the guide's force PID uses: the true contact force or the guide sensor's reading."""
 
 _TINY = 1e-300  # stands in for a zero stiffness when dividing out the spring anchors
 
@@ -170,15 +167,16 @@ def _strided(name: str, indices) -> slice:
     return slice(int(idx[0]), int(idx[-1]) + 1, step)
 
 
-class Testbed:
-    """The simulated bench for one scenario (module docstring).
+class Testbed(Bench):
+    """The simulated bench for one scenario (module docstring), the ``"sim"`` engine of
+    :mod:`needlesim.bench`.
 
     ``scenario``: from :func:`needlesim.load_scenario`. ``n_segments``, ``timestep_s``,
     ``mass_scale``: discretisation knobs (see :func:`needlesim.scene.build_scene`).
     ``guide_gains``: the force PID, see :data:`needlesim.guide.DEFAULT_GUIDE_GAINS`.
     ``rotation_speed_deg_s``: speed of the rotation servo's command; None: 180 degrees over
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0.
-    ``guide_feedback``: ``"measured"`` (default) or ``"true"``, see :data:`GUIDE_FEEDBACK`.
+    ``guide_feedback``: ``"measured"`` (default) or ``"true"``, see :data:`needlesim.bench.GUIDE_FEEDBACK`.
     ``ultrasound``: False skips the probe (no frames; saves its ~0.1 s build and ~7 % of a run).
     ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
     """
@@ -194,21 +192,8 @@ class Testbed:
         self.scene: Scene = build_scene(scenario, n_segments, timestep_s, mass_scale)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
-        self._guide = GuideStage(guide_gains)
-        speed = scenario.insertion.speed_mm_s
-        if rotation_speed_deg_s is None:
-            ramp = scenario.steering.rotation_ramp_mm
-            rotation_speed_deg_s = 180.0 * speed / ramp if ramp > 0 else 720.0
-        self.rotation_speed_deg_s = float(validation.positive("rotation_speed_deg_s", rotation_speed_deg_s))
-        self.insertion_speed_mm_s = speed
-        validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK)
-        self.guide_force_feedback: Callable[[Testbed], np.ndarray] | None = \
-            (lambda testbed: testbed._chain.guide_reading) if guide_feedback == "measured" else None
-        """Optional hook: returns the (x, y) guide force [N] the PID uses (e.g. a filtered, noisy
-        reading); None: the true guide force."""
-        self.on_step: Callable[[Testbed], None] | None = None
-        """Optional hook, called with the testbed at the end of every physics step (after the
-        sensors and any ultrasound frame of that step)."""
+        self._init_drives(scenario, rotation_speed_deg_s, guide_gains, guide_feedback)
+        self.on_step = None
         self._chain = SensorChain(scenario.sensors, scenario.setup.sensor_offset_mm, self.model.opt.timestep,
                                   has_guide=self.scene.guide_mocap >= 0, ultrasound=bool(ultrasound))
         self._prepare_indices()
@@ -510,11 +495,7 @@ class Testbed:
         guide = self._guide
         if not guide.active:
             return
-        feedback = (self._fx, self._fy)
-        if guide.mode == "force" and self.guide_force_feedback is not None:
-            reading = self.guide_force_feedback(self)
-            feedback = (float(reading[0]), float(reading[1]))
-        guide.update(feedback, dt)
+        guide.update(self._guide_feedback_now((self._fx, self._fy)), dt)
         self._guide_mocap_pos[0] = guide.x_m
         self._guide_mocap_pos[1] = guide.y_m
 
@@ -676,15 +657,6 @@ class Testbed:
     # ------------------------------------------------------------------ ultrasound
 
     @property
-    def on_frame(self) -> Callable[[UltrasoundFrame], None] | None:
-        """Optional hook, called with every new :class:`~needlesim.sensor_chain.UltrasoundFrame`."""
-        return self._chain.on_frame
-
-    @on_frame.setter
-    def on_frame(self, hook: Callable[[UltrasoundFrame], None] | None) -> None:
-        self._chain.on_frame = hook
-
-    @property
     def probe_offset_mm(self) -> float:
         """How far behind the tip the imaging plane follows it [mm]."""
         return self._chain.probe_offset_mm
@@ -692,16 +664,6 @@ class Testbed:
     @probe_offset_mm.setter
     def probe_offset_mm(self, value: float) -> None:
         self._chain.probe_offset_mm = float(validation.nonnegative("probe_offset_mm", value))
-
-    @property
-    def ultrasound(self) -> UltrasoundFrame | None:
-        """The latest ultrasound frame (None when built with ``ultrasound=False``)."""
-        return self._chain.frame
-
-    @property
-    def ultrasound_geometry(self):
-        """The images' :class:`needlesim.ultrasound.ImageGeometry` (None without ultrasound)."""
-        return self._chain.ultrasound_geometry
 
     @property
     def probe_mode(self) -> str:
@@ -817,11 +779,6 @@ class Testbed:
     # ------------------------------------------------------------------ ground truth
 
     @property
-    def guide_gains(self) -> tuple[float, float, float]:
-        """The guide force PID's (kp, ki, kd) (:data:`needlesim.guide.DEFAULT_GUIDE_GAINS`)."""
-        return self._guide.gains
-
-    @property
     def timestep_s(self) -> float:
         """The physics time step (one :meth:`step`, one sensor sample) [s]."""
         return self._dt
@@ -932,33 +889,6 @@ class Testbed:
             "carriage_mm": self._stage / MM,
             "rotation_deg": math.degrees(d.qpos[self._rot_qadr]),
         }
-
-    @property
-    def measurements(self) -> dict:
-        """The latest sensor readings (noisy, as the bench reports them; one sample per step).
-
-        ``base_force_N`` (x, y) and ``base_moment_about_sensor_Nm`` (x, y), i.e. ``F`` and
-        ``M_R = M_b + F_b c`` of the base F/T sensor after its Butterworth filter (clamp moments:
-        ``M_b = M_R - F c`` with ``c`` = ``base_sensor_offset_mm``, see :mod:`needlesim.sensors`);
-        ``guide_force_N`` (x, y): the guide sensor's reading (None without a guide); ``time_s``.
-        """
-        return {
-            "time_s": self.time_s,
-            "base_force_N": np.array(self._chain.ft_force),
-            "base_moment_about_sensor_Nm": np.array(self._chain.ft_moment),
-            "base_sensor_offset_mm": self._chain.sensor_offset_mm,
-            "guide_force_N": None if self._chain.guide_reading is None else np.array(self._chain.guide_reading),
-        }
-
-    @property
-    def guide_setpoint_N(self) -> np.ndarray:
-        """The guide's force set-point (x, y) [N] (meaningful in ``"force"`` mode)."""
-        return np.array(self._guide.setpoint_N, dtype=float)
-
-    @property
-    def guide_mode(self) -> str:
-        """``"force"``, ``"displacement"`` or ``"off"``."""
-        return self._guide.mode
 
     def warnings(self) -> dict[str, int]:
         """MuJoCo warnings raised since the last reset, by name (empty when none)."""

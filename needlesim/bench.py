@@ -1,0 +1,134 @@
+"""The bench interface: what every engine that simulates the insertion bench offers.
+
+Two engines implement it: the MuJoCo testbed (:class:`needlesim.testbed.Testbed`, ``engine =
+"sim"``) and the energy-model bench (:class:`needlesim.model_bench.ModelBench`, ``engine =
+"model"``). Code that drives a bench (the envs' backend, experiments) uses only this interface, so it
+runs on either engine unchanged. Units: mm, N, N m, s, degrees; world frame and signs of
+:mod:`needlesim.conventions`.
+
+Each engine implements, over its own physics:
+
+* episode: ``reset(seed)`` (straight needle at the pre-insertion depth, guide centred in force mode
+  at 0 N, no rotation; ``seed`` seeds every noise source), ``step(n)`` (``n`` time steps of
+  ``timestep_s``, one sensor sample each), ``time_s``;
+* commands: ``set_depth_command(depth_mm)`` (the insertion stage inserts at the scenario speed until
+  the tip is that deep), ``set_guide_force(force_N)``, ``set_guide_displacement(displacement_mm)``,
+  ``release_guide()``, ``rotate(delta_deg)``;
+* true state: ``depth_mm``, ``tip_mm`` (steering plane ``y``), ``shape_mm()`` (``(z_mm, y_mm)``
+  from the template face), ``bevel_direction`` (unit vector at the tip), ``sensors`` (true values
+  before noise: ``guide_force_N``, ``carriage_mm``, ``rotation_deg``, ...);
+* what the shared sensor chain reads, the :class:`needlesim.sensor_chain.BenchSource` protocol.
+
+:class:`Bench` holds what is the same on every engine, written once here: the sensor chain
+(:class:`needlesim.sensor_chain.SensorChain`: base F/T sensor, guide sensor, ultrasound probe and
+tracker) and the guide stage with its force controller (:class:`needlesim.guide.GuideStage`), and
+the readings and hooks built on them. A subclass creates ``self._chain`` and ``self._guide``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from needlesim import validation
+from needlesim.guide import GuideStage
+from needlesim.scenario import Scenario
+from needlesim.sensor_chain import UltrasoundFrame
+
+GUIDE_FEEDBACK = ("true", "measured")
+"""What the guide's force PID uses: the true contact force or the guide sensor's reading."""
+
+
+class Bench:
+    """Base class of the bench engines (module docstring)."""
+
+    engine: str
+    """``"sim"`` or ``"model"``."""
+
+    on_step: Callable[[Bench], None] | None = None
+    """Optional hook, called with the bench at the end of every time step (after the sensors and
+    any ultrasound frame of that step)."""
+
+    def _init_drives(self, scenario: Scenario, rotation_speed_deg_s: float | None,
+                     guide_gains: tuple[float, float, float], guide_feedback: str) -> None:
+        """The insertion and rotation speeds and the guide stage, the same on every engine.
+
+        ``rotation_speed_deg_s``: the rotation servo's command speed (None: 180 degrees over
+        ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0);
+        ``guide_gains``: the guide's PID; ``guide_feedback``: :data:`GUIDE_FEEDBACK`.
+        """
+        speed = scenario.insertion.speed_mm_s
+        if rotation_speed_deg_s is None:
+            ramp = scenario.steering.rotation_ramp_mm
+            rotation_speed_deg_s = 180.0 * speed / ramp if ramp > 0 else 720.0
+        self.rotation_speed_deg_s = float(validation.positive("rotation_speed_deg_s", rotation_speed_deg_s))
+        self.insertion_speed_mm_s = speed
+        self._guide = GuideStage(guide_gains)
+        validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK)
+        self.guide_force_feedback: Callable[[Bench], np.ndarray] | None = \
+            (lambda bench: bench._chain.guide_reading) if guide_feedback == "measured" else None
+        """Optional hook: returns the (x, y) guide force [N] the PID uses (e.g. a filtered, noisy
+        reading); None: the true guide force."""
+
+    def _guide_feedback_now(self, true_force_N: tuple[float, float]) -> tuple[float, float]:
+        """What the guide's controller is fed this step: :attr:`guide_force_feedback` in force mode
+        (once the sensor has read), the true contact force otherwise."""
+        hook = self.guide_force_feedback
+        if self._guide.mode == "force" and hook is not None:
+            reading = hook(self)
+            if reading is not None:
+                return float(reading[0]), float(reading[1])
+        return true_force_N
+
+    @property
+    def measurements(self) -> dict:
+        """The latest sensor readings (noisy, as the bench reports them; one sample per step).
+
+        ``base_force_N`` (x, y) and ``base_moment_about_sensor_Nm`` (x, y), i.e. ``F`` and
+        ``M_R = M_b + F_b c`` of the base F/T sensor after its Butterworth filter (clamp moments:
+        ``M_b = M_R - F c`` with ``c`` = ``base_sensor_offset_mm``, see :mod:`needlesim.sensors`);
+        ``guide_force_N`` (x, y): the guide sensor's reading (None without a guide); ``time_s``.
+        """
+        chain = self._chain
+        return {
+            "time_s": self.time_s,
+            "base_force_N": np.array(chain.ft_force),
+            "base_moment_about_sensor_Nm": np.array(chain.ft_moment),
+            "base_sensor_offset_mm": chain.sensor_offset_mm,
+            "guide_force_N": None if chain.guide_reading is None else np.array(chain.guide_reading),
+        }
+
+    @property
+    def ultrasound(self) -> UltrasoundFrame | None:
+        """The latest ultrasound frame (None when built with ``ultrasound=False``)."""
+        return self._chain.frame
+
+    @property
+    def ultrasound_geometry(self):
+        """The images' :class:`needlesim.ultrasound.ImageGeometry` (None without ultrasound)."""
+        return self._chain.ultrasound_geometry
+
+    @property
+    def on_frame(self) -> Callable[[UltrasoundFrame], None] | None:
+        """Optional hook, called with every new :class:`~needlesim.sensor_chain.UltrasoundFrame`."""
+        return self._chain.on_frame
+
+    @on_frame.setter
+    def on_frame(self, hook: Callable[[UltrasoundFrame], None] | None) -> None:
+        self._chain.on_frame = hook
+
+    @property
+    def guide_setpoint_N(self) -> np.ndarray:
+        """The guide's force set-point (x, y) [N] (meaningful in ``"force"`` mode)."""
+        return np.array(self._guide.setpoint_N, dtype=float)
+
+    @property
+    def guide_mode(self) -> str:
+        """``"force"``, ``"displacement"`` or ``"off"``."""
+        return self._guide.mode
+
+    @property
+    def guide_gains(self) -> tuple[float, float, float]:
+        """The guide force PID's (kp, ki, kd) (:data:`needlesim.guide.DEFAULT_GUIDE_GAINS`)."""
+        return self._guide.gains
