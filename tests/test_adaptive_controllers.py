@@ -4,10 +4,13 @@ References: the episode's true tissue (the identification must find it on a nois
 whose physics the controller's model matches: the thesis's tissue physics, the nominal geometry,
 one layer), the offline Chapter 4 procedure on the true unrotated trajectory
 (``fit_bicycle`` + ``optimal_rotation_depth``, as :mod:`needlesim.experiments.bicycle` does), the
-unsteered insertion and the non-adaptive MPC. Bounds set after measuring (noise-free): K within
-0.5 % and F_t within 0.3 % at the final depth for K = 30 and 8 kPa (the first identification, at
-15 mm, is 47 % and 88 % off in K); the online rotation depth 2 mm from the offline one for the
-three tissues below; the MPC ends 1.45 mm off on the stiff tissue, the adaptive MPC 0.64 mm.
+unsteered insertion and the non-adaptive MPC. Bounds set after measuring (noise-free, the model
+bench's tracker on its pixel image): K within 1.5 % and F_t within 0.1 % at the final depth for
+K = 30 and 8 kPa (the first identification, at 15 mm, is 56 % and 82 % off in K); the online
+rotation depth within one Algorithm 4.1 grid step (2 mm) of the offline fit to the true trajectory
+up to that depth, and 2 to 6 mm from the fit to the whole unrotated insertion (the trajectory is
+not one arc: its fitted curvature grows with depth), the final tip 0.8 to 1.0 mm against 7.1 to
+15.5 mm unsteered; the MPC ends 1.63 mm off on the stiff tissue, the adaptive MPC 0.64 mm.
 """
 
 from __future__ import annotations
@@ -64,11 +67,11 @@ def test_adaptive_mpc_identifies_the_episodes_stiffness_and_tip_force(stiffness_
     first, last = controller.identifications[0], controller.identifications[-1]
     K_first, K_last = first.layers[0][1], last.layers[0][1]
     assert abs(K_first - stiffness_kPa) > 0.3 * stiffness_kPa       # it starts off (nominal 16.24)
-    assert abs(K_last - stiffness_kPa) < 0.02 * stiffness_kPa
+    assert abs(K_last - stiffness_kPa) < 0.03 * stiffness_kPa
     assert controller.layers_estimate == last.layers
-    assert abs(last.tip_force_N - tip_force_N) < 0.01 * tip_force_N
-    assert abs(controller.tip_force_estimate_N - tip_force_N) < 0.03 * tip_force_N   # on the model
-    assert last.rms_mm < 0.01 and last.depth_mm > 130.0
+    assert abs(last.tip_force_N - tip_force_N) < 0.02 * tip_force_N
+    assert abs(controller.tip_force_estimate_N - tip_force_N) < 0.05 * tip_force_N   # on the model
+    assert last.rms_mm < 0.1 and last.depth_mm > 130.0              # the tracker's 0.064 mm pixel
     assert len(controller.identifications) == 25                    # every 5 mm from 15 mm
 
 
@@ -81,28 +84,32 @@ def test_adaptive_mpc_beats_the_mpc_on_a_mismatched_tissue():
     assert adaptive["area_mm2"] < fixed["area_mm2"] and adaptive["rotations"] <= 2
 
 
-def offline_rotation_depth(depth_mm, tip_mm):
-    """Chapter 4 offline: bicycle fit to the whole unrotated trajectory, Algorithm 4.1 [mm]."""
+def offline_rotation_depth(depth_mm, tip_mm, final_depth_mm):
+    """Chapter 4 offline [mm]: the bicycle fitted to an unrotated trajectory (from its start, offsets
+    from the start position), Algorithm 4.1 for the target on the line at ``final_depth_mm``."""
     start = start_reference(depth_mm, tip_mm)
     fit = fit_bicycle(depth_mm - depth_mm[0], tip_mm - start)
     return depth_mm[0] + optimal_rotation_depth(fit.l_mm, fit.phi_rad, fit.theta0_rad,
-                                                depth_mm[-1] - depth_mm[0], -start)
+                                                final_depth_mm - depth_mm[0], -start)
 
 
 @pytest.mark.parametrize("options", [{}, {"layers": [(0.0, 30.0)], "tip_force_N": 0.45},
                                      {"layers": [(0.0, 8.0)], "tip_force_N": 0.15}])
-def test_online_bicycle_rotates_once_near_the_offline_optimal_depth(options):
+def test_online_bicycle_rotates_once_at_the_offline_optimal_depth_of_the_true_fit(options):
     env = make_env("needlesim/NeedleSteeringRotation-v0", sensor_noise=False)
     unsteered, _, tips = episode(env, NoSteering(), options=options)
     _, info = env.reset(seed=0, options=options)
     depth = np.concatenate(([info["pre_insertion_mm"]], info["step_depths_mm"]))
-    offline = offline_rotation_depth(depth, tips)
     controller = OnlineBicycle()
     steered, _, _ = episode(env, controller, options=options)
-    assert steered["rotations"] == 1 and controller.rotation_depth_mm is not None
-    assert abs(controller.rotation_depth_mm - offline) <= 4.0        # two Algorithm 4.1 grid steps
-    assert controller.predictions[-1][1] <= controller.rotation_depth_mm + 1e-9
-    assert controller.predictions[0][0] >= controller.first_fit_mm
+    rotation = controller.rotation_depth_mm
+    assert steered["rotations"] == 1 and rotation is not None
+    assert controller.predictions[-1][1] <= rotation + 1e-9 and controller.predictions[0][0] >= 40.0
+    # the fit of the ultrasound frames so far gives what the true trajectory so far gives ...
+    known = depth <= rotation + 1e-9
+    assert abs(rotation - offline_rotation_depth(depth[known], tips[known], depth[-1])) <= 2.0
+    # ... and what the whole unrotated insertion gives, within what the arc model explains
+    assert abs(rotation - offline_rotation_depth(depth, tips, depth[-1])) <= 8.0
     assert abs(steered["tip_final_mm"]) < 0.15 * abs(unsteered["tip_final_mm"])
 
 

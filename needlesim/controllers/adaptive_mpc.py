@@ -29,9 +29,10 @@ with ``lambda`` the MPC's ``prior_weight`` [mm^2/N^2] and ``mu`` ``stiffness_pri
 (both only matter while few frames are in). For a given ``s`` the optimal ``F_t`` is the closed
 form ``(b.(m - a) + lambda F_t,nom) / (b.b + lambda)`` (clipped to ``[0, 3 F_t,nom]`` as the MPC
 does). ``a_s`` and ``b_s`` are replayed on the grid ``stiffness_scales`` (one response per grid
-point, assembled at reset) and interpolated between grid points by the cubic Lagrange polynomial
-in ``ln s`` through the four nearest (measured: within 1e-4 mm of the exact replay for tips up to
-10 mm on the default grid, against 0.014 mm for linear interpolation), so ``J`` is minimised over
+point, assembled at the first reset) and interpolated between grid points by the cubic Lagrange
+polynomial in ``ln s`` through the four nearest (measured on ch6/control4's geometry, tips up to
+14 mm: within 2.5e-4 mm of the exact replay from 5 to 45 kPa on the default grid, 1e-3 mm at 4.5
+kPa next to its end, against 0.014 mm for linear interpolation), so ``J`` is minimised over
 ``ln s`` on a ``SEARCH_STEP`` (0.5 %) lattice spanning the grid without assembling anything. The
 MPC's model (``self.response``) is then re-assembled at the identified ``s`` when it has moved by
 more than ``REBUILD_STEP`` (5 %) from the factor of the model in use; the MPC's own per-step
@@ -45,15 +46,16 @@ tip by 0.01 mm (0.43 +- 0.37 against 0.42 +- 0.36 mm) for 25 % more time (its ch
 replay per step, and a tissue the model cannot fit, layered or at another template distance,
 keeps triggering it).
 
-Cost (benchmarks/adaptive_baselines.py measures it): the grid's responses are assembled at reset
-(cached in the controller per geometry), each identification replays every grid point once, and a
-moved estimate costs one assembly.
+Cost (benchmarks/adaptive_baselines.py measures it): the grid's responses are assembled at the
+first reset on a geometry (cached in the module, for the next controllers too), each
+identification replays every grid point once, and a moved estimate costs one assembly.
 
 Only observations and the reset ``info`` bench facts are used (the base class's contract).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +78,11 @@ REBUILD_STEP = np.log(1.05)
 ``ln s`` (5 %)."""
 
 
+SHAPE_SKIP_MM = 1e3
+"""Shape spacing [mm] of the identification's replays: only their tips are used, so the final
+shape is sampled at its two ends."""
+
+
 def lagrange_weights(nodes: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``(x.size, nodes.size)`` weights of the cubic Lagrange interpolation at ``x`` through the
     four nearest of the increasing ``nodes`` (at least 4; the end stencils extrapolate)."""
@@ -90,6 +97,20 @@ def lagrange_weights(nodes: np.ndarray, x: np.ndarray) -> np.ndarray:
     full = np.zeros((x.size, nodes.size))
     np.put_along_axis(full, stencil, weights, axis=1)
     return full
+
+
+def _response(depth_mm: np.ndarray, layers, scale: float, geometry: dict) -> InsertionResponse:
+    """The MPC's energy model (module docstring) with the ``layers`` stiffnesses times ``scale``."""
+    return InsertionResponse(depth_mm, layers=[(start, k * scale) for start, k in layers], **geometry)
+
+
+@functools.lru_cache(maxsize=4)
+def _grid_responses(depth_bytes: bytes, layers: tuple, scales: tuple,
+                    geometry: tuple) -> tuple[InsertionResponse, ...]:
+    """One response per grid factor, cached per geometry across controllers (``evaluate`` makes a
+    controller per episode; the grid is the reset's cost)."""
+    depth = np.frombuffer(depth_bytes)
+    return tuple(_response(depth, layers, scale, dict(geometry)) for scale in scales)
 
 
 @dataclass(frozen=True)
@@ -134,20 +155,17 @@ class AdaptiveModelPredictive(ModelPredictive):
         self.first_identification_mm = float(validation.nonnegative("first_identification_mm",
                                                                     first_identification_mm))
         self.identify_every_mm = float(validation.positive("identify_every_mm", identify_every_mm))
-        self._banks: dict = {}
 
     def _reset(self, observation, info):
         super()._reset(observation, info)
         scenario = info["scenario"]
         self.nominal_layers = tuple((layer.start_mm, layer.stiffness_kPa)
                                     for layer in scenario.tissue.layers)
-        self._geometry = {"tissue_mm": scenario.setup.template_to_tissue_mm,
-                          "guide_mm": scenario.setup.guide_mm, "EI_Nm2": scenario.needle.EI_Nm2,
-                          "pre_insertion_mm": self.pre_mm}
-        key = (scenario.source or scenario.name, self.depths.tobytes(), self.pre_mm)
-        if key not in self._banks:
-            self._banks[key] = [self._build(scale) for scale in self.stiffness_scales]
-        self.bank = self._banks[key]
+        self._geometry = (("tissue_mm", scenario.setup.template_to_tissue_mm),
+                          ("guide_mm", scenario.setup.guide_mm), ("EI_Nm2", scenario.needle.EI_Nm2),
+                          ("pre_insertion_mm", self.pre_mm))
+        self.bank = _grid_responses(self.depths.tobytes(), self.nominal_layers,
+                                    self.stiffness_scales, self._geometry)
         x = np.log(self.stiffness_scales)
         self._search_x = np.append(np.arange(x[0], x[-1], SEARCH_STEP), x[-1])
         self._search_weights = lagrange_weights(x, self._search_x)
@@ -157,10 +175,6 @@ class AdaptiveModelPredictive(ModelPredictive):
         self.identifications: list[Identification] = []
         self._next_identification_mm = self.first_identification_mm
 
-    def _build(self, scale: float) -> InsertionResponse:
-        layers = [(start, k * scale) for start, k in self.nominal_layers]
-        return InsertionResponse(self.depths, layers=layers, **self._geometry)
-
     def _replay_at_frames(self, response: InsertionResponse) -> tuple[np.ndarray, np.ndarray]:
         """``a`` [mm] and ``b`` [mm/N] of the module docstring at the recorded frame depths."""
         k, S = self.step, self.depths.size
@@ -168,7 +182,7 @@ class AdaptiveModelPredictive(ModelPredictive):
         lateral[0, :k] = self.forces[:k]
         tip_force = np.zeros((2, S))
         tip_force[1] = bevel_sign(self.depths, self.rotation_depths, max(self.ramp_mm, 1e-9))
-        tips = response.simulate(lateral, tip_force).tip_mm
+        tips = response.simulate(lateral, tip_force, shape_spacing_mm=SHAPE_SKIP_MM).tip_mm
         axis = np.concatenate(([0.0, self.pre_mm] if self.pre_mm > 0 else [0.0], self.depths))
         padded = np.concatenate((np.zeros((2, axis.size - S)), tips), axis=1)
         return (np.interp(self.frames_depth, axis, padded[0]),
@@ -190,7 +204,8 @@ class AdaptiveModelPredictive(ModelPredictive):
         self.stiffness_scale = scale
         self.layers_estimate = tuple((start, k * scale) for start, k in self.nominal_layers)
         if abs(np.log(scale / self.model_scale)) > REBUILD_STEP:
-            self.response, self.model_scale = self._build(scale), scale
+            self.response = _response(self.depths, self.nominal_layers, scale, dict(self._geometry))
+            self.model_scale = scale
         self.identifications.append(Identification(
             depth, measured.size, scale, self.layers_estimate, float(tip_force[i]),
             float(np.sqrt(np.mean(residual[i] ** 2)))))
