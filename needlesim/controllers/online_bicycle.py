@@ -23,8 +23,11 @@ fit-and-search on the record so far:
    (``info["final_depth_mm"]``), i.e. to ``target_offset_mm - y_0`` relative to the origin.
 4. If the insertion has reached ``d_r``, the rotation is requested now (once per insertion).
 
-A fit that fails (no path with ``|heading| < 90`` degrees, or no candidate reaching the final
-depth) leaves the decision to the next refit. The rotation request is instantaneous in Chapter 4;
+``first_fit_mm`` is 40 mm by default: with sensor noise, a fit to the first 30 mm of a stiff,
+weakly loaded tissue (35 kPa, 0.1 N, 3.3 mm unsteered) predicted 13 mm and rotated at once (final
+tip -1.1 mm; from 40 mm on, -0.4 mm). A fit that fails (no path with ``|heading| < 90`` degrees,
+no candidate reaching the final depth, fewer samples than the smoothing window) leaves the
+decision to the next refit. The rotation request is instantaneous in Chapter 4;
 the env's bevel sign then turns over ``rotation_ramp_mm`` (not compensated).
 
 Only observations and the reset ``info`` bench facts are used (the base class's contract).
