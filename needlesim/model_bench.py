@@ -103,6 +103,7 @@ class ModelBench(Bench):
         self._previous = self._model         # the solution at the start of the current interval
         self._interval = (0.0, 0.0)          # its start and end time [s]
         self._time_s = 0.0
+        self._samples = 0                    # time steps since reset (the clock, without round-off)
         self._depth_mm = pre                 # the stage's depth now (the model's after the next solve)
         self._depth_target_mm = pre
         self._next_solve_mm = pre + self._solve_mm
@@ -151,10 +152,13 @@ class ModelBench(Bench):
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         dt, n = self.timestep_s, int(n)
-        t0, depth0, angle0 = self._time_s, self._depth_mm, self._rotation_deg
+        depth0, angle0 = self._depth_mm, self._rotation_deg
         counts = np.arange(1, n + 1)
-        times = t0 + dt * counts
-        depths = np.minimum(depth0 + self.insertion_speed_mm_s * dt * counts, max(self._depth_target_mm, depth0))
+        times = dt * (self._samples + counts)
+        self._samples += n
+        target = max(self._depth_target_mm, depth0)
+        depths = np.minimum(depth0 + self.insertion_speed_mm_s * dt * counts, target)
+        depths[target - depths < 1e-9] = target  # the stage stops exactly on its target
         turn = self.rotation_speed_deg_s * dt * counts
         angles = angle0 + np.clip(self._rotation_target_deg - angle0, -turn, turn)
         tip_force = self.scenario.tissue.tip_force_N

@@ -100,7 +100,9 @@ def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
     reduction = 1.0 - abs(steered["tip_final_mm"]) / abs(free["tip_final_mm"])
     assert reduction > 0.7                       # thesis Section 7.2: about 80 %
     force_N = env.action_offset[0] + env.action_scale[0] * actions[:, 0]     # normalized actions
-    assert np.all(force_N <= 1e-6) and steered["rotations"] == 0
+    # a pulse toward -y; the plan tracker's feedback on the ultrasound tip (read 1 mm behind the
+    # tip) trims it by a few millinewtons before the pulse starts
+    assert force_N.max() < 0.02 and force_N.min() < -1.0 and steered["rotations"] == 0
 
 
 def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():
@@ -143,7 +145,7 @@ def test_evaluate_table_is_reproducible_and_checks_its_arguments():
 
 
 SHORT_SIM = {"scenario": load_scenario("ch6/control4", overrides={"insertion.depth_mm": 30.0}),
-             "testbed_options": {"n_segments": 20}}
+             "bench_options": {"n_segments": 20}}
 """A 30 mm insertion on the sim engine at 20 segments (about 0.1 s per episode)."""
 
 

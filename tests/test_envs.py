@@ -89,19 +89,22 @@ def test_same_seed_same_episode_bit_for_bit_and_another_seed_differs():
     assert info_c[0]["tissue"] != info_a[0]["tissue"] and not np.array_equal(obs_a, obs_c)
 
 
-def test_unsteered_episode_matches_the_vectorised_model_and_ends_exactly_at_the_final_depth():
-    # 0.07 s at 5 mm/s: 0.35 mm steps, 135 / 0.35 is not an integer, so the last step is shorter
+def test_unsteered_episode_follows_the_vectorised_model_and_ends_exactly_at_the_final_depth():
+    # 0.07 s at 5 mm/s: 0.35 mm steps, 135 / 0.35 is not an integer, so the last step is shorter.
+    # The guide holds 0 N with its PID against the needle bending under it: a residual force of
+    # up to 0.2 N (as on the sim), so the tip follows the zero-force model within 0.2 mm.
     env = NeedleSteeringEnv("ch6/scenario1", engine="model", control_period_s=0.07, sensor_noise=False,
                             **PHYSICAL)
     scenario = load_scenario("ch6/scenario1")
     obs, info = env.reset(seed=0)
     depths = insertion_depths(140.0, 0.35, 5.0)
     assert depths.size == math.ceil(135.0 / 0.35)
-    tips, steps, deflection, done = [], 0, 0.0, False
+    tips, forces, steps, deflection, done = [], [], 0, 0.0, False
     while not done:
         assert steps < depths.size
         obs, _reward, done, _, info = env.step(np.zeros(2, np.float32))
         tips.append(info["tip_mm"])
+        forces.append(info["lateral_force_N"])
         deflection += info["reward_deflection"]
         steps += 1
     assert steps == depths.size and obs[DEPTH] == 140.0
@@ -109,26 +112,26 @@ def test_unsteered_episode_matches_the_vectorised_model_and_ends_exactly_at_the_
                                    guide_mm=27.0, layers=16.24, EI_Nm2=scenario.needle.EI_Nm2,
                                    pre_insertion_mm=5.0, path_rule=scenario.tissue.path_rule,
                                    bevel_length_mm=scenario.needle.bevel_length_mm, shape_spacing_mm=1.0)
-    np.testing.assert_allclose(tips, reference.tip_mm, atol=1e-9)
+    assert np.max(np.abs(forces)) < 0.2
+    np.testing.assert_allclose(tips, reference.tip_mm, atol=0.2)
     increments = np.diff(np.concatenate(([5.0], depths)))
-    assert deflection == pytest.approx(-np.sum(np.abs(reference.tip_mm) * increments), rel=1e-9)
+    assert deflection == pytest.approx(-np.sum(np.abs(tips) * increments), rel=1e-9)
     area = shape_metrics(reference.shape_z_mm, reference.shape_u_mm, entry_mm=36.0)["area_mm2"]
-    assert info["reward_area"] == pytest.approx(-area, rel=1e-9)
+    assert info["reward_area"] == pytest.approx(-area, rel=0.02)
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(2, np.float32))
 
 
-def test_ultrasound_tip_is_noisy_quantised_and_held_between_frames():
+def test_ultrasound_tip_is_the_trackers_and_held_between_frames():
+    # the tracker reads the plane 1 mm behind the tip (sensor_chain.PROBE_OFFSET_MM), so the reading
+    # trails the tip by the needle's slope there (under 0.2 mm here), plus the tracker's error
     env = NeedleSteeringEnv(engine="model", control_period_s=0.1, **PHYSICAL)
     obs, _ = env.reset(seed=1)
     errors = []
     for _ in range(250):
         obs, _, _, _, info = env.step(np.zeros(2, np.float32))
         errors.append(obs[TIP] - info["tip_mm"])
-        assert obs[TIP] / 0.064 == pytest.approx(round(obs[TIP] / 0.064), abs=1e-9)
-    # frames at the step ends (0.1 s is two 20 Hz frames): noise 0.03 mm plus rounding 0.064^2/12
-    assert np.std(errors) == pytest.approx(math.sqrt(0.03**2 + 0.064**2 / 12), rel=0.2)
-    assert abs(np.mean(errors)) < 0.01
+    assert np.max(np.abs(errors)) < 0.3 and np.std(errors) < 0.1
     fast = NeedleSteeringEnv(engine="model", control_period_s=0.02, **PHYSICAL)
     obs, _ = fast.reset(seed=1)
     tips, ages = [], []
@@ -153,9 +156,11 @@ def test_rotation_request_is_edge_triggered(units, requests):
         obs, _, _, _, info = env.step(np.array([0.0, request], np.float32))
         rotations.append((obs[OBSERVATIONS.index("rotations")], obs[OBSERVATIONS.index("bevel_sign")]))
     assert [r for r, _ in rotations] == [0, 1, 1, 1, 1, 2, 2, 2]
-    assert [s for _, s in rotations] == [1, -1, -1, -1, -1, 1, 1, 1]
-    # the tip force sign follows gradually (15 mm ramp of ch6/control4): still +1 - 2 * 0.5/15 ...
-    assert -1.0 < info["bevel_sign"] < 1.0
+    # the encoder turns at 180 degrees per 15 mm of ramp (ch6/control4), 6 degrees per 0.1 s step,
+    # toward 180 after the first request and 360 after the second
+    np.testing.assert_allclose([s for _, s in rotations], np.cos(np.radians([0, 6, 12, 18, 24, 30, 36, 42])),
+                               atol=1e-9)
+    assert info["bevel_sign"] == pytest.approx(math.cos(math.radians(42.0)))
 
 
 def test_invalid_actions_raise_or_are_clipped_without_touching_the_state():
@@ -169,7 +174,8 @@ def test_invalid_actions_raise_or_are_clipped_without_touching_the_state():
     obs, reward, *_, info = env.step(np.array([25.0, 0.0]))
     twin_obs, twin_reward, *_, twin_info = twin.step(np.array([10.0, 0.0]))
     assert info["action_clipped"] and not twin_info["action_clipped"]
-    assert np.array_equal(obs, twin_obs) and reward == twin_reward and info["lateral_force_N"] == 10.0
+    assert np.array_equal(obs, twin_obs) and reward == twin_reward
+    assert info["lateral_force_N"] == twin_info["lateral_force_N"] and env._backend.bench.guide_setpoint_N[1] == 10.0
 
 
 def test_randomization_draws_within_the_documented_ranges_and_options_fix_values():
@@ -223,8 +229,8 @@ def test_rendering_and_engine_errors(tmp_path):
     assert recorded.render() is None
     recorded.close()
     assert (tmp_path / "run.rrd").stat().st_size > 0
-    with pytest.raises(ValueError, match="testbed_options"):
-        gymnasium.make("needlesim/NeedleSteering-v0", engine="model", testbed_options={"n_segments": 20})
+    with pytest.raises(ValueError, match="bench_options"):
+        gymnasium.make("needlesim/NeedleSteering-v0", engine="model", bench_options={"n_segments": 20})
 
 
 @pytest.mark.parametrize("kwargs, name", [
@@ -253,23 +259,48 @@ def test_vector_env_steps_both_workers_alike():
     envs.close()
 
 
-def test_applied_bevel_sign_follows_the_ramped_profile():
-    # reference: profiles.bevel_sign over all rotation depths (the env passes only the ramping ones)
-    from needlesim.models.profiles import bevel_sign
-    env = NeedleSteeringEnv(engine="model", sensor_noise=False, **PHYSICAL)   # 15 mm ramp
-    obs, _ = env.reset(seed=0)
+def test_applied_bevel_follows_the_rotation_servo():
+    # reference: the servo's command angle stepped here, 6 degrees per 0.1 s toward 180 degrees per
+    # request (15 mm ramp at 5 mm/s); the model bench's bevel is at the base angle (no torsion)
+    env = NeedleSteeringEnv(engine="model", sensor_noise=False, **PHYSICAL)
+    env.reset(seed=0)
     rng = np.random.default_rng(0)
-    depths, signs, rotations = [], [], []
-    for _ in range(270):
-        before = obs[DEPTH]
-        obs, _, done, _, info = env.step(np.array([0.0, float(rng.random() < 0.3)], np.float32))
-        if info["rotated"]:
-            rotations.append(before)
-        depths.append(obs[DEPTH]), signs.append(info["bevel_sign"])
-        if done:
-            break
-    assert len(rotations) > 20
-    np.testing.assert_allclose(signs, bevel_sign(np.array(depths), rotations, 15.0), atol=1e-12)
+    target, angle, signs, expected, done = 0.0, 0.0, [], [], False
+    while not done:
+        request = float(rng.random() < 0.3)
+        _, _, done, _, info = env.step(np.array([0.0, request], np.float32))
+        target += 180.0 if info["rotated"] else 0.0
+        angle += min(max(target - angle, -6.0), 6.0)
+        signs.append(info["bevel_sign"]), expected.append(math.cos(math.radians(angle)))
+    assert sum(1 for s in signs if s < 0) > 20
+    np.testing.assert_allclose(signs, expected, atol=1e-9)
+
+
+def test_the_same_actions_on_both_engines_give_the_same_observations():
+    """One sensor chain and one guide controller on both engines (needlesim.bench): with the
+    noise off, the observation rows agree to the engines' physics, here within the issue's
+    tolerances (0.1 mm, 0.05 N, 0.005 N m) over a whole default episode with two force switches
+    and a rotation (measured: tip 0.029 mm, guide 0.012 N, base force 0.0005 N)."""
+    def action(k):
+        force = -1.0 if k < 80 else (0.5 if k < 160 else 0.0)
+        return np.array([force, 1.0 if k == 120 else 0.0], np.float32)
+
+    rows = {}
+    for engine in ("model", "sim"):
+        env = NeedleSteeringEnv(engine=engine, sensor_noise=False, **PHYSICAL)
+        obs, _ = env.reset(seed=0)
+        observed, done, k = [obs], False, 0
+        while not done:
+            obs, _, done, _, _ = env.step(action(k))
+            observed.append(obs)
+            k += 1
+        rows[engine] = np.array(observed)
+    difference = np.abs(rows["model"] - rows["sim"]).max(axis=0)
+    limits = {"depth_mm": 0.1, "tip_mm": 0.1, "tip_age_s": 1e-9, "base_force_N": 0.05, "base_moment_Nm": 0.005,
+              "guide_force_N": 0.05, "bevel_sign": 0.01, "rotations": 0.0}
+    assert set(limits) == set(OBSERVATIONS)
+    for name, limit in limits.items():
+        assert difference[OBSERVATIONS.index(name)] <= limit, name
 
 
 # ------------------------------------------------------------------ engine="sim" (MuJoCo testbed)
@@ -284,12 +315,12 @@ def sim_scenario(**overrides):
 
 def sim_env(env_id="needlesim/NeedleSteering-v0", **kwargs):
     kwargs.setdefault("scenario", sim_scenario())
-    kwargs.setdefault("testbed_options", SIM_OPTIONS)
+    kwargs.setdefault("bench_options", SIM_OPTIONS)
     return gymnasium.make(env_id, engine="sim", **kwargs).unwrapped
 
 
 def test_default_engine_is_the_sim():
-    assert NeedleSteeringEnv(sim_scenario(), testbed_options=SIM_OPTIONS).engine == "sim"
+    assert NeedleSteeringEnv(sim_scenario(), bench_options=SIM_OPTIONS).engine == "sim"
 
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
@@ -346,7 +377,9 @@ def test_sim_episode_has_the_nominal_steps_and_ends_at_the_final_depth():
         assert not truncated and steps <= depths.size
     assert steps == depths.size
     assert SIM_DEPTH_MM - 1e-3 <= obs[DEPTH] <= SIM_DEPTH_MM + 1e-3
-    assert obs[DEPTH] == min(env._backend.testbed.depth_mm, SIM_DEPTH_MM)   # saturated at the range
+    bench = env._backend.bench   # the depth row is the stage encoder, saturated at the range
+    assert obs[DEPTH] == min(5.0 + bench.sensors["carriage_mm"], SIM_DEPTH_MM)
+    assert SIM_DEPTH_MM - 1e-3 <= bench.depth_mm <= SIM_DEPTH_MM     # the tip itself
     assert info["time_s"] >= (SIM_DEPTH_MM - 5.0) / 5.0
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(2, np.float32))
@@ -374,7 +407,7 @@ def test_sim_applies_the_episode_tissue_and_bench(options):
                                    bevel_length_mm=env.scenario.needle.bevel_length_mm)
     # 20 segments: the testbed's discretisation (tests/test_testbed.py) leaves about 0.08 mm here
     assert step_info["final"]["tip_final_mm"] == pytest.approx(reference.tip_mm[-1], abs=0.12)
-    testbed_scenario = env._backend.testbed.scenario
+    testbed_scenario = env._backend.bench.scenario
     assert testbed_scenario.setup.template_to_tissue_mm == options["template_to_tissue_mm"]
     assert testbed_scenario.setup.guide_to_tissue_mm == pytest.approx(9.0)
 
@@ -405,15 +438,14 @@ def test_sim_observations_are_the_testbed_sensors():
 
 
 def test_sim_invalid_arguments_name_the_argument():
-    from needlesim.envs import SensorNoise
     with pytest.raises(ValueError, match="control_period_s"):
         sim_env(control_period_s=0.105)
     with pytest.raises(ValueError, match="sensor_noise"):
-        sim_env(sensor_noise=SensorNoise())
-    with pytest.raises(ValueError, match="testbed_options"):
-        sim_env(testbed_options=[("n_segments", 20)])
+        sim_env(sensor_noise="noisy")
+    with pytest.raises(ValueError, match="bench_options"):
+        sim_env(bench_options=[("n_segments", 20)])
     with pytest.raises(ValueError, match="n_segments"):
-        NeedleSteeringEnv(sim_scenario(), testbed_options={"n_segments": 2}).reset(seed=0)
+        NeedleSteeringEnv(sim_scenario(), bench_options={"n_segments": 2}).reset(seed=0)
 
 
 # ------------------------------------------------------------------ units, ranges, registration
@@ -438,10 +470,11 @@ def test_normalized_and_physical_units_run_the_same_episode():
         force, request = rng.uniform(-8.0, 8.0), bool(rng.random() < 0.2)
         obs_p, reward_p, *_, step_p = physical.step(np.array([force, float(request)], np.float32))
         obs_n, reward_n, *_, step_n = normalized.step(np.array([force / 10.0, 1.0 if request else -1.0], np.float32))
+        # the guide's PID loop turns the units' round-off into differences of about 1e-7
         np.testing.assert_allclose(info_n["observation_offset"] + info_n["observation_scale"] * obs_n, obs_p,
-                                   rtol=1e-6, atol=1e-9)
+                                   rtol=1e-5, atol=1e-6)
         assert step_n["rotated"] == step_p["rotated"]
-        assert step_n["lateral_force_N"] == pytest.approx(step_p["lateral_force_N"], rel=1e-6)
+        assert step_n["lateral_force_N"] == pytest.approx(step_p["lateral_force_N"], rel=1e-5, abs=1e-6)
         assert reward_n == pytest.approx(reward_p, rel=1e-5)
     assert physical.action_from_command(-3.0, True).tolist() == [-3.0, 1.0]
     assert normalized.action_from_command(-3.0, True).tolist() == pytest.approx([-0.3, 1.0])
@@ -457,11 +490,13 @@ def test_readings_saturate_at_the_documented_ranges():
     while not done:
         obs, _, done, _, info = env.step(np.array([1.0, -1.0], np.float32))
         assert env.observation_space.contains(obs)
-        seen.append((info["tip_mm"], obs[TIP], info["observation_clipped"]))
-    beyond = [(tip, reading, clipped) for tip, reading, clipped in seen if tip > TIP_RANGE_MM + 0.1]
-    assert beyond and all(reading == 1.0 and clipped for _, reading, clipped in beyond)
-    inside = [(tip, reading, clipped) for tip, reading, clipped in seen if abs(tip) < 10.0]
-    assert inside and not any(clipped for *_, clipped in inside)
+        seen.append((info["tip_mm"], obs[TIP], obs[AGE], info["observation_clipped"]))
+    # beyond the image's half width the tracker loses the needle: the reading holds its last
+    # detection near the edge while the frame ages, saturating at the age row's 1 s
+    beyond = [(reading, age) for tip, reading, age, _ in seen if tip > TIP_RANGE_MM + 0.5]
+    assert beyond and all(reading > 0.9 for reading, _ in beyond) and beyond[-1][1] == 1.0
+    inside = [clipped for tip, _, _, clipped in seen if abs(tip) < 10.0]
+    assert inside and not any(inside)
     assert obs[DEPTH] == 1.0                                   # the final depth is the depth row's scale
 
 
@@ -472,7 +507,7 @@ def test_ranges_follow_the_testbed_they_describe():
     assert TIP_RANGE_MM == ULTRASOUND_FIELD_MM[1] / 2 and GUIDE_FORCE_LIMIT_N == GUIDE_MAX_FORCE_N
     env = sim_env()
     env.reset(seed=0)
-    model = env._backend.testbed.model
+    model = env._backend.bench.model
     assert [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name) for name in CAMERAS] == [0, 1]
     assert NeedleSteeringEnv(engine="model", max_force_N=15.0).observation_scale[5] == 30.0
 

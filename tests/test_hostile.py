@@ -402,7 +402,7 @@ def test_sim_envs_made_and_closed_do_not_accumulate_memory():
         return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
     def one_env():
-        env = NeedleSteeringEnv(scenario="ch6/control4", testbed_options={"n_segments": 20})
+        env = NeedleSteeringEnv(scenario="ch6/control4", bench_options={"n_segments": 20})
         env.reset(seed=0)
         env.step(np.zeros(2, np.float32))
         env.close()

@@ -8,7 +8,7 @@
 
 Keyword arguments of :class:`NeedleSteeringEnv` pass through ``gymnasium.make``, e.g.
 ``scenario="ch6/scenario1"``, ``engine="sim"`` (default) or ``"model"``,
-``testbed_options={"n_segments": 20}``, ``control_period_s=0.1``, ``randomize=True``,
+``bench_options={"n_segments": 20}``, ``control_period_s=0.1``, ``randomize=True``,
 ``action_units="physical"``.
 
 Without importing needlesim first, name the module in the id, Gymnasium's way (Gymnasium 1.x
@@ -28,7 +28,7 @@ slower or deeper insertion; 1000 steps are 0.027 s per step at the default scena
 
 import gymnasium
 
-from needlesim.envs.backends import DEFAULT_ENGINE, ENGINES, SensorNoise
+from needlesim.envs.backends import DEFAULT_ENGINE, ENGINES
 from needlesim.envs.needle_steering import DEFAULT_SCENARIO, NeedleSteeringEnv
 from needlesim.envs.randomization import EpisodeParams, Randomization
 
@@ -48,4 +48,4 @@ for _env_id, _inputs in ENV_IDS.items():
                            max_episode_steps=MAX_EPISODE_STEPS, kwargs={"inputs": _inputs})
 
 __all__ = ["DEFAULT_ENGINE", "DEFAULT_SCENARIO", "ENGINES", "ENV_IDS", "MAX_EPISODE_STEPS",
-           "EpisodeParams", "NeedleSteeringEnv", "Randomization", "SensorNoise"]
+           "EpisodeParams", "NeedleSteeringEnv", "Randomization"]

@@ -4,15 +4,11 @@ One episode is one insertion of the template bench (thesis Section 2.2, Chapters
 scenario's pre-insertion to its final depth at its speed; each step is one control period
 (``control_period_s``, default 0.1 s of simulated time, 0.5 mm at 5 mm/s; the last step ends
 exactly at the final depth, then ``terminated`` is True). The engine (:mod:`needlesim.envs.backends`)
-is the MuJoCo testbed (``engine="sim"``, the default; :class:`~needlesim.envs.backends.SimBackend`:
-physics, guide PID, rotation servo, ultrasound images and tracker, filtered F/T sensor;
-``testbed_options`` passes :class:`~needlesim.testbed.Testbed` keyword arguments such as
-``n_segments``) or the Chapter 6 energy model (``engine="model"``, about 15x faster: 0.1 s per
-140 mm episode against about 1.4 s, 20x real time, on the sim at 40 segments). What each
-observation row means on each engine is in :mod:`needlesim.envs.backends`. The sim is the default
-because it passes Gymnasium's checker and its unsteered ch6/control4 insertion ends within 0.1 mm
-of the model's (11.72 against 11.64 mm); the published-number checks of the baselines (Section
-6.4 rotation counts) name ``engine="model"``, whose sensor model they were written for. Axes,
+is the MuJoCo testbed (``engine="sim"``, the default) or the energy-model bench (``engine="model"``,
+several times faster), behind one bench interface (:mod:`needlesim.bench`) with one sensor chain
+and one guide controller, so every observation row means the same on both; ``bench_options``
+passes keyword arguments of the engine's bench (``{"n_segments": 20}`` for the testbed). What
+still differs between the engines is their needles' physics (:mod:`needlesim.model_bench`). Axes,
 signs and units: :mod:`needlesim.conventions` (+y: where the bevel first pushes; a force toward -y, as the thesis's
 F_l < 0, corrects an unsteered needle).
 
@@ -43,7 +39,7 @@ clipped to the box (``info["action_clipped"]``); NaN, infinite or wrongly shaped
 ``ValueError``, and the state is left untouched.
 
 Observation space (``Box`` of 8, float64; measured, with sensor noise,
-:mod:`needlesim.envs.backends`, which says how rows 1, 3, 4 and 6 differ between the engines).
+:mod:`needlesim.envs.backends`; the same sensor chain on both engines).
 Normalized rows are the physical reading divided by the row's scale (offset 0). A reading beyond
 its range reads the range's end, as a saturated sensor does (``info["observation_clipped"]``).
 
@@ -53,21 +49,21 @@ row  observation                                                    normalized  
 0    insertion depth (stage encoder)                                0 .. 1      0 .. d_final   d_final     mm
 1    ultrasound tip deflection, newest frame (20 Hz, held)          -1 .. 1     -16 .. 16      16          mm
 2    age of that frame                                              0 .. 1      0 .. 1         1           s
-3    base force F_b (model: about the template; sim: at the chuck)  -1 .. 1     -F_fs .. F_fs  F_fs        N
-4    base moment M_b (likewise)                                     -1 .. 1     -M_fs .. M_fs  M_fs        N m
+3    base force F_b at the chuck                                    -1 .. 1     -F_fs .. F_fs  F_fs        N
+4    base moment M_b at the chuck                                   -1 .. 1     -M_fs .. M_fs  M_fs        N m
 5    measured guide force                                           -1 .. 1     -F_fs .. F_fs  F_fs        N
-6    bevel orientation (rotation encoder): +1 / -1 (sim: cosine)    -1 .. 1     -1 .. 1        1           -
+6    bevel orientation: cosine of the rotation encoder's angle      -1 .. 1     -1 .. 1        1           -
 7    rotations used                                                 0 .. 1      0 .. R_max     R_max       -
 ===  =============================================================  ==========  =============  ==========  =====
 
 ``d_final``: the scenario's final depth (mm). 16 mm (:data:`TIP_RANGE_MM`): half the width of
 the sim's ultrasound image (``needlesim.sensor_chain.ULTRASOUND_FIELD_MM``), beyond which the probe
-does not see the needle; the model engine saturates there too. 1 s (:data:`TIP_AGE_RANGE_S`): a
+does not see the needle. 1 s (:data:`TIP_AGE_RANGE_S`): a
 frame is 0 to 0.05 s old while the tracker follows the needle (the sim's oldest in random-action
 episodes: 0.15 s). ``F_fs = 2 max(F_max, 10 N)`` (:data:`GUIDE_FORCE_LIMIT_N`, the guide's force
-limit): the guide reading is the applied force plus noise and the template's reaction carries
-about the guide force (peaks measured over episodes of random +-10 N pushing: 10.4 N guide, 10.1 N
-base force and 0.29 N m base moment on the model engine; 10.4 N, 4.0 N and 0.02 N m on the sim).
+limit): the guide reading is the applied force plus noise; the chuck carries only what passes the
+template (peaks measured over sim episodes of random +-10 N pushing: 10.4 N guide, 4.0 N base force
+and 0.02 N m base moment; on the model bench, whose template is rigid, the base rows are noise).
 ``M_fs = F_fs x 0.05 m`` (:data:`MOMENT_ARM_M`, a bound on the lever of those loads about the
 template; the guide sits 27 mm from it by default). ``R_max = ceil(n / 2)`` for the episode's
 ``n`` steps: the edge-triggered request rotates at most every other step. With the defaults
@@ -123,7 +119,7 @@ import numpy as np
 from gymnasium import spaces
 
 from needlesim import validation
-from needlesim.envs.backends import DEFAULT_ENGINE, SensorNoise, make_backend
+from needlesim.envs.backends import DEFAULT_ENGINE, make_backend
 from needlesim.envs.randomization import Randomization, draw_episode
 from needlesim.results import shape_metrics
 from needlesim.scenario import Scenario, load_scenario
@@ -190,9 +186,10 @@ class NeedleSteeringEnv(gym.Env):
     (``"model"`` or ``"sim"``), ``control_period_s`` (> 0), ``max_force_N`` (> 0), the reward weights
     ``deflection_weight`` [1/mm^2], ``area_weight`` [1/mm^2], ``rotation_weight`` [per rotation],
     ``force_weight`` [1/(N^2 mm)] (>= 0), ``randomize``, ``randomization`` (a
-    :class:`Randomization` or a dict of its fields), ``sensor_noise`` (True, False or a
-    :class:`SensorNoise`, model engine only), ``testbed_options`` (sim engine only: a dict of
-    :class:`~needlesim.testbed.Testbed` keyword arguments, e.g. ``{"n_segments": 20}``),
+    :class:`Randomization` or a dict of its fields), ``sensor_noise`` (True: the scenario's
+    ``[sensors]`` noise; False: none), ``bench_options`` (a dict of keyword arguments of the
+    engine's bench, :class:`~needlesim.testbed.Testbed` or :class:`~needlesim.model_bench.ModelBench`,
+    e.g. ``{"n_segments": 20}`` on the sim),
     ``action_units`` and ``observation_units`` (:data:`UNITS`), ``render_mode``, ``rerun_path``,
     and for ``"rgb_array"`` the image ``width`` and ``height`` [px] and (sim engine)
     ``camera_name`` (:data:`CAMERAS`) or ``camera_id`` (its index), not both.
@@ -205,7 +202,7 @@ class NeedleSteeringEnv(gym.Env):
                  max_force_N: float | None = None, deflection_weight: float = 1.0,
                  area_weight: float = 1.0, rotation_weight: float = 10.0,
                  force_weight: float = 0.01, randomize: bool = False, randomization=None,
-                 sensor_noise: bool | SensorNoise = True, testbed_options: dict | None = None,
+                 sensor_noise: bool = True, bench_options: dict | None = None,
                  action_units: str = "normalized", observation_units: str = "normalized",
                  render_mode: str | None = None, rerun_path: str | Path | None = None,
                  width: int = 480, height: int = 240, camera_name: str | None = None,
@@ -226,7 +223,7 @@ class NeedleSteeringEnv(gym.Env):
         self.render_mode = render_mode
         self.engine = engine
         self._backend = make_backend(engine, self.scenario, control_period_s, sensor_noise,
-                                     testbed_options)
+                                     bench_options)
         self.control_period_s = self._backend.period_s
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.control_period_s}
 
@@ -356,7 +353,7 @@ class NeedleSteeringEnv(gym.Env):
         if not self._started:
             raise RuntimeError("render: call reset() first")
         if self.engine == "sim":
-            return self._backend.testbed.render(self.camera_name, self.width, self.height)
+            return self._backend.bench.render(self.camera_name, self.width, self.height)
         return self._image()
 
     def close(self):
