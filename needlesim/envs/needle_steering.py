@@ -38,7 +38,7 @@ built-in controllers send -1 / +1 (normalized) or 0 / 1 (physical). Out-of-bound
 clipped to the box (``info["action_clipped"]``); NaN, infinite or wrongly shaped actions raise
 ``ValueError``, and the state is left untouched.
 
-Observation space (``Box`` of 8, float64; measured, with sensor noise,
+Observation space (``observation_mode="vector"``, the default: ``Box`` of 8, float64; measured, with sensor noise,
 :mod:`needlesim.envs.backends`; the same sensor chain on both engines).
 Normalized rows are the physical reading divided by the row's scale (offset 0). A reading beyond
 its range reads the range's end, as a saturated sensor does (``info["observation_clipped"]``).
@@ -68,6 +68,35 @@ and 0.02 N m base moment; on the model bench, whose template is rigid, the base 
 template; the guide sits 27 mm from it by default). ``R_max = ceil(n / 2)`` for the episode's
 ``n`` steps: the edge-triggered request rotates at most every other step. With the defaults
 (ch6/control4, 10 N, 0.1 s): d_final = 140 mm, F_fs = 20 N, M_fs = 1 N m, R_max = 135.
+
+Observation modes (``observation_mode``, :data:`OBSERVATION_MODES`): ``"vector"`` the ``Box`` of 8
+above; ``"image"`` the newest ultrasound frame's image; ``"both"`` a ``Dict`` of the two.
+
+========  ===================================  =================================  =========  ====
+mode      observation                          space                              range      unit
+========  ===================================  =================================  =========  ====
+vector    the sensor rows above                ``Box(8,)``, float64               above      above
+image     newest ultrasound slice image        ``Box(R, C, 1)``, uint8            0 .. 255   -
+both      ``{"vector": ..., "image": ...}``    ``Dict`` of those two              as above   -
+========  ===================================  =================================  =========  ====
+
+The image is the probe's transverse slice (:mod:`needlesim.ultrasound`: rows ``R`` along ``x``, the
+beam, row 0 nearest the probe face; columns ``C`` along ``+y``, the steering plane; centred on the
+insertion axis; pixel centres and mm through the bench's ``ultrasound_geometry``,
+:class:`~needlesim.ultrasound.ImageGeometry` ``pixel_of`` / ``mm_of``), from the
+same sensor chain on both engines: the chain's float ``[0, 1]`` image times 255, rounded, one
+channel (125 x 500 x 1 with the scenarios' 0.064 mm pixels and the 8 x 32 mm field,
+``needlesim.sensor_chain.ULTRASOUND_FIELD_MM``). uint8 and a channel axis are what
+stable-baselines3's ``CnnPolicy`` (and ``MultiInputPolicy`` for ``"both"``) take as an image
+without options (it transposes to channels-first and divides by 255 itself); 8 bits are also what a
+scanner's video output carries. It is the newest frame (20 Hz, held between frames) whether or not
+the tracker found the needle in it; the vector's rows 1 and 2 say what the tracker made of it. The
+image is rendered only in these modes, on the frame's first access; ``"vector"`` never touches it
+(measured over default episodes: 0.08 ms a step for the image, half rendering and half the
+conversion; a step costs 0.98 instead of 0.82 ms on the model engine, 4.70 instead of 4.64 ms on the
+sim). ``observation_units`` applies to the vector only, and
+``info["observation_clipped"]`` is about the vector's rows in every mode (the image's 0 .. 255 is
+the chain's whole 0 .. 1 range).
 
 Reward (the thesis's objective: the needle on the straight line ``y = 0``; Sections 6.4, 7.1.1),
 each term in ``info`` and ``reward == reward_deflection + reward_area + reward_rotation +
@@ -123,6 +152,7 @@ from needlesim.envs.backends import DEFAULT_ENGINE, make_backend
 from needlesim.envs.randomization import Randomization, draw_episode
 from needlesim.results import shape_metrics
 from needlesim.scenario import Scenario, load_scenario
+from needlesim.sensor_chain import ULTRASOUND_FIELD_MM
 
 DEFAULT_SCENARIO = "ch6/control4"
 """Section 6.4's case: single-layer phantom (16.24 kPa, F_t 0.29 N), 5 mm pre-insertion, 140 mm at
@@ -136,6 +166,9 @@ OBSERVATIONS = ("depth_mm", "tip_mm", "tip_age_s", "base_force_N", "base_moment_
 """Observation rows (module docstring)."""
 
 REWARD_TERMS = ("reward_deflection", "reward_area", "reward_rotation", "reward_force")
+
+OBSERVATION_MODES = ("vector", "image", "both")
+"""Values of ``observation_mode`` (module docstring): the sensor rows, the ultrasound image, both."""
 
 UNITS = ("normalized", "physical")
 """Conventions of ``action_units`` and ``observation_units`` (module docstring)."""
@@ -172,6 +205,14 @@ def command_action(lateral_force_N: float, rotate: bool, inputs, scale, offset) 
     return ((values - np.asarray(offset)) / np.asarray(scale)).astype(np.float32)
 
 
+def ultrasound_image_shape(scenario: Scenario) -> tuple[int, int, int]:
+    """Shape (rows, cols, 1) of the image observation: the sensor chain's probe image for the
+    scenario's ``[sensors]`` (its field ``ULTRASOUND_FIELD_MM`` over ``ultrasound_pixel_mm``, at
+    least 8 pixels a side, as :class:`needlesim.sensor_chain.SensorChain` builds its probe)."""
+    pixels = np.maximum(np.round(np.asarray(ULTRASOUND_FIELD_MM) / scenario.sensors.ultrasound_pixel_mm), 8)
+    return int(pixels[0]), int(pixels[1]), 1
+
+
 def _positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -190,7 +231,8 @@ class NeedleSteeringEnv(gym.Env):
     ``[sensors]`` noise; False: none), ``bench_options`` (a dict of keyword arguments of the
     engine's bench, :class:`~needlesim.testbed.Testbed` or :class:`~needlesim.model_bench.ModelBench`,
     e.g. ``{"n_segments": 20}`` on the sim),
-    ``action_units`` and ``observation_units`` (:data:`UNITS`), ``render_mode``, ``rerun_path``,
+    ``action_units`` and ``observation_units`` (:data:`UNITS`), ``observation_mode``
+    (:data:`OBSERVATION_MODES`), ``render_mode``, ``rerun_path``,
     and for ``"rgb_array"`` the image ``width`` and ``height`` [px] and (sim engine)
     ``camera_name`` (:data:`CAMERAS`) or ``camera_id`` (its index), not both.
     """
@@ -204,7 +246,7 @@ class NeedleSteeringEnv(gym.Env):
                  force_weight: float = 0.01, randomize: bool = False, randomization=None,
                  sensor_noise: bool = True, bench_options: dict | None = None,
                  action_units: str = "normalized", observation_units: str = "normalized",
-                 render_mode: str | None = None, rerun_path: str | Path | None = None,
+                 observation_mode: str = "vector", render_mode: str | None = None, rerun_path: str | Path | None = None,
                  width: int = 480, height: int = 240, camera_name: str | None = None,
                  camera_id: int | None = None):
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
@@ -252,9 +294,18 @@ class NeedleSteeringEnv(gym.Env):
         self._observation_high = full_scale
         self.observation_scale = full_scale if self.observation_units == "normalized" else np.ones(full_scale.size)
         self.observation_offset = np.zeros(full_scale.size)
-        self.observation_space = spaces.Box(self._observation_low / self.observation_scale,
-                                            self._observation_high / self.observation_scale,
-                                            dtype=np.float64)
+        vector_space = spaces.Box(self._observation_low / self.observation_scale,
+                                  self._observation_high / self.observation_scale, dtype=np.float64)
+        self.observation_mode = validation.one_of("observation_mode", observation_mode, OBSERVATION_MODES)
+        if self.observation_mode == "vector":
+            self.observation_space = vector_space
+        else:
+            if not self._backend.bench_options.get("ultrasound", True):
+                raise ValueError(f"observation_mode={self.observation_mode!r} needs the ultrasound probe, "
+                                 f"but bench_options has ultrasound=False")
+            image_space = spaces.Box(0, 255, ultrasound_image_shape(self.scenario), dtype=np.uint8)
+            self.observation_space = image_space if self.observation_mode == "image" else \
+                spaces.Dict({"vector": vector_space, "image": image_space})
 
         self._recorder = None
         if render_mode == "rerun":
@@ -403,13 +454,26 @@ class NeedleSteeringEnv(gym.Env):
             request = command["rotation"] >= ROTATION_THRESHOLD
         return physical.get("lateral", 0.0), request, clipped
 
-    def _observation(self) -> tuple[np.ndarray, bool]:
-        """The observation in ``observation_units`` (readings saturated at their ranges) and
+    def _observation(self) -> tuple[np.ndarray | dict, bool]:
+        """The observation of ``observation_mode`` and whether a vector reading was saturated."""
+        vector, clipped = self._vector()
+        if self.observation_mode == "vector":
+            return vector, clipped
+        image = self._ultrasound_image()
+        return (image if self.observation_mode == "image" else {"vector": vector, "image": image}), clipped
+
+    def _vector(self) -> tuple[np.ndarray, bool]:
+        """The sensor rows in ``observation_units`` (readings saturated at their ranges) and
         whether a reading was saturated."""
         reading = np.array(self._backend.measurement(), dtype=np.float64)
         saturated = np.clip(reading, self._observation_low, self._observation_high)
         clipped = bool(np.any(saturated != reading))
         return (saturated - self.observation_offset) / self.observation_scale, clipped
+
+    def _ultrasound_image(self) -> np.ndarray:
+        """The newest ultrasound frame's image as uint8 (rows, cols, 1), 255 the chain's 1.0
+        (module docstring; the frame renders its image once, on this first access)."""
+        return np.rint(self._backend.bench.ultrasound.image * np.float32(255.0)).astype(np.uint8)[:, :, np.newaxis]
 
     def _truth_info(self) -> dict:
         truth = self._backend.truth()
