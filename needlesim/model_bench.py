@@ -295,7 +295,10 @@ class ModelBench(Bench):
         """The needle's centre (x = 0, y) in the plane ``z = z_mm`` (None beyond the tip)."""
         if not 0.0 <= z_mm <= self.tip_z_mm():
             return None if z_mm > self.tip_z_mm() else (0.0, 0.0)
-        return 0.0, float(self._shape(np.array([z_mm]))[0])
+        w, now = self._weight(), self._model.deflection_mm(z_mm)
+        if w >= 1.0 or self._previous is self._model:
+            return 0.0, now
+        return 0.0, (1.0 - w) * self._previous.deflection_mm(z_mm) + w * now
 
     def move_probe(self, z_mm: float) -> None:
         """No scene to show the probe stage in."""

@@ -45,7 +45,7 @@ import numpy as np
 from needlesim import validation
 from needlesim.scenario import Sensors
 from needlesim.sensors import ForceTorqueSensor, GuideForceSensor, StreamingButterworth
-from needlesim.ultrasound import PROBE_MODES, NeedleTracker, UltrasoundProbe, probe_z_mm, scan_duration_s
+from needlesim.ultrasound import PROBE_MODES, NeedleTracker, UltrasoundProbe, probe_plane_z_mm, scan_duration_s
 
 FILTER_ORDER = 4
 """Order of the base F/T sensor's Butterworth low-pass (Section 2.1)."""
@@ -207,9 +207,9 @@ class SensorChain:
         t = float(source.time_s)
         surface_mm = source.surface_z_mm()
         scanning = self._probe_mode != "follow_tip"
-        z_mm = float(probe_z_mm(t, self._scan_tip_z_mm if scanning else source.tip_z_mm(),
-                                mode=self._probe_mode, entry_z_mm=surface_mm, offset_mm=self.probe_offset_mm,
-                                speed_mm_s=self._probe_speed, scan_start_s=self._scan_start))
+        z_mm = float(probe_plane_z_mm(t, self._scan_tip_z_mm if scanning else source.tip_z_mm(),
+                                      self._probe_mode, surface_mm, self.probe_offset_mm,
+                                      self._probe_speed, self._scan_start))
         source.move_probe(z_mm)
         true_xy = source.cross_section_mm(z_mm)
         probe, index = self._probe, self._speckle_base + self._frame_count

@@ -418,13 +418,19 @@ def probe_z_mm(time_s, tip_z_mm, *, mode="follow_tip", entry_z_mm=0.0, offset_mm
     speed = validation.positive("speed_mm_s", speed_mm_s)
     start = validation.finite("scan_start_s", scan_start_s)
     validation.same_shape(time_s=t, tip_z_mm=tip, entry_z_mm=entry)
-    behind_tip = np.maximum(tip - offset, entry)
-    travelled = speed * np.maximum(t - start, 0.0)
+    return probe_plane_z_mm(t, tip, mode, entry, offset, speed, start)
+
+
+def probe_plane_z_mm(time_s, tip_z_mm, mode, entry_z_mm, offset_mm, speed_mm_s, scan_start_s):
+    """:func:`probe_z_mm` on arguments already checked (floats or arrays; no validation): the
+    per-frame path of the sensor chain (:mod:`needlesim.sensor_chain`)."""
+    behind_tip = np.maximum(tip_z_mm - offset_mm, entry_z_mm)
     if mode == "follow_tip":
         return behind_tip
+    travelled = speed_mm_s * np.maximum(time_s - scan_start_s, 0.0)
     if mode == "scan_back":
-        return np.maximum(behind_tip - travelled, entry)
-    return np.minimum(entry + travelled, behind_tip)
+        return np.maximum(behind_tip - travelled, entry_z_mm)
+    return np.minimum(entry_z_mm + travelled, behind_tip)
 
 
 def scan_duration_s(tip_z_mm, *, entry_z_mm=0.0, offset_mm=1.0,

@@ -760,7 +760,17 @@ class InsertionModel:
             raise RuntimeError("the shape is unknown after a reset from a recorded path; call step()")
         z = validation.nonnegative("z_mm", z_mm)
         validation.at_most("z_mm", z, self.length_mm * (1 + 1e-12), "the beam length c + d")
-        x = np.minimum(z / self.length_mm, 1.0)
+        return self._deflection(z)
+
+    def deflection_mm(self, z_mm: float) -> float:
+        """:meth:`shape` at one position ``z_mm`` [mm] from the template, clipped to ``[0, l]``
+        (no array checks: a per-sample path, e.g. an ultrasound plane)."""
+        if self._g is None:
+            raise RuntimeError("the shape is unknown after a reset from a recorded path; call step()")
+        return float(self._deflection(np.array([min(max(float(z_mm), 0.0), self.length_mm)]))[0])
+
+    def _deflection(self, z_mm: np.ndarray) -> np.ndarray:
+        x = np.minimum(z_mm / self.length_mm, 1.0)
         return _mode_values(x, self._setup.modes) @ self._g / MM
 
     def sampled_shape(self, spacing_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
