@@ -79,10 +79,10 @@ not apply and are not arguments here.
 ``info``: the base env's (ground truth there only), less ``reward_deflection`` and ``reward_area``;
 plus ``reward_goal`` and ``is_success`` (this step hit the goal) at every step; at reset
 ``target_offset_mm``, ``target_depth_mm``, ``goal_scale``, ``goal_offset``, ``goal_tolerance_mm``,
-``depth_tolerance_mm``, ``reward_type``; at the last step ``final``: the base env's final metrics of the needle there (true
-shape, ``tip_final_mm``, rotations, peak force) and ``target_offset_mm``, ``target_depth_mm``,
-``offset_error_mm`` (achieved minus target: measured), ``true_offset_error_mm`` (true tip minus
-target) and ``is_success``.
+``depth_tolerance_mm``, ``reward_type``; at the last step ``final``: the base env's final metrics
+of the needle there (true shape, ``tip_final_mm``, rotations, peak force) and ``target_offset_mm``,
+``target_depth_mm``, ``offset_error_mm`` (achieved minus target: measured),
+``true_offset_error_mm`` (true tip minus target) and ``is_success``.
 
 Same seed, same episode (goal, tissue, noise and images from the seeded ``np_random``). The goal is
 drawn after the base env's draws, so seed ``s`` runs the base env's episode ``s`` (tissue, noise)
@@ -134,7 +134,9 @@ class NeedleSteeringGoalEnv(NeedleSteeringEnv):
     half the final depth to the final depth, 70 .. 140 mm for the default scenario);
     ``goal_tolerance_mm`` (> 0, default 1 mm): a hit's largest offset error; ``reward_type``
     (:data:`REWARD_TYPES`); ``rotation_weight`` [per rotation] and ``force_weight`` [1/(N^2 mm)]
-    (>= 0, default 0).
+    (>= 0, default 0). The default goals are within reach: on the default scenario the unsteered
+    needle drifts to about +7 mm at 100 mm and +11.5 mm at 140 mm, and the 10 N guide moves the tip
+    to either edge of the +-16 mm field by 50 to 70 mm.
     """
 
     def __init__(self, scenario: str | Path | Scenario = DEFAULT_SCENARIO, *,
