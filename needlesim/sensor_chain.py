@@ -58,6 +58,13 @@ ULTRASOUND_FIELD_MM = (8.0, 32.0)
 axis; wide in y for the steering plane's deflections (the thesis's 0.064 mm pixels give 125 x 500)."""
 
 
+def image_shape_px(sensors: Sensors) -> tuple[int, int]:
+    """(rows, cols) of the probe's images for a ``[sensors]`` section: :data:`ULTRASOUND_FIELD_MM`
+    over ``ultrasound_pixel_mm``, at least 8 pixels a side."""
+    pixels = np.maximum(np.round(np.asarray(ULTRASOUND_FIELD_MM) / sensors.ultrasound_pixel_mm), 8)
+    return int(pixels[0]), int(pixels[1])
+
+
 class BenchSource(Protocol):
     """The true quantities a bench engine gives its sensor chain (mm, N, N m, s; world frame)."""
 
@@ -142,9 +149,7 @@ class SensorChain:
         self._frame_period = 1.0 / sensors.ultrasound_rate_Hz
         self._probe = None
         if ultrasound:
-            field_mm = np.asarray(ULTRASOUND_FIELD_MM)
-            shape = tuple(int(v) for v in np.maximum(np.round(field_mm / sensors.ultrasound_pixel_mm), 8))
-            self._probe = UltrasoundProbe(shape_px=shape, pixel_mm=sensors.ultrasound_pixel_mm,
+            self._probe = UltrasoundProbe(shape_px=image_shape_px(sensors), pixel_mm=sensors.ultrasound_pixel_mm,
                                           speckle=sensors.ultrasound_speckle, seed=0)
         self.reset(None)
 

@@ -152,7 +152,7 @@ from needlesim.envs.backends import DEFAULT_ENGINE, make_backend
 from needlesim.envs.randomization import Randomization, draw_episode
 from needlesim.results import shape_metrics
 from needlesim.scenario import Scenario, load_scenario
-from needlesim.sensor_chain import ULTRASOUND_FIELD_MM
+from needlesim.sensor_chain import image_shape_px
 
 DEFAULT_SCENARIO = "ch6/control4"
 """Section 6.4's case: single-layer phantom (16.24 kPa, F_t 0.29 N), 5 mm pre-insertion, 140 mm at
@@ -207,10 +207,8 @@ def command_action(lateral_force_N: float, rotate: bool, inputs, scale, offset) 
 
 def ultrasound_image_shape(scenario: Scenario) -> tuple[int, int, int]:
     """Shape (rows, cols, 1) of the image observation: the sensor chain's probe image for the
-    scenario's ``[sensors]`` (its field ``ULTRASOUND_FIELD_MM`` over ``ultrasound_pixel_mm``, at
-    least 8 pixels a side, as :class:`needlesim.sensor_chain.SensorChain` builds its probe)."""
-    pixels = np.maximum(np.round(np.asarray(ULTRASOUND_FIELD_MM) / scenario.sensors.ultrasound_pixel_mm), 8)
-    return int(pixels[0]), int(pixels[1]), 1
+    scenario's ``[sensors]`` (:func:`needlesim.sensor_chain.image_shape_px`)."""
+    return (*image_shape_px(scenario.sensors), 1)
 
 
 def _positive_int(name: str, value) -> int:
