@@ -33,30 +33,14 @@ from needlesim.envs.needle_steering import DEFAULT_SCENARIO
 from needlesim.evaluate import evaluate
 from needlesim.experiments.bicycle import start_reference
 from needlesim.models.bicycle import fit_bicycle, optimal_rotation_depth
+from controller_episodes import episode  # see tests/controller_episodes.py
 from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
 
-GROUND_TRUTH_KEYS = ("tissue", "tip_mm", "bevel_sign", "lateral_force_N")
 SCENARIO = load_scenario(DEFAULT_SCENARIO, THESIS_PHYSICS)
 
 
 def make_env(env_id="needlesim/NeedleSteering-v0", **kwargs):
     return gymnasium.make(env_id, engine="model", scenario=SCENARIO, **kwargs).unwrapped
-
-
-def episode(env, controller, seed=0, options=None, hide_truth=False):
-    """Run one episode; the final metrics, the actions and the true tips [mm] (reset, each step)."""
-    observation, info = env.reset(seed=seed, options=options)
-    tips = [info["tip_mm"]]
-    if hide_truth:
-        info = {k: v for k, v in info.items() if k not in GROUND_TRUTH_KEYS}
-    controller.reset(observation, info)
-    actions, done = [], False
-    while not done:
-        action = controller.act(observation)
-        actions.append(action)
-        observation, _, done, _, step_info = env.step(action)
-        tips.append(step_info["tip_mm"])
-    return step_info["final"], np.array(actions), np.array(tips)
 
 
 @pytest.mark.parametrize("stiffness_kPa, tip_force_N", [(30.0, 0.45), (8.0, 0.15)])

@@ -24,6 +24,7 @@ from needlesim.evaluate import METRICS, evaluate, run_episode
 from needlesim.experiments.common import layers_of
 from needlesim.models.control import SCENARIOS, simulate_control
 from outside_policy import write_policy_module  # see tests/outside_policy.py
+from controller_episodes import episode  # see tests/controller_episodes.py
 from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
 
 # The thesis's tissue physics (conventions), which the controllers' internal models assume: the
@@ -31,20 +32,6 @@ from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
 # run the model engine with it. With the default tip_heading physics the planned pulse removes 36 %
 # of the deflection and the MPC ends up to 3.4 mm off the line (seeds 0 to 3): model mismatch.
 
-GROUND_TRUTH_KEYS = ("tissue", "tip_mm", "bevel_sign", "lateral_force_N")
-
-
-def episode(env, controller, seed=0, info_filter=None):
-    obs, info = env.reset(seed=seed)
-    if info_filter:
-        info = {k: v for k, v in info.items() if k not in GROUND_TRUTH_KEYS}
-    controller.reset(obs, info)
-    actions, done = [], False
-    while not done:
-        action = controller.act(obs)
-        actions.append(action)
-        obs, _, done, _, info = env.step(action)
-    return info["final"], np.array(actions)
 
 
 @pytest.mark.parametrize("env_id, scenario, table_row, thesis_rotations", [
@@ -54,7 +41,7 @@ def episode(env, controller, seed=0, info_filter=None):
 def test_bang_bang_pi_reproduces_section_6_4(env_id, scenario, table_row, thesis_rotations):
     s = load_scenario(scenario, THESIS_PHYSICS)
     env = gymnasium.make(env_id, engine="model", scenario=s, sensor_noise=False).unwrapped
-    final, _ = episode(env, BangBangPI())
+    final, _, _ = episode(env, BangBangPI())
     reference = simulate_control(
         s.setup.template_to_tissue_mm, s.setup.guide_mm, layers_of(s), s.tissue.tip_force_N,
         depth_mm=s.insertion.depth_mm, speed_mm_s=s.insertion.speed_mm_s,
@@ -69,8 +56,8 @@ def test_bang_bang_pi_reproduces_section_6_4(env_id, scenario, table_row, thesis
 def test_controllers_use_observations_only():
     env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model", randomize=True).unwrapped
     for name in ("bangbang", "mpc"):
-        _, with_truth = episode(env, make_controller(name), seed=2)
-        _, without = episode(env, make_controller(name), seed=2, info_filter=True)
+        _, with_truth, _ = episode(env, make_controller(name), seed=2)
+        _, without, _ = episode(env, make_controller(name), seed=2, hide_truth=True)
         assert np.array_equal(with_truth, without)
 
 
@@ -83,7 +70,7 @@ def test_controllers_act_alike_in_either_units_convention(name):
     for units in ("physical", "normalized"):
         env = gymnasium.make(env_id, engine="model", randomize=True, action_units=units,
                              observation_units=units).unwrapped
-        final, actions = episode(env, make_controller(name), seed=1)
+        final, actions, _ = episode(env, make_controller(name), seed=1)
         runs[units] = final, env.action_offset + env.action_scale * actions
     (final_p, physical), (final_n, converted) = runs["physical"], runs["normalized"]
     assert final_n["rotations"] == final_p["rotations"]
@@ -95,8 +82,8 @@ def test_controllers_act_alike_in_either_units_convention(name):
 def test_planned_trajectory_reduces_the_deflection_as_in_section_7_2():
     env = gymnasium.make("needlesim/NeedleSteeringLateral-v0", engine="model",
                          scenario=load_scenario("ch6/scenario1", {**THESIS_PHYSICS, "tissue.tip_force_N": 0.29}), sensor_noise=False).unwrapped
-    steered, actions = episode(env, make_controller("planned"))
-    free, _ = episode(env, make_controller("none"))
+    steered, actions, _ = episode(env, make_controller("planned"))
+    free, _, _ = episode(env, make_controller("none"))
     reduction = 1.0 - abs(steered["tip_final_mm"]) / abs(free["tip_final_mm"])
     assert reduction > 0.7                       # thesis Section 7.2: about 80 %
     force_N = env.action_offset[0] + env.action_scale[0] * actions[:, 0]     # normalized actions
@@ -110,8 +97,8 @@ def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():
                          scenario=load_scenario(DEFAULT_SCENARIO, THESIS_PHYSICS)).unwrapped
     mpc_rotations, bang_rotations = 0, 0
     for seed in range(4):
-        mpc, _ = episode(env, ModelPredictive(), seed)
-        bang, _ = episode(env, BangBangPI(), seed)
+        mpc, _, _ = episode(env, ModelPredictive(), seed)
+        bang, _, _ = episode(env, BangBangPI(), seed)
         assert abs(mpc["tip_final_mm"]) < 1.0    # the Section 6.4 threshold tau
         assert mpc["rotations"] <= bang["rotations"]
         assert mpc["peak_abs_force_N"] <= 10.0
@@ -122,7 +109,7 @@ def test_mpc_reaches_the_threshold_with_no_more_rotations_than_bang_bang():
 
 def test_mpc_respects_its_rotation_budget():
     env = gymnasium.make("needlesim/NeedleSteeringRotation-v0", engine="model").unwrapped
-    final, _ = episode(env, ModelPredictive(rotation_budget=1), seed=0)
+    final, _, _ = episode(env, ModelPredictive(rotation_budget=1), seed=0)
     assert final["rotations"] <= 1
 
 
@@ -152,8 +139,8 @@ SHORT_SIM = {"scenario": load_scenario("ch6/control4", overrides={"insertion.dep
 def test_baselines_run_on_the_sim_engine_from_its_observations():
     env = gymnasium.make("needlesim/NeedleSteering-v0", engine="sim", sensor_noise=False,
                          **SHORT_SIM).unwrapped
-    free, _ = episode(env, make_controller("none"))
-    steered, actions = episode(env, BangBangPI())
+    free, _, _ = episode(env, make_controller("none"))
+    steered, actions, _ = episode(env, BangBangPI())
     # the PI pushes toward -y against the bevel's +y drift, and the tip ends closer to the line
     assert np.all(actions[5:, 0] <= 0.0) and abs(steered["tip_final_mm"]) < abs(free["tip_final_mm"])
 
