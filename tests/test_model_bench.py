@@ -42,12 +42,18 @@ def test_insertion_is_the_energy_model_fed_the_applied_guide_force():
     assert bench.time_s == pytest.approx((60.0 - scenario.insertion.pre_insertion_mm) / scenario.insertion.speed_mm_s)
 
 
-def test_samples_between_solutions_interpolate_in_time():
-    scenario = load_scenario("ch6/scenario1", NOISE_OFF)
+def inserted(scenario, depth_mm: float, steps: int) -> ModelBench:
+    """A noise-free model bench (no probe) commanded to ``depth_mm`` and run ``steps`` steps."""
     bench = ModelBench(scenario, ultrasound=False)
     bench.reset(seed=0)
-    bench.set_depth_command(40.0)
-    bench.step(400)
+    bench.set_depth_command(depth_mm)
+    bench.step(steps)
+    return bench
+
+
+def test_samples_between_solutions_interpolate_in_time():
+    scenario = load_scenario("ch6/scenario1", NOISE_OFF)
+    bench = inserted(scenario, 40.0, 400)
     seen = []
     bench.on_step = lambda b: seen.append((b.time_s, b.tip_mm))
     before = bench.tip_mm
@@ -62,19 +68,13 @@ def test_samples_between_solutions_interpolate_in_time():
 
 def test_rotation_turns_the_bevel_at_the_servo_speed_and_flips_its_force():
     scenario = load_scenario("ch6/scenario1", NOISE_OFF)
-    bench = ModelBench(scenario, ultrasound=False)
-    bench.reset(seed=0)
-    bench.set_depth_command(140.0)
-    bench.step(500)
+    bench = inserted(scenario, 140.0, 500)
     bench.rotate(180.0)
     bench.step(100)
     expected = min(180.0, bench.rotation_speed_deg_s * 100 * bench.timestep_s)
     assert bench.sensors["rotation_deg"] == pytest.approx(expected)
     assert bench.bevel_direction[1] == pytest.approx(math.cos(math.radians(expected)))
-    unrotated = ModelBench(scenario, ultrasound=False)
-    unrotated.reset(seed=0)
-    unrotated.set_depth_command(140.0)
-    unrotated.step(1500)
+    unrotated = inserted(scenario, 140.0, 1500)
     bench.step(900)
     assert bench.sensors["rotation_deg"] == pytest.approx(180.0)
     assert bench.tip_mm < unrotated.tip_mm - 1.0  # the flipped bevel bends the needle back
