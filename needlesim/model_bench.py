@@ -175,13 +175,12 @@ class ModelBench(Bench):
                 self._guide_line = self._model.guide_response(end_depth, signed_tip_force)
             # the guide over the interval, against the needle's response at its end
             chain = self._chain
-            forces, guide_readings = [], []
+            forces, readings = [], []
             for _ in range(i, end + 1):
                 self._move_guide()
                 forces.append((self._fx, self._fy))
-                chain.sample_guide(self)
-                guide_readings.append(chain.guide_reading)
-            ft_readings = chain.ft_block(np.zeros((end + 1 - i, 4))).tolist()  # the chuck carries nothing
+                chain.sample_forces(self)
+                readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
             start_time = self._time_s if i == 0 else float(times[i - 1])
             if advancing:
                 self._previous = self._model.copy()
@@ -196,8 +195,7 @@ class ModelBench(Bench):
                 self._time_s, self._depth_mm = float(times[k]), float(depths[k])
                 self._rotation_deg = float(angles[k])
                 self._fx, self._fy = forces[k - i]
-                reading = ft_readings[k - i]
-                chain.ft_force, chain.ft_moment, chain.guide_reading = reading[:2], reading[2:], guide_readings[k - i]
+                chain.ft_force, chain.ft_moment, chain.guide_reading = readings[k - i]
                 chain.sample_frame(self)
                 if self.on_step is not None:
                     self.on_step(self)
@@ -277,8 +275,7 @@ class ModelBench(Bench):
     # (the needlesim.sensor_chain.BenchSource protocol)
 
     def clamp_resultants(self) -> tuple[float, float, float, float]:
-        """The chuck's true load: 0 (module docstring; :meth:`step` feeds the F/T sensor these zeros
-        a solve interval at a time)."""
+        """The chuck's true load: 0 (module docstring)."""
         return 0.0, 0.0, 0.0, 0.0
 
     def guide_contact_force(self) -> tuple[float, float]:

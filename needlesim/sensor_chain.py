@@ -185,22 +185,9 @@ class SensorChain:
         fx, fy, mx, my = source.clamp_resultants()
         reading = self._ft_sensor.measure_sample(fx, fy, mx, my)
         self.ft_force, self.ft_moment = reading[:2], reading[2:]
-        self.sample_guide(source)
-
-    def sample_guide(self, source: BenchSource) -> None:
-        """One sample of the guide sensor (:attr:`guide_reading`), when the bench has a guide."""
         if self.has_guide:
             gx, gy = source.guide_contact_force()
             self.guide_reading = self._guide_sensor.measure_sample(gx, gy)
-
-    def ft_block(self, resultants: np.ndarray) -> np.ndarray:
-        """F/T readings ``(n, 4)`` (``F_x, F_y, M_Rx, M_Ry``) of ``n`` consecutive samples of the true
-        clamp resultants ``resultants`` ``(n, 4)`` (``F_b``, ``M_b``): the numbers of ``n`` samples
-        one by one (the sensor's block path); :attr:`ft_force` / :attr:`ft_moment` become the last."""
-        force, moment = self._ft_sensor.measure(resultants[:, :2], resultants[:, 2:])
-        readings = np.concatenate((force, moment), axis=1)
-        self.ft_force, self.ft_moment = readings[-1, :2].tolist(), readings[-1, 2:].tolist()
-        return readings
 
     def sample_frame(self, source: BenchSource) -> None:
         """The ultrasound frame, when one is due (frame ``k`` at ``t >= k / rate``)."""
