@@ -2,7 +2,7 @@
 
 Run: python benchmarks/bench_envs.py
 
-Targets (task brief): the model-engine env at >= 2000 env steps per second on one core (default
+Targets (issue 12): the model-engine env at >= 3000 env steps per second on one core (default
 0.1 s control period: 270 steps per 140 mm episode of ch6/control4); the sim-engine env (MuJoCo
 testbed, 40 segments) at >= 20x real time per episode on one core (simulated seconds per wall
 second, the testbed's build at reset included). Also timed: whole episodes with random actions,
@@ -19,7 +19,7 @@ import needlesim.envs  # noqa: F401
 from needlesim.controllers import DEFAULT_ENV, make_controller
 
 ENV_ID = "needlesim/NeedleSteering-v0"
-TARGET_STEPS_S = 2000.0
+TARGET_STEPS_S = 3000.0
 
 
 def episode(env, action_for):
