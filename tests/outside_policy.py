@@ -5,6 +5,7 @@ returning the built-in Section 6.4 baseline: its rows must equal ``evaluate("ban
 ``ConstantPush`` (a ``Controller`` subclass, -2 N) and ``make_push`` (a bare ``act`` object sending
 the normalized -0.2, the same -2 N at the 10 N limit), and broken ones for the error paths."""
 
+import os
 from pathlib import Path
 
 SOURCE = '''
@@ -69,3 +70,9 @@ def write_policy_module(folder: Path, name: str = "outside_policies") -> str:
     """Write the module as ``folder/<name>.py``; return ``name``."""
     (Path(folder) / f"{name}.py").write_text(SOURCE)
     return name
+
+
+def pythonpath_with(folder) -> str:
+    """``PYTHONPATH`` with ``folder`` first and no empty entry (an empty one would put the working
+    folder, the checkout, on ``sys.path`` and shadow an installed needlesim with the source tree)."""
+    return os.pathsep.join(part for part in (str(folder), os.environ.get("PYTHONPATH", "")) if part)

@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import pytest
-from outside_policy import write_policy_module  # see tests/outside_policy.py
+from outside_policy import pythonpath_with, write_policy_module  # see tests/outside_policy.py
 
 import needlesim
 
@@ -68,7 +68,7 @@ def test_evaluate_prints_the_baseline_table():
 
 def test_evaluate_runs_an_outside_policy_by_module_and_attribute(tmp_path):
     module = write_policy_module(tmp_path)
-    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    env = {**os.environ, "PYTHONPATH": pythonpath_with(tmp_path)}
     args = ("--engine", "model", "--episodes", "2", "--seed", "4", "--workers", "2")
     outside = needlesim_cmd("evaluate", f"{module}:wrapped_bangbang", *args, env=env)
     builtin = needlesim_cmd("evaluate", "bangbang", *args)

@@ -10,7 +10,6 @@ the bang-bang baseline.
 
 from __future__ import annotations
 
-import os
 
 import gymnasium
 import numpy as np
@@ -23,7 +22,7 @@ from needlesim.envs.needle_steering import DEFAULT_SCENARIO
 from needlesim.evaluate import METRICS, evaluate, run_episode
 from needlesim.experiments.common import layers_of
 from needlesim.models.control import SCENARIOS, simulate_control
-from outside_policy import write_policy_module  # see tests/outside_policy.py
+from outside_policy import pythonpath_with, write_policy_module  # see tests/outside_policy.py
 from controller_episodes import episode  # see tests/controller_episodes.py
 from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
 
@@ -164,7 +163,7 @@ def test_outside_policy_on_ray_is_imported_in_the_workers_by_name(tmp_path, monk
     ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install needlesim[ray])")
     module = write_policy_module(tmp_path)
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setenv("PYTHONPATH", f"{tmp_path}:{os.environ.get('PYTHONPATH', '')}")   # the workers'
+    monkeypatch.setenv("PYTHONPATH", pythonpath_with(tmp_path))   # the workers'
     local = evaluate("bangbang", episodes=2, seed=3, workers=1, verbose=False, env_engine="model")
     ray.init(num_cpus=2, include_dashboard=False)
     try:

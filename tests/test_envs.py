@@ -531,11 +531,13 @@ print(terminated, truncated)
 """
 
 
-def test_ids_are_made_in_a_fresh_interpreter_with_a_time_limit_that_never_cuts_a_default_episode():
+def test_ids_are_made_in_a_fresh_interpreter_with_a_time_limit_that_never_cuts_a_default_episode(tmp_path):
     import subprocess
     import sys
+    # run outside the checkout: ``python -c`` puts its folder first on sys.path, and the source tree's
+    # needlesim/ (without the wheel's needlesim.scenarios) would shadow a regular install
     result = subprocess.run([sys.executable, "-c", FRESH_INTERPRETER], capture_output=True, text=True,
-                            timeout=120)
+                            timeout=120, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.split() == [str(MAX_EPISODE_STEPS), "270", "True", "False", "False", "True"]
     assert all(gymnasium.spec(env_id).max_episode_steps == MAX_EPISODE_STEPS for env_id in ENV_IDS)
