@@ -88,7 +88,6 @@ class ModelBench(Bench):
         self._solve_mm = scenario.insertion.step_mm
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
                                   has_guide=True, ultrasound=bool(ultrasound))
-        self.on_step = None
         self.reset()
 
     # ------------------------------------------------------------------ episode
@@ -102,8 +101,7 @@ class ModelBench(Bench):
         self._model.reset(pre)
         self._previous = self._model         # the solution at the start of the current interval
         self._interval = (0.0, 0.0)          # its start and end time [s]
-        self._time_s = 0.0
-        self._samples = 0                    # time steps since reset (the clock, without round-off)
+        self._samples = 0                    # time steps since reset: the clock, time_s = samples dt
         self._depth_mm = pre                 # the stage's depth now (the model's after the next solve)
         self._depth_target_mm = pre
         self._next_solve_mm = pre + self._solve_mm
@@ -154,8 +152,8 @@ class ModelBench(Bench):
         dt, n = self.timestep_s, int(n)
         depth0, angle0 = self._depth_mm, self._rotation_deg
         counts = np.arange(1, n + 1)
-        times = dt * (self._samples + counts)
-        self._samples += n
+        samples0 = self._samples
+        times = dt * (samples0 + counts)
         target = max(self._depth_target_mm, depth0)
         depths = np.minimum(depth0 + self.insertion_speed_mm_s * dt * counts, target)
         depths[target - depths < 1e-9] = target  # the stage stops exactly on its target
@@ -181,7 +179,7 @@ class ModelBench(Bench):
                 forces.append((self._fx, self._fy))
                 chain.sample_forces(self)
                 readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
-            start_time = self._time_s if i == 0 else float(times[i - 1])
+            start_time = self.time_s if i == 0 else float(times[i - 1])
             if advancing:
                 self._previous = self._model.copy()
                 self._model.step(end_depth, self._fy, signed_tip_force)
@@ -192,7 +190,7 @@ class ModelBench(Bench):
                 self._previous = self._model
                 self._interval = (start_time, start_time)
             for k in range(i, end + 1):
-                self._time_s, self._depth_mm = float(times[k]), float(depths[k])
+                self._samples, self._depth_mm = samples0 + k + 1, float(depths[k])
                 self._rotation_deg = float(angles[k])
                 self._fx, self._fy = forces[k - i]
                 chain.ft_force, chain.ft_moment, chain.guide_reading = readings[k - i]
@@ -217,13 +215,21 @@ class ModelBench(Bench):
     def _weight(self) -> float:
         """Where the current sample lies in the solved interval (0: its start, 1: its end)."""
         start, end = self._interval
-        return 1.0 if end <= start else min(max((self._time_s - start) / (end - start), 0.0), 1.0)
+        return 1.0 if end <= start else min(max((self.time_s - start) / (end - start), 0.0), 1.0)
+
+    def _between(self, value):
+        """``value(model)`` at the current sample: interpolated in time between the solutions around
+        it (:attr:`_previous` and the current model)."""
+        w, now = self._weight(), value(self._model)
+        if w >= 1.0 or self._previous is self._model:
+            return now
+        return (1.0 - w) * value(self._previous) + w * now
 
     # ------------------------------------------------------------------ true state
 
     @property
     def time_s(self) -> float:
-        return self._time_s
+        return self.timestep_s * self._samples
 
     @property
     def depth_mm(self) -> float:
@@ -233,26 +239,18 @@ class ModelBench(Bench):
     @property
     def tip_mm(self) -> float:
         """True tip deflection ``y`` [mm] (interpolated between the solutions around now)."""
-        w = self._weight()
-        return (1.0 - w) * self._previous.tip_mm + w * self._model.tip_mm
+        return self._between(lambda model: model.tip_mm)
 
     def tip_position_mm(self) -> np.ndarray:
         """True tip (x, y, z) [mm], world frame."""
-        return np.array([0.0, self.tip_mm, self._surface_mm + self._depth_mm])
+        return np.array([0.0, self.tip_mm, self.tip_z_mm()])
 
     def shape_mm(self) -> tuple[np.ndarray, np.ndarray]:
         """True needle shape ``(z_mm from the template, y_mm)`` from the template face to the tip,
         sampled every 1 mm (and at the tip)."""
-        length = self._surface_mm + self._depth_mm
+        length = self.tip_z_mm()
         z = np.union1d(np.arange(0.0, length, 1.0), [length])
-        return z, self._shape(z)
-
-    def _shape(self, z_mm: np.ndarray) -> np.ndarray:
-        w = self._weight()
-        now = self._model.shape(np.minimum(z_mm, self._model.length_mm))
-        if w >= 1.0 or self._previous is self._model:
-            return now
-        return (1.0 - w) * self._previous.shape(np.minimum(z_mm, self._previous.length_mm)) + w * now
+        return z, self._between(lambda model: model.shape(np.minimum(z, model.length_mm)))
 
     @property
     def bevel_direction(self) -> np.ndarray:
@@ -292,10 +290,7 @@ class ModelBench(Bench):
         """The needle's centre (x = 0, y) in the plane ``z = z_mm`` (None beyond the tip)."""
         if not 0.0 <= z_mm <= self.tip_z_mm():
             return None if z_mm > self.tip_z_mm() else (0.0, 0.0)
-        w, now = self._weight(), self._model.deflection_mm(z_mm)
-        if w >= 1.0 or self._previous is self._model:
-            return 0.0, now
-        return 0.0, (1.0 - w) * self._previous.deflection_mm(z_mm) + w * now
+        return 0.0, self._between(lambda model: model.deflection_mm(z_mm))
 
     def move_probe(self, z_mm: float) -> None:
         """No scene to show the probe stage in."""

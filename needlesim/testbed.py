@@ -193,7 +193,6 @@ class Testbed(Bench):
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
         self._init_drives(scenario, rotation_speed_deg_s, guide_gains, guide_feedback)
-        self.on_step = None
         self._chain = SensorChain(scenario.sensors, scenario.setup.sensor_offset_mm, self.model.opt.timestep,
                                   has_guide=self.scene.guide_mocap >= 0, ultrasound=bool(ultrasound))
         self._prepare_indices()

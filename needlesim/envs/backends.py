@@ -172,11 +172,7 @@ class BenchBackend:
         self.step_depths_mm = insertion_depths(ins.depth_mm, self.speed_mm_s * self.period_s,
                                                ins.pre_insertion_mm)
         self.bench = None
-        self._built_for = None
         self._started = False
-
-    def _make_bench(self, scenario: Scenario):
-        return _bench_class(self.engine)(scenario, **self.bench_options)
 
     # ------------------------------------------------------------------------ episode
     def reset(self, params: EpisodeParams, seed: int) -> None:
@@ -184,11 +180,10 @@ class BenchBackend:
         every noise source of the bench."""
         self.params = params
         scenario = episode_scenario(self.scenario, params, self.sensor_noise)
-        if self.bench is None or self._built_for != scenario:
+        if self.bench is None or self.bench.scenario != scenario:
             self.close()
-            self.bench = self._make_bench(scenario)
+            self.bench = _bench_class(self.engine)(scenario, **self.bench_options)
             self.bench.on_frame = self._on_frame
-            self._built_for = scenario
         self._frame_tip, self._frame_time = 0.0, 0.0
         self.bench.reset(seed)
         self.bench.set_depth_command(self.final_depth_mm)
@@ -204,7 +199,6 @@ class BenchBackend:
         if self.bench is not None:
             self.bench.on_frame = None
             self.bench = None
-            self._built_for = None
             if self.engine == "sim":
                 _trim_heap()
 
