@@ -288,8 +288,13 @@ def test_tracker_finds_the_needle_within_two_pixels_on_clean_images(clean_insert
         errors.append(np.hypot(frame.detected_xy_mm[0] - crossing[0], frame.detected_xy_mm[1] - crossing[1]))
     assert max(abs(frame.true_xy_mm[1]) for frame, *_ in inserted) > 8.0  # the needle moved across the image
     assert max(errors) < 2 * PIXEL_MM
-    # 20 Hz over the insertion's (140 - 5) mm / 5 mm/s = 27 s (the stage's servo adds ~0.1 s), frame 0 at reset
-    assert len(inserted) == pytest.approx(27.0 * 20 + 1, abs=3)
+    # one frame per 1/20 s of the run (frame 0 came at reset, before on_frame was set)
+    duration_s = inserted[-1][0].time_s
+    assert [f.frame for f, *_ in inserted] == list(range(1, len(inserted) + 1))
+    assert [f.time_s for f, *_ in inserted] == pytest.approx(0.05 * np.arange(1, len(inserted) + 1), abs=1e-9)
+    # (140 - 5) mm at 5 mm/s = 27 s; the tip trails the set-point (the stage's servo spring gives
+    # under the growing tissue friction, and it halves its last gap per step): measured 27.15 s
+    assert 27.0 < duration_s < 27.3
 
 
 def test_probe_follows_the_tip_and_scans_back_at_the_set_speed(clean_insertion):

@@ -138,8 +138,9 @@ def test_large_deflection_difference_is_geometric():
     relative = []
     for tip_force in (0.33, 0.033):
         record = simulate("ch6/scenario5", {"tissue.path_rule": "tip_position", "tissue.tip_force_N": tip_force})
-        _, fe_tip = fe_reference(record)
-        relative.append(abs(record["tip_y_mm"][-1] / fe_tip[-1] - 1.0))
+        fe_depth, fe_tip = fe_reference(record)
+        sim_tip = np.interp(fe_depth[-1], record["depth_mm"], record["tip_y_mm"])
+        relative.append(abs(sim_tip / fe_tip[-1] - 1.0))
     assert 0.003 < relative[0] < 0.03
     assert relative[1] < relative[0] / 30
 
