@@ -7,7 +7,8 @@ for each refinement, and the largest change from the default:
 * sim engine (MuJoCo testbed): twice the segments, half the time step, half the cut path's
   recording interval (``needlesim.testbed.PATH_RESOLUTION_MM``), half the insertion speed (half
   the depth advanced per physics step);
-* model engine (energy model): half the insertion step (``insertion.step_mm``).
+* model engine (energy model): half and a quarter of its step (``model.max_step_mm``, the
+  longest depth advance it solves at once, its cut-path interval).
 
 The targets of the ground-truth issue: changes of at most 0.05 mm on the template benches and 1 %
 on the base-clamped bench. Run as ``python benchmarks/convergence.py`` (about 2 minutes on 2
@@ -77,9 +78,9 @@ def main() -> None:
             "insertion speed / 2": sim_tips(name, {"insertion.speed_mm_s": scenario.insertion.speed_mm_s / 2}),
         }
         print(table(f"sim: {title}", sim, base_clamped))
-        step = scenario.insertion.step_mm
-        model = {"default": model_tips(name), "insertion step / 2": model_tips(name, {"insertion.step_mm": step / 2}),
-                 "insertion step / 4": model_tips(name, {"insertion.step_mm": step / 4})}
+        step = scenario.model.max_step_mm
+        model = {"default": model_tips(name), "model step / 2": model_tips(name, {"model.max_step_mm": step / 2}),
+                 "model step / 4": model_tips(name, {"model.max_step_mm": step / 4})}
         print(table(f"model: {title}", model, base_clamped), flush=True)
 
 

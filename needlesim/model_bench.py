@@ -12,8 +12,9 @@ Physics (what differs from the testbed, by design):
 
 * The needle is the quasi-static energy model :class:`needlesim.models.energy.InsertionModel` with
   the scenario's tissue physics (``tissue.path_rule``, ``needle.bevel_length_mm``), planar (the
-  steering plane ``y``; ``x`` stays 0). It is solved every ``insertion.step_mm`` of depth and at the
-  end of every :meth:`ModelBench.step` call; the sensor samples in between see the state
+  steering plane ``y``; ``x`` stays 0). It is solved every ``insertion.step_mm`` of depth (at most
+  ``model.max_step_mm``, the model engine's resolution) and at the end of every
+  :meth:`ModelBench.step` call; the sensor samples in between see the state
   interpolated linearly in time between the two solutions around them (the commands are constant
   within a ``step`` call, so the interval's end is solved before its samples are read).
 * Insertion stage and rotation servo are ideal: the depth follows the command at the scenario's
@@ -46,7 +47,7 @@ import numpy as np
 from needlesim import validation
 from needlesim.bench import Bench
 from needlesim.conventions import MM
-from needlesim.experiments.common import layers_of, scenario_physics
+from needlesim.experiments.common import layers_of, model_engine_options
 from needlesim.guide import DEFAULT_GUIDE_GAINS
 from needlesim.models.energy import InsertionModel
 from needlesim.scenario import Scenario
@@ -84,8 +85,8 @@ class ModelBench(Bench):
         self._surface_mm = setup.template_to_tissue_mm
         self._model_args = (setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
                             scenario.needle.EI_Nm2, n_modes)
-        self._physics = scenario_physics(scenario)
-        self._solve_mm = scenario.insertion.step_mm
+        self._physics = model_engine_options(scenario)
+        self._solve_mm = min(scenario.insertion.step_mm, scenario.model.max_step_mm)
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
                                   has_guide=True, ultrasound=bool(ultrasound))
         self.reset()
@@ -142,11 +143,18 @@ class ModelBench(Bench):
             raise ValueError(f"delta_deg: the planar model bench turns by multiples of 180 degrees, got {delta}")
         self._rotation_target_deg += delta
 
+    @property
+    def solve_interval_mm(self) -> float:
+        """Depth [mm] between two solutions of the model within a :meth:`step` call:
+        ``insertion.step_mm``, at most ``model.max_step_mm``."""
+        return self._solve_mm
+
     # ------------------------------------------------------------------ stepping
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` time steps (each ``timestep_s``) with the current commands: the model is
-        solved every ``insertion.step_mm`` of depth and at the end; one sensor sample per step."""
+        solved every ``insertion.step_mm`` (at most ``model.max_step_mm``) of depth and at the end;
+        one sensor sample per step."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         dt, n = self.timestep_s, int(n)

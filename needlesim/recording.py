@@ -611,7 +611,7 @@ def _replayed_frames(scenario, series, values, estimators, time, surface, final_
     series' loads: guide force
     ``lateral_force_N`` and tip force ``bevel_sign * tissue.tip_force_N``.
     """
-    from needlesim.experiments.common import energy_model, layers_of, scenario_physics
+    from needlesim.experiments.common import energy_model, layers_of, model_engine_options
     from needlesim.models.energy import InsertionModel
     from needlesim.models.quasistatic import estimate_shape
 
@@ -620,7 +620,7 @@ def _replayed_frames(scenario, series, values, estimators, time, surface, final_
         return None
     base_clamped = scenario.setup.kind == "base_clamped"
     model = (InsertionModel.base_clamped(scenario.setup.free_length_mm, layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
-                                         **scenario_physics(scenario))
+                                         **model_engine_options(scenario))
              if base_clamped else energy_model(scenario, bench=True))
     model.reset(scenario.insertion.pre_insertion_mm)
     tip_force = series["bevel_sign"] * scenario.tissue.tip_force_N

@@ -119,7 +119,9 @@ class Tissue:
 class Insertion:
     depth_mm: float = field(default=140.0, metadata=_key("mm", "final insertion depth", positive=True))
     speed_mm_s: float = field(default=5.0, metadata=_key("mm/s", "insertion speed", minimum=0.5, maximum=100.0))
-    step_mm: float = field(default=1.0, metadata=_key("mm", "model-engine depth step", minimum=0.05, maximum=10.0))
+    step_mm: float = field(default=1.0, metadata=_key(
+        "mm", "depth step of the experiments: model-engine samples, control period step_mm / speed_mm_s, "
+              "estimation windows", minimum=0.05, maximum=10.0))
     pre_insertion_mm: float = field(
         default=0.0, metadata=_key("mm", "inserted straight (no bevel force) before the run; thesis: 5-15 mm", minimum=0.0)
     )
@@ -165,6 +167,15 @@ class Simulation:
 
     n_segments: int = field(default=40, metadata=_key("", "segments of the needle rod", minimum=4, maximum=200))
     timestep_s: float = field(default=0.01, metadata=_key("s", "physics time step", minimum=0.0005, maximum=0.02))
+
+
+@dataclass(frozen=True)
+class ModelEngine:
+    """Numerical settings of the model engine (the energy model standing in for the bench)."""
+
+    max_step_mm: float = field(default=0.5, metadata=_key(
+        "mm", "longest depth advance the model engine solves as one step (its cut-path interval); "
+              "longer insertion steps are divided", minimum=0.01, maximum=10.0))
 
 
 @dataclass(frozen=True)
@@ -264,6 +275,7 @@ class Scenario:
     steering: Steering = field(default_factory=Steering)
     sensors: Sensors = field(default_factory=Sensors)
     sim: Simulation = field(default_factory=Simulation)
+    model: ModelEngine = field(default_factory=ModelEngine)
     options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see README)"))
     published: dict = field(default_factory=dict, metadata=_key("", "[published]: the thesis's numbers for comparison"))
     source: str = field(default="", metadata=_key("", "where the scenario was loaded from (set by the loader)"))

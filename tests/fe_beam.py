@@ -23,10 +23,14 @@ Cut path ``u_t`` (fixed tissue coordinates, conventions): starts at ``u_t(0) = 0
 is cut straight, and it is piecewise linear between the recorded points. The springs between the
 deepest recorded point ``s_max`` and the tip (only when ``d > s_max``) are anchored on
 
-* ``path_rule="tip_heading"``: ``u_t(s) = u_t(s_max) + (s - s_max) theta``, ``theta = w'(tip)``
-  of the configuration being solved (the spring load couples to the tip-slope dof: one extra
-  column in the stiffness matrix, which stays linear but is no longer symmetric); after the step
-  the point ``(d, u_t(s_max) + (d - s_max) theta)`` is appended;
+* ``path_rule="tip_heading"``: the cut follows the tip's heading, ``du_t/ds = theta``, integrated
+  over the step by the trapezoidal rule: ``u_t(s) = u_t(s_max) + (s - s_max) (theta_prev +
+  theta) / 2``, ``theta = w'(tip)`` of the configuration being solved and ``theta_prev`` that of
+  the last committed one (0 on the straight start; the spring load couples to the tip-slope dof:
+  one extra column in the stiffness matrix, which stays linear but is no longer symmetric); after
+  the step the point ``(d, u_t(s_max) + (d - s_max) (theta_prev + theta) / 2)`` is appended. The
+  energy model integrates the same way (a discretisation shared on purpose: each is then second
+  order in the step, and they can be compared at equal steps);
 * ``path_rule="tip_position"``: ``u_t(s) = u_t(s_max) + (s - s_max)/(d - s_max) (w(tip) -
   u_t(s_max))`` (the thesis's Chapter 6 rule: coupled to the tip-deflection dof); after the step
   the point ``(d, w(tip))`` is appended.
@@ -90,6 +94,7 @@ class FEBeam:
             self._path_s.append(float(pre_insertion_m))
             self._path_u.append(0.0)
         self._last = None  # (z nodes, w, w') of the last solved configuration
+        self._heading = 0.0  # tip slope of the last committed configuration (tip_heading's theta_prev)
 
     # geometry -----------------------------------------------------------------------------
     def entry(self, depth):
@@ -137,8 +142,9 @@ class FEBeam:
         s_max, u_max = self._path_s[-1], self._path_u[-1]
         newest = (s_mid > s_max) & inside
         # newest springs: u_t = base + coupling * (tip dof); base and coupling of the rule in use
-        if self.rule == "tip_heading":   # u_max + (s - s_max) w'(tip)
-            coupling, tip_dof, base = s_gauss - s_max, ndof - 1, u_max
+        if self.rule == "tip_heading":   # u_max + (s - s_max) (theta_prev + w'(tip)) / 2
+            coupling, tip_dof = 0.5 * (s_gauss - s_max), ndof - 1
+            base = u_max + coupling * self._heading
         else:                            # u_max + t (w(tip) - u_max), t = (s - s_max) / (d - s_max)
             coupling, tip_dof = (s_gauss - s_max) / (depth - s_max), ndof - 2
             base = u_max * (1.0 - coupling)
@@ -174,7 +180,11 @@ class FEBeam:
         tip = self.solve(depth_m, guide_force_N, tip_force_N)
         s_max = self._path_s[-1]
         if depth_m > s_max:
-            cut = tip if self.rule == "tip_position" else self._path_u[-1] + (depth_m - s_max) * self.tip_slope
+            if self.rule == "tip_position":
+                cut = tip
+            else:
+                cut = self._path_u[-1] + 0.5 * (depth_m - s_max) * (self._heading + self.tip_slope)
+                self._heading = self.tip_slope
             self._path_s.append(float(depth_m))
             self._path_u.append(float(cut))
         return tip

@@ -121,15 +121,21 @@ def test_heading_rule_stepping_equals_the_replay_and_cuts_along_the_heading():
     physics = dict(path_rule="tip_heading", bevel_length_mm=3.5)
     replay = simulate_insertion(DEPTH, lateral, tip_force, **SINGLE, **physics)
     model = InsertionModel(**SINGLE, **physics)
-    stepped = [model.step(d, f, t) for d, f, t in zip(DEPTH, lateral, tip_force)]
+
+    def tip_slope():
+        return (model.shape(model.length_mm) - model.shape(model.length_mm - 1e-3)) / 1e-3
+
+    stepped = [model.step(d, f, t) for d, f, t in zip(DEPTH[:-1], lateral[:-1], tip_force[:-1])]
+    previous_slope = tip_slope()
+    stepped.append(model.step(DEPTH[-1], lateral[-1], tip_force[-1]))
     assert np.max(np.abs(np.array(stepped) - replay.tip_mm)) < 1e-9
     assert replay.shape_u_mm[-1] == pytest.approx(stepped[-1], abs=1e-9)
     assert model.path_rule == "tip_heading"
     cut, trajectory = model.tip_path, model.tip_trajectory
     assert np.array_equal(cut.depth_mm, trajectory.depth_mm) and trajectory.tip_mm[-1] == model.tip_mm
     assert np.max(np.abs(cut.tip_mm - trajectory.tip_mm)) > 0.01  # the tip sits off the cut path
-    slope = (model.shape(model.length_mm) - model.shape(model.length_mm - 1e-3)) / 1e-3
-    assert cut.tip_mm[-1] - cut.tip_mm[-2] == pytest.approx(slope, rel=1e-3)  # 1 mm along the heading
+    # 1 mm along the mean of the last two headings (the trapezoidal cut)
+    assert cut.tip_mm[-1] - cut.tip_mm[-2] == pytest.approx((previous_slope + tip_slope()) / 2, rel=1e-3)
     position = InsertionModel(**SINGLE)
     position.step(1.0, 0.0, FT_SINGLE)
     assert position.tip_path.tip_mm[-1] == position.tip_mm
@@ -272,6 +278,52 @@ def test_halving_the_step_changes_the_final_tip_little():
     assert abs(unsteered[1] - unsteered[0]) < 0.02
     assert abs(steered[1] - steered[0]) < 0.15
     assert abs(steered[2] - steered[1]) < 0.7 * abs(steered[1] - steered[0])
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_sub_steps_are_finer_steps_with_the_loads_held(rule):
+    """``max_step_mm`` divides each step into equal sub-steps with the step's loads: the same as
+    stepping the finer depths by hand, on the stepping and the vectorised API, under both rules."""
+    depth = insertion_depths(140.0, 1.0, 5.0)
+    lateral, tip_force = scenario_3_loads(depth)
+    options = dict(path_rule=rule, bevel_length_mm=3.5)
+    capped = InsertionModel(**SINGLE, **options, max_step_mm=0.3)
+    by_hand = InsertionModel(**SINGLE, **options)
+    capped.reset(5.0)
+    by_hand.reset(5.0)
+    tips, reference, previous = [], [], 5.0
+    for d, f, t in zip(depth, lateral, tip_force):
+        tips.append(capped.step(d, f, t))
+        for sub in previous + (d - previous) * np.arange(1, 5) / 4:  # 1 mm / 0.3 mm: 4 sub-steps
+            tip = by_hand.step(sub, f, t)
+        reference.append(tip)
+        previous = d
+    assert np.max(np.abs(np.array(tips) - reference)) < 1e-9
+    replay = simulate_insertion(depth, lateral, tip_force, **SINGLE, **options, pre_insertion_mm=5.0,
+                                max_step_mm=0.3)
+    assert np.max(np.abs(replay.tip_mm - tips)) < 1e-9
+    assert np.max(np.abs(replay.shape_u_mm - capped.shape(replay.shape_z_mm))) < 1e-9
+    assert capped.base_resultants() == pytest.approx(by_hand.base_resultants(), rel=1e-9)
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_responses_over_sub_steps_agree_with_the_committed_step(rule):
+    """predict, guide_response and the inverse model superpose sub-stepped copies; stepping with
+    their loads reproduces them."""
+    model = InsertionModel(**SINGLE, path_rule=rule, max_step_mm=0.25)
+    for d in insertion_depths(60.0):
+        model.step(d, -1.0, FT_SINGLE)
+    offset, compliance = model.guide_response(61.0, FT_SINGLE)
+    predicted = model.predict(61.0, np.array([-2.0, 0.5]), FT_SINGLE)
+    force = float(model.lateral_force_for_tip(61.0, 1.5, FT_SINGLE))
+    tip_force = float(model.tip_force_for_tip(61.0, 1.5, -2.0))
+    for lateral, expected in zip((-2.0, 0.5), predicted):
+        trial = model.copy()
+        assert trial.step(61.0, lateral, FT_SINGLE) == pytest.approx(expected, abs=1e-9)
+        assert trial.shape(SINGLE["guide_mm"]) == pytest.approx(offset + compliance * lateral, abs=1e-9)
+    assert model.copy().step(61.0, force, FT_SINGLE) == pytest.approx(1.5, abs=1e-9)
+    assert model.copy().step(61.0, -2.0, tip_force) == pytest.approx(1.5, abs=1e-9)
+    assert model.depth_mm == 60.0  # nothing committed
 
 
 # --------------------------------------------------------------------- thesis Section 6.5
@@ -470,6 +522,8 @@ def test_path_reset_needs_a_step_before_the_shape():
     (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, EI_Nm2=0.0), "EI_Nm2"),
     (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, n_modes=0), "n_modes"),
     (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, n_modes=4.0), "n_modes"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, max_step_mm=0.0), "max_step_mm"),
+    (dict(tissue_mm=36.0, guide_mm=27.0, layers=16.0, max_step_mm=float("nan")), "max_step_mm"),
 ])
 def test_invalid_model_arguments(kwargs, name):
     with pytest.raises(ValueError, match=f"^{name}"):

@@ -59,33 +59,32 @@ def test_fe_reference_is_mesh_converged(rule):
     assert np.max(np.abs(coarse - fine)) * 1e3 < 1e-4
 
 
-@pytest.mark.parametrize("rule, expected", [("tip_heading", 2.03), ("tip_position", 1.81)])
-def test_stepping_is_first_order_in_the_insertion_step(rule, expected):
-    """Final tip of an unsteered 140 mm insertion with 2, 1 and 0.5 mm steps: the changes halve
-    with the step (ratio ~2, first order). Measured [mm]: heading 5.849, 5.794, 5.767; tip
-    position 11.843, 11.856, 11.864."""
-    finals = []
-    for step in (2.0, 1.0, 0.5):
-        depth = np.arange(step, 140.0 + 1e-9, step) * 1e-3
-        finals.append(fe_insertion(depth, 0.0, FT, **TEMPLATE, path_rule=rule)[-1])
+def unsteered_finals(rule, bevel_length_m=0.0, steps_mm=(2.0, 1.0, 0.5)):
+    """Final tip [mm] of an unsteered 140 mm insertion from the surface for each step."""
+    return np.array([fe_insertion(np.arange(step, 140.0 + 1e-9, step) * 1e-3, 0.0, FT, **TEMPLATE,
+                                  path_rule=rule, bevel_length_m=bevel_length_m)[-1] * 1e3
+                     for step in steps_mm])
+
+
+@pytest.mark.parametrize("rule, expected", [("tip_heading", 1.97), ("tip_position", 1.81)])
+def test_a_load_jump_makes_the_stepping_first_order(rule, expected):
+    """With the full bevel force from entry (a jump of the load at d = 0) the changes halve with
+    the step (ratio ~2, first order). Measured [mm] for 2, 1, 0.5 mm steps: heading 5.691, 5.715,
+    5.727; tip position 11.843, 11.856, 11.864."""
+    finals = unsteered_finals(rule)
     ratio = (finals[0] - finals[1]) / (finals[1] - finals[2])
     assert ratio == pytest.approx(expected, abs=0.05)
-    assert 1.6 < ratio < 2.4
     extrapolated = 2 * finals[2] - finals[1]  # Richardson, first order
     assert abs(extrapolated - finals[2]) < 0.01 * abs(finals[2])
 
 
-def test_prototype_figures_of_the_heading_rule():
-    """Figures of an earlier, separate prototype of the heading rule (template: K = 16.24 kPa,
-    F_t = 0.29 N, c = 36, c2 = 27, bevel 3.5 mm; base-clamped: L = 190 mm, K = 60 kPa,
-    F_t = 0.365 N), 1 mm steps."""
-    depth = np.arange(1.0, 140.5, 1.0)
-    tip = fe_insertion(depth * 1e-3, 0.0, FT, **TEMPLATE, bevel_length_m=3.5e-3) * 1e3
-    assert tip[[19, 59, 99, 139]] == pytest.approx([0.725, 1.79, 3.424, 5.726], abs=2e-3)
-    depth = np.arange(1.0, 120.5, 1.0)
-    tip = fe_insertion(depth * 1e-3, 0.0, 0.365, kind="base_clamped", EI_Nm2=EI, layers=[(0.0, 60e3)],
-                       free_length_m=0.19, bevel_length_m=3.5e-3) * 1e3
-    assert tip[[59, 119]] == pytest.approx([1.379, 3.858], abs=2e-3)
+def test_the_heading_rule_is_second_order_without_load_jumps():
+    """With the bevel force built up over 3.5 mm the trapezoidal cut path leaves no first-order
+    term: 2, 1, 0.5, 0.25 mm steps give 5.6458, 5.6482, 5.6498, 5.6498 mm (a backward-Euler path
+    moves by ~0.03 mm per halving)."""
+    finals = unsteered_finals("tip_heading", 3.5e-3, (2.0, 1.0, 0.5, 0.25))
+    assert np.max(np.abs(np.diff(finals))) < 0.004
+    assert abs(finals[-1] - finals[-2]) < 0.001
 
 
 @pytest.mark.parametrize("rule, factor", [("tip_heading", 0.5), ("tip_position", 1.0)])
@@ -121,7 +120,7 @@ def test_heading_rule_cuts_along_the_tip_heading_and_retraction_cuts_nothing():
     beam.step(10e-3, 0.0, FT)
     depths, cut = beam.path
     assert depths.tolist() == [0.0, 5e-3, 10e-3]
-    assert cut[-1] == pytest.approx(5e-3 * beam.tip_slope, rel=1e-12)
+    assert cut[-1] == pytest.approx(5e-3 * (0.0 + beam.tip_slope) / 2, rel=1e-12)  # trapezoidal, straight start
     tip = beam.step(8e-3, 0.0, FT)  # shallower: nothing is cut, the springs hold on the old path
     assert len(beam.path[0]) == 3 and math.isfinite(tip)
     position = FEBeam(**TEMPLATE, path_rule="tip_position")

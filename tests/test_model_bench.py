@@ -30,8 +30,8 @@ def test_insertion_is_the_energy_model_fed_the_applied_guide_force():
     bench.set_depth_command(60.0)
     reference = energy_model(scenario, bench=True)
     reference.reset(scenario.insertion.pre_insertion_mm)
-    step = scenario.insertion.step_mm
-    per_solve = int(round(step / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    assert bench.solve_interval_mm == min(scenario.insertion.step_mm, scenario.model.max_step_mm)
+    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
     while bench.depth_mm < 60.0 - 1e-9:
         bench.step(per_solve)
         applied = bench.sensors["guide_force_N"][1]
@@ -57,7 +57,7 @@ def test_samples_between_solutions_interpolate_in_time():
     seen = []
     bench.on_step = lambda b: seen.append((b.time_s, b.tip_mm))
     before = bench.tip_mm
-    per_solve = int(round(scenario.insertion.step_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
     bench.step(per_solve)
     after = bench.tip_mm
     times, tips = np.array(seen).T

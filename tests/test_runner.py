@@ -30,6 +30,29 @@ def test_every_runnable_scenario_gives_a_complete_result(name):
     assert result.comparison, "each bundled scenario lists published numbers"
 
 
+MODEL_ENGINE_BENCHES = ("ch6/scenario1", "ch6/scenario2", "ch6/scenario3", "ch6/scenario5",
+                        "ch3/sec322-tissue1-20mm_s")
+"""Every bench kind (template without and with guide force, with a rotation, with two layers;
+base-clamped), as in the sim engine's gate (tests/test_testbed_physics.py)."""
+
+
+@pytest.mark.parametrize("name", MODEL_ENGINE_BENCHES)
+def test_the_model_engine_converges_in_its_step(name):
+    """Half of ``model.max_step_mm`` moves the tip at the thesis depths by at most 0.05 mm on the
+    template benches and 1 % on the base-clamped bench (the ground-truth issue's targets;
+    measured 0.026 mm at most, scenario 3; the README's convergence tables)."""
+    scenario = load_scenario(name)
+    depths = [d for d in (30.0, 60.0, 90.0, 120.0, 140.0) if d <= scenario.insertion.depth_mm]
+
+    def tips(max_step_mm):
+        result = needlesim.run(load_scenario(name, {"model.max_step_mm": max_step_mm}), engine="model")
+        return np.interp(depths, result.series["depth_mm"], result.series["tip_mm"])
+
+    default, refined = tips(scenario.model.max_step_mm), tips(scenario.model.max_step_mm / 2)
+    limit = 0.05 if scenario.setup.kind == "template" else 0.01 * np.abs(default)
+    assert np.all(np.abs(refined - default) <= limit)
+
+
 def test_result_directory_holds_json_and_figure(tmp_path):
     scenario = load_scenario("ch6/scenario3")
     result = needlesim.run(scenario)

@@ -95,11 +95,13 @@ def away_from_switches(depth: np.ndarray, scenario) -> np.ndarray:
     return keep
 
 
-SMALL_DEFLECTION_MM = 10.0
+SMALL_DEFLECTION_MM = 9.0
 """The linear FE beam is a reference while the tip deflection stays below this; beyond it the
 testbed's geometrically exact rod and the linear beam differ by more than 0.1 mm on their own
 (Table 6.1 scenario 5 on the tip_position rule: 1.0 % at 13.8 mm, 0.01 % with a tenth of the loads,
-see test_large_deflection_difference_is_geometric)."""
+see test_large_deflection_difference_is_geometric; on the tip_heading rule, relative to the FE
+tip: 0.7 % at 6.8 mm, 0.96 % at 9.2 mm, 1.1 % at 10.5 mm, and -0.1 % at every depth with a tenth
+of the bevel force: the part that grows with the deflection is geometric)."""
 
 
 def gate_error_mm(record: dict) -> float:

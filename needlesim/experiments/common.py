@@ -17,23 +17,27 @@ def layers_of(scenario: Scenario) -> list[tuple[float, float]]:
     return [(layer.start_mm, layer.stiffness_kPa) for layer in scenario.tissue.layers]
 
 
-def scenario_physics(scenario: Scenario) -> dict:
-    """The scenario's tissue physics (conventions, "Tissue physics") as energy-model keyword
-    arguments, ``{"path_rule": tissue.path_rule, "bevel_length_mm": needle.bevel_length_mm}``: what
-    the model engine simulates where it stands in for the bench."""
-    return {"path_rule": scenario.tissue.path_rule, "bevel_length_mm": scenario.needle.bevel_length_mm}
+def model_engine_options(scenario: Scenario) -> dict:
+    """The energy-model keyword arguments of the model engine where it stands in for the bench: the
+    scenario's tissue physics (conventions, "Tissue physics": ``path_rule`` from
+    ``tissue.path_rule``, ``bevel_length_mm`` from ``needle.bevel_length_mm``) and its resolution
+    (``max_step_mm`` from ``model.max_step_mm``: every experiment's insertion steps are solved in
+    sub-steps of at most that, so the physics converges whatever ``insertion.step_mm`` the
+    experiment samples at)."""
+    return {"path_rule": scenario.tissue.path_rule, "bevel_length_mm": scenario.needle.bevel_length_mm,
+            "max_step_mm": scenario.model.max_step_mm}
 
 
 def energy_model(scenario: Scenario, stiffness_scale: float = 1.0, *, bench: bool = False) -> InsertionModel:
     """The Chapter 6 model of the scenario's template bench (optionally with scaled stiffness).
 
     ``bench=True``: the model engine's bench, with the scenario's tissue physics
-    (:func:`scenario_physics`). Otherwise the thesis's model as controllers, estimators and the
+    (:func:`model_engine_options`). Otherwise the thesis's model as controllers, estimators and the
     lockstep models use it: ``tip_position`` and the full bevel force from entry (conventions).
     """
     layers = [(start, k * stiffness_scale) for start, k in layers_of(scenario)]
     return InsertionModel(scenario.setup.template_to_tissue_mm, scenario.setup.guide_mm, layers,
-                          EI_Nm2=scenario.needle.EI_Nm2, **(scenario_physics(scenario) if bench else {}))
+                          EI_Nm2=scenario.needle.EI_Nm2, **(model_engine_options(scenario) if bench else {}))
 
 
 def step_depths(scenario: Scenario) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlesim.experiments.common import layers_of, scenario_physics, values_at
+from needlesim.experiments.common import layers_of, model_engine_options, values_at
 from needlesim.models.control import simulate_control
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario
@@ -24,7 +24,7 @@ def run_control(scenario: Scenario) -> RunResult:
         pre_insertion_mm=ins.pre_insertion_mm, rotation_ramp_s=scenario.steering.rotation_ramp_mm / ins.speed_mm_s,
         use_rotation=options.use_rotation, use_lateral=options.use_lateral, threshold_mm=options.threshold_mm,
         kp_N_per_mm=options.kp_N_per_mm, ki_N_per_mm_s=options.ki_N_per_mm_s, saturation_N=options.saturation_N,
-        EI_Nm2=scenario.needle.EI_Nm2, **scenario_physics(scenario),
+        EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario),
     )
     metrics = shape_metrics(result.shape_z_mm, result.shape_u_mm, entry_mm=setup.template_to_tissue_mm)
     metrics.update({

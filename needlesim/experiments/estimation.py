@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlesim.experiments.common import layers_of, scenario_physics, step_depths, steering_inputs, values_at
+from needlesim.experiments.common import layers_of, model_engine_options, step_depths, steering_inputs, values_at
 from needlesim.models.energy import InsertionModel
 from needlesim.models.quasistatic import clamp_moment, estimate_tip
 from needlesim.results import RunResult, shape_metrics
@@ -26,7 +26,7 @@ def base_clamped_insertion(scenario: Scenario, depth_mm: np.ndarray, bevel: np.n
     if scenario.steering.lateral:
         raise ScenarioError("steering.lateral must be empty on the base-clamped bench (it has no guide)")
     model = InsertionModel.base_clamped(scenario.setup.free_length_mm, layers_of(scenario),
-                                        EI_Nm2=scenario.needle.EI_Nm2, **scenario_physics(scenario))
+                                        EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
     model.reset(scenario.insertion.pre_insertion_mm)
     offset_m = scenario.setup.sensor_offset_mm * 1e-3
     tips, force, sensor_moment = [], [], []

@@ -8,7 +8,7 @@ final-shape metrics of Table 5.2 and the tip at the depths of Tables 6.2/8.2.
 
 from __future__ import annotations
 
-from needlesim.experiments.common import layers_of, scenario_physics, step_depths, steering_inputs, values_at
+from needlesim.experiments.common import layers_of, model_engine_options, step_depths, steering_inputs, values_at
 from needlesim.models.energy import simulate_insertion
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario
@@ -20,7 +20,7 @@ def run_insertion(scenario: Scenario) -> RunResult:
     insertion = simulate_insertion(
         depth, force, sign * scenario.tissue.tip_force_N, tissue_mm=scenario.setup.template_to_tissue_mm,
         guide_mm=scenario.setup.guide_mm, layers=layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
-        pre_insertion_mm=scenario.insertion.pre_insertion_mm, **scenario_physics(scenario),
+        pre_insertion_mm=scenario.insertion.pre_insertion_mm, **model_engine_options(scenario),
     )
     z, u = insertion.shape_z_mm, insertion.shape_u_mm
     metrics = shape_metrics(z, u, entry_mm=scenario.setup.template_to_tissue_mm)

@@ -156,11 +156,11 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
                      ki_N_per_mm_s: float = DEFAULT_KI_N_PER_MM_S,
                      saturation_N: float = SATURATION_N, EI_Nm2: float = EI_18G_NM2,
                      n_modes: int | None = None, path_rule: str = "tip_position",
-                     bevel_length_mm: float = 0.0) -> ControlResult:
+                     bevel_length_mm: float = 0.0, max_step_mm: float | None = None) -> ControlResult:
     """Simulate the Section 6.4 closed-loop insertion (loop described in the module docstring).
 
     ``tissue_mm``, ``guide_mm``, ``layers``, ``EI_Nm2``, ``n_modes``, ``path_rule``,
-    ``bevel_length_mm``: the plant, as :class:`~needlesim.models.energy.InsertionModel`. ``tip_force_N``: the tip force magnitude
+    ``bevel_length_mm``, ``max_step_mm``: the plant, as :class:`~needlesim.models.energy.InsertionModel`. ``tip_force_N``: the tip force magnitude
     ``F_t >= 0`` [N] (signed by the bevel). ``depth_mm``: final depth [mm]; ``step_mm``: depth step
     [mm]; ``speed_mm_s``: insertion speed [mm/s]; ``pre_insertion_mm``: straight pre-insertion [mm];
     ``rotation_ramp_s``: duration [s] of the gradual bevel sign change after a rotation.
@@ -177,7 +177,7 @@ def simulate_control(tissue_mm: float, guide_mm: float, layers, tip_force_N: flo
     rotation = BangBangRotation(threshold_mm)
     lateral = PILateralForce(kp_N_per_mm, ki_N_per_mm_s, saturation_N)
     model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
-                           bevel_length_mm=bevel_length_mm)
+                           bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm)
     model.reset(pre_insertion_mm)
 
     tips = np.empty_like(depths)

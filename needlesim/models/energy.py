@@ -15,9 +15,12 @@ both cut-path rules included, is that of :mod:`needlesim.conventions` ("Tissue p
 * ``path_rule="tip_position"`` (this module's default, thesis Chapter 6, eq. 6.3): ``u_t`` is the
   tip's path, the newest springs are tied to the line from the previous tip to the new tip;
 * ``path_rule="tip_heading"`` (the scenarios' default): the tissue is cut along the tip's heading,
-  the newest springs are tied to ``u_t(s_prev) + (s - s_prev) theta``, ``theta = u'(l)`` the tip
-  slope of the configuration being solved, and the new path point is
-  ``u_t(d) = u_t(s_prev) + (d - s_prev) theta``; the tip may sit off the path.
+  ``du_t/ds = theta``; over a step from ``s_prev`` to ``d`` the heading turns from ``theta_prev``
+  (the tip slope of the last configuration) to ``theta = u'(l)`` (the tip slope of the
+  configuration being solved), and the path is integrated by the trapezoidal rule: the newest
+  springs are tied to the chord ``u_t(s_prev) + (s - s_prev) (theta_prev + theta) / 2`` and the new
+  path point is ``u_t(d) = u_t(s_prev) + (d - s_prev) (theta_prev + theta) / 2``; the tip may sit
+  off the path.
 
 The engines pass the scenario's ``tissue.path_rule`` and ``needle.bevel_length_mm`` where the
 model stands in for the bench; controllers, estimators and the lockstep models keep the thesis's
@@ -64,21 +67,34 @@ Implementation notes and deviations from the printed thesis:
   over the first ``b`` of the run, ``F_t min(1, (d - d_pre) / b)``.
 * Newest segment: the springs between the previous path point ``u_prev`` (at ``s_prev``) and the
   new depth are tied to ``(1 - t) u_prev + t u_new`` (``t`` the linear ramp from 0 to 1 along the
-  segment), where the new point is linear in the mode weights, ``u_new = alpha u_prev + e^T g``:
-  ``tip_position``: ``alpha = 0``, ``e = 1`` (the tip, ``u(l) = 1^T g``); ``tip_heading``:
-  ``alpha = 1``, ``e = (d - s_prev) q'(1) / l`` (``u'(l) = sum g_i q_i'(1) / l``). The system
-  stays linear and implicit: the unknown part of ``Omega`` moves to the left,
-  ``(Phi - w e^T) g = F_l q(c2) + F_t(d) 1 + Omega_known + alpha u_prev w`` with
+  segment), where the new point is affine in the mode weights,
+  ``u_new = alpha u_prev + o + e^T g``: ``tip_position``: ``alpha = 0``, ``o = 0``, ``e = 1`` (the
+  tip, ``u(l) = 1^T g``); ``tip_heading``: ``alpha = 1``, ``o = (d - s_prev) theta_prev / 2``,
+  ``e = (d - s_prev) q'(1) / (2 l)`` (``u'(l) = sum g_i q_i'(1) / l``; the trapezoidal rule above,
+  ``theta_prev = 0`` after a straight pre-insertion). The system stays linear and implicit: the
+  unknown part of ``Omega`` moves to the left,
+  ``(Phi - w e^T) g = F_l q(c2) + F_t(d) 1 + Omega_known + (alpha u_prev + o) w`` with
   ``w_j = int K t q_j`` over the segment. The spring force acts on the needle only (the path is
   the tissue's anchor, it is not varied with ``g``), so the matrix is not symmetric. Under
   ``tip_position`` the springs at the tip are unstretched; under ``tip_heading`` they hold the tip
-  where it leaves the line of its heading. The stepping is first order in the step: halving 1 mm
-  steps moves the final tip of an unsteered 140 mm insertion by 0.007 mm (``tip_position``) or
-  0.03 mm (``tip_heading``); each jump of a load (guide force switched on or off, an instant
+  where it leaves the chord of its heading. Under ``tip_position`` the stepping is first order in
+  the step (halving 1 mm steps moves the final tip of an unsteered 140 mm insertion by 0.007 mm);
+  under ``tip_heading`` the trapezoidal path makes it second order without loads that jump (the
+  Table 6.1 scenario 1 tip at 140 mm moves by 3e-4 mm from 1 to 0.5 mm steps; the backward-Euler
+  path ``u_t(d) = u_t(s_prev) + (d - s_prev) theta``, used before, moved it by 0.07 mm and was
+  0.15 mm from its converged value at 1 mm). Each jump of a load (guide force switched on or off, an instant
   rotation) adds an O(step) error because the path ramps over the step in which the tip jumps
   (Table 6.1 scenario 3: 0.1 mm, halving with the step; tests/test_energy.py). On the
   base-clamped bench ``tip_position`` does not converge in the step (conventions; 1 -> 0.5 mm
   steps change a 120 mm insertion from the surface by 50 %), ``tip_heading`` does (0.6 %).
+* Sub-steps (``max_step_mm``): the step is a discretisation of the cut, not of the loads, so a
+  model may cap it: a step longer than ``max_step_mm`` is taken as equal sub-steps of at most that
+  length with the step's loads held (a path point per sub-step; the bevel ramp evaluated at each
+  sub-step's depth). The model engine's bench sets it (``model.max_step_mm`` of the scenario) so
+  that its physics converges whatever step an experiment samples at; the thesis's models keep one
+  step per call (None). The responses that do not commit (:meth:`InsertionModel.predict`,
+  :meth:`~InsertionModel.guide_response`, the inverse model) stay exact over sub-steps because the
+  state after them is affine in the held loads: they superpose three sub-stepped copies.
 * Integrals: Gauss-Legendre (2 points, exact for cubics) on every piece of the path cut by the
   layer boundaries, where the integrand is smooth; a piece is further split so that none is longer
   than ``l / b_n`` at the depth where it enters the model (1 mm steps in the thesis geometries,
@@ -94,8 +110,10 @@ Implementation notes and deviations from the printed thesis:
 * Speed: a whole insertion's systems are assembled in one vectorised pass
   (:class:`InsertionResponse`). The new path point is affine in the loads and in the earlier
   path, so with ``p_k = Phi_k^{-T} e_k`` the path point at step ``k`` is
-  ``u_k = (p_k . q(c2) F_l + p_k . 1 f_k F_t + alpha u_{k-1} + sum_{m<k} h_km u_m) / (1 - h_kk)``
-  with ``h_km = p_k^T W_k[:, m]`` (``W_k`` the path-to-Omega map, ``f_k`` the bevel ramp): the
+  ``u_k = (p_k . q(c2) F_l + p_k . 1 f_k F_t + alpha u_{k-1} + o_k + sum_{m<k} h_km u_m) / (1 - h_kk)``
+  with ``h_km = p_k^T W_k[:, m]`` (``W_k`` the path-to-Omega map, ``f_k`` the bevel ramp, ``o_k``
+  the trapezoidal offset ``(s_k - s_{k-1}) theta_{k-1} / 2`` under ``tip_heading``, whose heading
+  follows from the path, ``theta_k = 2 (u_k - u_{k-1}) / (s_k - s_{k-1}) - theta_{k-1}``): the
   coefficients do not depend on the loads, and replaying an insertion with new loads is a scalar
   recurrence. Under ``tip_position`` the tip is ``u_k``; under ``tip_heading`` it is a second
   affine function of the loads and the path up to ``u_k``, with ``r_k = Phi_k^{-T} 1`` in place of
@@ -319,14 +337,15 @@ class _Setup:
         return np.minimum(1.0, np.maximum(0.0, depth - pre_insertion) / self.bevel)
 
     def anchor(self, length, advance):
-        """``(alpha, e)`` of the newest path point ``u_new = alpha u_prev + e^T g`` for steps to
+        """``(alpha, e)`` of the newest path point ``u_new = alpha u_prev + o + e^T g`` for steps to
         beam lengths ``length`` [m] that advance the depth by ``advance`` [m] (arrays ``(S,)``;
-        ``e`` is ``(S, n)``): ``(0, 1)`` for the tip position, ``(1, advance q'(1) / l)`` for the
-        tip heading (module notes)."""
+        ``e`` is ``(S, n)``): ``(0, 1)`` for the tip position, ``(1, advance q'(1) / (2 l))`` for
+        the tip heading (module notes; the offset ``o = advance theta_prev / 2`` depends on the
+        previous configuration and is added by the caller)."""
         length = np.asarray(length, dtype=float)
         if not self.heading:
             return 0.0, np.ones(length.shape + self.modes.beta.shape)
-        return 1.0, (np.asarray(advance, dtype=float) / length)[..., None] * self.modes.slope
+        return 1.0, (0.5 * np.asarray(advance, dtype=float) / length)[..., None] * self.modes.slope
 
     def entry(self, depth):
         """Clamp-to-tissue-surface distance [m] at insertion depth ``depth`` [m]: ``c`` for the
@@ -465,16 +484,18 @@ class _Step(NamedTuple):
     guide: np.ndarray     # q(c2)
     omega: np.ndarray     # Omega from the known path (newest segment at (1 - t) u_prev)
     newest: np.ndarray    # w: the full Omega is omega + w * u_new
-    alpha: float          # u_new = alpha * u_prev + anchor @ g (the path rule, _Setup.anchor)
+    alpha: float          # u_new = alpha * u_prev + offset + anchor @ g (the path rule, _Setup.anchor)
+    offset: float         # tip_heading: (d - s_prev) theta_prev / 2 [m]; tip_position: 0
     anchor: np.ndarray
     u_prev: float         # the deepest path point before the step [m]
     bevel: float          # part of the tip force acting, min(1, max(0, d - d_pre) / b)
     points: _Points       # the newest segment's Gauss points
 
     def _system(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(Phi - w e^T, Omega_known + alpha u_prev w)``: (6.14) with the newest point eliminated."""
+        """``(Phi - w e^T, Omega_known + (alpha u_prev + o) w)``: (6.14) with the newest point
+        eliminated."""
         return (self.phi - np.outer(self.newest, self.anchor),
-                self.omega + (self.alpha * self.u_prev) * self.newest)
+                self.omega + (self.alpha * self.u_prev + self.offset) * self.newest)
 
     def forward(self) -> np.ndarray:
         """Mode weights per load, ``g = G @ [F_l, F_t, 1]``: columns for F_l, the full signed F_t
@@ -497,7 +518,7 @@ class _Step(NamedTuple):
 
     def path_point(self, g: np.ndarray) -> float:
         """The newest path point [m] for the mode weights ``g``."""
-        return float(self.alpha * self.u_prev + self.anchor @ g)
+        return float(self.alpha * self.u_prev + self.offset + self.anchor @ g)
 
 
 class InsertionModel:
@@ -513,6 +534,8 @@ class InsertionModel:
     from the surface or from the pre-insertion depth of :meth:`reset` (0: full from entry, the
     thesis's assumption). The engines pass the scenario's ``tissue.path_rule`` and
     ``needle.bevel_length_mm``; the controllers' internal models keep the thesis's defaults.
+    ``max_step_mm``: the longest depth advance solved as one step (module notes, "Sub-steps"; None:
+    one step per call).
 
     The state is the cut path (in fixed tissue coordinates), the tip's trajectory and the current
     shape. ``step`` commits a new depth; ``predict``, ``lateral_force_for_tip`` and
@@ -522,15 +545,17 @@ class InsertionModel:
 
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                  n_modes: int | None = None, *, free_length_mm: float | None = None,
-                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0):
+                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0,
+                 max_step_mm: float | None = None):
         self._setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm,
                              path_rule, bevel_length_mm)
+        self._max_step_mm = _validated_max_step(max_step_mm)
         self.reset()
 
     @classmethod
     def base_clamped(cls, free_length_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                      n_modes: int | None = None, *, path_rule: str = "tip_position",
-                     bevel_length_mm: float = 0.0) -> InsertionModel:
+                     bevel_length_mm: float = 0.0, max_step_mm: float | None = None) -> InsertionModel:
         """The base-clamped bench (thesis Section 2.1, Chapters 3 and 4; see conventions).
 
         The clamp at the needle base moves with the insertion stage: the beam keeps the free length
@@ -541,7 +566,7 @@ class InsertionModel:
         converge as it shrinks; ``"tip_heading"`` converges (tests/test_energy.py).
         """
         return cls(0.0, 0.0, layers, EI_Nm2, n_modes, free_length_mm=free_length_mm,
-                   path_rule=path_rule, bevel_length_mm=bevel_length_mm)
+                   path_rule=path_rule, bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm)
 
     # state ---------------------------------------------------------------------------------
     def reset(self, pre_insertion_mm: float = 0.0, *, path_depth_mm=None, path_tip_mm=None) -> None:
@@ -660,10 +685,21 @@ class InsertionModel:
         u_prev = float(self._node_u[-1])
         path = np.concatenate((self._path, (1.0 - new.t) * u_prev))
         qw = systems.qw
-        alpha, anchor = setup.anchor(systems.length[0], s_new - node_s[-2])
+        advance = s_new - node_s[-2]
+        alpha, anchor = setup.anchor(systems.length[0], advance)
+        offset = 0.5 * advance * self._heading() if setup.heading else 0.0
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
-                     qw[self._path.size:].T @ new.t, alpha, anchor, u_prev,
+                     qw[self._path.size:].T @ new.t, alpha, offset, anchor, u_prev,
                      float(setup.bevel_factor(s_new, self._pre)), new)
+
+    def _heading(self) -> float:
+        """The tip slope ``theta_prev`` of the last configuration (module notes): from its mode
+        weights, or, after a reset from a recorded path, the slope of the path's last segment."""
+        if self._g is not None:
+            return float(self._setup.modes.slope @ self._g) / float(self._setup.length(self._node_s[-1]))
+        if self._node_s.size < 2:
+            return 0.0
+        return float((self._node_u[-1] - self._node_u[-2]) / (self._node_s[-1] - self._node_s[-2]))
 
     def _commit(self, step: _Step, g: np.ndarray) -> float:
         self._pending = None
@@ -680,13 +716,37 @@ class InsertionModel:
     def step(self, depth_mm: float, lateral_force_N: float, tip_force_N: float) -> float:
         """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l`` and the signed full
         tip force ``F_t`` [N] (see conventions; the bevel ramp is applied here), append the new path
-        point of the rule in use; return the tip [mm]."""
+        point of the rule in use (one per sub-step, module notes); return the tip [mm]."""
         lateral = float(validation.finite("lateral_force_N", lateral_force_N))
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
-        step, weights = self._forward(depth_mm)
-        tip = self._commit(step, weights @ np.array([lateral, tip_force, 1.0]))
+        loads = np.array([lateral, tip_force, 1.0])
+        for depth in self._sub_depths(depth_mm):
+            step, weights = self._forward(depth)
+            tip = self._commit(step, weights @ loads)
         self._loads = (lateral, tip_force * step.bevel)
         return tip
+
+    def _sub_depths(self, depth_mm) -> np.ndarray:
+        """The depths [mm] of the sub-steps from the current depth to ``depth_mm`` (its own depth
+        only, when the advance is at most ``max_step_mm`` or there is no cap)."""
+        depth = float(validation.finite("depth_mm", depth_mm))
+        if self._max_step_mm is None or not depth > self.depth_mm:  # _next names a bad depth
+            return np.array([depth])
+        return _sub_step_depths(np.array([depth]), self.depth_mm, self._max_step_mm)[0]
+
+    def _superposed(self, depth_mm: float, z_mm: float) -> np.ndarray:
+        """``[[tip, u(z)] per unit F_l, per unit signed full F_t, unloaded]`` [mm] after the
+        sub-stepped advance to ``depth_mm`` (the state is affine in the held loads)."""
+        responses = []
+        for loads in ((1.0, 0.0), (0.0, 1.0), (0.0, 0.0)):
+            model = self.copy()
+            tip = model.step(depth_mm, *loads)
+            responses.append((tip, model.deflection_mm(z_mm)))
+        unit_lateral, unit_tip, unloaded = np.array(responses)
+        return np.array([unit_lateral - unloaded, unit_tip - unloaded, unloaded])
+
+    def _is_sub_stepped(self, depth_mm) -> bool:
+        return self._sub_depths(depth_mm).size > 1
 
     def base_resultants(self) -> tuple[float, float]:
         """``(F_b [N], M_b [N m])``: resultant force and moment about the clamp of every load on the
@@ -711,6 +771,9 @@ class InsertionModel:
         committed). What a guide stage pressing on the needle through a contact spring works
         against (:mod:`needlesim.model_bench`)."""
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
+        if self._is_sub_stepped(depth_mm):
+            per_load = self._superposed(depth_mm, self._setup.guide / MM)[:, 1]
+            return float(per_load[1] * tip_force + per_load[2]), float(per_load[0])
         step, weights = self._forward(depth_mm)
         per_load = step.guide @ weights
         return float(per_load[1] * tip_force + per_load[2]) / MM, float(per_load[0]) / MM
@@ -724,6 +787,9 @@ class InsertionModel:
         lateral = validation.finite("lateral_force_N", lateral_force_N)
         tip_force = validation.finite("tip_force_N", tip_force_N)
         validation.same_shape(lateral_force_N=lateral, tip_force_N=tip_force)
+        if self._is_sub_stepped(depth_mm):
+            per_load = self._superposed(depth_mm, 0.0)[:, 0]
+            return per_load[0] * lateral + per_load[1] * tip_force + per_load[2]
         per_load = self._forward(depth_mm)[1].sum(axis=0)
         return (per_load[0] * lateral + per_load[1] * tip_force + per_load[2]) / MM
 
@@ -750,6 +816,11 @@ class InsertionModel:
         tip = validation.finite(tip_name, tip_mm)
         known = validation.finite(known_name, known_force_N)
         validation.same_shape(**{tip_name: tip, known_name: known})
+        if self._is_sub_stepped(depth_mm):
+            unit_lateral, unit_tip, unloaded = self._superposed(depth_mm, 0.0)[:, 0]
+            if unknown == "lateral":
+                return (tip - unloaded - unit_tip * known) / unit_lateral
+            return (tip - unloaded - unit_lateral * known) / unit_tip
         _, load = self._next(depth_mm).bordered(unknown, known, tip * MM)
         return load
 
@@ -822,6 +893,23 @@ def _load(name: str, load, depth: np.ndarray, batch: bool = False) -> np.ndarray
     return np.array(np.broadcast_to(values, shape), dtype=float)
 
 
+def _validated_max_step(max_step_mm) -> float | None:
+    return None if max_step_mm is None else float(validation.positive("max_step_mm", max_step_mm))
+
+
+def _sub_step_depths(depth_mm: np.ndarray, start_mm: float, max_step_mm: float | None) -> list[np.ndarray]:
+    """Per step depth, the depths [mm] of its equal sub-steps of at most ``max_step_mm`` from the
+    previous depth (``start_mm`` before the first), ending exactly at the step depth."""
+    edges = np.concatenate(([start_mm], depth_mm))
+    out = []
+    for begin, end in zip(edges[:-1], edges[1:]):
+        count = 1 if max_step_mm is None else max(1, math.ceil((end - begin) / max_step_mm - 1e-9))
+        sub = begin + (end - begin) * np.arange(1, count + 1) / count
+        sub[-1] = end
+        out.append(sub)
+    return out
+
+
 def _step_depths(depth_mm) -> np.ndarray:
     depth = np.array(validation.strictly_increasing("depth_mm", np.atleast_1d(depth_mm), min_samples=1), dtype=float)
     depth.setflags(write=False)
@@ -839,7 +927,7 @@ class InsertionResponse:
     def __init__(self, depth_mm, *, tissue_mm: float, guide_mm: float, layers,
                  EI_Nm2: float = EI_18G_NM2, n_modes: int | None = None,
                  pre_insertion_mm: float = 0.0, path_rule: str = "tip_position",
-                 bevel_length_mm: float = 0.0):
+                 bevel_length_mm: float = 0.0, max_step_mm: float | None = None):
         depth = _step_depths(depth_mm)
         pre = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
         if not depth[0] > pre:
@@ -848,12 +936,17 @@ class InsertionResponse:
                                      path_rule=path_rule, bevel_length_mm=bevel_length_mm)
         self.depth_mm = depth
         self.pre_insertion_mm = pre
+        # the solved depths: the step depths, each divided into its sub-steps (module notes)
+        sub_steps = _sub_step_depths(depth, pre, _validated_max_step(max_step_mm))
+        self._sub_step_counts = np.array([sub.size for sub in sub_steps])
+        self._step_ends = np.cumsum(self._sub_step_counts) - 1
+        solved = np.concatenate(sub_steps)
         start = [0.0, pre] if pre > 0 else [0.0]
-        node_s = np.concatenate((start, depth)) * MM
+        node_s = np.concatenate((start, solved)) * MM
         node = np.arange(len(start), node_s.size)
         points = setup.points(node_s)
         self._node_s, self._node, self._points = node_s, node, points
-        self._bevel = setup.bevel_factor(depth * MM, pre * MM)
+        self._bevel = setup.bevel_factor(solved * MM, pre * MM)
         # per functional (the newest path point; under tip_heading also the tip): coefficients of
         # F_l and F_t, and per step h_k over the path nodes 0..node[k] (module notes)
         functionals = 2 if setup.heading else 1
@@ -890,15 +983,24 @@ class InsertionResponse:
         spacing = float(validation.positive("shape_spacing_mm", shape_spacing_mm))
         node_u = np.zeros(lateral.shape[:-1] + self._node_s.shape)
         first = int(self._node[0])
-        drive = [c[0] * lateral + c[1] * tip_force for c in self._drive]
+        held = [np.repeat(load, self._sub_step_counts, axis=-1) for load in (lateral, tip_force)]
+        drive = [c[0] * held[0] + c[1] * held[1] for c in self._drive]
+        heading = np.zeros(lateral.shape[:-1])  # theta_prev; its recurrence is the trapezoidal rule
         for j, history in enumerate(self._history[0]):
             k = first + j
-            node_u[..., k] = (drive[0][..., j] + node_u[..., :k] @ history[:k]) / (1.0 - history[k])
+            known = drive[0][..., j] + node_u[..., :k] @ history[:k]
+            if self._setup.heading:
+                advance = self._node_s[k] - self._node_s[k - 1]
+                node_u[..., k] = (known + 0.5 * advance * heading) / (1.0 - history[k])
+                heading = 2.0 * (node_u[..., k] - node_u[..., k - 1]) / advance - heading
+            else:
+                node_u[..., k] = known / (1.0 - history[k])
         if len(self._history) == 1:
             tips = node_u[..., first:]
         else:  # tip_heading: the tip from the path up to and including its newest point
             tips = np.stack([drive[1][..., j] + node_u[..., :first + j + 1] @ history
                              for j, history in enumerate(self._history[1])], axis=-1)
+        tips = tips[..., self._step_ends]
         last = self._last
         omega = _path_at(self._points, node_u)[..., last.row] @ last.qw
         rhs = lateral[..., -1:] * last.guide[0] + tip_force[..., -1:] * self._bevel[-1] + omega
@@ -931,10 +1033,10 @@ def _last_step(systems: _Systems) -> _Systems:
 
 @functools.lru_cache(maxsize=16)
 def _cached_response(key) -> InsertionResponse:
-    depth, tissue, guide, layers, EI, n_modes, pre, rule, bevel = key
+    depth, tissue, guide, layers, EI, n_modes, pre, rule, bevel, max_step = key
     return InsertionResponse(np.frombuffer(depth), tissue_mm=tissue, guide_mm=guide, layers=layers,
                              EI_Nm2=EI, n_modes=n_modes, pre_insertion_mm=pre, path_rule=rule,
-                             bevel_length_mm=bevel)
+                             bevel_length_mm=bevel, max_step_mm=max_step)
 
 
 def _hashable_layers(layers):
@@ -946,7 +1048,8 @@ def _hashable_layers(layers):
 def simulate_insertion(depth_mm, lateral_force_N, tip_force_N, *, tissue_mm: float, guide_mm: float,
                        layers, EI_Nm2: float = EI_18G_NM2, n_modes: int | None = None,
                        pre_insertion_mm: float = 0.0, path_rule: str = "tip_position",
-                       bevel_length_mm: float = 0.0, shape_spacing_mm: float = 1.0) -> InsertionResult:
+                       bevel_length_mm: float = 0.0, max_step_mm: float | None = None,
+                       shape_spacing_mm: float = 1.0) -> InsertionResult:
     """Simulate a whole insertion (same model and result as stepping :class:`InsertionModel`).
 
     ``depth_mm``: the step depths (strictly increasing, all > ``pre_insertion_mm``; see
@@ -963,13 +1066,15 @@ def simulate_insertion(depth_mm, lateral_force_N, tip_force_N, *, tissue_mm: flo
         key = (depth.tobytes(), float(tissue_mm), float(guide_mm), _hashable_layers(layers),
                float(EI_Nm2), None if n_modes is None else _validated_n_modes(n_modes),
                float(pre_insertion_mm),
-               validation.one_of("path_rule", path_rule, PATH_RULES), float(bevel_length_mm))
+               validation.one_of("path_rule", path_rule, PATH_RULES), float(bevel_length_mm),
+               _validated_max_step(max_step_mm))
     except (TypeError, ValueError):  # let the constructor name the bad argument
         key = None
     if key is None:
         response = InsertionResponse(depth, tissue_mm=tissue_mm, guide_mm=guide_mm, layers=layers,
                                      EI_Nm2=EI_Nm2, n_modes=n_modes, pre_insertion_mm=pre_insertion_mm,
-                                     path_rule=path_rule, bevel_length_mm=bevel_length_mm)
+                                     path_rule=path_rule, bevel_length_mm=bevel_length_mm,
+                                     max_step_mm=max_step_mm)
     else:
         response = _cached_response(key)
     return response.simulate(lateral_force_N, tip_force_N, shape_spacing_mm)
