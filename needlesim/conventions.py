@@ -24,7 +24,7 @@ Axes
 * ``y``: the lateral axis of the steering plane. Positive ``y`` is the side toward which the bevel
   pushes the tip before any rotation, so an unsteered needle deflects toward ``+y``.
 * ``x``: the second lateral axis (``x, y, z`` right-handed). The planar models ignore it; the
-  MuJoCo scene and the sensors report both lateral axes.
+  MuJoCo scene, the sensors and :mod:`needlesim.models.energy_3d` report both lateral axes.
 
 Depth
 -----
@@ -48,6 +48,14 @@ Signs of loads and deflections
   ``c = 52.75 mm``) measures ``M_R = M_b + F_b c``; the clamp moment is ``M_b = M_R - F_b c``.
 * The bevel sign is +1 while the tip force pushes toward ``+y`` and -1 after an odd number of
   180-degree rotations. The tip force is ``bevel_sign * F_t`` with ``F_t >= 0``.
+* Roll angle (both lateral axes): ``phi`` [deg] is the needle tip's rotation about the needle
+  axis since the start, right-handed about ``+z``; the testbed turns the base
+  (:meth:`~needlesim.testbed.Testbed.set_rotation_deg`) and the rod's torsion carries the angle to
+  the tip. The bevel pushes the tip along :func:`bevel_direction` ``(-sin phi, cos phi)`` in
+  ``(x, y)``: ``+y`` at 0, ``-x`` at 90, ``-y`` at 180 (the bevel sign -1), ``+x`` at 270; the tip
+  force is ``F_t (-sin phi, cos phi)`` and the bevel sign is its ``y`` part, ``cos phi``. The
+  MuJoCo testbed's bevel force follows the rod's material frame and agrees
+  (tests/test_energy_3d.py): a base rotation by 90 degrees turns it to ``-x``.
 * Lateral guide forces follow the load sign above: the thesis's ``F_l = -2.5 N`` pushes toward
   ``-y``, against the bevel-induced deflection.
 
@@ -95,6 +103,8 @@ the testbed's physics and the finite-element beams of the tests are a third impl
   errors against the testbed are model errors, as Table 6.2's are against the experiment.
 """
 
+import math
+
 MM = 1e-3
 """Metres per millimetre: ``length_m = length_mm * MM``."""
 
@@ -103,3 +113,17 @@ KPA = 1e3
 
 EI_18G_NM2 = 0.01572
 """Flexural rigidity of the 18G brachytherapy needle, E I = 200 GPa x 7.86e-14 m^4 (thesis 3.2.2)."""
+
+
+def bevel_direction(roll_deg: float) -> tuple[float, float]:
+    """The lateral unit vector ``(x, y)`` toward which the bevel pushes the tip at the roll angle
+    ``roll_deg`` (``phi``, right-handed about ``+z``; see "Signs" above): ``(-sin phi, cos phi)``.
+
+    Exact at multiples of 90 degrees, so that 0 and 180 give the planar bevel signs +1 and -1 with
+    ``x`` exactly 0.
+    """
+    quarter, rest = divmod(float(roll_deg), 90.0)
+    if rest == 0.0:
+        return ((0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (1.0, 0.0))[int(quarter) % 4]
+    phi = math.radians(roll_deg)
+    return -math.sin(phi), math.cos(phi)

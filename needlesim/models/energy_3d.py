@@ -1,0 +1,216 @@
+"""The energy model of :mod:`needlesim.models.energy` in both lateral axes (steering in 3D).
+
+Setup, tissue physics, path rules, bevel ramp and units are those of the planar model and of
+:mod:`needlesim.conventions`; what changes is that the loads and deflections are vectors in the
+lateral plane ``(x, y)``: the guide force ``F_l = (F_lx, F_ly)`` at ``z = c2``, the bevel force of
+magnitude ``F_t(d) = F_t min(1, max(0, d - d_pre) / b)`` along the bevel direction
+``n(phi) = (-sin phi, cos phi)`` of the roll angle ``phi`` (conventions, "Signs":
+:func:`~needlesim.conventions.bevel_direction`; ``phi`` is any angle, not a sign: 0 and 180
+degrees are the planar bevel signs +1 and -1), and the deflection ``u(z) = (u_x(z), u_y(z))``.
+
+Small-deflection decoupling. The potential (6.1)-(6.7) of the needle in both axes is::
+
+    Pi(u) = EI/2 int_0^l |u''|^2 dz + sum_layers K/2 int_layer |u - u_t|^2 dz
+            - F_l . u(c2) - F_t(d) n(phi) . u(l)
+
+* bending: the section is round, so the bending stiffness is the same ``EI`` about every lateral
+  axis, and to first order in the slope the curvature vector is ``u''``:
+  ``|u''|^2 = u_x''^2 + u_y''^2``;
+* tissue: the springs are isotropic (eq. 6.3 with one ``K`` per layer whatever the direction of
+  the needle's lateral displacement from the cut path ``u_t = (u_tx, u_ty)``), so
+  ``|u - u_t|^2 = (u_x - u_tx)^2 + (u_y - u_ty)^2``;
+* loads: linear in ``u``, a dot product, one term per axis.
+
+Hence ``Pi(u) = Pi_x(u_x) + Pi_y(u_y)``, each ``Pi_a`` the planar potential with the guide force
+``F_la`` and the signed tip force ``F_t n_a(phi)``; ``dPi/dg = 0`` splits into one system (6.14)
+per axis, with the same matrix ``Phi`` (it depends on the geometry and the tissue only). The cut path splits too,
+for the energy model's own definition of each rule (:mod:`needlesim.models.energy`, "Newest
+segment"): under ``tip_position`` a path point is the tip's position, per axis ``u_a(l)``; under
+``tip_heading`` the tissue is cut along the tip's heading, whose lateral slope with respect to the
+depth is ``(u_x'(l), u_y'(l))``, and each axis's new point is
+``u_ta(d) = u_ta(s_prev) + (d - s_prev) u_a'(l)``: exactly the planar rule on that axis (the
+MuJoCo testbed's heading is the same slope vector, ``(dx/dz, dy/dz)`` of the last edge). The model
+is therefore two planar models (:class:`~needlesim.models.energy.InsertionModel`), one per axis,
+stepped together with the components of the loads. Torsion does not enter ``Pi`` at this order (a straight
+round rod does not couple bending and twist), so the roll angle is an input: the tip's angle,
+which the needle's torsion carries from the base. On the testbed (tests/test_energy_3d.py) the
+tip follows the base within 0.04 degree while turning at 720 deg/s, and at rest its bevel is the
+base's carried along the needle without twist. Neglected, as in the planar model, are terms of
+second order in the slope: the difference between arc length and ``z``, the bevel force's axial
+part, and the geometric rotation of that twist-free frame along a needle bent in both axes (on
+the testbed 0.07 degree after a 90-degree roll at 40 mm and 40 mm more of insertion).
+
+Checks (tests/test_energy_3d.py), for a 90-degree roll mid-insertion and a 2.5 N guide force at
+45 degrees on the Table 6.1 scenario 1 bench, 80 mm deep, under both path rules: against the
+finite-element beam of tests/fe_beam.py run once per axis with the load components, within
+0.012 mm (1 mm steps, default modes); against the MuJoCo testbed (a geometrically exact rod in
+both axes) fed the loads it applied, within 0.047 mm.
+
+Cost: twice the planar model's (each axis assembles its own step; the systems are the same but
+the planar model keeps its step private).
+"""
+
+from __future__ import annotations
+
+import copy as _copy
+from typing import NamedTuple
+
+import numpy as np
+
+from needlesim import validation
+from needlesim.conventions import EI_18G_NM2, bevel_direction
+from needlesim.models.energy import InsertionModel
+
+
+class TipPath3D(NamedTuple):
+    """A path in fixed tissue coordinates: depths [mm] below the surface and the lateral positions
+    ``x_mm``, ``y_mm`` there (the cut path, or the tip's trajectory)."""
+
+    depth_mm: np.ndarray
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+
+
+def _pair(name: str, value) -> np.ndarray:
+    pair = validation.finite(name, value)
+    if pair.shape != (2,):
+        raise ValueError(f"{name} must be (x, y), got shape {pair.shape}")
+    return pair
+
+
+def _tip_force_components(tip_force_N: float, roll_deg: float) -> tuple[float, float]:
+    """The bevel force ``F_t n(phi)`` [N] as ``(x, y)`` signed tip forces of the two planar axes, for
+    the magnitude ``tip_force_N >= 0`` and the roll angle ``roll_deg`` (conventions)."""
+    magnitude = float(validation.nonnegative("tip_force_N", tip_force_N))
+    bx, by = bevel_direction(float(validation.finite("roll_deg", roll_deg)))
+    return magnitude * bx, magnitude * by
+
+
+class InsertionModel3D:
+    """Quasi-static insertion with the Chapter 6 model in both lateral axes (module docstring).
+
+    Arguments as for :class:`~needlesim.models.energy.InsertionModel` (``tissue_mm`` ``c``,
+    ``guide_mm`` ``c2``, ``layers``, ``EI_Nm2``, ``n_modes``, ``free_length_mm`` for the
+    base-clamped bench, ``path_rule``, ``bevel_length_mm``). The state is one planar model per
+    lateral axis, :attr:`x` and :attr:`y`, stepped together by :meth:`step`; ``copy`` is cheap.
+    """
+
+    def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
+                 n_modes: int | None = None, *, free_length_mm: float | None = None,
+                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0):
+        self._x = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes,
+                                 free_length_mm=free_length_mm, path_rule=path_rule,
+                                 bevel_length_mm=bevel_length_mm)
+        self._y = self._x.copy()
+
+    # state ---------------------------------------------------------------------------------
+    def reset(self, pre_insertion_mm: float = 0.0, *, path_depth_mm=None, path_xy_mm=None) -> None:
+        """Start a new insertion, as :meth:`InsertionModel.reset
+        <needlesim.models.energy.InsertionModel.reset>`: pre-inserted straight to
+        ``pre_insertion_mm``, or from a recorded cut path (``path_depth_mm`` from 0, the surface;
+        ``path_xy_mm`` its ``(x, y)`` [mm] there, shape ``(len(path_depth_mm), 2)``)."""
+        if path_xy_mm is None:
+            path_x = path_y = None
+        else:
+            path = validation.finite("path_xy_mm", path_xy_mm)
+            if path.ndim != 2 or path.shape[1] != 2:
+                raise ValueError(f"path_xy_mm must have shape (n, 2), got {path.shape}")
+            path_x, path_y = path[:, 0], path[:, 1]
+        self._x.reset(pre_insertion_mm, path_depth_mm=path_depth_mm, path_tip_mm=path_x)
+        self._y.reset(pre_insertion_mm, path_depth_mm=path_depth_mm, path_tip_mm=path_y)
+
+    def copy(self) -> InsertionModel3D:
+        """An independent copy of the model and its state (cheap, as the planar copies)."""
+        other = _copy.copy(self)
+        other._x, other._y = self._x.copy(), self._y.copy()
+        return other
+
+    @property
+    def x(self) -> InsertionModel:
+        """The planar model of the ``x`` axis (read it; step it only through :meth:`step`)."""
+        return self._x
+
+    @property
+    def y(self) -> InsertionModel:
+        """The planar model of the ``y`` axis, the steering plane (read it; step it only through
+        :meth:`step`)."""
+        return self._y
+
+    @property
+    def depth_mm(self) -> float:
+        """Current insertion depth [mm]."""
+        return self._y.depth_mm
+
+    @property
+    def length_mm(self) -> float:
+        """Current modelled beam length ``l = c + d`` [mm]."""
+        return self._y.length_mm
+
+    @property
+    def path_rule(self) -> str:
+        """The cut-path rule in use (:data:`~needlesim.models.energy.PATH_RULES`)."""
+        return self._y.path_rule
+
+    @property
+    def n_modes(self) -> int:
+        """Number of Rayleigh-Ritz modes per axis."""
+        return self._y.n_modes
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """Current tip deflection ``(x, y)`` [mm]."""
+        return np.array([self._x.tip_mm, self._y.tip_mm])
+
+    @property
+    def tip_path(self) -> TipPath3D:
+        """The cut path so far in both axes (:attr:`InsertionModel.tip_path
+        <needlesim.models.energy.InsertionModel.tip_path>`)."""
+        x, y = self._x.tip_path, self._y.tip_path
+        return TipPath3D(y.depth_mm, x.tip_mm, y.tip_mm)
+
+    @property
+    def tip_trajectory(self) -> TipPath3D:
+        """The tip ``(x, y)`` [mm] at every depth of :attr:`tip_path`."""
+        x, y = self._x.tip_trajectory, self._y.tip_trajectory
+        return TipPath3D(y.depth_mm, x.tip_mm, y.tip_mm)
+
+    # one step ------------------------------------------------------------------------------
+    def step(self, depth_mm: float, lateral_force_N, tip_force_N: float, roll_deg: float = 0.0) -> np.ndarray:
+        """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l = (F_lx, F_ly)`` [N],
+        the full bevel force magnitude ``F_t >= 0`` [N] (the bevel ramp is applied per axis) and the
+        roll angle ``phi = roll_deg`` [deg]: each axis steps its planar model with its component of
+        the guide force and of ``F_t n(phi)`` (module docstring). Returns the tip ``(x, y)`` [mm]."""
+        fx, fy = _pair("lateral_force_N", lateral_force_N)
+        tx, ty = _tip_force_components(tip_force_N, roll_deg)
+        # a bad depth stops the x step before it commits, so the axes never part
+        return np.array([self._x.step(depth_mm, fx, tx), self._y.step(depth_mm, fy, ty)])
+
+    def guide_response(self, depth_mm: float, tip_force_N: float,
+                       roll_deg: float = 0.0) -> tuple[np.ndarray, float]:
+        """The needle's deflection at the guide after the next step to ``depth_mm``, affine in the
+        guide force: ``(offset_mm, compliance_mm_per_N)`` with ``u(c2) = offset + compliance F_l``
+        (``offset`` an ``(x, y)`` array; one compliance, the axes' systems being the same), for the
+        bevel force ``tip_force_N`` at ``roll_deg``; nothing committed (as the planar
+        :meth:`~needlesim.models.energy.InsertionModel.guide_response`)."""
+        tx, ty = _tip_force_components(tip_force_N, roll_deg)
+        offset_x, _ = self._x.guide_response(depth_mm, tx)
+        offset_y, compliance = self._y.guide_response(depth_mm, ty)
+        return np.array([offset_x, offset_y]), compliance
+
+    def base_resultants(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(F_b, M_b)``: the ``(x, y)`` resultant force [N] and clamp moment ``M_b = sum P z``
+        [N m] per axis (conventions) of every load on the needle after the last :meth:`step`."""
+        (fx, mx), (fy, my) = self._x.base_resultants(), self._y.base_resultants()
+        return np.array([fx, fy]), np.array([mx, my])
+
+    # shape ---------------------------------------------------------------------------------
+    def shape(self, z_mm) -> np.ndarray:
+        """Needle deflection ``(u_x, u_y)`` [mm] at positions ``z_mm`` from the clamp, in
+        ``[0, l]``; shape ``np.shape(z_mm) + (2,)``."""
+        return np.stack((self._x.shape(z_mm), self._y.shape(z_mm)), axis=-1)
+
+    def sampled_shape(self, spacing_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """``(z_mm, u_mm)`` sampled from the clamp to the tip at most ``spacing_mm`` apart;
+        ``u_mm`` has shape ``(len(z_mm), 2)``."""
+        z, u_x = self._x.sampled_shape(spacing_mm)
+        return z, np.stack((u_x, self._y.shape(z)), axis=-1)
