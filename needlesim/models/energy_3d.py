@@ -27,8 +27,9 @@ per axis, with the same matrix ``Phi`` (it depends on the geometry and the tissu
 for the energy model's own definition of each rule (:mod:`needlesim.models.energy`, "Newest
 segment"): under ``tip_position`` a path point is the tip's position, per axis ``u_a(l)``; under
 ``tip_heading`` the tissue is cut along the tip's heading, whose lateral slope with respect to the
-depth is ``(u_x'(l), u_y'(l))``, and each axis's new point is
-``u_ta(d) = u_ta(s_prev) + (d - s_prev) u_a'(l)``: exactly the planar rule on that axis (the
+depth is ``(u_x'(l), u_y'(l))``, and each axis's new point is (trapezoidal rule)
+``u_ta(d) = u_ta(s_prev) + (d - s_prev) (u_a'(l)_prev + u_a'(l)) / 2``: exactly the planar rule on
+that axis (the
 MuJoCo testbed's heading is the same slope vector, ``(dx/dz, dy/dz)`` of the last edge). The model
 is therefore two planar models (:class:`~needlesim.models.energy.InsertionModel`), one per axis,
 stepped together with the components of the loads. Torsion does not enter ``Pi`` at this order (a straight
@@ -91,16 +92,17 @@ class InsertionModel3D:
 
     Arguments as for :class:`~needlesim.models.energy.InsertionModel` (``tissue_mm`` ``c``,
     ``guide_mm`` ``c2``, ``layers``, ``EI_Nm2``, ``n_modes``, ``free_length_mm`` for the
-    base-clamped bench, ``path_rule``, ``bevel_length_mm``). The state is one planar model per
+    base-clamped bench, ``path_rule``, ``bevel_length_mm``, ``max_step_mm``). The state is one planar model per
     lateral axis, :attr:`x` and :attr:`y`, stepped together by :meth:`step`; ``copy`` is cheap.
     """
 
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                  n_modes: int | None = None, *, free_length_mm: float | None = None,
-                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0):
+                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0,
+                 max_step_mm: float | None = None):
         self._x = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes,
                                  free_length_mm=free_length_mm, path_rule=path_rule,
-                                 bevel_length_mm=bevel_length_mm)
+                                 bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm)
         self._y = self._x.copy()
 
     # state ---------------------------------------------------------------------------------
