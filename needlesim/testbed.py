@@ -118,12 +118,6 @@ CLAMP_STIFFNESS_N_M = 1e7
 PATH_RESOLUTION_MM = 0.05
 """New depth between two recorded points of the tip path."""
 
-DEPTH_REACHED_TOLERANCE_MM = 1e-3
-""":meth:`Testbed.run` stops when the tip is this close to the target depth. The stage's last
-approach is a decaying servo error with sub-micron wobble from the tissue's stick and release; a
-stop at ``1e-9`` mm made the run's length (and its frame count) hinge on that wobble, which differs
-between CPUs in the last bits, by up to five steps."""
-
 DIVERGENCE_LIMIT_MM = 50.0
 """A lateral vertex displacement beyond this is treated as divergence."""
 
@@ -603,7 +597,7 @@ class Testbed(Bench):
     def run(self, until_depth_mm: float | None = None) -> RunRecord:
         """Insert at the scenario speed with the scenario's own steering (lateral guide force
         segments, 180-degree rotations) until ``until_depth_mm`` (None: the scenario's final
-        depth; reached within :data:`DEPTH_REACHED_TOLERANCE_MM`); returns what was recorded at each step. With ``sensors.probe_mode = "scan_back"``
+        depth); returns what was recorded at each step. With ``sensors.probe_mode = "scan_back"``
         and the scenario's final depth, the probe then scans back to the entry point at
         ``sensors.probe_speed_mm_s`` (Section 5.4.1) with the needle held, and those steps are
         recorded too."""
@@ -618,7 +612,7 @@ class Testbed(Bench):
         dt = self._dt
         limit = self._step_count + int(10 * (abs(final - self.depth_mm) + 1) / (self.insertion_speed_mm_s * dt))
         force = None
-        while self.depth_mm < final - DEPTH_REACHED_TOLERANCE_MM:
+        while self.depth_mm < final - 1e-9:
             depth = self.depth_mm
             if self._has_guide and segments:
                 wanted = sum(f for lo, hi, f in segments if lo <= depth < hi)

@@ -108,7 +108,7 @@ def table_6_1(name):
 @pytest.mark.parametrize("rule, bevel_mm, tolerance_mm", [("tip_position", 0.0, 0.1), ("tip_heading", 3.5, 0.05)])
 def test_table_6_1_scenarios_match_fe_under_both_rules(scenario, rule, bevel_mm, tolerance_mm):
     """Default modes. Measured max |error| [mm], scenarios 1, 3, 5, 6: tip_position 0.012, 0.007,
-    0.015, 0.007; tip_heading (10 modes) 0.030, 0.011, 0.038, 0.014."""
+    0.015, 0.007; tip_heading (10 modes) 0.030, 0.011, 0.037, 0.013."""
     setup, lateral, tip_force = table_6_1(scenario)
     physics = dict(path_rule=rule, bevel_length_mm=bevel_mm)
     fe = fe_insertion(DEPTH, lateral, tip_force, **setup, **physics)
@@ -588,7 +588,7 @@ def test_agreement_with_fe_tightens_with_more_modes(fe_scenario_3):
 def test_base_clamped_insertion_matches_fe(stiffness, tip_force, rule):
     """Pre-inserted 10 mm; the bevel force builds up from 10 to 13.5 mm (both implementations).
     Measured max |error| [mm] with the default modes: tip_position 0.007 / 0.003, tip_heading
-    0.033 / 0.017 (45 / 10 kPa)."""
+    0.032 / 0.016 (45 / 10 kPa)."""
     depths = insertion_depths(140.0, 1.0, 10.0)
     model = InsertionModel.base_clamped(190.0, stiffness, path_rule=rule, bevel_length_mm=3.5)
     model.reset(10.0)
@@ -604,8 +604,9 @@ def base_clamped_from_entry(step_mm, rule, bevel_length_mm):
 
 
 def test_base_clamped_heading_rule_converges_in_the_insertion_step():
-    """Measured tip at 120 mm [mm] for 2, 1, 0.5, 0.25 mm steps: 3.878, 3.833, 3.811, 3.799 (the
-    changes halve: first order); the FE beam gives 3.858 with 1 mm steps."""
+    """Measured tip at 120 mm [mm] for 2, 1, 0.5, 0.25 mm steps: 3.763, 3.776, 3.783, 3.785 (the
+    trapezoidal cut; the backward-Euler path gave 3.878, 3.833, 3.811, 3.799, first order); the FE
+    beam gives 3.801 with 1 mm steps."""
     coarse, fine = (base_clamped_from_entry(step, "tip_heading", 3.5) for step in (1.0, 0.5))
     assert abs(fine - coarse) <= 0.01 * abs(coarse)
     assert coarse == pytest.approx(fe_base_clamped(190.0, 60.0, 0.365, insertion_depths(120.0), 0.0,

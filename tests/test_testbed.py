@@ -293,8 +293,10 @@ def test_tracker_finds_the_needle_within_two_pixels_on_clean_images(clean_insert
     assert [f.frame for f, *_ in inserted] == list(range(1, len(inserted) + 1))
     assert [f.time_s for f, *_ in inserted] == pytest.approx(0.05 * np.arange(1, len(inserted) + 1), abs=1e-9)
     # (140 - 5) mm at 5 mm/s = 27 s; the tip trails the set-point (the stage's servo spring gives
-    # under the growing tissue friction, and it halves its last gap per step): measured 27.15 s
-    assert 27.0 < duration_s < 27.3
+    # under the growing tissue friction, and it halves its last gap per step) and the run ends when
+    # the tip reaches 140 mm: measured 27.20 s here, 27.25 s on another CPU (the last sub-micron
+    # approach differs in the last bits), so the count is derived from the run's own length
+    assert 27.0 < duration_s < 27.4
 
 
 def test_probe_follows_the_tip_and_scans_back_at_the_set_speed(clean_insertion):

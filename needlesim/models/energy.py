@@ -86,7 +86,7 @@ Implementation notes and deviations from the printed thesis:
   rotation) adds an O(step) error because the path ramps over the step in which the tip jumps
   (Table 6.1 scenario 3: 0.1 mm, halving with the step; tests/test_energy.py). On the
   base-clamped bench ``tip_position`` does not converge in the step (conventions; 1 -> 0.5 mm
-  steps change a 120 mm insertion from the surface by 50 %), ``tip_heading`` does (0.6 %).
+  steps change a 120 mm insertion from the surface by 50 %), ``tip_heading`` does (0.2 %).
 * Sub-steps (``max_step_mm``): the step is a discretisation of the cut, not of the loads, so a
   model may cap it: a step longer than ``max_step_mm`` is taken as equal sub-steps of at most that
   length with the step's loads held (a path point per sub-step; the bevel ramp evaluated at each
@@ -101,7 +101,7 @@ Implementation notes and deviations from the printed thesis:
   with the default modes, are not split).
 * Checks (tests/test_energy.py): against the independent finite-element beam of tests/fe_beam.py
   the Table 6.1 scenario 1, 3, 5 and 6 trajectories agree within 0.015 mm under ``tip_position``
-  (8 modes) and 0.038 mm under ``tip_heading`` (10 modes, the tip slope converging more slowly in
+  (8 modes) and 0.037 mm under ``tip_heading`` (10 modes, the tip slope converging more slowly in
   the modes: :data:`DEFAULT_N_MODES_HEADING`), base-clamped insertions within 0.008 and 0.034 mm
   (20 and 24 modes); the Section 6.5 sensitivity
   study is reproduced with c2 = c - c1 = 27 mm: F_l = -3.5 N from 10 mm reduces the final tip by
@@ -151,7 +151,7 @@ DEFAULT_N_MODES_BASE_CLAMPED_HEADING = 24
 """Defaults under ``"tip_heading"`` (template, base-clamped bench). That rule couples the newest
 springs to the tip slope, whose modal series converges more slowly (error ~ n^-2) than the tip
 deflection's: against the finite-element beam of tests/fe_beam.py the Table 6.1 scenario 1, 3, 5
-and 6 trajectories agree within 0.038 mm with 10 modes (0.059 mm with 8), and base-clamped
+and 6 trajectories agree within 0.037 mm with 10 modes (0.058 mm with 8), and base-clamped
 insertions into 10 to 60 kPa within 0.034 mm with 24 modes (0.048 mm with 20)."""
 
 MAX_N_MODES = 100
