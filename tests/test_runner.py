@@ -76,7 +76,7 @@ def test_area_metric_matches_trapezoid_of_final_shape():
 
 def test_sensitivity_sweep_reproduces_fig_6_7b():
     """Section 6.5: about 90 % reduction for -3.5 N from 10 mm, about 40 % for -1.5 N, none from 60 mm
-    (the thesis's physics; with the default tip_heading physics -3.5 N from 10 mm removes 34 %)."""
+    (the thesis's physics; with the default tip_heading physics -3.5 N from 10 mm removes 36 %)."""
     result = run_sweep(load_sweep("ch6/sensitivity", THESIS_PHYSICS), workers=1)
     reduction = {row["label"]: row["reduction_pct"] for row in result.rows}
     assert reduction["force_N=-3.5, start_mm=10"] == pytest.approx(90.0, abs=5.0)
