@@ -39,6 +39,7 @@ Physics (what differs from the testbed, by design):
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -108,7 +109,7 @@ class ModelBench(Bench):
         self._rotation_target_deg = 0.0
         self._rotation_deg = 0.0
         self._guide.reset()
-        self._guide_line = (0.0, 0.0)        # the needle at the guide: u(c2) = a + c F [mm, mm/N]
+        self._set_guide_line(0.0, 0.0)       # the needle at the guide: u(c2) = a + c F
         self._fx = self._fy = 0.0            # the guide's contact force now [N]
         self._chain.reset(seed)
         self._chain.sample(self)
@@ -150,54 +151,63 @@ class ModelBench(Bench):
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         dt, n = self.timestep_s, int(n)
-        depth0, angle0 = self._depth_mm, self._rotation_deg
-        counts = np.arange(1, n + 1)
-        samples0 = self._samples
-        times = dt * (samples0 + counts)
-        target = max(self._depth_target_mm, depth0)
-        depths = np.minimum(depth0 + self.insertion_speed_mm_s * dt * counts, target)
-        depths[target - depths < 1e-9] = target  # the stage stops exactly on its target
-        turn = self.rotation_speed_deg_s * dt * counts
-        angles = angle0 + np.clip(self._rotation_target_deg - angle0, -turn, turn)
+        depth0, angle0, samples0 = self._depth_mm, self._rotation_deg, self._samples
+        # the stage and the servo at the n samples (plain floats: a call is a few samples)
+        times = [dt * (samples0 + k) for k in range(1, n + 1)]
+        target, advance = max(self._depth_target_mm, depth0), self.insertion_speed_mm_s * dt
+        depths = [min(depth0 + advance * k, target) for k in range(1, n + 1)]
+        depths = [target if target - depth < 1e-9 else depth for depth in depths]  # stops exactly on target
+        turn, turn_deg = self.rotation_speed_deg_s * dt, self._rotation_target_deg - angle0
+        angles = [angle0 + min(max(turn_deg, -turn * k), turn * k) for k in range(1, n + 1)]
         tip_force = self.scenario.tissue.tip_force_N
+        chain = self._chain
         i = 0
         while i < n:
             # the samples up to the next solve: the next grid depth, or the end of this call
             end = n - 1
             if depths[-1] > self._next_solve_mm:
-                end = int(np.searchsorted(depths, self._next_solve_mm, side="left"))
-            end_depth = float(depths[end])
-            signed_tip_force = tip_force * math.cos(math.radians(float(angles[end])))
+                end = bisect.bisect_left(depths, self._next_solve_mm)
+            end_depth = depths[end]
+            signed_tip_force = tip_force * math.cos(math.radians(angles[end]))
             advancing = end_depth > self._model.depth_mm
             if advancing:
-                self._guide_line = self._model.guide_response(end_depth, signed_tip_force)
-            # the guide over the interval, against the needle's response at its end
-            chain = self._chain
+                self._set_guide_line(*self._model.guide_response(end_depth, signed_tip_force))
+            # the guide and the force sensors over the interval, against the needle's response at its end
             forces, readings = [], []
             for _ in range(i, end + 1):
                 self._move_guide()
                 forces.append((self._fx, self._fy))
                 chain.sample_forces(self)
                 readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
-            start_time = self.time_s if i == 0 else float(times[i - 1])
+            start_time = self.time_s if i == 0 else times[i - 1]
             if advancing:
                 self._previous = self._model.copy()
                 self._model.step(end_depth, self._fy, signed_tip_force)
                 while self._next_solve_mm <= end_depth + 1e-9:
                     self._next_solve_mm += self._solve_mm
-                self._interval = (start_time, float(times[end]))
+                self._interval = (start_time, times[end])
             else:
                 self._previous = self._model
                 self._interval = (start_time, start_time)
+            # the interval's samples again, now that its end is solved: the state at each sample where
+            # something reads it (an ultrasound frame, the on_step hook), and at the interval's end
             for k in range(i, end + 1):
-                self._samples, self._depth_mm = samples0 + k + 1, float(depths[k])
-                self._rotation_deg = float(angles[k])
+                if k < end and self.on_step is None and not chain.frame_due(times[k]):
+                    continue
+                self._samples, self._depth_mm, self._rotation_deg = samples0 + k + 1, depths[k], angles[k]
                 self._fx, self._fy = forces[k - i]
                 chain.ft_force, chain.ft_moment, chain.guide_reading = readings[k - i]
                 chain.sample_frame(self)
                 if self.on_step is not None:
                     self.on_step(self)
             i = end + 1
+
+    def _set_guide_line(self, offset_mm: float, compliance_mm_per_N: float) -> None:
+        """The needle at the guide for the coming interval, ``u(c2) = a + c F`` (``a`` [mm], ``c``
+        [mm/N]), kept as the contact force ``F = s (g - a)``: ``s = k / (1 + k c)`` [N/m] and ``a``
+        [m] (module docstring)."""
+        self._contact_scale = GUIDE_CONTACT_N_M / (1.0 + GUIDE_CONTACT_N_M * compliance_mm_per_N * MM)
+        self._contact_offset_m = offset_mm * MM
 
     def _move_guide(self) -> None:
         """One time step of the guide stage (fed by the sensor's last reading or the true force),
@@ -207,10 +217,8 @@ class ModelBench(Bench):
             self._fx = self._fy = 0.0
             return
         guide.update(self._guide_feedback_now((self._fx, self._fy)), self.timestep_s)
-        offset_mm, compliance_mm_per_N = self._guide_line
-        scale = GUIDE_CONTACT_N_M / (1.0 + GUIDE_CONTACT_N_M * compliance_mm_per_N * MM)
-        self._fx = scale * guide.x_m
-        self._fy = scale * (guide.y_m - offset_mm * MM)
+        self._fx = self._contact_scale * guide.x_m
+        self._fy = self._contact_scale * (guide.y_m - self._contact_offset_m)
 
     def _weight(self) -> float:
         """Where the current sample lies in the solved interval (0: its start, 1: its end)."""

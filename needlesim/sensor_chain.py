@@ -190,9 +190,14 @@ class SensorChain:
             self.guide_reading = self._guide_sensor.measure_sample(gx, gy)
 
     def sample_frame(self, source: BenchSource) -> None:
-        """The ultrasound frame, when one is due (frame ``k`` at ``t >= k / rate``)."""
-        if self._probe is not None and source.time_s >= self._frame_count * self._frame_period - 1e-9:
+        """The ultrasound frame, when one is due (:meth:`frame_due`)."""
+        if self.frame_due(source.time_s):
             self._ultrasound_frame(source)
+
+    def frame_due(self, time_s: float) -> bool:
+        """Whether :meth:`sample_frame` at ``time_s`` [s] takes an ultrasound frame (frame ``k`` at
+        ``t >= k / rate``; never without the probe)."""
+        return self._probe is not None and time_s >= self._frame_count * self._frame_period - 1e-9
 
     def _ultrasound_frame(self, source: BenchSource) -> None:
         """Move the probe stage to this frame's plane, image the needle there and track it."""
@@ -208,7 +213,7 @@ class SensorChain:
         if self._tracker is None:  # at reset: the user's initial ROI on the needle
             self._tracker = NeedleTracker(probe.geometry, (0.0, 0.0) if true_xy is None else true_xy)
         window = self._tracker.roi_window()  # the tracker reads only its ROI: make only those pixels
-        detected = self._tracker.update(probe.image(true_xy, index, window=window), window=window)
+        detected = self._tracker.update(probe.frame_image(true_xy, index, window), window=window)
         self._frame = UltrasoundFrame(
             frame=self._frame_count, time_s=t, probe_z_mm=z_mm, probe_depth_mm=z_mm - surface_mm,
             mode=self._probe_mode,

@@ -199,8 +199,9 @@ class UltrasoundProbe:
         rng = np.random.default_rng(int(seed_value))
         self._background = self._speckle_tile(rng, sigma_px, bool(speckle))
         rows, cols = self.geometry.shape_px
-        self._offsets = np.stack([rng.integers(0, rows + 1, _OFFSET_TABLE),
-                                  rng.integers(0, cols + 1, _OFFSET_TABLE)], axis=1)
+        # the speckle window of each frame: (row, col) of its corner in the tile, as Python ints
+        self._offsets = tuple(zip(rng.integers(0, rows + 1, _OFFSET_TABLE).tolist(),
+                                  rng.integers(0, cols + 1, _OFFSET_TABLE).tolist()))
         self._phases = int(q)
         self._stamps, self._anchor = self._needle_stamps(sigma_px, int(q))
 
@@ -256,16 +257,27 @@ class UltrasoundProbe:
         if frame != np.round(frame):
             raise ValueError(f"frame_index must be a nonnegative integer, got {frame_index!r}")
         rows, cols = self.geometry.shape_px
-        w_r0, w_r1, w_c0, w_c1 = (0, rows, 0, cols) if window is None else _window(window, rows, cols)
-        r0, c0 = self._offsets[int(frame) % _OFFSET_TABLE]
-        image = self._background[r0 + w_r0:r0 + w_r1, c0 + w_c0:c0 + w_c1].copy()
+        bounds = (0, rows, 0, cols) if window is None else _window(window, rows, cols)
         if needle_xy_mm is None:
-            return image
+            return self.frame_image(None, int(frame), bounds)
         centre = validation.finite("needle_xy_mm", needle_xy_mm)
         if centre.shape != (2,):
             raise ValueError(f"needle_xy_mm must be (x, y) or None, got {needle_xy_mm!r}")
+        return self.frame_image((float(centre[0]), float(centre[1])), int(frame), bounds)
+
+    def frame_image(self, needle_xy_mm: tuple[float, float] | None, frame_index: int,
+                    window: tuple[int, int, int, int]) -> np.ndarray:
+        """:meth:`image` on arguments already checked (no validation): the per-frame path of the
+        sensor chain (:mod:`needlesim.sensor_chain`). ``needle_xy_mm``: (x, y) [mm] floats or None;
+        ``frame_index``: an int >= 0; ``window``: int pixel bounds ``(row_lo, row_hi, col_lo,
+        col_hi)`` inside the image (the whole image: ``(0, rows, 0, cols)``)."""
+        w_r0, w_r1, w_c0, w_c1 = window
+        r0, c0 = self._offsets[frame_index % _OFFSET_TABLE]
+        image = self._background[r0 + w_r0:r0 + w_r1, c0 + w_c0:c0 + w_c1].copy()
+        if needle_xy_mm is None:
+            return image
         q = self._phases
-        pixel = self.geometry.pixel_of(float(centre[0]), float(centre[1]))
+        pixel = self.geometry.pixel_of(*needle_xy_mm)
         index, phase = [], []
         for position in pixel:
             whole = math.floor(position)
@@ -323,15 +335,21 @@ class NeedleTracker:
         self.min_blob_px = int(validation.positive("min_blob_px", min_blob_px))
         self.position_mm = (float(start[0]), float(start[1]))
         self.lost = False
+        self._window = (None, None)  # ((position_mm, roi_half_px), their roi_window)
 
     def roi_window(self) -> tuple[int, int, int, int]:
         """Pixel bounds ``(row_lo, row_hi, col_lo, col_hi)`` of the ROI the next :meth:`update`
-        searches: ``roi_half_mm`` around the last detection, clipped to the image."""
-        row, col = self.geometry.pixel_of(*self.position_mm)
-        rows, cols = self.geometry.shape_px
-        half, r, c = self.roi_half_px, int(round(row)), int(round(col))
-        r_lo, c_lo = min(max(r - half, 0), rows), min(max(c - half, 0), cols)
-        return r_lo, max(min(r + half + 1, rows), r_lo), c_lo, max(min(c + half + 1, cols), c_lo)
+        searches: ``roi_half_px`` around the last detection, clipped to the image (worked out once
+        per position)."""
+        key = (self.position_mm, self.roi_half_px)
+        if self._window[0] != key:
+            row, col = self.geometry.pixel_of(*self.position_mm)
+            rows, cols = self.geometry.shape_px
+            half, r, c = self.roi_half_px, int(round(row)), int(round(col))
+            r_lo, c_lo = min(max(r - half, 0), rows), min(max(c - half, 0), cols)
+            self._window = (key, (r_lo, max(min(r + half + 1, rows), r_lo),
+                                  c_lo, max(min(c + half + 1, cols), c_lo)))
+        return self._window[1]
 
     def update(self, image, window=None) -> tuple[float, float] | None:
         """Detect the needle in ``image``; ``(x_mm, y_mm)`` or ``None`` when lost.
@@ -349,7 +367,7 @@ class NeedleTracker:
                 raise ValueError(f"image must have shape {self.geometry.shape_px}, got {np.shape(image)}")
             roi = image[r_lo:r_hi, c_lo:c_hi]
         else:
-            if tuple(window) != bounds:
+            if window is not bounds and tuple(window) != bounds:
                 raise ValueError(f"window must be the tracker's roi_window() {bounds}, got {window!r}")
             if np.shape(image) != (r_hi - r_lo, c_hi - c_lo):
                 raise ValueError(f"image must have the window's shape {(r_hi - r_lo, c_hi - c_lo)}, "
@@ -362,12 +380,12 @@ class NeedleTracker:
         if peak < self.min_peak:
             return None
         blob = roi >= low + (peak - low) * self._relative_threshold
-        row_counts = np.count_nonzero(blob, axis=1)
-        total = int(row_counts.sum())
+        row_counts = blob.sum(axis=1).tolist()
+        total = sum(row_counts)
         if total < self.min_blob_px:
             return None
         blob_row = _area_median(row_counts, total)
-        blob_col = _area_median(np.count_nonzero(blob, axis=0), total)
+        blob_col = _area_median(blob.sum(axis=0).tolist(), total)
         self.position_mm = self.geometry.mm_of(r_lo + blob_row, c_lo + blob_col)
         self.lost = False
         return self.position_mm
@@ -387,13 +405,15 @@ def _window(window, rows: int, cols: int) -> tuple[int, int, int, int]:
     return bounds
 
 
-def _area_median(counts: np.ndarray, total: int) -> float:
-    """Where the cumulative pixel area reaches total/2, pixel k spanning [k - 1/2, k + 1/2]."""
-    cumulative = np.cumsum(counts)
-    half = 0.5 * total
-    k = int(np.searchsorted(cumulative, half))
-    before = cumulative[k - 1] if k > 0 else 0
-    return k - 0.5 + (half - before) / counts[k]
+def _area_median(counts: list[int], total: int) -> float:
+    """Where the cumulative pixel area of ``counts`` (pixels per row or column, ``total`` in all,
+    > 0) reaches total/2, pixel k spanning [k - 1/2, k + 1/2]."""
+    half, before = 0.5 * total, 0
+    for k, count in enumerate(counts):
+        if before + count >= half:
+            break
+        before += count
+    return k - 0.5 + (half - before) / count
 
 
 def probe_z_mm(time_s, tip_z_mm, *, mode="follow_tip", entry_z_mm=0.0, offset_mm=1.0,

@@ -106,7 +106,6 @@ Units: SI inside; the public API speaks mm, N, kPa and N m^2 (see :mod:`needlesi
 
 from __future__ import annotations
 
-import copy as _copy
 import functools
 import math
 from collections.abc import Iterator
@@ -337,26 +336,36 @@ class _Setup:
 
     def length(self, depth):
         """Modelled beam length [m] at depth ``depth`` [m]: ``c + d`` (template) or ``L``."""
+        if self.free_length is None:
+            return self.tissue + np.asarray(depth, dtype=float)
         return self.entry(depth) + depth
 
     def points(self, node_s: np.ndarray, first_segment: int = 0) -> _Points:
-        """Gauss points of the path segments between the nodes ``node_s`` (depths [m])."""
+        """Gauss points of the path segments between the nodes ``node_s`` (depths [m], strictly
+        increasing)."""
         starts = self.layer_start
-        inner = starts[(starts > node_s[0]) & (starts < node_s[-1])]
-        edges = np.union1d(node_s, inner) if inner.size else node_s
-        seg = np.searchsorted(node_s, edges[:-1], side="right") - 1
-        lengths = np.diff(edges)
+        # layer boundaries inside the path (the first layer starts at the surface, node_s[0] >= 0)
+        inner = starts[(starts > node_s[0]) & (starts < node_s[-1])] if starts.size > 1 else starts[:0]
+        if inner.size:
+            edges = np.union1d(node_s, inner)
+            seg = np.searchsorted(node_s, edges[:-1], side="right") - 1
+        else:
+            edges, seg = node_s, np.arange(node_s.size - 1)
+        lengths = edges[1:] - edges[:-1]
         longest = self.length(node_s[seg + 1]) / self.modes.beta[-1]
         counts = np.maximum(1, np.ceil(lengths / longest - 1e-9).astype(int))
-        if np.all(counts == 1):
+        if counts.max() == 1:
             begin = edges[:-1]
         else:
             seg, lengths = np.repeat(seg, counts), np.repeat(lengths / counts, counts)
             within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
             begin = np.repeat(edges[:-1], counts) + within * lengths
-        layer = np.searchsorted(starts, begin + 0.5 * lengths, side="right") - 1
+        if starts.size > 1:
+            layer_k = self.layer_k[np.searchsorted(starts, begin + 0.5 * lengths, side="right") - 1][:, None]
+        else:
+            layer_k = self.layer_k[0]
         s = (begin[:, None] + lengths[:, None] * _GAUSS_T).ravel()
-        weight = (lengths[:, None] * (_GAUSS_W * self.layer_k[layer][:, None])).ravel()
+        weight = (lengths[:, None] * (_GAUSS_W * layer_k)).ravel()
         seg = np.repeat(seg, _GAUSS_T.size)
         t = (s - node_s[seg]) / (node_s[seg + 1] - node_s[seg])
         return _Points(s, weight, seg + first_segment, t)
@@ -406,25 +415,33 @@ class _Systems(NamedTuple):
 def _assemble(setup: _Setup, points: _Points, node_s: np.ndarray, node: np.ndarray) -> _Systems:
     """Phi, q(c2) and the Gauss-point mode values for the steps with tips at ``node_s[node]``."""
     counts = np.searchsorted(points.seg, node)  # the points of segments below the tip
-    block = np.concatenate(([0], np.cumsum(counts)))
-    step = np.repeat(np.arange(node.size), counts)
-    row = np.arange(block[-1]) - np.repeat(block[:-1], counts)
-    length = setup.length(node_s[node])
-    entry = setup.entry(node_s[node])
-    x = np.concatenate(((entry[step] + points.s[row]) / length[step], setup.guide / length))
-    values = _mode_values(x, setup.modes)
+    depth = node_s[node]
+    entry = setup.entry(depth)
+    length = entry + depth
+    if node.size == 1:  # one beam: its points are the first counts[0] (they are sorted by segment)
+        rows = int(counts[0])
+        block, row = np.array([0, rows]), np.arange(rows)
+        x = (entry + points.s[:rows]) / length
+        weight = points.weight[:rows]
+    else:
+        block = np.concatenate(([0], np.cumsum(counts)))
+        step = np.repeat(np.arange(node.size), counts)
+        row = np.arange(block[-1]) - np.repeat(block[:-1], counts)
+        x = (entry[step] + points.s[row]) / length[step]
+        weight = points.weight[row]
+    values = _mode_values(np.concatenate((x, setup.guide / length)), setup.modes)
     q, guide = values[:row.size], values[row.size:]
-    qw = q * points.weight[row][:, None]
+    qw = q * weight[:, None]
+    n = guide.shape[1]
     if node.size == 1:
         phi = (qw.T @ q)[None]
     else:
-        n = guide.shape[1]
         padded_q = np.zeros((node.size, counts.max(), n))
         padded_q[step, row] = q
         padded_qw = np.zeros_like(padded_q)
         padded_qw[step, row] = qw
         phi = padded_qw.transpose(0, 2, 1) @ padded_q
-    diagonal = np.arange(guide.shape[1])
+    diagonal = np.arange(n)
     phi[:, diagonal, diagonal] += setup.EI * setup.modes.strain / length[:, None] ** 3
     return _Systems(node, length, phi, guide, qw, row, block)
 
@@ -470,17 +487,20 @@ class _Step(NamedTuple):
     u_prev: float         # the deepest path point before the step [m]
     bevel: float          # part of the tip force acting, min(1, max(0, d - d_pre) / b)
     points: _Points       # the newest segment's Gauss points
+    node_s: np.ndarray    # the path's node depths [m] with the new depth (the state once committed)
+    path_points: _Points  # the Gauss points of the whole path with the newest segment
 
     def _system(self) -> tuple[np.ndarray, np.ndarray]:
         """``(Phi - w e^T, Omega_known + alpha u_prev w)``: (6.14) with the newest point eliminated."""
-        return (self.phi - np.outer(self.newest, self.anchor),
+        return (self.phi - self.newest[:, None] * self.anchor,
                 self.omega + (self.alpha * self.u_prev) * self.newest)
 
     def forward(self) -> np.ndarray:
         """Mode weights per load, ``g = G @ [F_l, F_t, 1]``: columns for F_l, the full signed F_t
         and the path."""
         matrix, path = self._system()
-        right = np.stack((self.guide, np.full_like(self.guide, self.bevel), path), axis=1)
+        right = np.empty((path.size, 3))
+        right[:, 0], right[:, 1], right[:, 2] = self.guide, self.bevel, path
         return np.linalg.solve(matrix, right)
 
     def bordered(self, unknown: str, known_force, tip):
@@ -587,7 +607,9 @@ class InsertionModel:
 
     def copy(self) -> InsertionModel:
         """An independent copy of the model and its state (cheap: arrays are shared, never mutated)."""
-        return _copy.copy(self)
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        return new
 
     @property
     def depth_mm(self) -> float:
@@ -656,22 +678,23 @@ class InsertionModel:
         setup, k = self._setup, self._node_s.size
         node_s = np.append(self._node_s, s_new)
         new = setup.points(node_s[-2:], first_segment=k - 1)
-        systems = _assemble(setup, self._points.extended(new), node_s, np.array([k]))
+        points = self._points.extended(new)
+        systems = _assemble(setup, points, node_s, np.array([k]))
         u_prev = float(self._node_u[-1])
         path = np.concatenate((self._path, (1.0 - new.t) * u_prev))
         qw = systems.qw
         alpha, anchor = setup.anchor(systems.length[0], s_new - node_s[-2])
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
                      qw[self._path.size:].T @ new.t, alpha, anchor, u_prev,
-                     float(setup.bevel_factor(s_new, self._pre)), new)
+                     float(setup.bevel_factor(s_new, self._pre)), new, node_s, points)
 
     def _commit(self, step: _Step, g: np.ndarray) -> float:
         self._pending = None
         tip, cut = float(g.sum()), step.path_point(g)
         new = step.points
         self._path = np.concatenate((self._path, (1.0 - new.t) * step.u_prev + new.t * cut))
-        self._points = self._points.extended(new)
-        self._node_s = np.append(self._node_s, step.depth)
+        self._points = step.path_points
+        self._node_s = step.node_s
         self._node_u = np.append(self._node_u, cut)
         self._tips = np.append(self._tips, tip)
         self._g = g
@@ -759,18 +782,22 @@ class InsertionModel:
         if self._g is None:
             raise RuntimeError("the shape is unknown after a reset from a recorded path; call step()")
         z = validation.nonnegative("z_mm", z_mm)
-        validation.at_most("z_mm", z, self.length_mm * (1 + 1e-12), "the beam length c + d")
-        return self._deflection(z)
+        length = self.length_mm
+        validation.at_most("z_mm", z, length * (1 + 1e-12), "the beam length c + d")
+        return self._deflection(z, length)
 
     def deflection_mm(self, z_mm: float) -> float:
         """:meth:`shape` at one position ``z_mm`` [mm] from the template, clipped to ``[0, l]``
         (no array checks: a per-sample path, e.g. an ultrasound plane)."""
         if self._g is None:
             raise RuntimeError("the shape is unknown after a reset from a recorded path; call step()")
-        return float(self._deflection(np.array([min(max(float(z_mm), 0.0), self.length_mm)]))[0])
+        length = self.length_mm
+        x = min(min(max(float(z_mm), 0.0), length) / length, 1.0)  # as _deflection, on one float
+        return float((_mode_values(np.array([x]), self._setup.modes) @ self._g)[0] / MM)
 
-    def _deflection(self, z_mm: np.ndarray) -> np.ndarray:
-        x = np.minimum(z_mm / self.length_mm, 1.0)
+    def _deflection(self, z_mm: np.ndarray, length_mm: float) -> np.ndarray:
+        """``u(z)`` [mm] at ``z_mm`` for the beam length ``length_mm`` (:attr:`length_mm`)."""
+        x = np.minimum(z_mm / length_mm, 1.0)
         return _mode_values(x, self._setup.modes) @ self._g / MM
 
     def sampled_shape(self, spacing_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
