@@ -49,7 +49,7 @@ from needlesim.bench import Bench
 from needlesim.conventions import MM
 from needlesim.experiments.common import layers_of, scenario_physics
 from needlesim.guide import DEFAULT_GUIDE_GAINS
-from needlesim.models.energy import InsertionModel
+from needlesim.models.energy import InsertionModel, deflections_mm
 from needlesim.scenario import Scenario
 from needlesim.scene import GUIDE_CONTACT_N_M
 from needlesim.sensor_chain import SensorChain
@@ -225,13 +225,15 @@ class ModelBench(Bench):
         start, end = self._interval
         return 1.0 if end <= start else min(max((self.time_s - start) / (end - start), 0.0), 1.0)
 
-    def _between(self, value):
-        """``value(model)`` at the current sample: interpolated in time between the solutions around
-        it (:attr:`_previous` and the current model)."""
-        w, now = self._weight(), value(self._model)
+    def _between(self, values):
+        """A quantity at the current sample, interpolated in time between the solutions around it
+        (:attr:`_previous` and the current model); ``values(models)``: the quantity of each model
+        of a sequence (one call for both, so that a per-sample path evaluates them together)."""
+        w = self._weight()
         if w >= 1.0 or self._previous is self._model:
-            return now
-        return (1.0 - w) * value(self._previous) + w * now
+            return values((self._model,))[0]
+        before, now = values((self._previous, self._model))
+        return (1.0 - w) * before + w * now
 
     # ------------------------------------------------------------------ true state
 
@@ -247,7 +249,7 @@ class ModelBench(Bench):
     @property
     def tip_mm(self) -> float:
         """True tip deflection ``y`` [mm] (interpolated between the solutions around now)."""
-        return self._between(lambda model: model.tip_mm)
+        return self._between(lambda models: [model.tip_mm for model in models])
 
     def tip_position_mm(self) -> np.ndarray:
         """True tip (x, y, z) [mm], world frame."""
@@ -258,7 +260,7 @@ class ModelBench(Bench):
         sampled every 1 mm (and at the tip)."""
         length = self.tip_z_mm()
         z = np.union1d(np.arange(0.0, length, 1.0), [length])
-        return z, self._between(lambda model: model.shape(np.minimum(z, model.length_mm)))
+        return z, self._between(lambda models: [model.shape(np.minimum(z, model.length_mm)) for model in models])
 
     @property
     def bevel_direction(self) -> np.ndarray:
@@ -298,7 +300,7 @@ class ModelBench(Bench):
         """The needle's centre (x = 0, y) in the plane ``z = z_mm`` (None beyond the tip)."""
         if not 0.0 <= z_mm <= self.tip_z_mm():
             return None if z_mm > self.tip_z_mm() else (0.0, 0.0)
-        return 0.0, self._between(lambda model: model.deflection_mm(z_mm))
+        return 0.0, self._between(lambda models: deflections_mm(models, z_mm))
 
     def move_probe(self, z_mm: float) -> None:
         """No scene to show the probe stage in."""

@@ -436,12 +436,12 @@ class NeedleSteeringEnv(gym.Env):
         if values.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape} "
                              f"({', '.join(self.inputs)}), got shape {values.shape}")
-        if not np.all(np.isfinite(values)):
+        if not np.isfinite(values).all():
             raise ValueError(f"action must be finite, got {values.tolist()}")
         low = self.action_space.low.astype(np.float64)
         high = self.action_space.high.astype(np.float64)
-        clipped_values = np.clip(values, low, high)
-        clipped = bool(np.any(clipped_values != values))
+        clipped_values = np.minimum(np.maximum(values, low), high)
+        clipped = bool((clipped_values != values).any())
         command = dict(zip(self.inputs, clipped_values.tolist()))
         physical = dict(zip(self.inputs, (self.action_offset + self.action_scale * clipped_values).tolist()))
         if "rotation" not in command:
@@ -464,8 +464,8 @@ class NeedleSteeringEnv(gym.Env):
         """The sensor rows in ``observation_units`` (readings saturated at their ranges) and
         whether a reading was saturated."""
         reading = np.array(self._backend.measurement(), dtype=np.float64)
-        saturated = np.clip(reading, self._observation_low, self._observation_high)
-        clipped = bool(np.any(saturated != reading))
+        saturated = np.minimum(np.maximum(reading, self._observation_low), self._observation_high)
+        clipped = bool((saturated != reading).any())
         return (saturated - self.observation_offset) / self.observation_scale, clipped
 
     def _ultrasound_image(self) -> np.ndarray:

@@ -441,8 +441,7 @@ def _assemble(setup: _Setup, points: _Points, node_s: np.ndarray, node: np.ndarr
         padded_qw = np.zeros_like(padded_q)
         padded_qw[step, row] = qw
         phi = padded_qw.transpose(0, 2, 1) @ padded_q
-    diagonal = np.arange(n)
-    phi[:, diagonal, diagonal] += setup.EI * setup.modes.strain / length[:, None] ** 3
+    phi.reshape(node.size, n * n)[:, ::n + 1] += setup.EI * setup.modes.strain / length[:, None] ** 3  # the diagonals
     return _Systems(node, length, phi, guide, qw, row, block)
 
 
@@ -676,7 +675,7 @@ class InsertionModel:
 
     def _step_at(self, s_new: float) -> _Step:
         setup, k = self._setup, self._node_s.size
-        node_s = np.append(self._node_s, s_new)
+        node_s = np.concatenate((self._node_s, (s_new,)))
         new = setup.points(node_s[-2:], first_segment=k - 1)
         points = self._points.extended(new)
         systems = _assemble(setup, points, node_s, np.array([k]))
@@ -695,8 +694,8 @@ class InsertionModel:
         self._path = np.concatenate((self._path, (1.0 - new.t) * step.u_prev + new.t * cut))
         self._points = step.path_points
         self._node_s = step.node_s
-        self._node_u = np.append(self._node_u, cut)
-        self._tips = np.append(self._tips, tip)
+        self._node_u = np.concatenate((self._node_u, (cut,)))
+        self._tips = np.concatenate((self._tips, (tip,)))
         self._g = g
         return tip / MM
 
@@ -788,12 +787,8 @@ class InsertionModel:
 
     def deflection_mm(self, z_mm: float) -> float:
         """:meth:`shape` at one position ``z_mm`` [mm] from the template, clipped to ``[0, l]``
-        (no array checks: a per-sample path, e.g. an ultrasound plane)."""
-        if self._g is None:
-            raise RuntimeError("the shape is unknown after a reset from a recorded path; call step()")
-        length = self.length_mm
-        x = min(min(max(float(z_mm), 0.0), length) / length, 1.0)  # as _deflection, on one float
-        return float((_mode_values(np.array([x]), self._setup.modes) @ self._g)[0] / MM)
+        (no array checks: a per-sample path, e.g. an ultrasound plane; :func:`deflections_mm`)."""
+        return deflections_mm((self,), z_mm)[0]
 
     def _deflection(self, z_mm: np.ndarray, length_mm: float) -> np.ndarray:
         """``u(z)`` [mm] at ``z_mm`` for the beam length ``length_mm`` (:attr:`length_mm`)."""
@@ -805,6 +800,20 @@ class InsertionModel:
         spacing = float(validation.positive("spacing_mm", spacing_mm))
         z = np.linspace(0.0, self.length_mm, max(2, math.ceil(self.length_mm / spacing) + 1))
         return z, self.shape(z)
+
+
+def deflections_mm(models, z_mm: float) -> list[float]:
+    """:meth:`InsertionModel.deflection_mm` at ``z_mm`` [mm] of each of ``models`` (a sequence of
+    models of one setup, the same modes), with one evaluation of the modes for all of them (a
+    per-sample path: e.g. an ultrasound plane between two solutions of the model bench)."""
+    x = []
+    for model in models:
+        if model._g is None:
+            raise RuntimeError("the shape is unknown after a reset from a recorded path; call step()")
+        length = model.length_mm
+        x.append(min(min(max(float(z_mm), 0.0), length) / length, 1.0))  # as _deflection, on floats
+    values = _mode_values(np.array(x), models[0]._setup.modes)
+    return [float((values[i:i + 1] @ model._g)[0] / MM) for i, model in enumerate(models)]
 
 
 # -------------------------------------------------------------------------- whole insertions
