@@ -227,7 +227,7 @@ class _NoisySensor:
                 raise ValueError(
                     f"filter must have channels={len(noise_std)}, got channels={filter.channels}")
         self.filter = filter
-        self._noise_std = [float(sd) for sd in noise_std]
+        self._noise_std = np.array([float(sd) for sd in noise_std])
         self._seed_sequence = self._seed_sequence_for(seed)
         self.reset()
 
@@ -245,7 +245,7 @@ class _NoisySensor:
         if seed is not None:
             self._seed_sequence = self._seed_sequence_for(seed)
         self._rng = np.random.default_rng(self._seed_sequence)
-        self._pending: list[list[float]] = []  # drawn noise samples not used yet, next last
+        self._pending: list[list[float]] = []  # drawn noise samples (times the std) not used yet, next last
         if self.filter is not None:
             self.filter.reset()
         self.raw = None
@@ -254,13 +254,13 @@ class _NoisySensor:
         """One sample (checked floats, one per channel): add noise, keep the raw, filter.
 
         The noise is drawn :data:`_NOISE_BLOCK` samples at a time (one generator call instead of
-        one per sample): numpy's generator gives the same stream either way."""
+        one per sample, scaled by the channels' std there): numpy's generator gives the same stream
+        either way."""
         if not self._pending:
-            block = self._rng.standard_normal((_NOISE_BLOCK, len(self._noise_std))).tolist()
+            block = (self._rng.standard_normal((_NOISE_BLOCK, self._noise_std.size)) * self._noise_std).tolist()
             block.reverse()
             self._pending = block
-        noise = self._pending.pop()
-        raw = [t + sd * n for t, sd, n in zip(true, self._noise_std, noise)]
+        raw = [t + noise for t, noise in zip(true, self._pending.pop())]
         self.raw = raw
         return raw if self.filter is None else self.filter._step(raw)
 
@@ -272,8 +272,8 @@ class _NoisySensor:
         noise = np.empty(true.shape)
         if drawn:
             noise[:len(drawn)] = drawn
-        noise[len(drawn):] = self._rng.standard_normal((n - len(drawn), true.shape[1]))
-        raw = true + np.asarray(self._noise_std) * noise
+        noise[len(drawn):] = self._rng.standard_normal((n - len(drawn), true.shape[1])) * self._noise_std
+        raw = true + noise
         self.raw = raw
         return raw.copy() if self.filter is None else self.filter.process(raw)
 

@@ -77,6 +77,8 @@ tracker described in Section 2.3.2 serves all chapters.
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -408,12 +410,11 @@ def _window(window, rows: int, cols: int) -> tuple[int, int, int, int]:
 def _area_median(counts: list[int], total: int) -> float:
     """Where the cumulative pixel area of ``counts`` (pixels per row or column, ``total`` in all,
     > 0) reaches total/2, pixel k spanning [k - 1/2, k + 1/2]."""
-    half, before = 0.5 * total, 0
-    for k, count in enumerate(counts):
-        if before + count >= half:
-            break
-        before += count
-    return k - 0.5 + (half - before) / count
+    cumulative = list(itertools.accumulate(counts))
+    half = 0.5 * total
+    k = bisect.bisect_left(cumulative, half)
+    before = cumulative[k - 1] if k > 0 else 0
+    return k - 0.5 + (half - before) / counts[k]
 
 
 def probe_z_mm(time_s, tip_z_mm, *, mode="follow_tip", entry_z_mm=0.0, offset_mm=1.0,

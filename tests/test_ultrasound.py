@@ -217,6 +217,21 @@ def test_tracker_reports_loss_and_recovers(speckle_probe):
     assert np.hypot(found[0] - 0.9, found[1] - 0.2) < 2 * PIXEL_MM
 
 
+def test_tracker_on_its_roi_window_finds_what_it_finds_in_the_whole_image(speckle_probe):
+    """The ROI window (worked out once per position) moves with every detection and with the ROI
+    size; the probe's frame_image of that window gives the tracker the whole image's detection."""
+    whole, windowed = (NeedleTracker(speckle_probe.geometry, (0.4, -1.0)) for _ in range(2))
+    for k, centre in enumerate(((0.4, -1.0), (0.5, -0.8), (0.7, -0.5), (0.9, -0.1))):
+        window = windowed.roi_window()
+        assert window == NeedleTracker(speckle_probe.geometry, windowed.position_mm).roi_window()
+        image = speckle_probe.frame_image(centre, k, window)
+        np.testing.assert_array_equal(image, speckle_probe.image(centre, k, window=window))
+        assert windowed.update(image, window=window) == whole.update(speckle_probe.image(centre, k))
+    windowed.roi_half_px = 10
+    r_lo, r_hi, c_lo, c_hi = windowed.roi_window()
+    assert (r_hi - r_lo, c_hi - c_lo) == (21, 21)
+
+
 # ---------------------------------------------------------------- probe motion
 
 
