@@ -83,10 +83,11 @@ class ModelBench(Bench):
         self._init_drives(scenario, rotation_speed_deg_s, guide_gains, guide_feedback)
         setup = scenario.setup
         self._surface_mm = setup.template_to_tissue_mm
-        self._model_args = (setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                            scenario.needle.EI_Nm2, n_modes)
-        self._physics = scenario_physics(scenario)
         self._solve_mm = scenario.insertion.step_mm
+        # one model for every episode: they step through the same depths, whose assembly it reuses
+        self._model = InsertionModel(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
+                                     scenario.needle.EI_Nm2, n_modes, reuse_geometry=True,
+                                     **scenario_physics(scenario))
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
                                   has_guide=True, ultrasound=bool(ultrasound))
         self.reset()
@@ -97,7 +98,6 @@ class ModelBench(Bench):
         """Back to the start: straight needle at the pre-insertion depth, guide in force mode at
         0 N, no rotation; ``seed`` (None: fresh entropy) seeds the sensor chain and :attr:`rng`."""
         self.rng = np.random.default_rng(seed)
-        self._model = InsertionModel(*self._model_args, **self._physics)
         pre = self.scenario.insertion.pre_insertion_mm
         self._model.reset(pre)
         self._previous = self._model         # the solution at the start of the current interval

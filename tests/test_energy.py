@@ -17,10 +17,11 @@ import fe_beam
 import numpy as np
 import pytest
 
+from needlesim.models import energy
 from needlesim.models.energy import (DEFAULT_N_MODES, InsertionModel, InsertionResponse,
                                      bordered_solve, cantilever_eigenvalues, cantilever_modes,
-                                     identify_tip_force, insertion_depths, simulate_insertion,
-                                     strain_integrals)
+                                     deflections_mm, identify_tip_force, insertion_depths,
+                                     simulate_insertion, strain_integrals)
 from needlesim.models.profiles import bevel_sign, lateral_force_profile
 
 EI = 0.01572  # N m^2, 18G needle (thesis Section 3.2.2)
@@ -446,6 +447,47 @@ def test_predict_copy_and_state():
     assert twin.depth_mm == 5.0 and model.depth_mm == 6.0 and model.length_mm == 42.0
     assert twin.step(6.0, 0.0, FT_SINGLE) == pytest.approx(predicted[0])
     assert model.tip_path.tip_mm[-1] == model.tip_mm == pytest.approx(model.shape(42.0))
+
+
+def test_reused_geometry_gives_the_same_insertions(monkeypatch):
+    """``reuse_geometry``: an insertion through depths stepped before reuses their assembly (none
+    made) and gives the numbers of a fresh model bit for bit, whatever its loads; other depths are
+    assembled and kept while the kept Gauss points stay within _GEOMETRY_ROWS."""
+    assembled = []
+    assemble = energy._assemble
+    monkeypatch.setattr(energy, "_assemble", lambda *args: assembled.append(1) or assemble(*args))
+
+    def insert(model, depths, force):
+        model.reset(5.0)
+        rows = [(model.guide_response(d, FT_TWO), model.step(d, force, -FT_TWO)) for d in depths]
+        return rows, model.shape(np.linspace(0.0, model.length_mm, 7)).tolist(), model.base_resultants()
+
+    depths, other = np.arange(5.5, 70.0, 0.5), np.arange(5.7, 60.0, 0.5)
+    reusing = InsertionModel(**TWO_LAYER, path_rule="tip_heading", reuse_geometry=True)
+    fresh = InsertionModel(**TWO_LAYER, path_rule="tip_heading")
+    insert(reusing, depths, -1.0)
+    assembled.clear()
+    assert insert(reusing, depths, 1.5) == insert(fresh, depths, 1.5)
+    assert len(assembled) == depths.size  # the fresh model's only
+    assert insert(reusing, other, 0.5) == insert(fresh, other, 0.5)
+    monkeypatch.setattr(energy, "_GEOMETRY_ROWS", 2000)  # room for the first steps only
+    bounded = InsertionModel(**TWO_LAYER, path_rule="tip_heading", reuse_geometry=True)
+    insert(bounded, depths, -1.0)
+    assembled.clear()
+    assert insert(bounded, depths, 1.5) == insert(fresh, depths, 1.5)
+    assert depths.size < len(assembled) < 2 * depths.size  # the first steps reused, not the later
+
+
+def test_deflections_of_models_at_one_plane_are_their_shapes():
+    model = InsertionModel(**SINGLE)
+    model.reset(pre_insertion_mm=5.0)
+    model.step(20.0, -1.0, FT_SINGLE)
+    before = model.copy()
+    model.step(21.0, -1.0, FT_SINGLE)
+    for z in (0.0, 30.0, 55.5, 56.9, 80.0):
+        expected = [float(m.shape(np.array([min(z, m.length_mm)]))[0]) for m in (before, model)]
+        assert deflections_mm((before, model), z) == expected
+        assert [before.deflection_mm(z), model.deflection_mm(z)] == expected
 
 
 def test_path_reset_needs_a_step_before_the_shape():

@@ -136,10 +136,11 @@ def test_guide_displacement_pushes_like_the_testbeds():
 
 
 def test_same_seed_same_readings():
+    """Same seed, same readings: on two benches, and on one bench reset again (its model then
+    reuses the first run's assembly)."""
     scenario = load_scenario("ch6/scenario3")
-    runs = []
-    for _ in range(2):
-        bench = ModelBench(scenario)
+    runs, first = [], ModelBench(scenario)
+    for bench in (first, ModelBench(scenario), first):
         bench.reset(seed=7)
         bench.set_depth_command(30.0)
         log = []
@@ -149,6 +150,29 @@ def test_same_seed_same_readings():
         bench.step(200)
         runs.append(np.array(log))
     np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])
+
+
+def test_samples_nothing_reads_are_skipped_with_the_same_numbers():
+    """Without an on_step hook the bench restores its state only where an ultrasound frame reads it
+    (and at the end of each solve interval): frames and final state as when every sample is read."""
+    scenario = load_scenario("ch6/control4")
+    runs = []
+    for hook in (None, lambda bench: None):
+        bench, frames = ModelBench(scenario), []
+        bench.on_frame = lambda frame, bench=bench, frames=frames: frames.append(
+            (frame.time_s, frame.probe_z_mm, frame.true_xy_mm, frame.detected_xy_mm, bench.depth_mm,
+             bench.tip_mm, bench.measurements["base_force_N"].tolist(), bench.sensors["guide_force_N"].tolist()))
+        bench.on_step = hook
+        bench.reset(seed=3)
+        bench.set_depth_command(40.0)
+        bench.set_guide_force(-1.0)
+        for n in (1, 3, 10, 7, 50, 13, 200):
+            bench.step(n)
+        runs.append((frames, bench.time_s, bench.depth_mm, bench.tip_mm, bench.measurements["base_force_N"].tolist(),
+                     bench.measurements["guide_force_N"].tolist(), bench.sensors["guide_force_N"].tolist()))
+    assert len(runs[0][0]) > 10
+    assert runs[0] == runs[1]
 
 
 def test_same_commands_on_both_engines_give_the_same_readings():

@@ -155,6 +155,10 @@ _GAUSS_T, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_T = 0.5 * (_GAUSS_T + 1.0)  # nodes on [0, 1]
 _GAUSS_W = 0.5 * _GAUSS_W
 _MAX_ROWS = 1 << 18  # Gauss points assembled at once (bounds memory for long insertions)
+_GEOMETRY_ROWS = 1 << 17
+"""Gauss points, summed over the kept steps, of the assembled systems an :class:`InsertionModel`
+with ``reuse_geometry`` keeps (about 14 MB at 8 modes; a 140 mm insertion in 0.5 mm steps has
+about 80 000)."""
 
 
 # --------------------------------------------------------------------------------------- modes
@@ -537,13 +541,22 @@ class InsertionModel:
     shape. ``step`` commits a new depth; ``predict``, ``lateral_force_for_tip`` and
     ``tip_force_for_tip`` evaluate the next step without committing it, with the rule in use;
     ``copy`` is cheap (the state's arrays are never modified in place, so copies share them).
+
+    ``reuse_geometry``: keep the load-independent part of every step's system (Phi, q(c2) and the
+    mode values at the Gauss points, a function of the path's node depths only) across
+    :meth:`reset`, and reuse it when a later insertion steps through the same depths (a bench
+    running many episodes of one scenario: the same numbers, without the assembly); at most
+    :data:`_GEOMETRY_ROWS` Gauss points are kept, the first steps met; copies share them.
     """
 
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                  n_modes: int | None = None, *, free_length_mm: float | None = None,
-                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0):
+                 path_rule: str = "tip_position", bevel_length_mm: float = 0.0,
+                 reuse_geometry: bool = False):
         self._setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm,
                              path_rule, bevel_length_mm)
+        validation.one_of("reuse_geometry", reuse_geometry, {False, True})
+        self._geometry = _Geometry() if reuse_geometry else None
         self.reset()
 
     @classmethod
@@ -676,9 +689,15 @@ class InsertionModel:
     def _step_at(self, s_new: float) -> _Step:
         setup, k = self._setup, self._node_s.size
         node_s = np.concatenate((self._node_s, (s_new,)))
-        new = setup.points(node_s[-2:], first_segment=k - 1)
-        points = self._points.extended(new)
-        systems = _assemble(setup, points, node_s, np.array([k]))
+        key = None if self._geometry is None else node_s.tobytes()
+        assembled = None if key is None else self._geometry.steps.get(key)
+        if assembled is None:
+            new = setup.points(node_s[-2:], first_segment=k - 1)
+            points = self._points.extended(new)
+            assembled = (new, points, _assemble(setup, points, node_s, np.array([k])))
+            if key is not None:
+                self._geometry.keep(key, assembled)
+        new, points, systems = assembled
         u_prev = float(self._node_u[-1])
         path = np.concatenate((self._path, (1.0 - new.t) * u_prev))
         qw = systems.qw
@@ -800,6 +819,23 @@ class InsertionModel:
         spacing = float(validation.positive("spacing_mm", spacing_mm))
         z = np.linspace(0.0, self.length_mm, max(2, math.ceil(self.length_mm / spacing) + 1))
         return z, self.shape(z)
+
+
+class _Geometry:
+    """The assembled steps an :class:`InsertionModel` with ``reuse_geometry`` keeps: ``steps`` maps
+    the path's node depths with the new one (bytes of the float64 array [m]) to that step's
+    ``(newest segment's Gauss points, the path's Gauss points, _Systems)``."""
+
+    def __init__(self):
+        self.steps: dict[bytes, tuple[_Points, _Points, _Systems]] = {}
+        self.rows = 0
+
+    def keep(self, key: bytes, assembled: tuple[_Points, _Points, _Systems]) -> None:
+        """Keep a step's assembly while fewer than :data:`_GEOMETRY_ROWS` Gauss points are kept."""
+        rows = assembled[1].s.size
+        if self.rows + rows <= _GEOMETRY_ROWS:
+            self.steps[key] = assembled
+            self.rows += rows
 
 
 def deflections_mm(models, z_mm: float) -> list[float]:
