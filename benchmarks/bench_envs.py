@@ -3,13 +3,19 @@
 Run: python benchmarks/bench_envs.py
 
 Targets (issue 12): the model-engine env at >= 3000 env steps per second on one core (default
-0.1 s control period: 270 steps per 140 mm episode of ch6/control4); the sim-engine env (MuJoCo
-testbed, 40 segments) at >= 20x real time per episode on one core (simulated seconds per wall
-second, the testbed's build at reset included). Also timed: whole episodes with random actions,
-gymnasium.vector with 1 worker (sync) and 2 workers (async processes) on both engines, the sim
-reset (testbed reused: same tissue; rebuilt: randomized tissue), and one episode of each baseline
-controller on the model engine (per-step cost included).
+0.1 s control period: 270 steps per 140 mm episode of ch6/control4, the full sensor chain: F/T and
+guide sensors with the guide PID at 100 Hz, ultrasound image and tracker at 20 Hz); the sim-engine
+env (MuJoCo testbed, 40 segments) at >= 20x real time per episode on one core (simulated seconds
+per wall second, the testbed's build at reset included). The model env's figure is a warm env's:
+its bench reuses the energy model's assembly of earlier episodes (the same depths every episode of
+a scenario; ``InsertionModel(reuse_geometry=True)``); also timed, a new env's first episode, which
+assembles every step (as every episode with randomized tissue, a new bench each). Also timed: whole
+episodes with random actions, gymnasium.vector with 1 worker (sync) and 2 workers (async
+processes) on both engines, the sim reset (testbed reused: same tissue; rebuilt: randomized
+tissue), and one episode of each baseline controller on the model engine (per-step cost included).
 """
+
+import statistics
 
 import gymnasium
 import numpy as np
@@ -29,6 +35,14 @@ def episode(env, action_for):
         _, _, done, _, _ = env.step(action_for())
         steps += 1
     return steps
+
+
+def first_episode_seconds(action_for):
+    """Wall time [s] of the first episode of a new model-engine env (its making and the bench's build
+    at the first reset not timed)."""
+    env = gymnasium.make(ENV_ID, engine="model").unwrapped
+    env.reset(seed=0)
+    return median_seconds(lambda: episode(env, action_for), 1)
 
 
 def vector_steps_per_s(num_envs, mode, engine, steps):
@@ -88,6 +102,8 @@ def main():
     rate = steps / seconds
     print(f"env, zero actions: {steps} steps per episode, {seconds * 1e3:.1f} ms median per episode, "
           f"{rate:.0f} steps/s (target >= {TARGET_STEPS_S:.0f}; {rate / TARGET_STEPS_S:.2f}x)")
+    first = statistics.median(first_episode_seconds(lambda: zero) for _ in range(5))
+    print(f"env, zero actions, a new env's first episode (assembles every step): {steps / first:.0f} steps/s")
     env.action_space.seed(0)
     seconds = median_seconds(lambda: episode(env, env.action_space.sample), 15)
     print(f"env, random actions: {steps / seconds:.0f} steps/s")
