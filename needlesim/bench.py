@@ -35,6 +35,8 @@ from needlesim import validation
 from needlesim.guide import GuideStage
 from needlesim.scenario import Scenario
 from needlesim.sensor_chain import UltrasoundFrame
+from needlesim.steering import rotation_speed_deg_s as default_rotation_speed
+from needlesim.steering import spin_rate_deg_s
 
 GUIDE_FEEDBACK = ("true", "measured")
 """What the guide's force PID uses: the true contact force or the guide sensor's reading."""
@@ -54,15 +56,21 @@ class Bench:
                      guide_gains: tuple[float, float, float], guide_feedback: str) -> None:
         """The insertion and rotation speeds and the guide stage, the same on every engine.
 
-        ``rotation_speed_deg_s``: the rotation servo's command speed (None: 180 degrees over
-        ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0);
+        ``rotation_speed_deg_s``: the rotation servo's command speed (None:
+        :func:`needlesim.steering.rotation_speed_deg_s`, 180 degrees over
+        ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0, at least the
+        duty cycle's spin rate; ValueError when it is given slower than that spin);
         ``guide_gains``: the guide's PID; ``guide_feedback``: :data:`GUIDE_FEEDBACK`.
         """
         speed = scenario.insertion.speed_mm_s
+        steering = scenario.steering
         if rotation_speed_deg_s is None:
-            ramp = scenario.steering.rotation_ramp_mm
-            rotation_speed_deg_s = 180.0 * speed / ramp if ramp > 0 else 720.0
+            rotation_speed_deg_s = default_rotation_speed(steering, speed)
         self.rotation_speed_deg_s = float(validation.positive("rotation_speed_deg_s", rotation_speed_deg_s))
+        spin = spin_rate_deg_s(steering.duty_cycle, steering.spin_period_mm, speed)
+        if self.rotation_speed_deg_s < spin:
+            raise ValueError(f"rotation_speed_deg_s must be >= the duty cycle's spin rate {spin:g} deg/s "
+                             f"(steering.duty_cycle, steering.spin_period_mm), got {self.rotation_speed_deg_s:g}")
         self.insertion_speed_mm_s = speed
         self._guide = GuideStage(guide_gains)
         validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK)

@@ -58,6 +58,19 @@ Signs of loads and deflections
   (tests/test_energy_3d.py): a base rotation by 90 degrees turns it to ``-x``.
 * Lateral guide forces follow the load sign above: the thesis's ``F_l = -2.5 N`` pushes toward
   ``-y``, against the bevel-induced deflection.
+* Direction of a lateral guide force (``steering.lateral[].direction_deg``, ``theta`` [deg]): the
+  polar angle of the force in the transverse ``(x, y)`` plane, from ``+x`` toward ``+y``
+  (right-handed about ``+z``, like the roll angle): the force ``force_N (cos theta, sin theta)``
+  (:func:`force_direction`), so 90 (the default) is the planar ``+y`` of the sign above and a
+  negative ``force_N`` pushes the opposite way. The bevel at the roll ``phi`` pushes along the
+  direction ``phi + 90``: a guide force at ``direction_deg = phi + 90`` pushes where that bevel does.
+
+Template coordinates (scenario ``[target]`` and ``[[obstacles]]``)
+------------------------------------------------------------------
+Points are given in mm as ``(x, y, depth)`` in the template setup: ``x`` and ``y`` the lateral
+axes above, from the needle's unbent axis (the template hole it goes through), and ``depth``
+below the tissue surface along ``z`` (the world ``z = c + depth`` of :mod:`needlesim.scene`).
+Directions (a cylinder's axis) are ``(x, y, z)`` vectors in the same axes.
 
 Tissue physics (both engines)
 -----------------------------
@@ -127,3 +140,11 @@ def bevel_direction(roll_deg: float) -> tuple[float, float]:
         return ((0.0, 1.0), (-1.0, 0.0), (0.0, -1.0), (1.0, 0.0))[int(quarter) % 4]
     phi = math.radians(roll_deg)
     return -math.sin(phi), math.cos(phi)
+
+
+def force_direction(direction_deg: float) -> tuple[float, float]:
+    """The lateral unit vector ``(cos theta, sin theta)`` of a guide force at the direction
+    ``direction_deg`` (``theta``, from ``+x`` toward ``+y``; see "Signs" above), exact at multiples
+    of 90 degrees (90 gives ``(0, 1)``, the planar ``+y``): the bevel direction of the roll
+    ``theta - 90``."""
+    return bevel_direction(float(direction_deg) - 90.0)

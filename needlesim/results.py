@@ -4,8 +4,10 @@
 
 * ``scenario``, ``engine``, ``reference`` (thesis table/figure), ``scenario_settings`` (every key);
 * ``series``: equal-length lists, at least ``depth_mm``, ``tip_mm``, ``lateral_force_N``,
-  ``bevel_sign``; experiments add their own (``estimate_tip_mm``, ...);
-* ``final_shape``: ``z_mm`` (from the clamp, see :mod:`needlesim.conventions`) and ``u_mm``;
+  ``bevel_sign`` (the steering plane ``y``); experiments add their own (``estimate_tip_mm``, ...),
+  3D insertions the ``x`` axis (``tip_x_mm``, ``tip_y_mm``; :mod:`needlesim.experiments.insertion`);
+* ``final_shape``: ``z_mm`` (from the clamp, see :mod:`needlesim.conventions`) and ``u_mm`` (``y``;
+  3D insertions on the model engine add ``x_mm``);
 * ``metrics``: ``tip_final_mm``, ``max_abs_shape_mm``, ``area_mm2`` and experiment metrics;
 * ``comparison``: rows ``{quantity, published, ours, difference}``, one per number in the
   scenario's ``[published]`` table, matched to ``metrics`` by key (:func:`build_comparison`);

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from needlesim.conventions import MM
+from needlesim.steering import MAX_ROTATION_SPEED_DEG_S, spin_rate_deg_s
 
 
 class ScenarioError(ValueError):
@@ -134,13 +135,74 @@ class LateralSegment:
     start_mm: float = field(default=0.0, metadata=_key("mm", "depth at which the force starts", minimum=0.0))
     end_mm: float = field(default=math.inf, metadata=_key("mm", "depth at which the force is removed (inf: never)", minimum=0.0, allow_inf=True))
     force_N: float = field(default=0.0, metadata=_key("N", "lateral force (sign per conventions; thesis: -2.5 N)"))
+    direction_deg: float = field(default=90.0, metadata=_key(
+        "deg", "direction of the force in the (x, y) plane, from +x toward +y (conventions): 90 = +y, the planar "
+               "steering axis; 0 = +x", minimum=-360.0, maximum=360.0))
+
+
+@dataclass(frozen=True)
+class RotationEvent:
+    """An axial rotation of the needle base by ``angle_deg`` at ``depth_mm`` (needlesim/steering.py)."""
+
+    depth_mm: float = field(metadata=_key("mm", "depth at which the base turns", minimum=0.0))
+    angle_deg: float = field(metadata=_key(
+        "deg", "relative turn, right-handed about +z (conventions): added to the roll angle so far", minimum=-3600.0,
+        maximum=3600.0))
 
 
 @dataclass(frozen=True)
 class Steering:
     rotations_mm: tuple[float, ...] = field(default=(), metadata=_key("mm", "depths of 180-degree axial rotations"))
     rotation_ramp_mm: float = field(default=0.0, metadata=_key("mm", "depth over which the bevel sign ramps after a rotation", minimum=0.0))
-    lateral: tuple[LateralSegment, ...] = field(default=(), metadata=_key("", "list of {start_mm, end_mm, force_N}"))
+    lateral: tuple[LateralSegment, ...] = field(default=(), metadata=_key("", "list of {start_mm, end_mm, force_N, direction_deg}"))
+    rotations: tuple[RotationEvent, ...] = field(default=(), metadata=_key(
+        "", "list of {depth_mm, angle_deg}: axial rotations by any angle, each a relative turn (rotations_mm is the "
+            "180-degree shorthand; both apply)"))
+    duty_cycle: float = field(default=0.0, metadata=_key(
+        "", "duty-cycled spinning: the fraction of each spin period spent turning the needle one full turn, after a "
+            "dwell (0: no spin; 1: continuous spin; needlesim/steering.py)", minimum=0.0, maximum=1.0))
+    spin_period_mm: float = field(default=10.0, metadata=_key(
+        "mm", "depth of one dwell-and-turn period of the duty cycle, counted from insertion.pre_insertion_mm",
+        minimum=1.0, maximum=200.0))
+
+
+@dataclass(frozen=True)
+class Target:
+    """A target point in template coordinates (conventions); ``depth_mm = 0``: no target."""
+
+    x_mm: float = field(default=0.0, metadata=_key("mm", "target x (template coordinates, conventions)"))
+    y_mm: float = field(default=0.0, metadata=_key("mm", "target y (template coordinates)"))
+    depth_mm: float = field(default=0.0, metadata=_key(
+        "mm", "target depth below the tissue surface (0: no target); at most insertion.depth_mm", minimum=0.0))
+
+    @property
+    def defined(self) -> bool:
+        """Whether the scenario has a target (``depth_mm > 0``)."""
+        return self.depth_mm > 0
+
+
+OBSTACLE_NAME = re.compile(r"^[A-Za-z0-9_-]{1,40}$")
+"""What an obstacle's name may be: it names a MuJoCo geom and a metric key."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A solid the needle must keep clear of, in template coordinates (conventions): a finite cylinder
+    (centre, axis direction, radius, length) or an axis-aligned box (centre, half-sizes). A measurement
+    object only: the needle passes through it unhindered and the run reports how close it came
+    (needlesim/obstacles.py)."""
+
+    name: str = field(metadata=_key("", "identifier (letters, digits, _ and -), unique; names the metric entry and the scene geom"))
+    kind: str = field(metadata=_key("", '"cylinder" or "box"', choices=("cylinder", "box")))
+    center_mm: tuple[float, ...] = field(metadata=_key("mm", "centre [x, y, depth] (template coordinates)"))
+    axis: tuple[float, ...] = field(default=(), metadata=_key(
+        "", "cylinder: axis direction [x, y, z] (any length, not zero); box: leave empty"))
+    radius_mm: float = field(default=0.0, metadata=_key("mm", "cylinder: radius (> 0); box: leave 0", minimum=0.0))
+    length_mm: float = field(default=0.0, metadata=_key("mm", "cylinder: length along its axis (> 0); box: leave 0", minimum=0.0))
+    half_size_mm: tuple[float, ...] = field(default=(), metadata=_key(
+        "mm", "box: half-sizes [x, y, depth] (axis-aligned, each > 0); cylinder: leave empty"))
+    clearance_mm: float = field(default=0.0, metadata=_key(
+        "mm", "safety margin: min_obstacle_clearance_mm is the needle-to-obstacle surface distance minus it", minimum=0.0))
 
 
 @dataclass(frozen=True)
@@ -273,12 +335,34 @@ class Scenario:
     tissue: Tissue = field(default_factory=Tissue)
     insertion: Insertion = field(default_factory=Insertion)
     steering: Steering = field(default_factory=Steering)
+    target: Target = field(default_factory=Target)
+    obstacles: tuple[Obstacle, ...] = field(default=(), metadata=_key(
+        "", "[[obstacles]]: solids in template coordinates the needle must keep clear of (insertion, template bench)"))
     sensors: Sensors = field(default_factory=Sensors)
     sim: Simulation = field(default_factory=Simulation)
     model: ModelEngine = field(default_factory=ModelEngine)
     options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see README)"))
     published: dict = field(default_factory=dict, metadata=_key("", "[published]: the thesis's numbers for comparison"))
     source: str = field(default="", metadata=_key("", "where the scenario was loaded from (set by the loader)"))
+
+    @property
+    def three_d_keys(self) -> list[str]:
+        """The keys that make the scenario 3D (empty: planar): ``steering.rotations``,
+        ``steering.duty_cycle`` > 0, a ``steering.lateral[].direction_deg`` other than 90, a
+        ``[target]``, ``[[obstacles]]``. The insertion experiment runs a 3D scenario in both lateral
+        axes and reports the 3D metrics (:mod:`needlesim.experiments.insertion`)."""
+        keys = [f"steering.lateral[{i}].direction_deg" for i, seg in enumerate(self.steering.lateral)
+                if seg.direction_deg != 90.0]
+        keys += ["steering.rotations"] if self.steering.rotations else []
+        keys += ["steering.duty_cycle"] if self.steering.duty_cycle > 0 else []
+        keys += ["target"] if self.target.defined else []
+        keys += ["obstacles"] if self.obstacles else []
+        return keys
+
+    @property
+    def is_3d(self) -> bool:
+        """Whether any of :attr:`three_d_keys` is used."""
+        return bool(self.three_d_keys)
 
     def to_dict(self) -> dict:
         """Plain dict of every key (tuples as lists), for result files."""
@@ -466,6 +550,62 @@ def _check_consistency(s: Scenario) -> None:
         if i and not depth > s.steering.rotations_mm[i - 1]:
             raise ScenarioError(f"steering.rotations_mm must be strictly increasing (one rotation per depth), "
                                 f"got {list(s.steering.rotations_mm)}")
+    _check_3d(s)
+
+
+def _check_3d(s: Scenario) -> None:
+    """Cross-key checks of the 3D keys (:attr:`Scenario.three_d_keys`): rotation events, the spin's
+    servo rate, the target, the obstacles' geometry, and the experiment that runs them."""
+    steering, insertion = s.steering, s.insertion
+    used = s.three_d_keys
+    if used and (s.experiment != "insertion" or s.setup.kind != "template"):
+        raise ScenarioError(f"{used[0]} applies to experiment = 'insertion' on the template bench, got experiment = "
+                            f"{s.experiment!r} with setup.kind = {s.setup.kind!r}")
+    for i, event in enumerate(steering.rotations):
+        if not event.depth_mm <= insertion.depth_mm:
+            raise ScenarioError(f"steering.rotations[{i}].depth_mm must be within [0, insertion.depth_mm="
+                                f"{insertion.depth_mm}], got {event.depth_mm}")
+        if i and not event.depth_mm > steering.rotations[i - 1].depth_mm:
+            raise ScenarioError(f"steering.rotations must be in strictly increasing depth_mm (one event per depth), got "
+                                f"{[event.depth_mm for event in steering.rotations]}")
+    rate = spin_rate_deg_s(steering.duty_cycle, steering.spin_period_mm, insertion.speed_mm_s)
+    if rate > MAX_ROTATION_SPEED_DEG_S * (1 + 1e-9):
+        raise ScenarioError(
+            f"steering.duty_cycle = {steering.duty_cycle:g} asks the rotation servo for {rate:.0f} deg/s (a full turn in "
+            f"duty_cycle x steering.spin_period_mm = {steering.duty_cycle * steering.spin_period_mm:g} mm at "
+            f"insertion.speed_mm_s = {insertion.speed_mm_s:g}), more than its {MAX_ROTATION_SPEED_DEG_S:g} deg/s: "
+            "raise steering.duty_cycle or steering.spin_period_mm, or insert slower")
+    if s.target.depth_mm > insertion.depth_mm:
+        raise ScenarioError(f"target.depth_mm must be <= insertion.depth_mm={insertion.depth_mm}, got {s.target.depth_mm}")
+    names = set()
+    for i, obstacle in enumerate(s.obstacles):
+        _check_obstacle(f"obstacles[{i}]", obstacle, names)
+
+
+def _check_obstacle(key: str, obstacle: Obstacle, names: set) -> None:
+    """One obstacle's name (unique, :data:`OBSTACLE_NAME`) and the geometry keys of its kind."""
+    if not OBSTACLE_NAME.match(obstacle.name):
+        raise ScenarioError(f"{key}.name must be 1 to 40 letters, digits, '_' or '-', got {_shown(obstacle.name)}")
+    if obstacle.name in names:
+        raise ScenarioError(f"{key}.name {obstacle.name!r} is already used by another obstacle (names must be unique)")
+    names.add(obstacle.name)
+    if len(obstacle.center_mm) != 3:
+        raise ScenarioError(f"{key}.center_mm must be [x, y, depth] (3 numbers, mm), got {list(obstacle.center_mm)}")
+    own, other = (("axis", "radius_mm", "length_mm"), ("half_size_mm",))
+    if obstacle.kind == "box":
+        own, other = other, own
+    for name in other:
+        if getattr(obstacle, name):
+            raise ScenarioError(f"{key}.{name} does not apply to a {obstacle.kind}; leave it out")
+    if obstacle.kind == "cylinder":
+        if len(obstacle.axis) != 3 or not math.hypot(*obstacle.axis) > 0:
+            raise ScenarioError(f"{key}.axis must be a non-zero direction [x, y, z] for a cylinder, got {list(obstacle.axis)}")
+        for name in ("radius_mm", "length_mm"):
+            if not getattr(obstacle, name) > 0:
+                raise ScenarioError(f"{key}.{name} must be > 0 mm for a cylinder, got {getattr(obstacle, name)}")
+    elif len(obstacle.half_size_mm) != 3 or not all(h > 0 for h in obstacle.half_size_mm):
+        raise ScenarioError(f"{key}.half_size_mm must be [x, y, depth] half-sizes, each > 0 mm, for a box, got "
+                            f"{list(obstacle.half_size_mm)}")
 
 
 def _bundled_root():

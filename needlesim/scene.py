@@ -15,6 +15,12 @@ World frame (axes and signs of :mod:`needlesim.conventions`):
   clamp's tip; the tissue surface is fixed at ``z = L - pre_insertion`` (``L``: free length) and
   the clamp moves with the insertion stage. There is no template and no guide.
 
+Obstacles (``[[obstacles]]``, template bench): one geom each, ``obstacle_<name>``, a cylinder or a
+box at its template coordinates (conventions: world ``z = c + depth``). They collide with nothing
+(``contype = conaffinity = 0``, as every geom here): they are measurement objects, and a needle
+passing through one is a collision that the run's ``min_obstacle_clearance_mm`` reports
+(:mod:`needlesim.obstacles`).
+
 Ultrasound probe (Section 2.3.2): a mocap body on the tissue's ``-x`` face, on a linear stage along
 ``z`` (:mod:`needlesim.testbed` moves it to the imaging plane), with a camera ``"probe"`` looking along
 the beam (``+x``); the camera ``"side"`` views the whole bench.
@@ -50,6 +56,7 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.conventions import KPA, MM
+from needlesim.obstacles import Cylinder, solid
 from needlesim.scenario import Scenario, Simulation
 
 TEMPLATE_THICKNESS_MM = 20.0
@@ -255,6 +262,24 @@ def _flexcomp_xml(root: ET.Element, scenario: Scenario, geo: SceneGeometry) -> N
     elasticity.set("young", f"{geo.EI_Nm2 / (math.pi * radius**4 / 4):.12g}")
 
 
+OBSTACLE_RGBA = (0.93, 0.89, 0.78, 0.7)
+"""Colour of the obstacle geoms (bone)."""
+
+
+def _add_obstacle_geom(spec: mujoco.MjSpec, obstacle, surface_z_m: float) -> None:
+    """The visual geom of one obstacle in the world (module docstring)."""
+    shape = solid(obstacle)
+    centre = shape.center * MM + np.array([0.0, 0.0, surface_z_m])
+    common = dict(name=f"obstacle_{obstacle.name}", rgba=list(OBSTACLE_RGBA), contype=0, conaffinity=0)
+    if isinstance(shape, Cylinder):
+        half = shape.half_length * MM * shape.axis
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, fromto=[*(centre - half), *(centre + half)],
+                                size=[shape.radius * MM, 0.0, 0.0], **common)
+    else:
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(centre), size=list(shape.half_size * MM),
+                                **common)
+
+
 def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep_s: float = DEFAULT_TIMESTEP_S,
                 mass_scale: float | None = None, elastic_damping_s: float | None = None) -> Scene:
     """Compile the testbed model of ``scenario``.
@@ -306,6 +331,8 @@ def build_scene(scenario: Scenario, n_segments: int = DEFAULT_SEGMENTS, timestep
                         rgba=[0.9, shade, 0.5, 0.25], contype=0, conaffinity=0)
 
     if geo.kind == "template":
+        for obstacle in scenario.obstacles:
+            _add_obstacle_geom(spec, obstacle, geo.surface_z_m)
         spec.body("template").pos = [0, 0, -TEMPLATE_THICKNESS_MM * MM / 2]
         spec.body("template").first_geom().size = [0.03, 0.03, TEMPLATE_THICKNESS_MM * MM / 2]
         spec.body("guide").pos = [0, 0, geo.guide_z_m]

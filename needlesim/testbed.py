@@ -105,6 +105,7 @@ from needlesim.scene import (
     build_scene,
 )
 from needlesim.sensor_chain import SensorChain, UltrasoundFrame
+from needlesim.steering import SteeringDriver, SteeringSchedule
 from needlesim.ultrasound import needle_cross_section_m
 
 TEMPLATE_STIFFNESS_N_M = 1e7
@@ -181,7 +182,8 @@ class Testbed(Bench):
     ``mass_scale``: discretisation knobs (see :func:`needlesim.scene.build_scene`).
     ``guide_gains``: the force PID, see :data:`needlesim.guide.DEFAULT_GUIDE_GAINS`.
     ``rotation_speed_deg_s``: speed of the rotation servo's command; None: 180 degrees over
-    ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0.
+    ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0, at least the duty
+    cycle's spin rate (:func:`needlesim.steering.rotation_speed_deg_s`).
     ``guide_feedback``: ``"measured"`` (default) or ``"true"``, see :data:`needlesim.bench.GUIDE_FEEDBACK`.
     ``ultrasound``: False skips the probe (no frames; saves its ~0.1 s build and ~7 % of a run).
     ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
@@ -283,6 +285,7 @@ class Testbed(Bench):
         self._rotation_target = 0.0
         self._rotation_cmd = 0.0
         self._tip_force_on = True
+        self._steering = SteeringDriver(SteeringSchedule.of(self.scenario), self._has_guide)
         self._guide.reset()
         if not self._has_guide:
             self._guide.release()
@@ -600,34 +603,31 @@ class Testbed(Bench):
             if self.on_step is not None:
                 self.on_step(self)
 
+    def apply_steering(self) -> tuple[float, float] | None:
+        """Command the scenario's open-loop steering for the current depth
+        (:class:`needlesim.steering.SteeringDriver`): the guide force of the lateral segments, the
+        rotation events passed, the duty cycle's spin. :meth:`run` calls it before every physics
+        step, as do the sim-engine experiments; it remembers what it has commanded since
+        :meth:`reset`. Returns the guide force (x, y) [N] commanded, or None where the scenario
+        commands no guide force (no segments, or no guide)."""
+        return self._steering.update(self, self.depth_mm)
+
     def run(self, until_depth_mm: float | None = None) -> RunRecord:
-        """Insert at the scenario speed with the scenario's own steering (lateral guide force
-        segments, 180-degree rotations) until ``until_depth_mm`` (None: the scenario's final
-        depth; reached within :data:`DEPTH_REACHED_TOLERANCE_MM`); returns what was recorded at each step. With ``sensors.probe_mode = "scan_back"``
-        and the scenario's final depth, the probe then scans back to the entry point at
-        ``sensors.probe_speed_mm_s`` (Section 5.4.1) with the needle held, and those steps are
-        recorded too."""
+        """Insert at the scenario speed with the scenario's own steering (:meth:`apply_steering`
+        before every step: lateral guide force segments, rotation events, duty-cycled spin) until
+        ``until_depth_mm`` (None: the scenario's final depth; reached within
+        :data:`DEPTH_REACHED_TOLERANCE_MM`); returns what was recorded at each step. With
+        ``sensors.probe_mode = "scan_back"`` and the scenario's final depth, the probe then scans
+        back to the entry point at ``sensors.probe_speed_mm_s`` (Section 5.4.1) with the needle
+        held, and those steps are recorded too."""
         final = self.scenario.insertion.depth_mm if until_depth_mm is None else \
             float(validation.positive("until_depth_mm", until_depth_mm))
-        steering = self.scenario.steering
-        segments = [(seg.start_mm, seg.end_mm, seg.force_N) for seg in steering.lateral]
-        rotations = sorted(steering.rotations_mm)
-        done = sum(1 for r in rotations if r <= self.depth_mm)
         self.set_depth_command(final)
         record = RunRecord()
         dt = self._dt
         limit = self._step_count + int(10 * (abs(final - self.depth_mm) + 1) / (self.insertion_speed_mm_s * dt))
-        force = None
         while self.depth_mm < final - DEPTH_REACHED_TOLERANCE_MM:
-            depth = self.depth_mm
-            if self._has_guide and segments:
-                wanted = sum(f for lo, hi, f in segments if lo <= depth < hi)
-                if wanted != force or self._guide.mode != "force":
-                    self.set_guide_force(wanted)
-                    force = wanted
-            while done < len(rotations) and depth >= rotations[done]:
-                self.rotate(180.0)
-                done += 1
+            self.apply_steering()
             self.step()
             self._append(record)
             if self._step_count > limit:

@@ -27,7 +27,7 @@ def test_every_runnable_scenario_gives_a_complete_result(name):
     assert len(result.final_shape["z_mm"]) == len(result.final_shape["u_mm"]) > 1
     for key in ("tip_final_mm", "max_abs_shape_mm", "area_mm2"):
         assert np.isfinite(result.metrics[key])
-    assert result.comparison, "each bundled scenario lists published numbers"
+    assert result.comparison or name.startswith("beyond/"), "each thesis scenario lists published numbers"
 
 
 MODEL_ENGINE_BENCHES = ("ch6/scenario1", "ch6/scenario2", "ch6/scenario3", "ch6/scenario5",

@@ -37,9 +37,11 @@ def test_bundled_names_follow_the_pattern():
 
 @pytest.mark.parametrize("name", sorted(bundled_scenarios()))
 def test_every_bundled_file_loads_and_names_its_thesis_source(name):
+    """The ``beyond/`` scenarios go beyond the thesis (issue 13): they name their literature and
+    list published numbers only where it has some."""
     item = load_sweep(name) if is_sweep_file(name) else load_scenario(name)
     assert item.reference, f"{name} must name the thesis table or figure it reproduces"
-    assert item.published, f"{name} must list the published numbers"
+    assert item.published or name.startswith("beyond/"), f"{name} must list the published numbers"
 
 
 def test_overrides_including_indexed_list_entries():

@@ -85,7 +85,7 @@ def fe_reference(record: dict) -> tuple[np.ndarray, np.ndarray]:
 def switch_depths(scenario) -> list[float]:
     steering = scenario.steering
     edges = [d for seg in steering.lateral for d in (seg.start_mm, seg.end_mm) if math.isfinite(d)]
-    return sorted(set(edges) | set(steering.rotations_mm))
+    return sorted(set(edges) | set(steering.rotations_mm) | {event.depth_mm for event in steering.rotations})
 
 
 def away_from_switches(depth: np.ndarray, scenario) -> np.ndarray:

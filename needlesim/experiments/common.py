@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from needlesim.models.energy import InsertionModel, insertion_depths
 from needlesim.models.profiles import bevel_sign, lateral_force_profile
 from needlesim.scenario import Scenario
+from needlesim.steering import SteeringSchedule
 
 REPORT_DEPTHS_MM = (30.0, 60.0, 80.0, 90.0, 100.0, 120.0, 140.0)
 """Depths at which tip values are reported (those of Tables 6.2 and 8.2)."""
@@ -52,6 +55,35 @@ def steering_inputs(scenario: Scenario, depth_mm: np.ndarray) -> tuple[np.ndarra
     force = lateral_force_profile(depth_mm, segments)
     sign = bevel_sign(depth_mm, scenario.steering.rotations_mm, scenario.steering.rotation_ramp_mm)
     return force, sign
+
+
+def metrics_3d(scenario: Scenario, depth_mm, tip_x_mm, tip_y_mm, clearance_mm: dict,
+               peak_abs_force_N: float) -> dict:
+    """The metrics every 3D insertion reports (:attr:`Scenario.three_d_keys
+    <needlesim.scenario.Scenario.three_d_keys>`), on both engines, from the tip's ``(x, y)`` [mm] at
+    the run's sample depths, the obstacles' minimum clearances [mm] and the peak guide force [N]:
+
+    * ``tip_final_x_mm`` and ``tip_x_mm_at`` (the ``x`` axis; ``tip_final_mm``, ``tip_mm_at`` are ``y``);
+    * ``target_error_mm`` (with a ``[target]``): the 3D distance from the tip at the final depth,
+      ``(x, y, depth)``, to the target;
+    * ``obstacle_clearance_mm`` (per obstacle) and ``min_obstacle_clearance_mm`` (their minimum;
+      negative: inside a safety margin or colliding; :mod:`needlesim.obstacles`) with obstacles;
+    * ``rotations``: the rotations commanded (events and spins begun,
+      :meth:`~needlesim.steering.SteeringSchedule.rotation_count`);
+    * ``peak_abs_force_N``: the largest magnitude of the guide force over the run.
+    """
+    depth = np.asarray(depth_mm, dtype=float)
+    metrics = {"tip_final_x_mm": float(tip_x_mm[-1]), "tip_x_mm_at": values_at(depth, tip_x_mm)}
+    target = scenario.target
+    if target.defined:
+        metrics["target_error_mm"] = float(math.dist((tip_x_mm[-1], tip_y_mm[-1], depth[-1]),
+                                                     (target.x_mm, target.y_mm, target.depth_mm)))
+    if clearance_mm:
+        metrics["obstacle_clearance_mm"] = dict(clearance_mm)
+        metrics["min_obstacle_clearance_mm"] = min(clearance_mm.values())
+    metrics["rotations"] = SteeringSchedule.of(scenario).rotation_count(float(depth[-1]))
+    metrics["peak_abs_force_N"] = float(peak_abs_force_N)
+    return metrics
 
 
 def values_at(depth_mm, values, at_mm=REPORT_DEPTHS_MM) -> dict[str, float]:

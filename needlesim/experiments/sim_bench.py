@@ -2,8 +2,9 @@
 
 The sim-engine runners (:mod:`needlesim.experiments.sim_insertion`, ...) all do the same thing:
 build :class:`needlesim.testbed.Testbed` for the scenario, insert at the scenario speed with the
-scenario's own steering (lateral guide-force segments, 180-degree rotations, as
-:meth:`Testbed.run` does), read the sensors after every physics step, and stop at each model step
+scenario's own steering (:meth:`Testbed.apply_steering <needlesim.testbed.Testbed.apply_steering>`
+before every physics step, as :meth:`Testbed.run` does: lateral guide-force segments, rotation
+events, duty-cycled spin), read the sensors after every physics step, and stop at each model step
 depth ``d_k`` (:func:`~needlesim.experiments.common.step_depths`, every ``insertion.step_mm``) to
 feed the analytic models in lockstep. The models see only *measurements*; the ground truth
 (``testbed.tip_mm``, interpolated linearly between the two physics steps around ``d_k``) is kept
@@ -30,6 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from needlesim import validation
+from needlesim.conventions import MM
+from needlesim.obstacles import ClearanceTracker
 from needlesim.results import RunResult
 from needlesim.scenario import Scenario
 
@@ -44,6 +47,8 @@ class SampledRun:
     depth_mm: np.ndarray
     tip_mm: np.ndarray
     """Ground truth (steering plane y), interpolated at ``depth_mm``."""
+    tip_x_mm: np.ndarray
+    """Ground truth of the other lateral axis (x), interpolated likewise."""
     time_s: np.ndarray
     guide_force_N: np.ndarray
     """Measured guide force (y), mean of the readings over the step ending at the sample."""
@@ -58,6 +63,10 @@ class SampledRun:
     shape_z_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
     shape_u_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
     physics_steps: int = 0
+    peak_abs_force_N: float = 0.0
+    """The largest magnitude of the true guide force (x, y) over the physics steps."""
+    obstacle_clearance_mm: dict = field(default_factory=dict)
+    """Per obstacle, the true minimum clearance over the physics steps (:mod:`needlesim.obstacles`)."""
 
 
 def run_sampled(testbed, depth_mm, on_sample=None) -> SampledRun:
@@ -67,40 +76,40 @@ def run_sampled(testbed, depth_mm, on_sample=None) -> SampledRun:
     """
     depth = validation.strictly_increasing("depth_mm", depth_mm, min_samples=1)
     scenario = testbed.scenario
-    segments = [(seg.start_mm, seg.end_mm, seg.force_N) for seg in scenario.steering.lateral]
-    rotations = sorted(scenario.steering.rotations_mm)
-    done = sum(1 for r in rotations if r <= testbed.depth_mm)
-    has_guide = scenario.setup.kind == "template"
     testbed.set_depth_command(float(depth[-1]))
     n = depth.size
-    out = {name: np.zeros(n) for name in ("tip_mm", "time_s", "guide_force_N", "guide_setpoint_N",
+    out = {name: np.zeros(n) for name in ("tip_mm", "tip_x_mm", "time_s", "guide_force_N", "guide_setpoint_N",
                                           "bevel_sign", "base_force_N", "sensor_moment_Nm")}
-    previous = (testbed.depth_mm, testbed.tip_mm)
+    previous = (testbed.depth_mm, testbed.tip_mm, float(testbed.tip_position_mm[0]))
+    clearance = ClearanceTracker(scenario.obstacles, scenario.needle.outer_diameter_mm / 2) if scenario.obstacles else None
+    surface_mm = testbed.surface_z_mm()
+    peak_force = 0.0
     guide_sum, bevel_sum, count, steps, k = 0.0, 0.0, 0, 0, 0
     base_sum = np.zeros(2)
     final_tolerance = 1e-6
     setpoint = 0.0
     while k < n:
-        now = testbed.depth_mm
-        if has_guide and segments:
-            setpoint = sum(f for lo, hi, f in segments if lo <= now < hi)
-            testbed.set_guide_force(setpoint)
-        while done < len(rotations) and now >= rotations[done]:
-            testbed.rotate(180.0)
-            done += 1
+        commanded = testbed.apply_steering()
+        if commanded is not None:
+            setpoint = commanded[1]
         testbed.step()
         steps += 1
         reading = testbed.measurements
         guide_now = 0.0 if reading["guide_force_N"] is None else float(reading["guide_force_N"][1])
-        bevel_now = math.cos(math.radians(testbed.sensors["rotation_deg"]))
+        truth = testbed.sensors
+        bevel_now = math.cos(math.radians(truth["rotation_deg"]))
+        peak_force = max(peak_force, float(np.hypot(*truth["guide_force_N"])))
+        if clearance is not None:
+            clearance.update(testbed.polyline_m() / MM - [0.0, 0.0, surface_mm])
         guide_sum, bevel_sum, count = guide_sum + guide_now, bevel_sum + bevel_now, count + 1
         base_now = np.array([reading["base_force_N"][1], reading["base_moment_about_sensor_Nm"][1]])
         base_sum = base_sum + base_now
-        current = (testbed.depth_mm, testbed.tip_mm)
+        current = (testbed.depth_mm, testbed.tip_mm, float(testbed.tip_position_mm[0]))
         while k < n and current[0] >= depth[k] - (final_tolerance if k == n - 1 else 0.0):
             span = current[0] - previous[0]
             w = 1.0 if span <= 0 else min(max((depth[k] - previous[0]) / span, 0.0), 1.0)
             out["tip_mm"][k] = previous[1] + w * (current[1] - previous[1])
+            out["tip_x_mm"][k] = previous[2] + w * (current[2] - previous[2])
             out["time_s"][k] = testbed.time_s
             out["guide_force_N"][k] = guide_sum / count if count else guide_now
             out["bevel_sign"][k] = bevel_sum / count if count else bevel_now
@@ -117,6 +126,8 @@ def run_sampled(testbed, depth_mm, on_sample=None) -> SampledRun:
     z, u = testbed.shape_mm()
     keep = z >= -1e-9
     return SampledRun(depth_mm=depth.copy(), shape_z_mm=z[keep], shape_u_mm=u[keep], physics_steps=steps,
+                      peak_abs_force_N=peak_force,
+                      obstacle_clearance_mm={} if clearance is None else clearance.clearance_mm,
                       **out)
 
 

@@ -1,8 +1,9 @@
 """``experiment = "insertion"`` on the sim engine (thesis Chapters 5, 6): testbed plus energy model.
 
-The testbed inserts with the scenario's steering: the guide in force mode tracks the lateral-force
-segments (PID inside the testbed) and the base turns 180 degrees at each rotation depth
-(:func:`~needlesim.experiments.sim_bench.run_sampled`). In lockstep, at every model step
+The testbed inserts with the scenario's steering (:mod:`needlesim.steering`, through
+:func:`~needlesim.experiments.sim_bench.run_sampled`): the guide in force mode tracks the
+lateral-force segments (PID inside the testbed) and the base turns at each rotation event (180
+degrees at each ``rotations_mm`` depth) and spins as the duty cycle says. In lockstep, at every model step
 (``insertion.step_mm``), the Chapter 6 energy model (:class:`~needlesim.models.energy.InsertionModel`
 of the scenario's bench) takes one step with the *measured* guide force (mean reading over the
 step) and the bevel sign the base commands, the cosine of the rotation stage's angle (its encoder;
@@ -22,6 +23,13 @@ model with it gives ``model_identified_tip_mm`` (``model_identified_mae_mm``,
 ``model_identified_error_mm_at``). K is the scenario's (identified on the testbed by the Chapter 8
 scenarios).
 
+3D scenarios (:attr:`~needlesim.scenario.Scenario.three_d_keys`) add the tip's ``x`` to the series
+(``tip_x_mm``, ``tip_y_mm`` = ``tip_mm``) and the metrics of
+:func:`~needlesim.experiments.common.metrics_3d`, from the ground truth: the target error of the
+tip at the final depth, the true minimum clearance of the needle's polyline to each obstacle over
+every physics step, the peak true guide force. The lockstep model stays the planar thesis model
+of the steering plane (``y``), fed the ``y`` guide force and the cosine of the stage's angle.
+
 Metrics: those of the model engine (final shape of the testbed, tip at the report depths) plus the
 model against the ground truth: ``model_mae_mm``, ``model_max_error_mm`` and ``model_error_mm_at``,
 the absolute error at the Table 6.2 depths, the key under which the bundled scenarios publish the
@@ -39,7 +47,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from needlesim.experiments.common import energy_model, layers_of, step_depths, values_at
+from needlesim.experiments.common import energy_model, layers_of, metrics_3d, step_depths, values_at
 from needlesim.experiments.sim_bench import (aggregate_runs, make_testbed, run_sampled, scan_shape_mm,
                                              tracking_metrics, trial_scenarios, ultrasound_tip_mm)
 from needlesim.models.energy import identify_tip_force, simulate_insertion
@@ -87,6 +95,14 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
         "ultrasound_tip_mae_mm": float(np.mean(np.abs(measured - sampled.tip_mm))),
         "physics_steps": sampled.physics_steps,
     })
+    series = {"depth_mm": depth, "tip_mm": sampled.tip_mm, "model_tip_mm": predicted,
+              "model_identified_tip_mm": with_identified, "ultrasound_tip_mm": measured,
+              "lateral_force_N": sampled.guide_force_N, "lateral_force_command_N": sampled.guide_setpoint_N,
+              "bevel_sign": sampled.bevel_sign, "time_s": sampled.time_s}
+    if nominal.is_3d:
+        series.update(tip_x_mm=sampled.tip_x_mm, tip_y_mm=sampled.tip_mm)
+        metrics.update(metrics_3d(nominal, depth, sampled.tip_x_mm, sampled.tip_mm, sampled.obstacle_clearance_mm,
+                                  sampled.peak_abs_force_N))
     extra = {}
     if nominal.sensors.probe_mode == "scan_back":
         entry = nominal.setup.template_to_tissue_mm
@@ -96,11 +112,7 @@ def _one_insertion(nominal: Scenario, trial: Scenario, seed: int, testbed_option
             np.max(np.abs(scan_u - np.interp(scan_z, sampled.shape_z_mm, sampled.shape_u_mm))))
         extra["ultrasound_scan"] = {"z_mm": scan_z, "u_mm": scan_u}
     return RunResult(
-        scenario=nominal.source or nominal.name, engine="sim",
-        series={"depth_mm": depth, "tip_mm": sampled.tip_mm, "model_tip_mm": predicted,
-                "model_identified_tip_mm": with_identified, "ultrasound_tip_mm": measured,
-                "lateral_force_N": sampled.guide_force_N, "lateral_force_command_N": sampled.guide_setpoint_N,
-                "bevel_sign": sampled.bevel_sign, "time_s": sampled.time_s},
+        scenario=nominal.source or nominal.name, engine="sim", series=series,
         final_shape={"z_mm": sampled.shape_z_mm, "u_mm": sampled.shape_u_mm}, metrics=metrics,
         extra_series=extra,
     )
