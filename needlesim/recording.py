@@ -22,13 +22,21 @@ Entity paths (outside scripts rely on them):
   (each lockstep model's shape), ``world/tissue/layer_<i>`` (transparent boxes), ``world/template``
   (or ``world/clamp`` on the base-clamped bench), ``world/guide``, ``world/probe`` (imaging plane),
   ``world/bevel`` and ``world/lateral_force`` (arrows), ``world/axes`` (labelled axes);
-* ``ultrasound/image``, ``ultrasound/detected``, ``ultrasound/true`` (points in image pixels);
+  ``world/target`` (a point, the scenario's ``[target]``) and ``world/obstacles/<name>`` (each of its
+  ``[[obstacles]]``: a cylinder or a box, where the MuJoCo scene's geom ``obstacle_<name>`` is), static,
+  from template coordinates (conventions: world ``z`` = tissue surface + depth);
+* ``ultrasound/image`` (the transverse slice: rows along ``x``, columns along ``y``),
+  ``ultrasound/detected``, ``ultrasound/true`` (points in image pixels, ``(column, row)`` of the
+  centre's ``(x, y)``), ``ultrasound/axes`` (two arrows labelled with the image's axes);
 * ``plots/<quantity>/<source>``: scalars, e.g. ``plots/tip_mm/truth``, ``plots/tip_mm/model5``,
   ``plots/tip_error_mm/model5``, ``plots/lateral_force_N/commanded``, ``plots/bevel_sign/commanded``;
   the testbed adds, every physics step, ``plots/base_force_N/measured``,
   ``plots/sensor_moment_Nm/measured`` (``M_R``), ``plots/lateral_force_N/measured`` and
   ``.../setpoint`` (force mode), ``plots/rotation_deg/stage`` (the base angle),
-  ``plots/bevel_sign/stage`` (its cosine) and ``plots/bevel_sign/truth`` (the tip's bevel direction, y).
+  ``plots/bevel_sign/stage`` (its cosine) and ``plots/bevel_sign/truth`` (the tip's bevel direction, y);
+  3D recordings (``three_d``: a scenario with :attr:`~needlesim.scenario.Scenario.three_d_keys`) add the
+  tip's second lateral axis, ``plots/tip_x_mm/truth`` (and ``plots/tip_x_mm/ultrasound`` on the
+  testbed), with its own plot in the blueprint; ``plots/tip_mm/...`` stays ``y``.
 
 Cost: the 3D scene is logged at most ``scene_rate_hz`` times per simulated second (a call in between
 returns at once; the newest skipped frame is written on :meth:`NeedleRecorder.close`, so the final
@@ -54,10 +62,10 @@ from needlesim.conventions import MM
 
 TIME = "sim_time"
 DEPTH = "depth_um"
-PLOT_VIEWS = (("tip_mm",), ("tip_error_mm",), ("lateral_force_N",), ("base_force_N",),
+PLOT_VIEWS = (("tip_mm",), ("tip_x_mm",), ("tip_error_mm",), ("lateral_force_N",), ("base_force_N",),
               ("base_moment_Nm", "sensor_moment_Nm"), ("bevel_sign",))
 """The blueprint's plots, top to bottom, by the quantities each shows (any other quantity is still
-recorded under ``plots/`` and can be added in the viewer)."""
+recorded under ``plots/`` and can be added in the viewer); ``tip_x_mm`` only in 3D recordings."""
 
 SIM_SCENE_RATE_HZ = 10.0
 """3D frames per simulated second for a recording of the testbed (``needlesim run --engine sim
@@ -75,6 +83,9 @@ _FRAME_FLUSH_COUNT = 64
 FLUSH_PERIOD_S = 1.0
 """Simulated seconds between flushes of everything buffered to the file, so that a run killed
 outright (``kill -9``) leaves a file the Rerun tools read up to its last second."""
+_OBSTACLE_COLOUR = (237, 227, 199, 180)  # bone, as the scene's OBSTACLE_RGBA
+_TARGET_COLOUR = (255, 40, 200)
+_TARGET_RADIUS_MM = 1.0
 _BEVEL_ARROW_MM = 10.0
 _FORCE_ARROW_MM_PER_N = 5.0
 
@@ -129,6 +140,17 @@ def _points_mm(name: str, points) -> np.ndarray:
     return array
 
 
+def _quaternion_z_to(axis) -> list[float]:
+    """The rotation ``(x, y, z, w)`` taking ``+z`` (the axis of Rerun's and MuJoCo's cylinders) to the
+    unit vector ``axis``, the shortest one."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    if a[2] < -1.0 + 1e-12:
+        return [1.0, 0.0, 0.0, 0.0]   # half a turn about x
+    q = np.array([-a[1], a[0], 0.0, 1.0 + a[2]])   # (z cross a, 1 + z . a), normalised
+    return list(q / np.linalg.norm(q))
+
+
 def _plot_path(key: str) -> str:
     parts = key.split("/")
     if len(parts) != 2 or not all(_NAME.match(p) for p in parts):
@@ -136,9 +158,10 @@ def _plot_path(key: str) -> str:
     return f"plots/{key}"
 
 
-def default_blueprint():
+def default_blueprint(three_d: bool = False):
     """The one-screen layout sent with every recording: the 3D scene over the ultrasound image on the
-    left, the plots of :data:`PLOT_VIEWS` on the right, the depth timeline selected."""
+    left, the plots of :data:`PLOT_VIEWS` on the right (``tip_x_mm`` only if ``three_d``), the depth
+    timeline selected."""
     import rerun.blueprint as rrb
 
     whole = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
@@ -147,11 +170,11 @@ def default_blueprint():
     plots = [rrb.TimeSeriesView(origin=f"plots/{group[0]}", name=group[0], **span) if len(group) == 1 else
              rrb.TimeSeriesView(origin="plots", contents=[f"+ plots/{q}/**" for q in group], name=" / ".join(group),
                                 **span)
-             for group in PLOT_VIEWS]
+             for group in PLOT_VIEWS if three_d or group != ("tip_x_mm",)]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial3DView(origin="world", name="world (mm)"),
-                         rrb.Spatial2DView(origin="ultrasound", name="ultrasound"), row_shares=[3, 1]),
+                         rrb.Spatial2DView(origin="ultrasound", name="ultrasound (rows x, columns y)"), row_shares=[3, 1]),
             rrb.Vertical(*plots),
             column_shares=[3, 2],
         ),
@@ -166,21 +189,23 @@ class NeedleRecorder:
     ``path``: the file (parent folders are created); ``scene_rate_hz``: most 3D frames per second of
     simulated time; ``tip_path_spacing_mm``: tip travel between tip-path points;
     ``probe_half_size_mm``: half the drawn imaging plane (default: half a 128-pixel image); ``name``: the
-    recording's name shown in the viewer. Use as a context manager, or call :meth:`close`.
+    recording's name shown in the viewer; ``three_d``: a 3D run (the ``tip_x_mm`` plots, module
+    docstring). Use as a context manager, or call :meth:`close`.
     """
 
     def __init__(self, path: str | Path, *, scene_rate_hz: float = 20.0, tip_path_spacing_mm: float = 0.5,
-                 probe_half_size_mm: float = 4.1, name: str = "needlesim"):
+                 probe_half_size_mm: float = 4.1, name: str = "needlesim", three_d: bool = False):
         rr = _rerun()
         self.path = Path(path)
         self.scene_period_s = 1.0 / float(validation.positive("scene_rate_hz", scene_rate_hz))
         self.tip_path_spacing_mm = float(validation.positive("tip_path_spacing_mm", tip_path_spacing_mm))
         self.probe_half_size_mm = float(validation.positive("probe_half_size_mm", probe_half_size_mm))
+        self.three_d = bool(three_d)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._rec = rr.RecordingStream("needlesim", send_properties=True)
         self._rec.set_log_time_enabled(False)
         self._rec.set_log_tick_enabled(False)
-        self._rec.save(self.path, default_blueprint=default_blueprint())
+        self._rec.save(self.path, default_blueprint=default_blueprint(self.three_d))
         self._rec.send_recording_name(name)
         self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
         self._rec.log("world/axes", rr.Arrows3D(
@@ -229,6 +254,47 @@ class NeedleRecorder:
                                                        colors=[(150, 150, 160, 160)], fill_mode="solid",
                                                        labels=["fixed template"]), static=True)
 
+    def log_target(self, target_mm, *, surface_z_mm: float) -> None:
+        """``world/target``: the point ``target_mm = (x, y, depth)`` [mm] in template coordinates
+        (conventions), drawn at world ``(x, y, surface_z_mm + depth)`` as a small sphere (static)."""
+        rr = _rerun()
+        x, y, depth = (float(v) for v in validation.finite("target_mm", target_mm).reshape(3))
+        surface = float(validation.finite("surface_z_mm", surface_z_mm))
+        self._rec.log("world/target", rr.Points3D([[x, y, surface + depth]], radii=[_TARGET_RADIUS_MM],
+                                                  colors=[_TARGET_COLOUR], labels=["target"], show_labels=True),
+                      static=True)
+
+    def log_obstacles(self, obstacles, *, surface_z_mm: float) -> None:
+        """``world/obstacles/<name>``: each of a scenario's ``obstacles``
+        (:class:`~needlesim.scenario.Obstacle`, template coordinates) as a solid cylinder or box in
+        the world, its centre moved to ``z = surface_z_mm + depth`` [mm] (static); the solids of
+        :func:`needlesim.obstacles.solid`, where the MuJoCo scene puts its geoms ``obstacle_<name>``."""
+        rr = _rerun()
+        from needlesim.obstacles import Cylinder, solid
+
+        surface = float(validation.finite("surface_z_mm", surface_z_mm))
+        for obstacle in obstacles:
+            if not _NAME.match(obstacle.name):
+                raise ValueError(f"obstacle names must be letters, digits, _ . -, got {obstacle.name!r}")
+            shape = solid(obstacle)
+            centre = shape.center + [0.0, 0.0, surface]
+            common = {"centers": [centre], "colors": [_OBSTACLE_COLOUR], "fill_mode": "solid",
+                      "labels": [obstacle.name]}
+            if isinstance(shape, Cylinder):
+                archetype = rr.Cylinders3D(lengths=[2.0 * shape.half_length], radii=[shape.radius],
+                                           quaternions=[_quaternion_z_to(shape.axis)], **common)
+            else:
+                archetype = rr.Boxes3D(half_sizes=[shape.half_size], **common)
+            self._rec.log(f"world/obstacles/{obstacle.name}", archetype, static=True)
+
+    def log_scenario_objects(self, scenario, *, surface_z_mm: float) -> None:
+        """:meth:`log_target` (if the scenario has a ``[target]``) and :meth:`log_obstacles` of
+        ``scenario``, with the tissue surface at world ``z = surface_z_mm`` [mm]."""
+        if scenario.target.defined:
+            self.log_target((scenario.target.x_mm, scenario.target.y_mm, scenario.target.depth_mm),
+                            surface_z_mm=surface_z_mm)
+        self.log_obstacles(scenario.obstacles, surface_z_mm=surface_z_mm)
+
     # ------------------------------------------------------------------ 3D frames
 
     def frame_due(self, time_s: float) -> bool:
@@ -241,8 +307,9 @@ class NeedleRecorder:
                   model_shapes_mm: dict | None = None, bevel_direction=None, force: bool = False) -> bool:
         """One 3D frame at ``time_s`` [s], ``depth_mm`` [mm]: the needle centreline ``needle_mm``
         ((N, 3) x, y, z in mm, base to tip); the guide's contact point ``guide_mm`` (x, y, z) with the
-        guide force ``lateral_force_N`` drawn there; the bevel at the tip, along ``bevel_direction``
-        (a unit (x, y, z) vector) or else ``+-y`` by ``bevel_sign``; the imaging plane at
+        guide force ``lateral_force_N`` (``F_y``, or ``(F_x, F_y)``) [N] drawn there; the bevel at
+        the tip, along ``bevel_direction`` (a unit (x, y, z) vector) or else ``+-y`` by
+        ``bevel_sign``; the imaging plane at
         ``probe_z_mm``; the moving base clamp at ``clamp_mm`` (x, y, z of its face);
         ``model_shapes_mm``: ``{name: (M, 3)}`` lockstep model shapes.
 
@@ -319,10 +386,17 @@ class NeedleRecorder:
                                                                       fill_mode="solid", labels=["actuated guide"]))
             self._queue("world/guide", rr.Boxes3D, when, centers=guide)
             if lateral_force_N is not None:
-                force_N = float(validation.finite("lateral_force_N", lateral_force_N))
+                force = np.atleast_1d(validation.finite("lateral_force_N", lateral_force_N)).ravel()
+                if force.size == 1:   # y only (the planar force)
+                    force_xy, label = (0.0, float(force[0])), f"F_l {float(force[0]):+.2f} N"
+                elif force.size == 2:
+                    force_xy, label = (float(force[0]), float(force[1])), f"F_l {math.hypot(*force):.2f} N"
+                else:
+                    raise ValueError(f"lateral_force_N must be F_y or (F_x, F_y) [N], got {force.size} values")
                 self._style("world/lateral_force", lambda: rr.Arrows3D.from_fields(colors=[(60, 200, 230)]))
                 self._queue("world/lateral_force", rr.Arrows3D, when, origins=guide,
-                            vectors=[0.0, _FORCE_ARROW_MM_PER_N * force_N, 0.0], labels=f"F_l {force_N:+.2f} N")
+                            vectors=[_FORCE_ARROW_MM_PER_N * force_xy[0], _FORCE_ARROW_MM_PER_N * force_xy[1], 0.0],
+                            labels=label)
         if clamp_mm is not None:
             clamp = validation.finite("clamp_mm", clamp_mm)
             self._style("world/clamp", lambda: rr.Boxes3D.from_fields(half_sizes=[[12.0, 12.0, 7.5]], colors=[(150, 150, 160, 160)],
@@ -354,7 +428,9 @@ class NeedleRecorder:
         (``None``: not found / not in the plane), drawn on the image in pixel coordinates of the
         grid ``pixel_mm`` (default :data:`needlesim.ultrasound.PIXEL_MM`) centred on ``centre_mm``.
         The detected ``y`` is also plotted as ``plots/tip_mm/ultrasound`` (the imaging plane follows
-        just behind the tip)."""
+        just behind the tip), and in a 3D recording its ``x`` as ``plots/tip_x_mm/ultrasound``. The
+        image's axes are drawn once, as ``ultrasound/axes``: ``y`` along the columns (right), ``x``
+        along the rows (down)."""
         rr = _rerun()
         from needlesim.ultrasound import PIXEL_MM, ImageGeometry
 
@@ -372,6 +448,9 @@ class NeedleRecorder:
             "pixel_mm", PIXEL_MM if pixel_mm is None else pixel_mm)), tuple(validation.finite("centre_mm", centre_mm)))
         when = (float(time_s), float(depth_mm))
         rows, cols = pixels.shape
+        self._style("ultrasound/axes", lambda: rr.Arrows2D(
+            origins=[[0.0, 0.0], [0.0, 0.0]], vectors=[[0.3 * cols, 0.0], [0.0, 0.3 * rows]],
+            colors=[(60, 200, 60), (200, 60, 60)], labels=["y (mm)", "x (mm)"], show_labels=True))
         self._queue("ultrasound/image", rr.Image, when, buffer=pixels.tobytes(),
                     format=rr.components.ImageFormat(cols, rows, color_model="L", channel_datatype="U8"))
         for name, point, colour in (("detected", detected_xy_mm, (40, 220, 40)), ("true", true_xy_mm, (230, 40, 40))):
@@ -387,7 +466,10 @@ class NeedleRecorder:
         if self._queued_rows >= _FRAME_FLUSH_COUNT:
             self._flush_frames()
         if detected_xy_mm is not None:
-            self.log_scalars(time_s, depth_mm, {"tip_mm/ultrasound": float(detected_xy_mm[1])})
+            values = {"tip_mm/ultrasound": float(detected_xy_mm[1])}
+            if self.three_d:
+                values["tip_x_mm/ultrasound"] = float(detected_xy_mm[0])
+            self.log_scalars(time_s, depth_mm, values)
 
     # ------------------------------------------------------------------ plots
 
@@ -453,11 +535,13 @@ class NeedleRecorder:
     def attach(self, testbed) -> None:
         """Record ``testbed`` (a :class:`needlesim.testbed.Testbed`, usually just reset) from now on.
 
-        Logs its static scene (tissue block and layers from the scene geometry, the template on the
-        template bench), its current state and latest ultrasound frame (frame 0 after a reset), then
-        through the testbed's hooks (any hook already set is still called, after the recorder):
+        Logs its static scene (tissue block and layers from the scene geometry, the template, the
+        scenario's target and obstacles on the template bench), its current state and latest
+        ultrasound frame (frame 0 after a reset), then through the testbed's hooks (any hook
+        already set is still called, after the recorder):
 
-        * ``on_step``, every physics step: the plots ``tip_mm/truth`` (``testbed.tip_mm``),
+        * ``on_step``, every physics step: the plots ``tip_mm/truth`` (``testbed.tip_mm``; with
+          ``three_d`` also ``tip_x_mm/truth``, ``testbed.tip_x_mm``),
           ``base_force_N/measured`` and ``sensor_moment_Nm/measured`` (the base sensor's ``F`` and
           ``M_R``, y), ``lateral_force_N/measured`` (guide sensor, y) and ``lateral_force_N/setpoint``
           (in force mode), ``rotation_deg/stage``, ``bevel_sign/stage`` (its cosine) and
@@ -479,6 +563,8 @@ class NeedleRecorder:
                        layer_starts_mm=np.asarray(geometry.layer_start_m) / MM,
                        layer_labels=[f"K = {layer.stiffness_kPa:g} kPa" for layer in testbed.scenario.tissue.layers],
                        template_z_mm=None if geometry.template_z_m is None else geometry.template_z_m[1] / MM)
+        if geometry.kind == "template":   # the scene's obstacle geoms are on the template bench only
+            self.log_scenario_objects(testbed.scenario, surface_z_mm=geometry.surface_z_m / MM)
         previous_step, previous_frame = testbed.on_step, testbed.on_frame
 
         def on_step(bench) -> None:
@@ -513,6 +599,8 @@ class NeedleRecorder:
             values["lateral_force_N/measured"] = float(guide[1])
             if testbed.guide_mode == "force":
                 values["lateral_force_N/setpoint"] = float(testbed.guide_setpoint_N[1])
+        if self.three_d:
+            values["tip_x_mm/truth"] = testbed.tip_x_mm
         self.log_scalars(time_s, depth_mm, values)
         if self.frame_due(time_s):
             args = self._testbed_frame(testbed)
@@ -534,7 +622,7 @@ class NeedleRecorder:
             sensors = testbed.sensors
             gx, gy = sensors["guide_position_mm"]
             guide_mm = [gx, gy, geometry.guide_z_m / MM]
-            lateral_force_N = sensors["guide_force_N"][1]
+            lateral_force_N = sensors["guide_force_N"] if testbed.scenario.is_3d else sensors["guide_force_N"][1]
         if geometry.kind == "base_clamped":
             clamp_mm = [0.0, 0.0, 0.5 * (needle[0, 2] + needle[1, 2])]
         frame = testbed.ultrasound
@@ -581,10 +669,11 @@ def _plot_keys(series: dict) -> dict[str, str]:
     """``{series key: "quantity/source"}`` for the run's series (see :func:`record_run`)."""
     fixed = {"tip_mm": "tip_mm/truth", "lateral_force_N": "lateral_force_N/commanded",
              "bevel_sign": "bevel_sign/commanded", "base_force_N": "base_force_N/measured",
-             "sensor_moment_Nm": "sensor_moment_Nm/measured"}
+             "sensor_moment_Nm": "sensor_moment_Nm/measured", "tip_x_mm": "tip_x_mm/truth",
+             "lateral_force_x_N": "lateral_force_x_N/commanded", "roll_deg": "roll_deg/commanded"}
     keys = {}
     for key in series:
-        if key == "depth_mm":
+        if key in ("depth_mm", "tip_y_mm"):   # tip_y_mm: the 3D runs' copy of tip_mm
             continue
         if key in fixed:
             keys[key] = fixed[key]
@@ -651,6 +740,56 @@ def _replayed_frames(scenario, series, values, estimators, time, surface, final_
     return frames
 
 
+def _replayed_frames_3d(scenario, series, time, surface, recorder, spacing_mm):
+    """:func:`_replayed_frames` of a 3D scenario on the model engine: the 3D insertion of
+    :mod:`needlesim.experiments.insertion` (:class:`~needlesim.models.energy_3d.InsertionModel3D`
+    with the steering schedule's guide force and servo roll, on its refined depth grid) re-run, its
+    frames taken at the series' samples the recorder's rate allows (and the last one); ``None`` if a
+    replayed tip does not reproduce ``series["tip_x_mm"]``, ``series["tip_mm"]``."""
+    from needlesim.conventions import bevel_direction
+    from needlesim.experiments.common import layers_of, model_engine_options
+    from needlesim.models.energy_3d import InsertionModel3D
+    from needlesim.steering import SteeringSchedule, rotation_speed_deg_s
+
+    setup, insertion = scenario.setup, scenario.insertion
+    samples = series["depth_mm"]
+    if setup.kind != "template" or "tip_x_mm" not in series or samples.size < 1:
+        return None
+    schedule = SteeringSchedule.of(scenario)
+    rate = rotation_speed_deg_s(scenario.steering, insertion.speed_mm_s) / insertion.speed_mm_s
+    depth = schedule.model_depths(samples, rate)
+    roll = schedule.servo_roll_deg(depth, rate)
+    fx, fy = schedule.guide_force_profile_N(depth)
+    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
+                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
+    model.reset(insertion.pre_insertion_mm)
+    at = np.searchsorted(depth, samples)
+    if not np.array_equal(depth[np.minimum(at, depth.size - 1)], samples):
+        return None
+    sample_of = {int(k): i for i, k in enumerate(at)}
+    truth = np.column_stack((series["tip_x_mm"], series["tip_mm"]))
+    tolerance = 1e-6 * max(1.0, float(np.max(np.abs(truth))))
+    frames, last_frame_s = [], -math.inf
+    for k in range(depth.size):
+        tip = model.step(depth[k], (fx[k], fy[k]), scenario.tissue.tip_force_N, roll[k])
+        i = sample_of.get(k)
+        if i is None:
+            continue
+        if np.max(np.abs(np.asarray(tip) - truth[i])) > tolerance:
+            return None
+        if i < samples.size - 1 and time[i] - last_frame_s < recorder.scene_period_s - 1e-12:
+            continue
+        last_frame_s = time[i]
+        z, u = model.sampled_shape(spacing_mm)
+        guide_z = setup.guide_mm
+        gx, gy = model.shape(guide_z)
+        bx, by = bevel_direction(roll[k])
+        kwargs = {"lateral_force_N": (fx[k], fy[k]), "bevel_direction": (bx, by, 0.0),
+                  "probe_z_mm": max(z[-1] - 1.0, surface), "guide_mm": [float(gx), float(gy), guide_z]}
+        frames.append(((time[i], float(samples[i]), np.column_stack((u[:, 0], u[:, 1], z))), kwargs))
+    return frames
+
+
 def record_run(result, scenario, path: str | Path, *, scene_rate_hz: float = 20.0,
                shape_spacing_mm: float = 1.0) -> dict:
     """Record a model-engine :class:`~needlesim.results.RunResult` of ``scenario`` to ``path``.
@@ -662,6 +801,8 @@ def record_run(result, scenario, path: str | Path, *, scene_rate_hz: float = 20.
     shape, guide, force and bevel at ``scene_rate_hz``; if a replayed tip differs from the series
     (or the experiment has no stepped truth) only the final shape is drawn, at the last sample.
     Estimation runs also draw each estimator's shape (Models 1-5, from the base force/moment).
+    3D scenarios replay the 3D model (:func:`_replayed_frames_3d`: the needle and tip path in both
+    lateral axes, ``plots/tip_x_mm/truth``) and draw the target and obstacles on the template bench.
 
     Returns ``{"frames": 3D frames written, "replayed": bool, "path": Path}``.
     """
@@ -686,14 +827,18 @@ def record_run(result, scenario, path: str | Path, *, scene_rate_hz: float = 20.
 
     layers = scenario.tissue.layers
     frames = 0
-    with NeedleRecorder(path, scene_rate_hz=scene_rate_hz, name=str(result.scenario)) as recorder:
+    three_d = scenario.is_3d
+    with NeedleRecorder(path, scene_rate_hz=scene_rate_hz, name=str(result.scenario), three_d=three_d) as recorder:
         recorder.log_scene(tissue_z_mm=(surface, surface + final_depth + 20.0),
                            layer_starts_mm=[layer.start_mm for layer in layers],
                            layer_labels=[f"K = {layer.stiffness_kPa:g} kPa" for layer in layers],
                            template_z_mm=None if base_clamped else 0.0)
+        if not base_clamped:
+            recorder.log_scenario_objects(scenario, surface_z_mm=surface)
         recorder.log_series(time, depth, values)
-        frame_args = _replayed_frames(scenario, series, values, estimators, time, surface, final_depth,
-                                      recorder, shape_spacing_mm)
+        frame_args = (_replayed_frames_3d(scenario, series, time, surface, recorder, shape_spacing_mm) if three_d else
+                      _replayed_frames(scenario, series, values, estimators, time, surface, final_depth,
+                                       recorder, shape_spacing_mm))
         replayed = frame_args is not None
         for args, kwargs in frame_args or ():
             recorder.log_frame(*args, **kwargs, force=True)
@@ -701,9 +846,13 @@ def record_run(result, scenario, path: str | Path, *, scene_rate_hz: float = 20.
         if not replayed:
             z = np.asarray(result.final_shape["z_mm"], dtype=float)
             u = np.asarray(result.final_shape["u_mm"], dtype=float)
-            guide = None if base_clamped else [0.0, float(np.interp(scenario.setup.guide_mm, z, u)),
+            x = np.asarray(result.final_shape.get("x_mm", np.zeros_like(z)), dtype=float)
+            guide = None if base_clamped else [float(np.interp(scenario.setup.guide_mm, z, x)),
+                                               float(np.interp(scenario.setup.guide_mm, z, u)),
                                                scenario.setup.guide_mm]
-            recorder.log_frame(time[-1], final_depth, _world(z, u, 0.0), guide_mm=guide,
+            needle = _world(z, u, 0.0)
+            needle[:, 0] = x
+            recorder.log_frame(time[-1], final_depth, needle, guide_mm=guide,
                                lateral_force_N=series["lateral_force_N"][-1], bevel_sign=series["bevel_sign"][-1],
                                probe_z_mm=max(z[-1] - 1.0, surface), force=True,
                                clamp_mm=[0.0, 0.0, 0.0] if base_clamped else None)
@@ -750,7 +899,8 @@ def run_recorded(scenario, engine: str, path: str | Path, runs: int = 1):
         result = run(scenario, engine=engine, runs=runs)
         record_run(result, scenario, path)
         return result
-    with NeedleRecorder(path, scene_rate_hz=SIM_SCENE_RATE_HZ, name=str(scenario.source or scenario.name)) as recorder:
+    with NeedleRecorder(path, scene_rate_hz=SIM_SCENE_RATE_HZ, name=str(scenario.source or scenario.name),
+                        three_d=scenario.is_3d) as recorder:
         result = run(scenario, engine="sim", runs=runs, recorder=recorder)
         record_result_series(recorder, result)
     return result

@@ -817,6 +817,11 @@ class Testbed(Bench):
         return float(self._qpos[self._yq[-1]] / MM)
 
     @property
+    def tip_x_mm(self) -> float:
+        """Lateral tip deflection along the second lateral axis (x) [mm]."""
+        return float(self._qpos[self._xq[-1]] / MM)
+
+    @property
     def tip_heading(self) -> np.ndarray:
         """Unit tangent of the needle's last segment (x, y, z)."""
         p = self.polyline_m()

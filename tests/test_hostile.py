@@ -379,8 +379,10 @@ def test_readme_entity_paths_exist_in_recordings(tmp_path):
     readme = (root / "README.md").read_text()
     promised = set(re.findall(r"`(world/[a-z_]+)(?:/<[a-z]+>|_<i>)?`", readme))
     found = set()
-    for name in ("ch6/scenario3", "ch3/sec333-tissue1"):
-        scenario = needlesim.load_scenario(name, {"insertion.depth_mm": 30.0, "steering.rotations_mm": []})
+    planar = {"insertion.depth_mm": 30.0, "steering.rotations_mm": []}
+    for name, overrides in (("ch6/scenario3", planar), ("ch3/sec333-tissue1", planar),
+                            ("beyond/pubic-arch", {"insertion.depth_mm": 40.0, "target.depth_mm": 40.0})):
+        scenario = needlesim.load_scenario(name, overrides)
         path = tmp_path / f"{name.replace('/', '-')}.rrd"
         run_recorded(scenario, "model", path)
         with warnings.catch_warnings():

@@ -442,3 +442,148 @@ def test_result_series_keeps_the_per_frame_ultrasound_plot(tmp_path):
     np.testing.assert_allclose(scalars(entities["plots/tip_error_mm/ultrasound"]), [0.05, -0.1], atol=1e-12)
     np.testing.assert_allclose(scalars(entities["plots/tip_error_mm/model5"]), [-0.1, 0.2], atol=1e-12)
     np.testing.assert_allclose(entities["plots/tip_mm/model5"]["sim_time_s"], [0.2, 0.4])
+
+
+# ---------------------------------------------------------------------- 3D runs: target, obstacles, both axes
+
+
+def static_components(path, entity):
+    """{component: its instances in the first row} of ``entity``'s static data."""
+    found = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static and chunk.entity_path.lstrip("/") == entity:
+            record = chunk.to_record_batch()
+            found.update({name: record.column(name).to_pylist()[0] for name in record.schema.names if ":" in name})
+    return found
+
+
+def rotate(quaternion_xyzw, vector):
+    x, y, z, w = quaternion_xyzw
+    q = np.array([x, y, z])
+    v = np.asarray(vector, dtype=float)
+    return v + 2.0 * np.cross(q, np.cross(q, v) + w * v)
+
+
+def plot_origins(path):
+    reader = RrdReader(path)
+    (blueprint,) = reader.blueprints()
+    origins = set()
+    for chunk in reader.stream(store=blueprint):
+        record = chunk.to_record_batch()
+        if "ViewBlueprint:space_origin" in record.schema.names:
+            origins.update("/" + v[0].lstrip("/") for v in record.column("ViewBlueprint:space_origin").to_pylist() if v)
+    return origins
+
+
+def check_target_and_obstacles(path, scenario):
+    """world/target and world/obstacles/<name> against the scenario and the MuJoCo scene's geoms."""
+    import mujoco
+
+    from needlesim.conventions import MM
+    from needlesim.scene import build_scene
+
+    c = scenario.setup.template_to_tissue_mm
+    target = static_components(path, "world/target")
+    assert target["Points3D:positions"][0] == pytest.approx(
+        [scenario.target.x_mm, scenario.target.y_mm, c + scenario.target.depth_mm], abs=1e-5)
+    model = build_scene(scenario, n_segments=20).model
+    for obstacle in scenario.obstacles:
+        recorded = static_components(path, f"world/obstacles/{obstacle.name}")
+        geom = model.geom(f"obstacle_{obstacle.name}")
+        assert recorded["Cylinders3D:centers"][0] == pytest.approx(geom.pos / MM, abs=1e-4)
+        assert recorded["Cylinders3D:radii"][0] == pytest.approx(geom.size[0] / MM, abs=1e-4)
+        assert recorded["Cylinders3D:lengths"][0] == pytest.approx(2 * geom.size[1] / MM, abs=1e-4)
+        axis = np.zeros(9)
+        mujoco.mju_quat2Mat(axis, geom.quat)
+        np.testing.assert_allclose(np.abs(rotate(recorded["Cylinders3D:quaternions"][0], [0, 0, 1])),
+                                   np.abs(axis.reshape(3, 3)[:, 2]), atol=1e-6)
+        assert recorded["Cylinders3D:labels"] == [obstacle.name]
+
+
+def test_box_obstacle_matches_the_scene_geom(tmp_path):
+    from needlesim.conventions import MM
+    from needlesim.scene import build_scene
+
+    scenario = needlesim.load_scenario("beyond/pubic-arch", {"insertion.depth_mm": 40.0, "target.depth_mm": 40.0})
+    box = type(scenario.obstacles[0])(name="box_1", kind="box", center_mm=(-4.0, 2.0, 20.0),
+                                      half_size_mm=(1.0, 2.0, 3.0))
+    with NeedleRecorder(tmp_path / "box.rrd") as recorder:
+        recorder.log_obstacles([box], surface_z_mm=scenario.setup.template_to_tissue_mm)
+    recorded = static_components(tmp_path / "box.rrd", "world/obstacles/box_1")
+    import dataclasses
+
+    geom = build_scene(dataclasses.replace(scenario, obstacles=(box,)), n_segments=20).model.geom("obstacle_box_1")
+    assert recorded["Boxes3D:centers"][0] == pytest.approx(geom.pos / MM, abs=1e-4)
+    assert recorded["Boxes3D:half_sizes"][0] == pytest.approx(geom.size / MM, abs=1e-4)
+
+
+def test_model_3d_run_records_target_obstacles_and_both_axes(tmp_path):
+    scenario = needlesim.load_scenario("beyond/pubic-arch")
+    result = needlesim.run(scenario)
+    info = record_run(result, scenario, tmp_path / "pa.rrd")
+    entities = read_back(tmp_path / "pa.rrd")
+    assert info["replayed"]
+    check_target_and_obstacles(tmp_path / "pa.rrd", scenario)
+    series = {k: np.asarray(v) for k, v in result.series.items()}
+    np.testing.assert_array_equal(scalars(entities["plots/tip_x_mm/truth"]), series["tip_x_mm"])
+    np.testing.assert_array_equal(scalars(entities["plots/tip_mm/truth"]), series["tip_mm"])
+    assert "plots/tip_y_mm/run" not in entities
+    c = scenario.setup.template_to_tissue_mm
+    path = np.array(entities["world/tip_path"]["LineStrips3D:strips"][-1][0])
+    np.testing.assert_allclose(path[-1], [series["tip_x_mm"][-1], series["tip_mm"][-1], c + series["depth_mm"][-1]],
+                               atol=1e-4)
+    assert np.ptp(path[:, 0]) > 1.0 and np.ptp(path[:, 1]) > 1.0   # both axes move
+    needle = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
+    np.testing.assert_allclose(needle[:, 0], result.final_shape["x_mm"], atol=1e-4)
+    np.testing.assert_allclose(needle[:, 1], result.final_shape["u_mm"], atol=1e-4)
+    assert "/plots/tip_x_mm" in plot_origins(tmp_path / "pa.rrd")
+
+
+def test_planar_recording_has_no_3d_plot_view(insertion):
+    assert "/plots/tip_x_mm" not in plot_origins(insertion[-1])
+    assert not any(e.startswith(("world/obstacles", "world/target", "plots/tip_x_mm")) for e in insertion[3])
+
+
+def test_sim_3d_run_records_target_obstacles_and_both_axes(tmp_path):
+    from needlesim.recording import record_result_series
+
+    scenario = needlesim.load_scenario("beyond/pubic-arch", {"insertion.depth_mm": 40.0, "target.depth_mm": 40.0})
+    with KeepingRecorder(tmp_path / "sim3d.rrd", three_d=True) as recorder:
+        result = needlesim.run(scenario, engine="sim", testbed_options={"n_segments": 20}, recorder=recorder)
+        record_result_series(recorder, result)
+    path = tmp_path / "sim3d.rrd"
+    entities = read_back(path)
+    check_target_and_obstacles(path, scenario)
+    testbed = recorder.testbed
+    truth_x = entities["plots/tip_x_mm/truth"]
+    assert scalars(truth_x)[-1] == pytest.approx(testbed.tip_x_mm, abs=1e-9)
+    assert scalars(entities["plots/tip_mm/truth"])[-1] == pytest.approx(testbed.tip_mm, abs=1e-9)
+    tip = np.array(entities["world/tip_path"]["LineStrips3D:strips"][-1][0])[-1]
+    assert tip == pytest.approx(testbed.polyline_m()[-1] * 1000.0, abs=1e-3)
+    assert abs(tip[0]) > 0.1 and abs(tip[1]) > 0.1
+    # the ultrasound points are at (column, row) of the detected and true centres' (y, x)
+    from needlesim.ultrasound import ImageGeometry
+
+    frame = recorder.frames[-1]
+    geometry = testbed.ultrasound_geometry
+    row, col = ImageGeometry(frame.image.shape, geometry.pixel_mm, geometry.centre_mm).pixel_of(*frame.true_xy_mm)
+    assert entities["ultrasound/true"]["Points2D:positions"][-1][0] == pytest.approx([col, row], abs=1e-3)
+    if frame.detected_xy_mm is not None:
+        assert scalars(entities["plots/tip_x_mm/ultrasound"])[-1] == pytest.approx(frame.detected_xy_mm[0])
+    assert static_components(path, "ultrasound/axes")["Arrows2D:labels"] == ["y (mm)", "x (mm)"]
+    assert "/plots/tip_x_mm" in plot_origins(path)
+
+
+@pytest.mark.parametrize("engine", ["model", "sim"])
+def test_cli_records_a_3d_scenario_on_both_engines(tmp_path, engine):
+    ran = needlesim_cmd("run", "beyond/pubic-arch", "--engine", engine, "--set", "insertion.depth_mm=40",
+                        "--set", "target.depth_mm=40", "--set", "sim.n_segments=20", "--out", "res",
+                        "--record", "out.rrd", cwd=tmp_path)
+    assert ran.returncode == 0, ran.stderr
+    entities = read_back(tmp_path / "out.rrd")
+    saved = json.loads((tmp_path / "res" / "result.json").read_text())
+    for path in ("world/target", "world/obstacles/pubic_arch", "world/tip_path", "plots/tip_x_mm/truth"):
+        assert path in entities, path
+    tip = np.array(entities["world/tip_path"]["LineStrips3D:strips"][-1][0])[-1]
+    assert tip[:2] == pytest.approx([saved["series"]["tip_x_mm"][-1], saved["series"]["tip_mm"][-1]], abs=0.05)
+    assert "/plots/tip_x_mm" in plot_origins(tmp_path / "out.rrd")
