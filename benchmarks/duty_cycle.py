@@ -117,7 +117,7 @@ def run_sim(duty_cycle: float, n_segments: int | None = None) -> dict:
         run = depth - schedule.start_mm
         spinning = duty_cycle > 0 and run >= 0 and (run % period) > dwell + 0.05 * duty_cycle * period \
             and (run % period) < period - 0.05 * duty_cycle * period
-        rows.append((depth, *bench.tip_position_mm[:2], math.degrees(bench._rotation_cmd), base,
+        rows.append((depth, *bench.tip_position_mm[:2], bench.rotation_command_deg, base,
                      tip_unwrapped, spinning))
     a = np.array(rows, dtype=float)
     return {"path": bench.tip_path_mm(), "tip": (a[:, 0], a[:, 1], a[:, 2]), "command_deg": a[:, 3],

@@ -766,6 +766,13 @@ class Testbed(Bench):
         self._rotation_target += math.radians(float(validation.finite("delta_deg", delta_deg)))
 
     @property
+    def rotation_command_deg(self) -> float:
+        """The rotation servo's set-point now [deg]: it moves toward the target of
+        :meth:`set_rotation_deg` at :attr:`rotation_speed_deg_s`; the base angle trails it by the
+        servo's damping over its stiffness (1 ms)."""
+        return math.degrees(self._rotation_cmd)
+
+    @property
     def tip_force_enabled(self) -> bool:
         """Whether the bevel force acts (default True)."""
         return self._tip_force_on
