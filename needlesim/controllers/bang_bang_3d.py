@@ -84,73 +84,122 @@ def run_bang_bang_3d(scenario, controller: BangBang3D | None = None, engine: str
     at its final depth) under ``controller`` (default :class:`BangBang3D`) on ``engine`` ("model" or
     "sim"). Returns ``{"target_error_mm", "tip_final_mm": (x, y), "rotations",
     "min_obstacle_clearance_mm" (with obstacles)}``."""
+    controller = controller or BangBang3D()
+    out = closed_loop_3d(scenario, controller, lambda observation: (controller.act(observation), None), engine)
+    del out["peak_abs_force_N"]
+    return out
+
+
+def closed_loop_3d(scenario, controller, policy, engine: str) -> dict:
+    """The closed loop shared by the 3D controllers: ``scenario`` without its own steering (it needs a
+    ``[target]``), ``controller.reset(target)`` (its roll now 0), then ``policy(observation)`` at every
+    step depth of the scenario (the observation ``(depth_mm, tip_x_mm, tip_y_mm)`` of the bench's true
+    tip) returning ``(roll_deg, force)``: the absolute roll to command and the guide force ``(F_x, F_y)``
+    [N] held to the next sample, or None to leave the guide alone (no guide force: the bang-bang).
+    Returns ``{"target_error_mm", "tip_final_mm", "rotations" (``controller.rotations``),
+    "peak_abs_force_N", "min_obstacle_clearance_mm" (with obstacles)}``."""
     from needlesim.experiments.common import metrics_3d, step_depths
 
     scenario = _unsteered(scenario)
     target = scenario.target
     if not target.defined:
-        raise ValueError("run_bang_bang_3d needs a scenario with a [target]")
-    controller = controller or BangBang3D()
+        raise ValueError("the 3D closed loop needs a scenario with a [target]")
+    if engine not in ("model", "sim"):
+        raise ValueError(f"engine must be 'model' or 'sim', got {engine!r}")
     controller.reset((target.x_mm, target.y_mm, target.depth_mm))
     depth = step_depths(scenario)
-    if engine == "model":
-        tip_x, tip_y, clearance = _model_loop(scenario, controller, depth)
-    elif engine == "sim":
-        tip_x, tip_y, clearance = _sim_loop(scenario, controller, depth)
-    else:
-        raise ValueError(f"engine must be 'model' or 'sim', got {engine!r}")
-    metrics = metrics_3d(scenario, depth, tip_x, tip_y, clearance, 0.0)
+    loop = _model_loop if engine == "model" else _sim_loop
+    tip_x, tip_y, clearance, peak = loop(scenario, policy, depth)
+    metrics = metrics_3d(scenario, depth, tip_x, tip_y, clearance, peak)
     out = {"target_error_mm": metrics["target_error_mm"], "tip_final_mm": (float(tip_x[-1]), float(tip_y[-1])),
-           "rotations": controller.rotations}
+           "rotations": controller.rotations, "peak_abs_force_N": peak}
     if "min_obstacle_clearance_mm" in metrics:
         out["min_obstacle_clearance_mm"] = metrics["min_obstacle_clearance_mm"]
     return out
 
 
-def _model_loop(scenario, controller, depth):
-    """The model engine: the 3D energy model of the scenario's bench, the controller sampled at each
-    step depth, the servo turning at the testbed's speed over depth in sub-steps of at most
-    :data:`~needlesim.steering.MODEL_ROLL_STEP_DEG`."""
+def bench_model_3d(scenario):
+    """The model engine's 3D energy model of the scenario's bench (its tissue physics,
+    :func:`~needlesim.experiments.common.model_engine_options`), reset to the pre-insertion."""
     from needlesim.experiments.common import layers_of, model_engine_options
-    from needlesim.experiments.insertion import _centreline_mm
     from needlesim.models.energy_3d import InsertionModel3D
-    from needlesim.obstacles import ClearanceTracker
-    from needlesim.steering import MODEL_ROLL_STEP_DEG, rotation_speed_deg_s
 
     setup, ins = scenario.setup, scenario.insertion
-    rate = rotation_speed_deg_s(scenario.steering, ins.speed_mm_s) / ins.speed_mm_s  # deg per mm
     model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
                              EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
     model.reset(ins.pre_insertion_mm)
+    return model
+
+
+def roll_rate_deg_per_mm(scenario) -> float:
+    """The rotation servo's speed per depth inserted [deg/mm]."""
+    from needlesim.steering import rotation_speed_deg_s
+
+    speed = scenario.insertion.speed_mm_s
+    return rotation_speed_deg_s(scenario.steering, speed) / speed
+
+
+def advance_3d(model, to_mm: float, roll_deg: float, command_deg: float, rate_deg_per_mm: float,
+               force_N, tip_force_N: float, on_step=None) -> tuple[float, np.ndarray]:
+    """Step ``model`` (an :class:`~needlesim.models.energy_3d.InsertionModel3D`) from its depth to
+    ``to_mm`` with the guide force ``force_N`` held and the servo turning from ``roll_deg`` toward
+    ``command_deg`` at ``rate_deg_per_mm``, in sub-steps of at most
+    :data:`~needlesim.steering.MODEL_ROLL_STEP_DEG` while it turns; ``on_step(model)`` after every
+    step. Returns ``(roll_deg, tip (x, y) [mm])`` at ``to_mm``."""
+    from needlesim.steering import MODEL_ROLL_STEP_DEG
+
+    at, roll, tip = model.depth_mm, roll_deg, model.tip_mm
+    while at < to_mm - 1e-12:
+        turn = command_deg - roll
+        if abs(turn) > 1e-12:  # turning: sub-steps of at most MODEL_ROLL_STEP_DEG
+            step = min(to_mm - at, MODEL_ROLL_STEP_DEG / rate_deg_per_mm, abs(turn) / rate_deg_per_mm)
+            roll += math.copysign(min(abs(turn), rate_deg_per_mm * step), turn)
+        else:
+            step = to_mm - at
+        at = to_mm if to_mm - (at + step) < 1e-9 else at + step
+        tip = model.step(at, force_N, tip_force_N, roll)
+        if on_step is not None:
+            on_step(model)
+    return roll, tip
+
+
+def _model_loop(scenario, policy, depth):
+    """The model engine: the 3D energy model of the scenario's bench, the policy sampled at each
+    step depth, the servo turning at the testbed's speed over depth (:func:`advance_3d`)."""
+    from needlesim.experiments.insertion import _centreline_mm
+    from needlesim.obstacles import ClearanceTracker
+
+    model = bench_model_3d(scenario)
+    rate = roll_rate_deg_per_mm(scenario)
     tracker = ClearanceTracker(scenario.obstacles, scenario.needle.outer_diameter_mm / 2) if scenario.obstacles else None
+    on_step = None if tracker is None else (lambda m: tracker.update(_centreline_mm(m, scenario)))
     tips = np.zeros((depth.size, 2))
-    roll, tip, at = controller.roll_deg, np.zeros(2), ins.pre_insertion_mm
+    roll, tip, peak = 0.0, np.zeros(2), 0.0
     for k, target_depth in enumerate(depth):
-        command = controller.act((at, *tip))
-        while at < target_depth - 1e-12:
-            turn = command - roll
-            if abs(turn) > 1e-12:  # turning: sub-steps of at most MODEL_ROLL_STEP_DEG
-                step = min(target_depth - at, MODEL_ROLL_STEP_DEG / rate, abs(turn) / rate)
-                roll += math.copysign(min(abs(turn), rate * step), turn)
-            else:
-                step = target_depth - at
-            at = target_depth if target_depth - (at + step) < 1e-9 else at + step
-            tip = model.step(at, (0.0, 0.0), scenario.tissue.tip_force_N, roll)
-            if tracker is not None:
-                tracker.update(_centreline_mm(model, scenario))
+        command, force = policy((model.depth_mm, *tip))
+        force = (0.0, 0.0) if force is None else (float(force[0]), float(force[1]))
+        peak = max(peak, math.hypot(*force))
+        roll, tip = advance_3d(model, target_depth, roll, command, rate, force, scenario.tissue.tip_force_N, on_step)
         tips[k] = tip
-    return tips[:, 0], tips[:, 1], {} if tracker is None else tracker.clearance_mm
+    return tips[:, 0], tips[:, 1], {} if tracker is None else tracker.clearance_mm, peak
 
 
-def _sim_loop(scenario, controller, depth):
-    """The testbed: the scenario's insertion sampled at each step depth, the command set there."""
+def _sim_loop(scenario, policy, depth):
+    """The testbed: the scenario's insertion sampled at each step depth, the commands set there (the
+    peak guide force is the testbed's true one)."""
     from needlesim.experiments.sim_bench import make_testbed, run_sampled
 
     testbed = make_testbed(scenario, 0, None)
 
-    def on_sample(k, sample):
-        testbed.set_rotation_deg(controller.act((sample["depth_mm"], sample["tip_x_mm"], sample["tip_mm"])))
+    def command(observation):
+        roll, force = policy(observation)
+        testbed.set_rotation_deg(roll)
+        if force is not None:
+            testbed.set_guide_force((float(force[0]), float(force[1])))
 
-    testbed.set_rotation_deg(controller.act((scenario.insertion.pre_insertion_mm, 0.0, 0.0)))
+    def on_sample(k, sample):
+        command((sample["depth_mm"], sample["tip_x_mm"], sample["tip_mm"]))
+
+    command((scenario.insertion.pre_insertion_mm, 0.0, 0.0))
     sampled = run_sampled(testbed, depth, on_sample)
-    return sampled.tip_x_mm, sampled.tip_mm, sampled.obstacle_clearance_mm
+    return sampled.tip_x_mm, sampled.tip_mm, sampled.obstacle_clearance_mm, sampled.peak_abs_force_N
