@@ -12,11 +12,15 @@ Each engine implements, over its own physics:
   at 0 N, no rotation; ``seed`` seeds every noise source), ``step(n)`` (``n`` time steps of
   ``timestep_s``, one sensor sample each), ``time_s``;
 * commands: ``set_depth_command(depth_mm)`` (the insertion stage inserts at the scenario speed until
-  the tip is that deep), ``set_guide_force(force_N)``, ``set_guide_displacement(displacement_mm)``,
-  ``release_guide()``, ``rotate(delta_deg)``;
-* true state: ``depth_mm``, ``tip_mm`` (steering plane ``y``), ``shape_mm()`` (``(z_mm, y_mm)``
-  from the template face), ``bevel_direction`` (unit vector at the tip), ``sensors`` (true values
-  before noise: ``guide_force_N``, ``carriage_mm``, ``rotation_deg``, ...);
+  the tip is that deep), ``set_guide_force(force_N)`` and ``set_guide_displacement(displacement_mm)``
+  (a scalar, ``y``, or ``(x, y)``), ``release_guide()``, ``set_rotation_deg(angle_deg)`` and
+  ``rotate(delta_deg)`` (the base's roll angle, any angle, at the servo speed
+  ``rotation_speed_deg_s``);
+* true state: ``depth_mm``, ``tip_mm`` (steering plane ``y``), ``tip_position_mm`` (``(x, y, z)``,
+  ``z`` from the template face), ``shape_mm()`` (``(z_mm, y_mm)`` from the template face),
+  ``polyline_m()`` (the centreline's world points ``(x, y, z)`` [m], both lateral axes),
+  ``bevel_direction`` (unit vector at the tip), ``sensors`` (true values before noise:
+  ``guide_force_N``, ``carriage_mm``, ``rotation_deg``, ...);
 * what the shared sensor chain reads, the :class:`needlesim.sensor_chain.BenchSource` protocol.
 
 :class:`Bench` holds what is the same on every engine, written once here: the sensor chain

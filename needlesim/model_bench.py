@@ -10,32 +10,48 @@ reading means the same on both engines. Units: mm, N, N m, s, degrees; world fra
 
 Physics (what differs from the testbed, by design):
 
-* The needle is the quasi-static energy model :class:`needlesim.models.energy.InsertionModel` with
-  the scenario's tissue physics (``tissue.path_rule``, ``needle.bevel_length_mm``), planar (the
-  steering plane ``y``; ``x`` stays 0). It is solved every ``insertion.step_mm`` of depth (at most
+* The needle is the quasi-static energy model in both lateral axes,
+  :class:`needlesim.models.energy_3d.InsertionModel3D` (one planar
+  :class:`~needlesim.models.energy.InsertionModel` per axis, the ``x`` axis idle, exactly 0 and not
+  stepped, until something pushes it) with the scenario's tissue physics (``tissue.path_rule``,
+  ``needle.bevel_length_mm``). It is solved every ``insertion.step_mm`` of depth (at most
   ``model.max_step_mm``, the model engine's resolution) and at the end of every
   :meth:`ModelBench.step` call; the sensor samples in between see the state
   interpolated linearly in time between the two solutions around them (the commands are constant
   within a ``step`` call, so the interval's end is solved before its samples are read).
 * Insertion stage and rotation servo are ideal: the depth follows the command at the scenario's
-  speed; the base angle follows its command at :attr:`rotation_speed_deg_s` (as the testbed's servo
-  command), and the bevel acts with its in-plane component ``F_t cos(theta)`` at the base angle
-  ``theta`` (no torsion lag; the out-of-plane component ``-F_t sin(theta)`` is dropped).
+  speed; the base angle ``theta`` follows its command (:meth:`ModelBench.rotate`,
+  :meth:`~ModelBench.set_rotation_deg`: any angle) at :attr:`rotation_speed_deg_s` (as the
+  testbed's servo command), and the bevel force ``F_t`` acts along the bevel direction of that angle,
+  ``F_t (-sin theta, cos theta)`` (:func:`needlesim.conventions.bevel_direction`; no torsion lag:
+  on the testbed the tip follows the base within 0.04 degree, tests/test_energy_3d.py), the base
+  angle at the end of each solve interval.
+* ``planar=True``: the thesis's steering-plane model, as this bench was before it ran both axes
+  (same numbers, bit for bit): the bevel acts with its in-plane component ``F_t cos(theta)`` only
+  (the out-of-plane ``-F_t sin(theta)`` dropped), the model is not fed the guide's ``x`` force, and
+  rotations are multiples of 180 degrees. The planar steering envs run the model engine so by
+  default (:mod:`needlesim.envs.needle_steering`). What it leaves out: during a half-turn the bevel
+  passes through ``x`` and pushes the needle out of the plane (``-x`` for a turn from 0 to 180; the
+  3D bench and the testbed do).
 * The guide is the testbed's: the same stage and controller (:class:`needlesim.guide.GuideStage`,
   fed by the guide sensor by default) pressing through the same contact spring
   (:data:`~needlesim.scene.GUIDE_CONTACT_N_M`) on the needle, whose deflection at the guide is the
-  model's quasi-static response, affine in the guide force (``InsertionModel.guide_response``): the
-  contact force is ``F = k (g - a) / (1 + k c)`` for the stage at ``g`` and the needle at
-  ``u(c2) = a + c F``. Within a solve interval the stage and the force evolve every time step
-  against the interval's end response; the model is then solved with the interval's last force. In
-  ``x`` (out of the model's plane) the needle point has the same compliance and no offset. While the
-  insertion holds (no new depth to solve at) the needle's state is frozen; the guide force still
-  follows the stage.
+  model's quasi-static response, affine in the guide force (``InsertionModel3D.guide_response``),
+  per axis: the contact force is ``F = k (g - a) / (1 + k c)`` for the stage at ``g`` and the
+  needle at ``u(c2) = a + c F`` (``g``, ``a``, ``F`` lateral ``(x, y)`` vectors; one compliance
+  ``c``, the axes' systems being the same). Within a solve interval the stage and the force evolve
+  every time step against the interval's end response; the model is then solved with the
+  interval's last force. (``planar=True``: in ``x`` the needle point has the same compliance and no
+  offset.) While the insertion holds (no new depth to solve at) the needle's state is frozen; the
+  guide force still follows the stage.
 * Base F/T sensor: the model's needle is held rigidly by the template, so the part behind it is
   unloaded and the chuck carries nothing: the true clamp resultants are 0 (the testbed's are small,
   what its compliant template lets through).
-* Ultrasound: the needle's cross-section in the imaging plane from the model's shape, imaged and
-  tracked by the same chain as on the testbed.
+* Ultrasound: the needle's cross-section ``(x, y)`` in the imaging plane from the model's shape,
+  imaged and tracked by the same chain as on the testbed.
+
+Sensors: the same chain as the testbed's, in both axes: the base F/T sensor's ``x`` and ``y`` rows
+(noise around 0 here), the guide sensor's ``(x, y)``, the tracker's ``(x, y)``.
 """
 
 from __future__ import annotations
@@ -47,10 +63,11 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.bench import Bench
-from needlesim.conventions import MM
+from needlesim.conventions import MM, bevel_direction
 from needlesim.experiments.common import layers_of, model_engine_options
 from needlesim.guide import DEFAULT_GUIDE_GAINS
-from needlesim.models.energy import InsertionModel, deflections_mm
+from needlesim.models.energy import deflections_mm
+from needlesim.models.energy_3d import InsertionModel3D
 from needlesim.scenario import Scenario
 from needlesim.scene import GUIDE_CONTACT_N_M
 from needlesim.sensor_chain import SensorChain
@@ -64,7 +81,8 @@ class ModelBench(Bench):
     default for the path rule); ``rotation_speed_deg_s``: as for the testbed (None: 180 degrees over
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0); ``guide_gains``
     and ``guide_feedback`` (``"measured"`` or ``"true"``): the guide's PID, as for the testbed;
-    ``ultrasound``: False leaves the probe out.
+    ``ultrasound``: False leaves the probe out; ``planar``: True runs the steering-plane model
+    (module docstring; default False, both axes).
     """
 
     engine = "model"
@@ -72,13 +90,15 @@ class ModelBench(Bench):
     def __init__(self, scenario: Scenario, *, timestep_s: float | None = None, n_modes: int | None = None,
                  rotation_speed_deg_s: float | None = None,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
-                 guide_feedback: str = "measured", ultrasound: bool = True):
+                 guide_feedback: str = "measured", ultrasound: bool = True, planar: bool = False):
         if not isinstance(scenario, Scenario):
             raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")  # noqa: TRY004
         if scenario.setup.kind != "template":
             raise ValueError(f"scenario: the model bench runs the template bench (setup.kind = 'template'), "
                              f"got {scenario.setup.kind!r}")
         self.scenario = scenario
+        self.planar = validation.one_of("planar", planar, {False, True})
+        """Whether the bench runs the steering-plane model (module docstring)."""
         self.timestep_s = float(validation.positive(
             "timestep_s", scenario.sim.timestep_s if timestep_s is None else timestep_s))
         self._init_drives(scenario, rotation_speed_deg_s, guide_gains, guide_feedback)
@@ -86,9 +106,9 @@ class ModelBench(Bench):
         self._surface_mm = setup.template_to_tissue_mm
         self._solve_mm = min(scenario.insertion.step_mm, scenario.model.max_step_mm)
         # one model for every episode: they step through the same depths, whose assembly it reuses
-        self._model = InsertionModel(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                                     scenario.needle.EI_Nm2, n_modes, reuse_geometry=True,
-                                     **model_engine_options(scenario))
+        self._model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
+                                       scenario.needle.EI_Nm2, n_modes, reuse_geometry=True,
+                                       **model_engine_options(scenario))
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
                                   has_guide=True, ultrasound=bool(ultrasound))
         self.reset()
@@ -110,7 +130,7 @@ class ModelBench(Bench):
         self._rotation_target_deg = 0.0
         self._rotation_deg = 0.0
         self._guide.reset()
-        self._set_guide_line(0.0, 0.0)       # the needle at the guide: u(c2) = a + c F
+        self._set_guide_line((0.0, 0.0), 0.0)  # the needle at the guide: u(c2) = a + c F
         self._fx = self._fy = 0.0            # the guide's contact force now [N]
         self._chain.reset(seed)
         self._chain.sample(self)
@@ -124,25 +144,44 @@ class ModelBench(Bench):
 
     def set_guide_force(self, force_N) -> None:
         """Force-control the guide: the lateral force [N] it applies to the needle, a scalar (y) or
-        (x, y) with x = 0 (the model is planar), clipped to the guide's force limit."""
-        self._guide.set_force((0.0, _planar("force_N", force_N)), (self._fx, self._fy))
+        (x, y) (``planar``: x = 0), clipped to the guide's force limit."""
+        self._guide.set_force(self._lateral("force_N", force_N), (self._fx, self._fy))
 
     def set_guide_displacement(self, displacement_mm) -> None:
-        """Hold the guide at a lateral displacement [mm] from the axis: a scalar (y) or (x, y) with
-        x = 0."""
-        self._guide.set_displacement((0.0, _planar("displacement_mm", displacement_mm)))
+        """Hold the guide at a lateral displacement [mm] from the axis: a scalar (y) or (x, y)
+        (``planar``: x = 0)."""
+        self._guide.set_displacement(self._lateral("displacement_mm", displacement_mm))
 
     def release_guide(self) -> None:
         """Retract the guide from the needle (no contact force)."""
         self._guide.release()
         self._fx = self._fy = 0.0
 
+    def set_rotation_deg(self, angle_deg: float) -> None:
+        """Turn the needle base to ``angle_deg`` about the needle axis (right-handed about +z,
+        conventions; ``planar``: a multiple of 180) at the servo speed."""
+        self._rotation_target_deg = self._angle("angle_deg", angle_deg)
+
     def rotate(self, delta_deg: float = 180.0) -> None:
-        """Turn the needle base by ``delta_deg`` more, a multiple of 180 (the model is planar)."""
-        delta = float(validation.finite("delta_deg", delta_deg))
-        if delta % 180.0 != 0.0:
-            raise ValueError(f"delta_deg: the planar model bench turns by multiples of 180 degrees, got {delta}")
-        self._rotation_target_deg += delta
+        """Turn the needle base by ``delta_deg`` more (``planar``: a multiple of 180)."""
+        self._rotation_target_deg += self._angle("delta_deg", delta_deg)
+
+    def _angle(self, name: str, value) -> float:
+        angle = float(validation.finite(name, value))
+        if self.planar and angle % 180.0 != 0.0:
+            raise ValueError(f"{name}: the planar model bench turns by multiples of 180 degrees, got {angle}")
+        return angle
+
+    def _lateral(self, name: str, value) -> tuple[float, float]:
+        """A guide command as ``(x, y)``: a scalar (y) or a pair (``planar``: with x = 0)."""
+        if self.planar:
+            return 0.0, _planar(name, value)
+        array = validation.finite(name, value)
+        if array.ndim == 0:
+            return 0.0, float(array)
+        if array.shape != (2,):
+            raise ValueError(f"{name} must be a scalar (y) or (x, y), got shape {array.shape}")
+        return float(array[0]), float(array[1])
 
     @property
     def solve_interval_mm(self) -> float:
@@ -176,10 +215,14 @@ class ModelBench(Bench):
             if depths[-1] > self._next_solve_mm:
                 end = bisect.bisect_left(depths, self._next_solve_mm)
             end_depth = depths[end]
-            signed_tip_force = tip_force * math.cos(math.radians(angles[end]))
+            if self.planar:
+                bevel_force = (0.0, tip_force * math.cos(math.radians(angles[end])))
+            else:
+                bx, by = bevel_direction(angles[end])
+                bevel_force = (tip_force * bx, tip_force * by)
             advancing = end_depth > self._model.depth_mm
             if advancing:
-                self._set_guide_line(*self._model.guide_response(end_depth, signed_tip_force))
+                self._set_guide_line(*self._model.guide_response(end_depth, bevel_force, None))
             # the guide and the force sensors over the interval, against the needle's response at its end
             forces, readings = [], []
             for _ in range(i, end + 1):
@@ -190,7 +233,7 @@ class ModelBench(Bench):
             start_time = self.time_s if i == 0 else times[i - 1]
             if advancing:
                 self._previous = self._model.copy()
-                self._model.step(end_depth, self._fy, signed_tip_force)
+                self._model.step(end_depth, (0.0 if self.planar else self._fx, self._fy), bevel_force, None)
                 while self._next_solve_mm <= end_depth + 1e-9:
                     self._next_solve_mm += self._solve_mm
                 self._interval = (start_time, times[end])
@@ -210,12 +253,12 @@ class ModelBench(Bench):
                     self.on_step(self)
             i = end + 1
 
-    def _set_guide_line(self, offset_mm: float, compliance_mm_per_N: float) -> None:
-        """The needle at the guide for the coming interval, ``u(c2) = a + c F`` (``a`` [mm], ``c``
-        [mm/N]), kept as the contact force ``F = s (g - a)``: ``s = k / (1 + k c)`` [N/m] and ``a``
-        [m] (module docstring)."""
+    def _set_guide_line(self, offset_mm, compliance_mm_per_N: float) -> None:
+        """The needle at the guide for the coming interval, ``u(c2) = a + c F`` per axis (``a``
+        (x, y) [mm], ``c`` [mm/N]), kept as the contact force ``F = s (g - a)``: ``s = k / (1 + k c)``
+        [N/m] and ``a`` [m] (module docstring)."""
         self._contact_scale = GUIDE_CONTACT_N_M / (1.0 + GUIDE_CONTACT_N_M * compliance_mm_per_N * MM)
-        self._contact_offset_m = offset_mm * MM
+        self._contact_offset_m = (float(offset_mm[0]) * MM, float(offset_mm[1]) * MM)
 
     def _move_guide(self) -> None:
         """One time step of the guide stage (fed by the sensor's last reading or the true force),
@@ -225,8 +268,9 @@ class ModelBench(Bench):
             self._fx = self._fy = 0.0
             return
         guide.update(self._guide_feedback_now((self._fx, self._fy)), self.timestep_s)
-        self._fx = self._contact_scale * guide.x_m
-        self._fy = self._contact_scale * (guide.y_m - self._contact_offset_m)
+        offset_x, offset_y = self._contact_offset_m
+        self._fx = self._contact_scale * (guide.x_m - offset_x)
+        self._fy = self._contact_scale * (guide.y_m - offset_y)
 
     def _weight(self) -> float:
         """Where the current sample lies in the solved interval (0: its start, 1: its end)."""
@@ -257,18 +301,41 @@ class ModelBench(Bench):
     @property
     def tip_mm(self) -> float:
         """True tip deflection ``y`` [mm] (interpolated between the solutions around now)."""
-        return self._between(lambda models: [model.tip_mm for model in models])
+        return self._between(lambda models: [model.y.tip_mm for model in models])
 
+    @property
     def tip_position_mm(self) -> np.ndarray:
-        """True tip (x, y, z) [mm], world frame."""
-        return np.array([0.0, self.tip_mm, self.tip_z_mm()])
+        """True tip (x, y, z) [mm], z from the template face (conventions)."""
+        return np.array([self._lateral_now(lambda model: model.tip_mm), self.tip_mm, self.tip_z_mm()])
+
+    def _lateral_now(self, value) -> float:
+        """The ``x`` quantity ``value(planar x model)`` now, interpolated as :meth:`_between`
+        (0 while the model's ``x`` axis is idle before and after)."""
+        if self._model.x_idle and self._previous.x_idle:
+            return 0.0
+        return self._between(lambda models: [value(model.x) for model in models])
 
     def shape_mm(self) -> tuple[np.ndarray, np.ndarray]:
         """True needle shape ``(z_mm from the template, y_mm)`` from the template face to the tip,
         sampled every 1 mm (and at the tip)."""
+        z = self._shape_z()
+        return z, self._between(lambda models: [model.y.shape(np.minimum(z, model.length_mm)) for model in models])
+
+    def _shape_z(self) -> np.ndarray:
         length = self.tip_z_mm()
-        z = np.union1d(np.arange(0.0, length, 1.0), [length])
-        return z, self._between(lambda models: [model.shape(np.minimum(z, model.length_mm)) for model in models])
+        return np.union1d(np.arange(0.0, length, 1.0), [length])
+
+    def polyline_m(self) -> np.ndarray:
+        """The needle's centreline [m], (N, 3) world points (x, y, z) from the template face to the
+        tip every 1 mm (and at the tip), as :meth:`Testbed.polyline_m
+        <needlesim.testbed.Testbed.polyline_m>` (whose points also run behind the template)."""
+        z = self._shape_z()
+        y = self._between(lambda models: [model.y.shape(np.minimum(z, model.length_mm)) for model in models])
+        if self._model.x_idle and self._previous.x_idle:
+            x = np.zeros_like(y)
+        else:
+            x = self._between(lambda models: [model.x.shape(np.minimum(z, model.length_mm)) for model in models])
+        return np.stack((x, y, z), axis=1) * MM
 
     @property
     def bevel_direction(self) -> np.ndarray:
@@ -305,10 +372,13 @@ class ModelBench(Bench):
         return self._surface_mm
 
     def cross_section_mm(self, z_mm: float) -> tuple[float, float] | None:
-        """The needle's centre (x = 0, y) in the plane ``z = z_mm`` (None beyond the tip)."""
+        """The needle's centre (x, y) in the plane ``z = z_mm`` (None beyond the tip)."""
         if not 0.0 <= z_mm <= self.tip_z_mm():
             return None if z_mm > self.tip_z_mm() else (0.0, 0.0)
-        return 0.0, self._between(lambda models: deflections_mm(models, z_mm))
+        y = self._between(lambda models: deflections_mm([model.y for model in models], z_mm))
+        if self._model.x_idle and self._previous.x_idle:
+            return 0.0, y
+        return self._between(lambda models: deflections_mm([model.x for model in models], z_mm)), y
 
     def move_probe(self, z_mm: float) -> None:
         """No scene to show the probe stage in."""

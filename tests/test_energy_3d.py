@@ -333,3 +333,51 @@ def test_invalid_arguments(call, message):
     with pytest.raises(ValueError, match=message):
         call(model)
     assert model.depth_mm == 5.0 and model.x.depth_mm == model.y.depth_mm == 5.0
+
+
+# ------------------------------------------------------------------------------ the idle x axis
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_idle_x_axis_gives_the_planar_model_bit_for_bit_and_wakes_up_exactly(rule):
+    """Loads in the steering plane only: ``x`` stays idle (not stepped, exactly 0) and ``y`` is the
+    planar model's, bit for bit. Pushed at 30 mm, the ``x`` axis built then from the zero state
+    (``InsertionModel.zeroed``) steps as a planar model stepped with zero loads from the start, bit
+    for bit; so do its copies and the guide response."""
+    scenario = bench_scenario(rule)
+    depth = step_depths(scenario, 1.0)
+    force = scenario.tissue.tip_force_N
+    model, planar_y, planar_x = model_of(scenario), model_of(scenario, InsertionModel), model_of(scenario, InsertionModel)
+    for d in depth:
+        pushed = d >= 30.0
+        guide = (-0.5, -1.0) if pushed else (0.0, -1.0)
+        roll = 30.0 if pushed else 0.0
+        if d == 40.0:
+            before, x_before = model.copy(), planar_x.tip_mm
+            offset, compliance = model.guide_response(d, force, roll)
+            offset_x, compliance_x = planar_x.guide_response(d, force * bevel_direction(roll)[0])
+            assert offset[0] == offset_x and compliance == compliance_x
+        tip = model.step(d, guide, force, roll)
+        bx, by = bevel_direction(roll)
+        assert tip[1] == planar_y.step(d, guide[1], force * by)
+        assert tip[0] == planar_x.step(d, guide[0], force * bx)
+        assert model.x_idle == (not pushed)
+    assert not before.x_idle and before.tip_mm[0] == x_before != 0.0  # a copy keeps its own x
+    np.testing.assert_array_equal(model.shape(np.linspace(0.0, model.length_mm, 7))[:, 0],
+                                  planar_x.shape(np.linspace(0.0, model.length_mm, 7)))
+
+
+def test_zeroed_is_a_model_stepped_without_load():
+    scenario = bench_scenario("tip_heading")
+    loaded, unloaded = model_of(scenario, InsertionModel), model_of(scenario, InsertionModel)
+    for d in step_depths(scenario, 1.0)[:30]:
+        loaded.step(d, -1.0, 0.5)
+        unloaded.step(d, 0.0, 0.0)
+    zero = loaded.zeroed()
+    assert zero.depth_mm == loaded.depth_mm and zero.tip_mm == 0.0 and loaded.tip_mm != 0.0
+    for a, b in ((zero.tip_path, unloaded.tip_path), (zero.tip_trajectory, unloaded.tip_trajectory)):
+        np.testing.assert_array_equal(a.depth_mm, b.depth_mm)
+        np.testing.assert_array_equal(a.tip_mm, b.tip_mm)
+    assert zero.base_resultants() == (0.0, 0.0)
+    d = loaded.depth_mm + 1.0
+    assert zero.step(d, 0.3, -0.2) == unloaded.step(d, 0.3, -0.2)

@@ -78,8 +78,8 @@ def test_rotation_turns_the_bevel_at_the_servo_speed_and_flips_its_force():
     bench.step(900)
     assert bench.sensors["rotation_deg"] == pytest.approx(180.0)
     assert bench.tip_mm < unrotated.tip_mm - 1.0  # the flipped bevel bends the needle back
-    with pytest.raises(ValueError, match="^delta_deg"):
-        bench.rotate(90.0)
+    with pytest.raises(ValueError, match="^delta_deg: the planar"):
+        ModelBench(scenario, ultrasound=False, planar=True).rotate(90.0)
 
 
 def test_ultrasound_tracks_the_model_needle():
@@ -216,13 +216,17 @@ def test_same_commands_on_both_engines_give_the_same_readings():
     assert np.max(np.abs(model[:, 6] - sim[:, 6])) < 0.01                 # rotation encoder
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda b: b.set_guide_force((0.5, 1.0)), "^force_N"),
-    (lambda b: b.set_guide_displacement((1.0, 0.0)), "^displacement_mm"),
-    (lambda b: b.step(0), "^n must"),
+@pytest.mark.parametrize("planar, call, match", [
+    (True, lambda b: b.set_guide_force((0.5, 1.0)), "^force_N: the model bench is planar"),
+    (True, lambda b: b.set_guide_displacement((1.0, 0.0)), "^displacement_mm: the model bench is planar"),
+    (True, lambda b: b.set_rotation_deg(45.0), "^angle_deg: the planar"),
+    (False, lambda b: b.set_guide_force((0.5, 1.0, 0.0)), "^force_N must be a scalar"),
+    (False, lambda b: b.set_rotation_deg(np.nan), "^angle_deg"),
+    (False, lambda b: b.step(0), "^n must"),
+    (False, lambda b: ModelBench(load_scenario("ch6/scenario1"), planar="yes"), "^planar"),
 ])
-def test_bad_commands_name_what_is_wrong(call, match):
-    bench = ModelBench(load_scenario("ch6/scenario1"), ultrasound=False)
+def test_bad_commands_name_what_is_wrong(planar, call, match):
+    bench = ModelBench(load_scenario("ch6/scenario1"), ultrasound=False, planar=planar)
     with pytest.raises(ValueError, match=match):
         call(bench)
 
@@ -230,3 +234,99 @@ def test_bad_commands_name_what_is_wrong(call, match):
 def test_base_clamped_scenarios_are_refused():
     with pytest.raises(ValueError, match="^scenario: the model bench runs the template bench"):
         ModelBench(load_scenario("ch3/sec322-tissue1-20mm_s"))
+
+
+# ------------------------------------------------------------------------------ both lateral axes
+
+GUIDE_45_N = -2.5 / math.sqrt(2.0)  # 2.5 N at 45 degrees between -x and -y
+
+
+def drive_3d(bench, case: str) -> np.ndarray:
+    """Table 6.1 scenario 1 to 80 mm (noise off) with a 3D command, logged every step: time, the
+    true tip (x, y) [mm], the guide sensor (x, y) [N], the F/T force (x, y) [N] and moment about the
+    sensor (x, y) [N m], the tracked tip (x, y) [mm]. ``"roll 90"``: the base turned to 90 degrees
+    at 40 mm (the scenario's servo, 720 deg/s); ``"guide at 45"``: the guide force at 45 degrees
+    from 20 to 60 mm."""
+    scenario = bench.scenario
+    bench.reset(seed=0)
+    bench.set_depth_command(80.0)
+    log = []
+
+    def sample(b):
+        reading, frame = b.measurements, b.ultrasound.detected_xy_mm
+        log.append((b.time_s, *b.tip_position_mm[:2], *reading["guide_force_N"], *reading["base_force_N"],
+                    *reading["base_moment_about_sensor_Nm"], *frame))
+
+    bench.on_step = sample
+    samples = lambda depth: round((depth - scenario.insertion.pre_insertion_mm)
+                                  / (scenario.insertion.speed_mm_s * bench.timestep_s))
+    if case == "roll 90":
+        bench.step(samples(40.0))
+        bench.set_rotation_deg(90.0)
+        bench.step(samples(80.0) - samples(40.0) + 20)
+    else:
+        bench.step(samples(20.0))
+        bench.set_guide_force((GUIDE_45_N, GUIDE_45_N))
+        bench.step(samples(60.0) - samples(20.0))
+        bench.set_guide_force(0.0)
+        bench.step(samples(80.0) - samples(60.0) + 20)
+    return np.array(log)
+
+
+@pytest.mark.parametrize("case", ["roll 90", "guide at 45"])
+def test_3d_commands_on_both_engines_give_the_same_readings(case):
+    """The same 3D commands on both engines (noise off), both lateral axes read through the shared
+    sensor chain. Measured, largest over the run (through the turn or the switches) / settled (1 s
+    after the start, 0.6 s after the turn and the switches): roll 90: true tip 0.40 / 0.03 mm,
+    tracked tip 0.38 mm, guide sensor 0.83 / 0.011 N (the 90-degree turn takes 0.6 mm of insertion
+    at the scenario's 720 deg/s, and the model takes it at its 0.5 mm solve interval; at 90 deg/s
+    the whole run is within 0.06 mm); guide at 45: 0.15 / 0.03 mm, 0.14 mm, 0.15 / 0.016 N; final
+    tips within 0.013 mm; the F/T rows within 2e-4 N and 2e-5 N m (the chuck carries almost
+    nothing on either)."""
+    scenario = load_scenario("ch6/scenario1", {**NOISE_OFF, "insertion.depth_mm": 80.0})
+    model = drive_3d(ModelBench(scenario), case)
+    sim = drive_3d(SimBench(scenario), case)
+    assert model.shape == sim.shape
+    time = model[:, 0]
+    switches = (7.0,) if case == "roll 90" else (3.0, 11.0)
+    settled = (time > 1.0) & ~np.any([(time > t) & (time < t + 0.6) for t in switches], axis=0)
+    tip = np.hypot(*(model[:, 1:3] - sim[:, 1:3]).T)
+    tracked = np.hypot(*(model[:, 9:11] - sim[:, 9:11]).T)
+    guide = np.abs(model[:, 3:5] - sim[:, 3:5])
+    assert np.max(tip) < 0.5 and np.max(tip[settled]) < 0.1
+    assert np.max(tracked) < 0.5
+    assert np.max(guide) < 1.0 and np.max(guide[settled]) < 0.05
+    assert np.max(np.abs(model[:, 5:7] - sim[:, 5:7])) < 0.05       # base force [N]
+    assert np.max(np.abs(model[:, 7:9] - sim[:, 7:9])) < 0.005      # base moment [N m]
+    final = model[-1, 1:3]
+    np.testing.assert_allclose(final, sim[-1, 1:3], atol=0.05)
+    if case == "roll 90":
+        assert final[0] < -2.0            # the bevel at 90 degrees pushed the tip toward -x
+    else:
+        assert final[0] < -0.2 and final[1] < 5.0
+
+
+def test_planar_bench_is_the_3d_bench_in_the_plane():
+    """Commands in the steering plane (y forces, no rotation) with no guide noise: the 3D bench's
+    x axis stays idle (exactly 0) and its readings are the planar bench's, bit for bit; a half-turn
+    pushes the 3D bench's needle toward -x (the bevel passing 90 degrees), the planar one's not."""
+    scenario = load_scenario("ch6/control4", {"sensors.guide_noise_N": 0.0})
+    runs = {}
+    for planar in (True, False):
+        bench = ModelBench(scenario, planar=planar)
+        bench.reset(seed=2)
+        bench.set_depth_command(120.0)
+        log = []
+        bench.on_step = lambda b, log=log: log.append(
+            (b.tip_mm, *b.measurements["base_force_N"], *b.measurements["guide_force_N"],
+             *b.ultrasound.detected_xy_mm, *b.tip_position_mm))
+        bench.set_guide_force(-1.0)
+        bench.step(1200)
+        runs[planar] = np.array(log)
+        assert bench._model.x_idle
+        bench.rotate(180.0)
+        bench.step(2000)
+        runs[planar, "turned"] = bench.tip_position_mm
+    np.testing.assert_array_equal(runs[True], runs[False])
+    assert runs[True, "turned"][0] == 0.0 and runs[False, "turned"][0] < -0.5
+    assert runs[True, "turned"][1] == runs[False, "turned"][1]   # the axes are independent

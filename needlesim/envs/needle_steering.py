@@ -191,6 +191,13 @@ MOMENT_ARM_M = 0.05
 """Lever [m] bounding the loads' moment about the template: the base-moment row's scale is the
 force scale times it."""
 
+PLANAR_MODEL_BENCH = {"planar": True}
+"""The model engine's bench options these envs start from (``bench_options`` overrides them): the
+steering-plane model (:class:`~needlesim.model_bench.ModelBench` ``planar=True``: the bevel's
+in-plane force only, as the thesis's model, and the same episodes as before the model bench ran
+both axes); ``bench_options={"planar": False}`` runs both axes (the needle then leaves the plane
+during a half-turn, as on the sim)."""
+
 CAMERAS = ("side", "probe")
 """The testbed's cameras (``sim/testbed.xml``), in MuJoCo camera-id order."""
 
@@ -263,7 +270,7 @@ class NeedleSteeringEnv(gym.Env):
         self.render_mode = render_mode
         self.engine = engine
         self._backend = make_backend(engine, self.scenario, control_period_s, sensor_noise,
-                                     bench_options)
+                                     self._bench_options(engine, bench_options))
         self.control_period_s = self._backend.period_s
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.control_period_s}
 
@@ -271,23 +278,17 @@ class NeedleSteeringEnv(gym.Env):
         self.camera_name = self._camera(camera_name, camera_id)
 
         self.action_units = validation.one_of("action_units", action_units, UNITS)
-        rows = [("lateral", "rotation").index(name) for name in self.inputs]
-        low = np.array([-self.max_force_N, 0.0])[rows]
-        high = np.array([self.max_force_N, 1.0])[rows]
+        low, high = self._action_bounds()
         if self.action_units == "normalized":
             self.action_scale, self.action_offset = (high - low) / 2.0, (high + low) / 2.0
         else:
-            self.action_scale, self.action_offset = np.ones(len(rows)), np.zeros(len(rows))
+            self.action_scale, self.action_offset = np.ones(low.size), np.zeros(low.size)
         self.action_space = spaces.Box(((low - self.action_offset) / self.action_scale).astype(np.float32),
                                        ((high - self.action_offset) / self.action_scale).astype(np.float32),
                                        dtype=np.float32)
 
         self.observation_units = validation.one_of("observation_units", observation_units, UNITS)
-        force_N = 2.0 * max(self.max_force_N, GUIDE_FORCE_LIMIT_N)
-        max_rotations = math.ceil(self._backend.step_depths_mm.size / 2)
-        full_scale = np.array([float(self._backend.step_depths_mm[-1]), TIP_RANGE_MM, TIP_AGE_RANGE_S,
-                               force_N, force_N * MOMENT_ARM_M, force_N, 1.0, max_rotations])
-        one_sided = np.isin(OBSERVATIONS, ("depth_mm", "tip_age_s", "rotations"))
+        full_scale, one_sided = self._observation_bounds()
         self._observation_low = np.where(one_sided, 0.0, -full_scale)
         self._observation_high = full_scale
         self.observation_scale = full_scale if self.observation_units == "normalized" else np.ones(full_scale.size)
@@ -412,6 +413,54 @@ class NeedleSteeringEnv(gym.Env):
         self._backend.close()
 
     # ------------------------------------------------------------------------------- helpers
+    # (the hooks a variant with other spaces overrides: _bench_options, _action_bounds,
+    # _observation_bounds, _reading; needlesim.envs.needle_steering_3d)
+    def _bench_options(self, engine: str, bench_options):
+        """The engine's bench options: ``bench_options`` over :data:`PLANAR_MODEL_BENCH` on the
+        model engine (a bad value is left to the backend to name)."""
+        if engine == "model" and (bench_options is None or isinstance(bench_options, dict)):
+            return {**PLANAR_MODEL_BENCH, **(bench_options or {})}
+        return bench_options
+
+    def _action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The action rows' physical (low, high) (module docstring)."""
+        rows = [("lateral", "rotation").index(name) for name in self.inputs]
+        return np.array([-self.max_force_N, 0.0])[rows], np.array([self.max_force_N, 1.0])[rows]
+
+    def _observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observation rows' full scales (physical) and which rows are one-sided (0 .. scale;
+        the others -scale .. scale), module docstring."""
+        force_N = 2.0 * max(self.max_force_N, GUIDE_FORCE_LIMIT_N)
+        max_rotations = math.ceil(self._backend.step_depths_mm.size / 2)
+        full_scale = np.array([float(self._backend.step_depths_mm[-1]), TIP_RANGE_MM, TIP_AGE_RANGE_S,
+                               force_N, force_N * MOMENT_ARM_M, force_N, 1.0, max_rotations])
+        return full_scale, np.isin(OBSERVATIONS, ("depth_mm", "tip_age_s", "rotations"))
+
+    def _reading(self) -> np.ndarray:
+        """The observation rows' physical readings now (float64)."""
+        return np.array(self._backend.measurement(), dtype=np.float64)
+
+    def _clip_action(self, action) -> tuple[np.ndarray, bool]:
+        """``action`` checked (ValueError: not finite or wrongly shaped) and clipped to the box:
+        (the clipped rows as float64, whether any was clipped)."""
+        try:
+            values = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be an array of shape {self.action_space.shape}, "
+                             f"got {action!r}") from None
+        if values.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape} "
+                             f"({', '.join(self._action_names())}), got shape {values.shape}")
+        if not np.isfinite(values).all():
+            raise ValueError(f"action must be finite, got {values.tolist()}")
+        low = self.action_space.low.astype(np.float64)
+        high = self.action_space.high.astype(np.float64)
+        clipped_values = np.minimum(np.maximum(values, low), high)
+        return clipped_values, bool((clipped_values != values).any())
+
+    def _action_names(self) -> tuple[str, ...]:
+        return self.inputs
+
     def _camera(self, camera_name, camera_id) -> str:
         """The camera to render from ``camera_name`` or ``camera_id`` (default ``"side"``)."""
         if camera_name is not None and camera_id is not None:
@@ -428,20 +477,7 @@ class NeedleSteeringEnv(gym.Env):
         return camera
 
     def _decode(self, action) -> tuple[float, bool, bool]:
-        try:
-            values = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be an array of shape {self.action_space.shape}, "
-                             f"got {action!r}") from None
-        if values.shape != self.action_space.shape:
-            raise ValueError(f"action must have shape {self.action_space.shape} "
-                             f"({', '.join(self.inputs)}), got shape {values.shape}")
-        if not np.isfinite(values).all():
-            raise ValueError(f"action must be finite, got {values.tolist()}")
-        low = self.action_space.low.astype(np.float64)
-        high = self.action_space.high.astype(np.float64)
-        clipped_values = np.minimum(np.maximum(values, low), high)
-        clipped = bool((clipped_values != values).any())
+        clipped_values, clipped = self._clip_action(action)
         command = dict(zip(self.inputs, clipped_values.tolist()))
         physical = dict(zip(self.inputs, (self.action_offset + self.action_scale * clipped_values).tolist()))
         if "rotation" not in command:
@@ -463,7 +499,7 @@ class NeedleSteeringEnv(gym.Env):
     def _vector(self) -> tuple[np.ndarray, bool]:
         """The sensor rows in ``observation_units`` (readings saturated at their ranges) and
         whether a reading was saturated."""
-        reading = np.array(self._backend.measurement(), dtype=np.float64)
+        reading = self._reading()
         saturated = np.minimum(np.maximum(reading, self._observation_low), self._observation_high)
         clipped = bool((saturated != reading).any())
         return (saturated - self.observation_offset) / self.observation_scale, clipped
@@ -480,12 +516,23 @@ class NeedleSteeringEnv(gym.Env):
 
     # ------------------------------------------------------------------------------- rendering
     def _image(self) -> np.ndarray:
-        rows, cols = self.height, self.width
-        image = np.full((rows, cols, 3), 255, dtype=np.uint8)
-        c = self._episode.template_to_tissue_mm
+        image = np.full((self.height, self.width, 3), 255, dtype=np.uint8)
         z, u = self._backend.shape(0.5)
+        measured = self._backend.measurement()
+        at = self._episode.template_to_tissue_mm + measured.depth_mm
+        self._side_view(image, z, u, ((at, self._backend.truth().tip_mm, (220, 30, 30)),
+                                      (at, measured.tip_mm, (30, 170, 30))))
+        return image
+
+    def _side_view(self, image: np.ndarray, z_mm, u_mm, marks, line_mm=None) -> None:
+        """Draw the model engine's side view into ``image`` (a (rows, cols, 3) uint8 view; the
+        lateral scale exaggerated): tissue layers, template, guide, the reference line (``line_mm``:
+        ``(z, u)`` points [mm], z from the template; None: the straight line ``u = 0``), the needle
+        shape ``(z_mm, u_mm)`` and ``marks``, 7-pixel squares ``(z_mm, u_mm, rgb)``."""
+        rows, cols = image.shape[:2]
+        c = self._episode.template_to_tissue_mm
         z_span = c + self.scenario.insertion.depth_mm
-        u_span = max(10.0, 1.2 * float(np.max(np.abs(u))))
+        u_span = max(10.0, 1.2 * float(np.max(np.abs(u_mm))))
         col_of = lambda z_mm: np.clip(np.round(10 + (cols - 20) * np.asarray(z_mm) / z_span).astype(int), 0, cols - 1)
         row_of = lambda u_mm: np.clip(np.round((rows - 1) / 2 - (rows / 2 - 10) * np.asarray(u_mm) / u_span).astype(int), 0, rows - 1)
         shades = ((250, 225, 225), (225, 245, 225), (225, 230, 250))
@@ -494,17 +541,18 @@ class NeedleSteeringEnv(gym.Env):
             end = layers[i + 1][0] if i + 1 < len(layers) else self.scenario.insertion.depth_mm
             image[:, col_of(c + start):col_of(c + end) + 1] = shades[i % len(shades)]
         image[:, :col_of(0.0) + 1] = (150, 150, 160)                      # fixed template
-        image[row_of(0.0), :] = (120, 120, 120)                            # the straight line
+        if line_mm is None:
+            image[row_of(0.0), :] = (120, 120, 120)                        # the straight line
+        else:
+            image[row_of(line_mm[1]), col_of(line_mm[0])] = (120, 120, 120)
         guide = col_of(self._episode.guide_mm)
         image[:, max(guide - 1, 0):guide + 2] = (90, 90, 220)              # actuated guide
-        cz = col_of(z)
+        cz = col_of(z_mm)
         for offset in (-1, 0, 1):
-            image[np.clip(row_of(u) + offset, 0, rows - 1), cz] = (30, 30, 30)
-        measured = self._backend.measurement()
-        for value, colour in ((self._backend.truth().tip_mm, (220, 30, 30)), (measured.tip_mm, (30, 170, 30))):
-            r, q = int(row_of(value)), int(col_of(c + measured.depth_mm))
+            image[np.clip(row_of(u_mm) + offset, 0, rows - 1), cz] = (30, 30, 30)
+        for z, u, colour in marks:
+            r, q = int(row_of(u)), int(col_of(z))
             image[max(r - 3, 0):r + 4, max(q - 3, 0):q + 4] = colour
-        return image
 
     def _start_recording(self) -> None:
         from needlesim.recording import check_record_path

@@ -647,6 +647,20 @@ class InsertionModel:
         new.__dict__.update(self.__dict__)
         return new
 
+    def zeroed(self) -> InsertionModel:
+        """A copy at the same depths whose cut path, tip trajectory, shape and loads are all 0: the
+        state a model stepped through the same depths with no load (and straight from its reset)
+        would have, without stepping it (:mod:`needlesim.models.energy_3d`'s idle axis). It shares
+        the setup, the sub-step cap and the kept geometry; a pending step is dropped."""
+        new = self.copy()
+        new._node_u = np.zeros_like(self._node_u)
+        new._tips = new._node_u
+        new._path = np.zeros_like(self._path)
+        new._g = None if self._g is None else np.zeros_like(self._g)
+        new._loads = None if self._loads is None else (0.0, 0.0)
+        new._pending = None
+        return new
+
     @property
     def depth_mm(self) -> float:
         """Current insertion depth [mm]."""

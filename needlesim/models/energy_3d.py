@@ -47,8 +47,18 @@ finite-element beam of tests/fe_beam.py run once per axis with the load componen
 0.012 mm (1 mm steps, default modes); against the MuJoCo testbed (a geometrically exact rod in
 both axes) fed the loads it applied, within 0.047 mm.
 
-Cost: twice the planar model's (each axis assembles its own step; the systems are the same but
-the planar model keeps its step private).
+Idle axis. Until something pushes ``x`` (a guide force or a bevel force with a nonzero ``x``
+component, or a reset from a cut path off ``x = 0``) the ``x`` axis is exactly zero: its path,
+shape and tip are 0 whatever the depth. The model then steps only ``y`` and keeps ``x`` *idle*
+(:attr:`InsertionModel3D.x_idle`), and builds the ``x`` model when it is first pushed, as the
+planar model's zero state at the current depths (:meth:`InsertionModel.zeroed
+<needlesim.models.energy.InsertionModel.zeroed>`: the numbers that stepping it with zero loads
+gives). A steering-plane insertion therefore costs what the planar model costs and gives its
+numbers bit for bit (tests/test_energy_3d.py).
+
+Cost: the planar model's while ``x`` is idle; twice that once it is pushed (each axis solves its
+own step; with ``reuse_geometry`` the two share the kept assembly, the axes' depths being the
+same).
 """
 
 from __future__ import annotations
@@ -87,30 +97,43 @@ def _tip_force_components(tip_force_N: float, roll_deg: float) -> tuple[float, f
     return magnitude * bx, magnitude * by
 
 
+def _tip_forces(tip_force_N, roll_deg) -> tuple[float, float]:
+    """The lateral bevel force ``(x, y)`` [N]: :func:`_tip_force_components` of the magnitude and the
+    roll angle, or (``roll_deg`` None) ``tip_force_N`` itself, an ``(x, y)`` pair."""
+    if roll_deg is None:
+        tx, ty = _pair("tip_force_N", tip_force_N)
+        return float(tx), float(ty)
+    return _tip_force_components(tip_force_N, roll_deg)
+
+
 class InsertionModel3D:
     """Quasi-static insertion with the Chapter 6 model in both lateral axes (module docstring).
 
     Arguments as for :class:`~needlesim.models.energy.InsertionModel` (``tissue_mm`` ``c``,
     ``guide_mm`` ``c2``, ``layers``, ``EI_Nm2``, ``n_modes``, ``free_length_mm`` for the
-    base-clamped bench, ``path_rule``, ``bevel_length_mm``, ``max_step_mm``). The state is one planar model per
-    lateral axis, :attr:`x` and :attr:`y`, stepped together by :meth:`step`; ``copy`` is cheap.
+    base-clamped bench, ``path_rule``, ``bevel_length_mm``, ``max_step_mm``, ``reuse_geometry``:
+    the two axes share the kept assembly). The state is one planar model per lateral axis,
+    :attr:`x` and :attr:`y`, stepped together by :meth:`step` (``x`` idle until pushed, module
+    docstring); ``copy`` is cheap.
     """
 
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                  n_modes: int | None = None, *, free_length_mm: float | None = None,
                  path_rule: str = "tip_position", bevel_length_mm: float = 0.0,
-                 max_step_mm: float | None = None):
-        self._x = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes,
+                 max_step_mm: float | None = None, reuse_geometry: bool = False):
+        self._y = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes,
                                  free_length_mm=free_length_mm, path_rule=path_rule,
-                                 bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm)
-        self._y = self._x.copy()
+                                 bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm,
+                                 reuse_geometry=reuse_geometry)
+        self._x: InsertionModel | None = None  # None: idle (module docstring)
 
     # state ---------------------------------------------------------------------------------
     def reset(self, pre_insertion_mm: float = 0.0, *, path_depth_mm=None, path_xy_mm=None) -> None:
         """Start a new insertion, as :meth:`InsertionModel.reset
         <needlesim.models.energy.InsertionModel.reset>`: pre-inserted straight to
         ``pre_insertion_mm``, or from a recorded cut path (``path_depth_mm`` from 0, the surface;
-        ``path_xy_mm`` its ``(x, y)`` [mm] there, shape ``(len(path_depth_mm), 2)``)."""
+        ``path_xy_mm`` its ``(x, y)`` [mm] there, shape ``(len(path_depth_mm), 2)``). ``x`` is idle
+        after a straight reset or a path with ``x`` all 0."""
         if path_xy_mm is None:
             path_x = path_y = None
         else:
@@ -118,25 +141,42 @@ class InsertionModel3D:
             if path.ndim != 2 or path.shape[1] != 2:
                 raise ValueError(f"path_xy_mm must have shape (n, 2), got {path.shape}")
             path_x, path_y = path[:, 0], path[:, 1]
-        self._x.reset(pre_insertion_mm, path_depth_mm=path_depth_mm, path_tip_mm=path_x)
         self._y.reset(pre_insertion_mm, path_depth_mm=path_depth_mm, path_tip_mm=path_y)
+        self._x = None
+        if path_x is not None and np.any(path_x != 0.0):
+            self._x = self._y.copy()
+            self._x.reset(pre_insertion_mm, path_depth_mm=path_depth_mm, path_tip_mm=path_x)
 
     def copy(self) -> InsertionModel3D:
         """An independent copy of the model and its state (cheap, as the planar copies)."""
         other = _copy.copy(self)
-        other._x, other._y = self._x.copy(), self._y.copy()
+        other._y = self._y.copy()
+        other._x = None if self._x is None else self._x.copy()
         return other
 
     @property
+    def x_idle(self) -> bool:
+        """Whether ``x`` is idle: nothing has pushed it since the reset, it is exactly 0 (module
+        docstring)."""
+        return self._x is None
+
+    @property
     def x(self) -> InsertionModel:
-        """The planar model of the ``x`` axis (read it; step it only through :meth:`step`)."""
-        return self._x
+        """The planar model of the ``x`` axis (read it; step it only through :meth:`step`; while
+        idle, a zero model at the current depths, made for the reading)."""
+        return self._y.zeroed() if self._x is None else self._x
 
     @property
     def y(self) -> InsertionModel:
         """The planar model of the ``y`` axis, the steering plane (read it; step it only through
         :meth:`step`)."""
         return self._y
+
+    def _pushed_x(self) -> InsertionModel:
+        """The ``x`` model, built from the zero state if idle (module docstring)."""
+        if self._x is None:
+            self._x = self._y.zeroed()
+        return self._x
 
     @property
     def depth_mm(self) -> float:
@@ -161,58 +201,69 @@ class InsertionModel3D:
     @property
     def tip_mm(self) -> np.ndarray:
         """Current tip deflection ``(x, y)`` [mm]."""
-        return np.array([self._x.tip_mm, self._y.tip_mm])
+        return np.array([0.0 if self._x is None else self._x.tip_mm, self._y.tip_mm])
 
     @property
     def tip_path(self) -> TipPath3D:
         """The cut path so far in both axes (:attr:`InsertionModel.tip_path
         <needlesim.models.energy.InsertionModel.tip_path>`)."""
-        x, y = self._x.tip_path, self._y.tip_path
+        x, y = self.x.tip_path, self._y.tip_path
         return TipPath3D(y.depth_mm, x.tip_mm, y.tip_mm)
 
     @property
     def tip_trajectory(self) -> TipPath3D:
         """The tip ``(x, y)`` [mm] at every depth of :attr:`tip_path`."""
-        x, y = self._x.tip_trajectory, self._y.tip_trajectory
+        x, y = self.x.tip_trajectory, self._y.tip_trajectory
         return TipPath3D(y.depth_mm, x.tip_mm, y.tip_mm)
 
-    # one step ------------------------------------------------------------------------------
-    def step(self, depth_mm: float, lateral_force_N, tip_force_N: float, roll_deg: float = 0.0) -> np.ndarray:
+    # one step ---------------------------------------------------------------------------------
+    def step(self, depth_mm: float, lateral_force_N, tip_force_N, roll_deg: float | None = 0.0) -> np.ndarray:
         """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l = (F_lx, F_ly)`` [N],
         the full bevel force magnitude ``F_t >= 0`` [N] (the bevel ramp is applied per axis) and the
         roll angle ``phi = roll_deg`` [deg]: each axis steps its planar model with its component of
-        the guide force and of ``F_t n(phi)`` (module docstring). Returns the tip ``(x, y)`` [mm]."""
+        the guide force and of ``F_t n(phi)`` (module docstring). ``roll_deg=None``: ``tip_force_N``
+        is that lateral bevel force ``(x, y)`` [N] itself, the signed full components. Returns the
+        tip ``(x, y)`` [mm]."""
         fx, fy = _pair("lateral_force_N", lateral_force_N)
-        tx, ty = _tip_force_components(tip_force_N, roll_deg)
+        tx, ty = _tip_forces(tip_force_N, roll_deg)
+        if self._x is None and fx == 0.0 and tx == 0.0:
+            return np.array([0.0, self._y.step(depth_mm, fy, ty)])
         # a bad depth stops the x step before it commits, so the axes never part
-        return np.array([self._x.step(depth_mm, fx, tx), self._y.step(depth_mm, fy, ty)])
+        return np.array([self._pushed_x().step(depth_mm, fx, tx), self._y.step(depth_mm, fy, ty)])
 
-    def guide_response(self, depth_mm: float, tip_force_N: float,
-                       roll_deg: float = 0.0) -> tuple[np.ndarray, float]:
+    def guide_response(self, depth_mm: float, tip_force_N,
+                       roll_deg: float | None = 0.0) -> tuple[np.ndarray, float]:
         """The needle's deflection at the guide after the next step to ``depth_mm``, affine in the
         guide force: ``(offset_mm, compliance_mm_per_N)`` with ``u(c2) = offset + compliance F_l``
         (``offset`` an ``(x, y)`` array; one compliance, the axes' systems being the same), for the
-        bevel force ``tip_force_N`` at ``roll_deg``; nothing committed (as the planar
+        bevel force ``tip_force_N`` at ``roll_deg`` (or, ``roll_deg=None``, the lateral bevel force
+        ``(x, y)`` [N], as for :meth:`step`); nothing committed (as the planar
         :meth:`~needlesim.models.energy.InsertionModel.guide_response`)."""
-        tx, ty = _tip_force_components(tip_force_N, roll_deg)
-        offset_x, _ = self._x.guide_response(depth_mm, tx)
+        tx, ty = _tip_forces(tip_force_N, roll_deg)
         offset_y, compliance = self._y.guide_response(depth_mm, ty)
+        if self._x is None and tx == 0.0:
+            return np.array([0.0, offset_y]), compliance   # the idle axis: no offset
+        offset_x, _ = self._pushed_x().guide_response(depth_mm, tx)
         return np.array([offset_x, offset_y]), compliance
 
     def base_resultants(self) -> tuple[np.ndarray, np.ndarray]:
         """``(F_b, M_b)``: the ``(x, y)`` resultant force [N] and clamp moment ``M_b = sum P z``
         [N m] per axis (conventions) of every load on the needle after the last :meth:`step`."""
-        (fx, mx), (fy, my) = self._x.base_resultants(), self._y.base_resultants()
+        fy, my = self._y.base_resultants()
+        fx, mx = (0.0, 0.0) if self._x is None else self._x.base_resultants()
         return np.array([fx, fy]), np.array([mx, my])
 
     # shape ---------------------------------------------------------------------------------
     def shape(self, z_mm) -> np.ndarray:
         """Needle deflection ``(u_x, u_y)`` [mm] at positions ``z_mm`` from the clamp, in
         ``[0, l]``; shape ``np.shape(z_mm) + (2,)``."""
-        return np.stack((self._x.shape(z_mm), self._y.shape(z_mm)), axis=-1)
+        u_y = self._y.shape(z_mm)
+        u_x = np.zeros_like(u_y) if self._x is None else self._x.shape(z_mm)
+        return np.stack((u_x, u_y), axis=-1)
 
     def sampled_shape(self, spacing_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """``(z_mm, u_mm)`` sampled from the clamp to the tip at most ``spacing_mm`` apart;
         ``u_mm`` has shape ``(len(z_mm), 2)``."""
-        z, u_x = self._x.sampled_shape(spacing_mm)
-        return z, np.stack((u_x, self._y.shape(z)), axis=-1)
+        z, u_y = self._y.sampled_shape(spacing_mm)
+        u_x = np.zeros_like(u_y) if self._x is None else self._x.shape(z)
+        return z, np.stack((u_x, u_y), axis=-1)
