@@ -375,13 +375,19 @@ class ModelBench(Bench):
         """The needle's centre (x, y) in the plane ``z = z_mm`` (None beyond the tip)."""
         if not 0.0 <= z_mm <= self.tip_z_mm():
             return None if z_mm > self.tip_z_mm() else (0.0, 0.0)
-        y = self._between(lambda models: deflections_mm([model.y for model in models], z_mm))
         if self._model.x_idle and self._previous.x_idle:
-            return 0.0, y
-        return self._between(lambda models: deflections_mm([model.x for model in models], z_mm)), y
+            return 0.0, self._between(lambda models: deflections_mm([model.y for model in models], z_mm))
+        x, y = self._between(lambda models: _pairs(deflections_mm(  # both axes in one evaluation of the modes
+            [axis for model in models for axis in (model.x, model.y)], z_mm)))
+        return float(x), float(y)
 
     def move_probe(self, z_mm: float) -> None:
         """No scene to show the probe stage in."""
+
+
+def _pairs(values: list[float]) -> list[np.ndarray]:
+    """``[x0, y0, x1, y1, ...]`` as ``[array((x0, y0)), array((x1, y1)), ...]``."""
+    return [np.array(values[i:i + 2]) for i in range(0, len(values), 2)]
 
 
 def _planar(name: str, value) -> float:

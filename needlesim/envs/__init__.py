@@ -7,6 +7,9 @@
     gymnasium.make("needlesim/NeedleSteeringRotation-v0")    # rotation only
     gymnasium.make("needlesim/NeedleSteeringGoal-v0")        # goal-conditioned (Dict observations,
                                                              # compute_reward; needle_steering_goal)
+    gymnasium.make("needlesim/NeedleSteering3D-v0")          # both lateral axes: 2-axis guide force and
+                                                             # roll rate, a target (x*, y*) at the final
+                                                             # depth, optional obstacles (needle_steering_3d)
 
 Keyword arguments of :class:`NeedleSteeringEnv` pass through ``gymnasium.make``, e.g.
 ``scenario="ch6/scenario1"``, ``engine="sim"`` (default) or ``"model"``,
@@ -19,7 +22,7 @@ register ids by itself)::
 
     gymnasium.make("needlesim.envs:needlesim/NeedleSteering-v0")
 
-Time limit: every id's spec (the goal id's too, :data:`GOAL_ENV_ID`) has ``max_episode_steps`` = :data:`MAX_EPISODE_STEPS` (1000), so
+Time limit: every id's spec (the goal and 3D ids' too, :data:`GOAL_ENV_ID`, :data:`ENV_3D_ID`) has ``max_episode_steps`` = :data:`MAX_EPISODE_STEPS` (1000), so
 ``gymnasium.make`` wraps the env in :class:`gymnasium.wrappers.TimeLimit`. An episode is one
 insertion and ends by itself (``terminated``) after ``ceil((d_final - d_pre) / (v T))`` steps: 270
 for the default scenario (135 mm at 5 mm/s, ``T`` = 0.1 s) and for every bundled template
@@ -32,6 +35,7 @@ import gymnasium
 
 from needlesim.envs.backends import DEFAULT_ENGINE, ENGINES
 from needlesim.envs.needle_steering import DEFAULT_SCENARIO, NeedleSteeringEnv
+from needlesim.envs.needle_steering_3d import NeedleSteering3DEnv
 from needlesim.envs.needle_steering_goal import NeedleSteeringGoalEnv
 from needlesim.envs.randomization import EpisodeParams, Randomization
 
@@ -45,6 +49,9 @@ ENV_IDS = {
 GOAL_ENV_ID = "needlesim/NeedleSteeringGoal-v0"
 """Registered id of :class:`NeedleSteeringGoalEnv` (both inputs; ``inputs=`` picks others)."""
 
+ENV_3D_ID = "needlesim/NeedleSteering3D-v0"
+"""Registered id of :class:`NeedleSteering3DEnv`."""
+
 MAX_EPISODE_STEPS = 1000
 """The registered specs' ``max_episode_steps`` (module docstring): 3.7 times the default 270."""
 
@@ -55,6 +62,10 @@ for _env_id, _inputs in ENV_IDS.items():
 if GOAL_ENV_ID not in gymnasium.registry:
     gymnasium.register(GOAL_ENV_ID, entry_point="needlesim.envs.needle_steering_goal:NeedleSteeringGoalEnv",
                        max_episode_steps=MAX_EPISODE_STEPS)
+if ENV_3D_ID not in gymnasium.registry:
+    gymnasium.register(ENV_3D_ID, entry_point="needlesim.envs.needle_steering_3d:NeedleSteering3DEnv",
+                       max_episode_steps=MAX_EPISODE_STEPS)
 
-__all__ = ["DEFAULT_ENGINE", "DEFAULT_SCENARIO", "ENGINES", "ENV_IDS", "GOAL_ENV_ID", "MAX_EPISODE_STEPS",
-           "EpisodeParams", "NeedleSteeringEnv", "NeedleSteeringGoalEnv", "Randomization"]
+__all__ = ["DEFAULT_ENGINE", "DEFAULT_SCENARIO", "ENGINES", "ENV_3D_ID", "ENV_IDS", "GOAL_ENV_ID",
+           "MAX_EPISODE_STEPS", "EpisodeParams", "NeedleSteering3DEnv", "NeedleSteeringEnv",
+           "NeedleSteeringGoalEnv", "Randomization"]

@@ -3,10 +3,13 @@
 Interface (what :class:`~needlesim.envs.needle_steering.NeedleSteeringEnv` calls)::
 
     backend.reset(params: EpisodeParams, seed: int)         # new insertion, pre-inserted
-    backend.step(lateral_force_N: float, rotate: bool)      # one control period
+    backend.step(lateral_force_N, rotate, roll_deg=0.0)     # one control period
     backend.measurement() -> Measurement                    # what the controller may see
     backend.truth() -> Truth                                # ground truth (info only)
     backend.shape() -> (z_mm, u_mm)                         # true needle shape now, z from template
+    backend.measurement_3d() -> Measurement3D               # both lateral axes (the 3D env)
+    backend.truth_3d() -> Truth3D
+    backend.centreline_mm() -> (N, 3)                       # true centreline, template coordinates
     backend.done                                            # the final depth is reached
     backend.step_depths_mm                                  # (nominal) depth at the end of each step
 
@@ -45,10 +48,18 @@ speckle, so one seed gives one episode bit for bit.
   while turning); ``rotations`` the count.
 * Ground truth (``truth()``): the tip's ``y``, the bevel direction's ``y`` component at the tip
   (on the sim it lags the encoder by the torsion), the guide's true contact force.
+* Both lateral axes (``measurement_3d()``, ``truth_3d()``; the 3D env,
+  :mod:`needlesim.envs.needle_steering_3d`): the same readings with their ``x`` rows (the tracker's
+  ``(x, y)`` in the newest frame where it found the needle, the F/T sensor's force and clamp moment
+  per axis, the guide sensor's ``(x, y)``, the rotation encoder's angle), and the true tip
+  ``(x, y)``, bevel direction ``(x, y)`` at the tip and guide force ``(x, y)``. The guide force
+  command may be ``(x, y)`` and ``roll_deg`` turns the base by that much more at the bench's servo
+  speed.
 * ``sensor_noise=False``: zero force, moment and guide noise and no speckle (the tracker still works
   on the pixel image).
 * ``bench_options``: keyword arguments of the engine's bench class (``n_segments``,
-  ``timestep_s``, ... for the testbed; ``timestep_s``, ``n_modes`` for the model bench). Bench reuse:
+  ``timestep_s``, ... for the testbed; ``timestep_s``, ``n_modes``, ``planar`` for the model bench;
+  ``rotation_speed_deg_s`` for both). Bench reuse:
   an episode whose scenario equals the previous one only resets the bench; any other builds a new
   one (a testbed costs 0.09 s at 20 segments and 0.12 s at 40, against about 1.2 s for a 140 mm
   episode at 40 segments, benchmarks/bench_envs.py).
@@ -96,6 +107,32 @@ class Truth(NamedTuple):
     tip_mm: float
     bevel_sign: float
     lateral_force_N: float
+    time_s: float
+
+
+class Measurement3D(NamedTuple):
+    """What a real controller has after a step, both lateral axes (``(x, y)`` pairs; units in the
+    names): the stage encoder's depth, the tracker's tip ``(x, y)`` (newest frame where it found the
+    needle, held) and that frame's age, the base F/T sensor's force and clamp moment ``M_b`` per
+    axis, the guide sensor's ``(x, y)``, the rotation encoder's angle."""
+
+    depth_mm: float
+    tip_xy_mm: tuple[float, float]
+    tip_age_s: float
+    base_force_N: tuple[float, float]
+    base_moment_Nm: tuple[float, float]
+    guide_force_N: tuple[float, float]
+    rotation_deg: float
+
+
+class Truth3D(NamedTuple):
+    """Ground truth after a step, both lateral axes: the true tip ``(x, y)`` [mm] and depth [mm],
+    the bevel direction ``(x, y)`` at the tip, the applied guide force ``(x, y)`` [N], the time [s]."""
+
+    tip_xy_mm: tuple[float, float]
+    tip_depth_mm: float
+    bevel_xy: tuple[float, float]
+    lateral_force_N: tuple[float, float]
     time_s: float
 
 
@@ -184,7 +221,7 @@ class BenchBackend:
             self.close()
             self.bench = _bench_class(self.engine)(scenario, **self.bench_options)
             self.bench.on_frame = self._on_frame
-        self._frame_tip, self._frame_time = 0.0, 0.0
+        self._frame_tip, self._frame_time, self._frame_x = 0.0, 0.0, 0.0
         self.bench.reset(seed)
         self.bench.set_depth_command(self.final_depth_mm)
         self._index = 0
@@ -205,6 +242,7 @@ class BenchBackend:
     def _on_frame(self, frame) -> None:
         if frame.detected_xy_mm is not None:
             self._frame_tip, self._frame_time = float(frame.detected_xy_mm[1]), float(frame.time_s)
+            self._frame_x = float(frame.detected_xy_mm[0])
 
     @property
     def done(self) -> bool:
@@ -214,16 +252,22 @@ class BenchBackend:
     def time_s(self) -> float:
         return self.bench.time_s
 
-    def step(self, lateral_force_N: float, rotate: bool) -> None:
-        """Advance one control period with the guide force command ``lateral_force_N`` [N];
-        ``rotate``: start a 180-degree rotation now."""
+    def step(self, lateral_force_N, rotate: bool, roll_deg: float = 0.0) -> None:
+        """Advance one control period with the guide force command ``lateral_force_N`` [N] (a
+        scalar, ``y``, or ``(x, y)``); ``rotate``: start a 180-degree rotation now; ``roll_deg``:
+        turn the base by that much more [deg] (at the bench's servo speed)."""
         if not self._started or self.done:
             raise RuntimeError("the insertion is over (or was never started); call reset()")
         bench = self.bench
         if rotate:
             bench.rotate(180.0)
             self._rotations += 1
-        bench.set_guide_force(float(lateral_force_N))
+        if roll_deg:
+            bench.rotate(roll_deg)
+        if np.ndim(lateral_force_N) == 0:
+            bench.set_guide_force(float(lateral_force_N))
+        else:
+            bench.set_guide_force(lateral_force_N)
         self._index += 1
         goal = self.final_depth_mm - FINAL_TOLERANCE_MM
         if self._index < self.step_depths_mm.size:
@@ -244,6 +288,7 @@ class BenchBackend:
     # ------------------------------------------------------------------------ sensing
     def _read(self) -> None:
         bench = self.bench
+        self._measurement_3d = self._truth_3d = None  # made on the first request after the step
         reading = bench.measurements
         force = float(reading["base_force_N"][1])
         moment = float(reading["base_moment_about_sensor_Nm"][1]) - force * reading["base_sensor_offset_mm"] * MM
@@ -262,6 +307,38 @@ class BenchBackend:
 
     def truth(self) -> Truth:
         return self._truth
+
+    def measurement_3d(self) -> Measurement3D:
+        """The sensors' readings after the last step in both lateral axes (module docstring)."""
+        if self._measurement_3d is not None:
+            return self._measurement_3d
+        bench = self.bench
+        reading = bench.measurements
+        force, about_sensor = reading["base_force_N"], reading["base_moment_about_sensor_Nm"]
+        arm = reading["base_sensor_offset_mm"] * MM
+        guide = (0.0, 0.0) if reading["guide_force_N"] is None else tuple(float(v) for v in reading["guide_force_N"])
+        m = self._measurement
+        self._measurement_3d = Measurement3D(
+            m.depth_mm, (self._frame_x, self._frame_tip), m.tip_age_s, (float(force[0]), float(force[1])),
+            (float(about_sensor[0]) - float(force[0]) * arm, float(about_sensor[1]) - float(force[1]) * arm),
+            guide, float(bench.sensors["rotation_deg"]))
+        return self._measurement_3d
+
+    def truth_3d(self) -> Truth3D:
+        """Ground truth after the last step in both lateral axes (module docstring)."""
+        if self._truth_3d is None:
+            bench = self.bench
+            tip, bevel, (fx, fy) = bench.tip_position_mm, bench.bevel_direction, bench.guide_contact_force()
+            self._truth_3d = Truth3D((float(tip[0]), float(tip[1])), float(bench.depth_mm),
+                                     (float(bevel[0]), float(bevel[1])), (float(fx), float(fy)), bench.time_s)
+        return self._truth_3d
+
+    def centreline_mm(self) -> np.ndarray:
+        """The true needle centreline now, (N, 3) points ``(x, y, depth)`` [mm] in the template
+        coordinates (``depth`` below the tissue surface, negative outside it), base to tip."""
+        points = self.bench.polyline_m() / MM
+        points[:, 2] -= self.bench.surface_z_mm()
+        return points
 
     def shape(self, spacing_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """True needle shape ``(z_mm from the template, u_mm)`` from the template face to the tip,

@@ -8,7 +8,11 @@ is the MuJoCo testbed (``engine="sim"``, the default) or the energy-model bench 
 several times faster), behind one bench interface (:mod:`needlesim.bench`) with one sensor chain
 and one guide controller, so every observation row means the same on both; ``bench_options``
 passes keyword arguments of the engine's bench (``{"n_segments": 20}`` for the testbed). What
-still differs between the engines is their needles' physics (:mod:`needlesim.model_bench`). Axes,
+still differs between the engines is their needles' physics (:mod:`needlesim.model_bench`); on the
+model engine these envs run the bench in the steering plane by default (:data:`PLANAR_MODEL_BENCH`,
+the thesis's model: the bevel's in-plane force only), ``bench_options={"planar": False}`` in both
+axes (as the sim, whose needle a half-turn also pushes out of the plane; the 3D env,
+:mod:`needlesim.envs.needle_steering_3d`, steers there). Axes,
 signs and units: :mod:`needlesim.conventions` (+y: where the bevel first pushes; a force toward -y, as the thesis's
 F_l < 0, corrects an unsteered needle).
 
