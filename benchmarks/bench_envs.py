@@ -13,9 +13,13 @@ assembles every step (as every episode with randomized tissue, a new bench each)
 episodes with random actions, gymnasium.vector with 1 worker (sync) and 2 workers (async
 processes) on both engines, the sim reset (testbed reused: same tissue; rebuilt: randomized
 tissue), and one episode of each baseline controller on the model engine (per-step cost included).
+The 3D env (needlesim/NeedleSteering3D-v0, both lateral axes: 2-axis guide force and roll rate)
+is timed on both engines, warm, zero and random actions, with the planar model env beside it
+(``python benchmarks/bench_envs.py 3d`` runs only that part).
 """
 
 import statistics
+import sys
 
 import gymnasium
 import numpy as np
@@ -25,6 +29,7 @@ import needlesim.envs  # noqa: F401
 from needlesim.controllers import DEFAULT_ENV, make_controller
 
 ENV_ID = "needlesim/NeedleSteering-v0"
+ENV_3D_ID = "needlesim/NeedleSteering3D-v0"
 TARGET_STEPS_S = 3000.0
 
 
@@ -93,7 +98,30 @@ def sim_figures():
               f"{vector_steps_per_s(num_envs, mode, 'sim', 100):.0f} env steps/s in total")
 
 
+def figures_3d():
+    """The 3D env on both engines (warm: its second and later episodes), zero and random actions,
+    the planar model env's zero-action figure beside it (the same moment, the same host)."""
+    planar = gymnasium.make(ENV_ID, engine="model").unwrapped
+    zero2 = np.zeros(2, np.float32)
+    steps = episode(planar, lambda: zero2)
+    print(f"planar model env, zero actions: {steps / median_seconds(lambda: episode(planar, lambda: zero2), 15):.0f} steps/s")
+    for engine, repeats in (("model", 15), ("sim", 3)):
+        env = gymnasium.make(ENV_3D_ID, engine=engine).unwrapped
+        zero = np.zeros(3, np.float32)
+        steps = episode(env, lambda: zero)
+        seconds = median_seconds(lambda: episode(env, lambda: zero), repeats)
+        simulated = env._backend.time_s
+        env.action_space.seed(0)
+        random_seconds = median_seconds(lambda: episode(env, env.action_space.sample), repeats)
+        print(f"3D env ({engine}): {steps} steps per episode; zero actions {steps / seconds:.0f} steps/s "
+              f"({simulated / seconds:.1f}x real time), random actions {steps / random_seconds:.0f} steps/s")
+
+
 def main():
+    if sys.argv[1:] == ["3d"]:
+        figures_3d()
+        return
+    figures_3d()
     sim_figures()
     env = gymnasium.make(ENV_ID, engine="model").unwrapped
     zero = np.zeros(2, np.float32)
