@@ -25,7 +25,10 @@ Physics (what differs from the testbed, by design):
   testbed's servo command), and the bevel force ``F_t`` acts along the bevel direction of that angle,
   ``F_t (-sin theta, cos theta)`` (:func:`needlesim.conventions.bevel_direction`; no torsion lag:
   on the testbed the tip follows the base within 0.04 degree, tests/test_energy_3d.py), the base
-  angle at the end of each solve interval.
+  angle at the end of each solve interval. A turn within one interval thus acts from its start:
+  a 90-degree turn at the testbed's 720 deg/s (0.6 mm of insertion) puts the tip up to 0.40 mm and
+  the guide force up to 0.8 N from the testbed's while it turns, 0.03 mm and 0.01 N once settled;
+  at 90 deg/s the whole run agrees within 0.06 mm (tests/test_model_bench.py).
 * ``planar=True``: the thesis's steering-plane model, as this bench was before it ran both axes
   (same numbers, bit for bit): the bevel acts with its in-plane component ``F_t cos(theta)`` only
   (the out-of-plane ``-F_t sin(theta)`` dropped), the model is not fed the guide's ``x`` force, and
