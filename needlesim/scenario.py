@@ -608,6 +608,19 @@ def _check_obstacle(key: str, obstacle: Obstacle, names: set) -> None:
                             f"{list(obstacle.half_size_mm)}")
 
 
+def parse_obstacles(items, key: str = "obstacles") -> tuple[Obstacle, ...]:
+    """Obstacles given as ``[[obstacles]]`` tables (a sequence of dicts with the keys of
+    :class:`Obstacle`), checked as a scenario's are; :class:`ScenarioError` names the bad key."""
+    if isinstance(items, (str, bytes, dict)) or not hasattr(items, "__iter__"):
+        raise ScenarioError(f"{key} must be a list of obstacle tables ([[obstacles]] keys), got {_shown(items)}")
+    obstacles, names = [], set()
+    for i, item in enumerate(items):
+        obstacle = _build(Obstacle, item, f"{key}[{i}].")
+        _check_obstacle(f"{key}[{i}]", obstacle, names)
+        obstacles.append(obstacle)
+    return tuple(obstacles)
+
+
 def _bundled_root():
     return resources.files("needlesim.scenarios")
 

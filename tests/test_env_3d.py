@@ -23,8 +23,6 @@ from needlesim.envs.needle_steering_3d import (
     OBSERVATIONS,
     REWARD_TERMS,
     TIP_X_RANGE_MM,
-    obstacle_spheres,
-    sphere_clearance_mm,
 )
 
 ROW = {name: i for i, name in enumerate(OBSERVATIONS)}
@@ -48,7 +46,8 @@ def check_without_warnings(env, **kwargs):
 def test_gymnasium_checker_passes_without_warnings(engine, tmp_path):
     options = SIM if engine == "sim" else {"engine": "model"}
     env = gymnasium.make(ENV_3D_ID, rerun_path=tmp_path / "check.rrd",
-                         obstacles=[{"center_mm": (0.0, 5.0, 60.0), "radius_mm": 2.0}], **options)
+                         obstacles=[{"name": "vessel", "kind": "box", "center_mm": [0.0, 5.0, 60.0],
+                                     "half_size_mm": [2.0, 2.0, 2.0]}], **options)
     # the sim's rgb_array mode renders a MuJoCo camera: checked where an OpenGL backend is selected
     check_without_warnings(env.unwrapped, skip_render_check=engine == "sim" and not has_opengl())
     assert env.spec.max_episode_steps == MAX_EPISODE_STEPS
@@ -160,51 +159,44 @@ def test_the_same_actions_on_both_engines_give_the_same_observations():
     assert logs["sim"][-1, 0] < -0.5   # the 60-degree roll and the force both push toward -x
 
 
-def test_sphere_clearance_is_the_distance_to_the_nearest_segment_point():
-    polyline = np.array([[0.0, 0.0, -5.0], [0.0, 0.0, 10.0], [3.0, 4.0, 20.0]])
-    centres = np.array([[2.0, 0.0, 5.0],       # beside the first segment: 2 mm
-                        [0.0, 0.0, -9.0],      # beyond its start: 4 mm to the end point
-                        [3.0, 4.0, 20.0],      # on the last point: inside
-                        [0.0, 3.0, 15.0]])     # nearest the second segment's interior
-    radii = np.array([1.0, 0.5, 2.0, 1.0])
-    edge = polyline[2] - polyline[1]
-    t = np.dot(centres[3] - polyline[1], edge) / np.dot(edge, edge)
-    inner = np.linalg.norm(centres[3] - polyline[1] - t * edge)
-    expected = np.array([2.0 - 1.0, 4.0 - 0.5, 0.0 - 2.0, inner - 1.0]) - 0.5
-    np.testing.assert_allclose(sphere_clearance_mm(polyline, centres, radii, needle_radius_mm=0.5), expected,
-                               rtol=0, atol=1e-12)
-    assert 0.0 < t < 1.0
-    np.testing.assert_allclose(sphere_clearance_mm(polyline[:1], centres[:1], radii[:1], 0.0),
-                               [math.sqrt(4.0 + 100.0) - 1.0])
-
-
 def test_an_obstacle_on_the_path_is_reported_and_penalised():
-    """A sphere on the unsteered needle's path (about (0, 4.5) mm at 80 mm): the clearance goes
-    negative there and the obstacle term with it; one off the path stays clear."""
-    on_path = {"center_mm": (0.0, 4.5, 80.0), "radius_mm": 1.5, "name": "vessel"}
+    """A vessel (a cylinder along x) on the unsteered needle's path (about (0, 4.5) mm at 80 mm):
+    the clearance goes negative there and the obstacle term with it; one off the path stays clear.
+    The clearance is that of a scenario run (needlesim.obstacles, tested there against hand cases)."""
+    on_path = {"name": "vessel", "kind": "cylinder", "center_mm": [0.0, 4.5, 80.0], "axis": [1.0, 0.0, 0.0],
+               "radius_mm": 1.5, "length_mm": 20.0}
     env = NeedleSteering3DEnv(engine="model", obstacles=[on_path], sensor_noise=False)
     _, rewards, infos = rollout(env, 0, lambda k: np.zeros(3, np.float32))
     clearance = np.array([info["min_obstacle_clearance_mm"] for info in infos])
     assert clearance[0] > 10.0 and infos[-1]["final"]["min_obstacle_clearance_mm"] == pytest.approx(clearance.min())
     assert clearance.min() < -1.0 and sum(info["reward_obstacle"] for info in infos[1:]) < -10.0
-    assert infos[0]["obstacles"] == [{"center_mm": [0.0, 4.5, 80.0], "radius_mm": 1.5, "name": "vessel"}]
-    away = NeedleSteering3DEnv(engine="model", obstacles=[{"center_mm": (0.0, -8.0, 80.0), "radius_mm": 1.5}],
-                               sensor_noise=False)
+    assert [(o["name"], o["kind"], list(o["center_mm"])) for o in infos[0]["obstacles"]] == [
+        ("vessel", "cylinder", [0.0, 4.5, 80.0])]
+    away = NeedleSteering3DEnv(engine="model", sensor_noise=False, obstacles=[
+        {"name": "bone", "kind": "box", "center_mm": [0.0, -8.0, 80.0], "half_size_mm": [1.5, 1.5, 1.5]}])
     _, _, infos = rollout(away, 0, lambda k: np.zeros(3, np.float32))
     assert infos[-1]["final"]["min_obstacle_clearance_mm"] > 5.0
     assert all(info["reward_obstacle"] == 0.0 for info in infos[1:])
 
 
 @pytest.mark.parametrize("obstacles, match", [
-    ({"center_mm": (0, 0, 1), "radius_mm": 1}, "^obstacles must be a sequence"),
-    ([(0, 0, 1)], r"^obstacles\[0\] must be a dict"),
-    ([{"center_mm": (0, 0, 1)}], r"^obstacles\[0\] must have center_mm, radius_mm"),
-    ([{"center_mm": (0, 0), "radius_mm": 1}], r"^obstacles\[0\]\['center_mm'\] must be \(x, y, depth\)"),
-    ([{"center_mm": (0, 0, 1), "radius_mm": 0}], r"^obstacles\[0\]\['radius_mm'\]"),
+    ({"name": "a", "kind": "box"}, "^obstacles must be a list of obstacle tables"),
+    ([(0, 0, 1)], r"^obstacles\[0\] must be a table of keys"),
+    ([{"kind": "box", "center_mm": [0, 0, 1], "half_size_mm": [1, 1, 1]}], r"^missing key 'obstacles\[0\]\.name'"),
+    ([{"name": "a", "kind": "sphere", "center_mm": [0, 0, 1]}], r"^obstacles\[0\]\.kind"),
+    ([{"name": "a", "kind": "cylinder", "center_mm": [0, 0, 1], "axis": [1, 0, 0], "length_mm": 5}],
+     r"^obstacles\[0\]\.radius_mm must be > 0"),
 ])
 def test_bad_obstacles_name_what_is_wrong(obstacles, match):
     with pytest.raises(ValueError, match=match):
-        obstacle_spheres(obstacles)
+        NeedleSteering3DEnv(engine="model", obstacles=obstacles)
+
+
+def test_the_scenario_obstacles_are_the_default():
+    env = NeedleSteering3DEnv(scenario="beyond/pubic-arch", engine="model", sensor_noise=False)
+    assert env.obstacle_names == ("pubic_arch",)
+    _, _, infos = rollout(env, 0, lambda k: np.zeros(3, np.float32))
+    assert math.isfinite(infos[-1]["final"]["min_obstacle_clearance_mm"])
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -240,7 +232,8 @@ def test_bad_actions_and_options_name_what_is_wrong():
 
 def test_model_engine_draws_both_side_views():
     env = NeedleSteering3DEnv(engine="model", render_mode="rgb_array", width=300, height=120,
-                              obstacles=[{"center_mm": (1.0, 2.0, 50.0), "radius_mm": 1.0}])
+                              obstacles=[{"name": "vessel", "kind": "box", "center_mm": [1.0, 2.0, 50.0],
+                                          "half_size_mm": [1.0, 1.0, 1.0]}])
     env.reset(seed=0)
     for _ in range(20):
         env.step(np.array([0.0, 0.0, 1.0], np.float32))

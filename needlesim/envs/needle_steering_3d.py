@@ -89,15 +89,16 @@ depth advanced in the step [mm]:
 * ``reward_obstacle = -obstacle_weight * max(0, -clearance) * dd``: the needle inside an obstacle
   (``clearance``: ``min_obstacle_clearance_mm`` now, below), 0 without obstacles.
 
-Obstacles (``obstacles``: a sequence of dicts, or None): spheres ``{"center_mm": (x, y, depth),
-"radius_mm": R, "name": "..."}`` (``name`` optional) in the template coordinates of
-:mod:`needlesim.conventions`: ``x``, ``y`` from the needle's unbent axis, ``depth`` below the
-tissue surface [mm]. Measurement objects: the needle passes through them (on the sim as well; no
-force), the env reports how close it came: ``min_obstacle_clearance_mm``, the smallest over the
-obstacles of (the distance from the true centreline, :meth:`BenchBackend.centreline_mm
-<needlesim.envs.backends.BenchBackend.centreline_mm>`, to the sphere's centre) - ``R`` - the needle's
-radius 0.635 mm (:func:`sphere_clearance_mm`): the gap between the needle's surface and the
-sphere's, negative once they overlap. The obstacles are fixed per env (not observed).
+Obstacles (``obstacles``: None, the scenario's own ``[[obstacles]]``; or a sequence of dicts with
+the keys of a scenario's ``[[obstacles]]``, cylinders and boxes, :class:`needlesim.scenario.Obstacle`,
+checked as a scenario's are) in the template coordinates of :mod:`needlesim.conventions`: ``x``,
+``y`` from the needle's unbent axis, ``depth`` below the tissue surface [mm]. Measurement objects:
+the needle passes through them (on the sim as well; no force), the env reports how close it came,
+as a scenario run does (:mod:`needlesim.obstacles`): ``min_obstacle_clearance_mm``, the smallest
+over the obstacles of the distance from the needle's surface (its true centreline,
+:meth:`BenchBackend.centreline_mm <needlesim.envs.backends.BenchBackend.centreline_mm>`, and its
+radius) to the obstacle's, minus the obstacle's ``clearance_mm``; negative inside the margin or
+colliding. The obstacles are fixed per env (not observed).
 
 ``info``: the reward terms; ground truth (here only): ``tip_xy_mm``, ``tip_depth_mm``, ``bevel_xy``
 (the bevel direction at the tip; on the sim it lags the encoder by the torsion),
@@ -119,6 +120,7 @@ Same seed, same episode, bit for bit (tissue, noise, target from the seeded ``np
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -136,9 +138,9 @@ from needlesim.envs.needle_steering import (
     TIP_RANGE_MM,
     NeedleSteeringEnv,
 )
-from needlesim.scenario import Scenario
+from needlesim.obstacles import polyline_distance_mm, solid
+from needlesim.scenario import Scenario, load_scenario, parse_obstacles
 from needlesim.sensor_chain import ULTRASOUND_FIELD_MM
-from needlesim.ultrasound import NEEDLE_RADIUS_MM
 
 TIP_X_RANGE_MM = ULTRASOUND_FIELD_MM[0] / 2.0
 """Half the transverse image's field along ``x`` (the beam) [mm]: the tip-``x`` and target-``x``
@@ -169,56 +171,7 @@ PLANAR_ARGUMENTS = ("inputs", "deflection_weight", "area_weight")
 """Arguments of the planar env that this one has not (its terms and inputs replace them)."""
 
 
-# ------------------------------------------------------------------------------ obstacles
-
-
-def obstacle_spheres(obstacles) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """The spheres of ``obstacles`` (module docstring: None, or a sequence of dicts with
-    ``center_mm`` (x, y, depth) [mm], ``radius_mm`` > 0 and an optional ``name``) as
-    ``(centres (k, 3) [mm], radii (k,) [mm], names)``; ValueError naming what is wrong."""
-    if obstacles is None:
-        return np.zeros((0, 3)), np.zeros(0), ()
-    if isinstance(obstacles, (str, bytes, Mapping)) or not hasattr(obstacles, "__iter__"):
-        raise ValueError(f"obstacles must be a sequence of dicts (center_mm, radius_mm, name), got {obstacles!r}")
-    centres, radii, names = [], [], []
-    for i, obstacle in enumerate(obstacles):
-        where = f"obstacles[{i}]"
-        if not isinstance(obstacle, Mapping):
-            raise ValueError(f"{where} must be a dict with center_mm and radius_mm, got {obstacle!r}")
-        unknown = sorted(set(obstacle) - {"center_mm", "radius_mm", "name"})
-        missing = sorted({"center_mm", "radius_mm"} - set(obstacle))
-        if unknown or missing:
-            raise ValueError(f"{where} must have center_mm, radius_mm and optionally name; "
-                             f"unknown {unknown}, missing {missing}")
-        centre = validation.finite(f"{where}['center_mm']", obstacle["center_mm"])
-        if centre.shape != (3,):
-            raise ValueError(f"{where}['center_mm'] must be (x, y, depth) [mm], got {obstacle['center_mm']!r}")
-        centres.append(centre)
-        radii.append(float(validation.positive(f"{where}['radius_mm']", obstacle["radius_mm"])))
-        name = obstacle.get("name", f"obstacle{i}")
-        if not isinstance(name, str):
-            raise ValueError(f"{where}['name'] must be a string, got {name!r}")
-        names.append(name)
-    return np.array(centres, dtype=float).reshape(-1, 3), np.array(radii), tuple(names)
-
-
-def sphere_clearance_mm(points_mm, centres_mm, radii_mm, needle_radius_mm: float = NEEDLE_RADIUS_MM) -> np.ndarray:
-    """Per sphere, the clearance [mm] of a needle of radius ``needle_radius_mm`` whose centreline is
-    the polyline ``points_mm`` ((n, 3), n >= 1): the distance from the polyline to the sphere's
-    centre (exact: the nearest point of each segment) minus the sphere's radius and the needle's.
-    ``centres_mm`` (k, 3), ``radii_mm`` (k,); returns (k,)."""
-    points = np.asarray(points_mm, dtype=float)
-    centres = np.asarray(centres_mm, dtype=float).reshape(-1, 3)
-    if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] < 1:
-        raise ValueError(f"points_mm must have shape (n, 3) with n >= 1, got {points.shape}")
-    start = points[:-1] if points.shape[0] > 1 else points
-    edge = points[1:] - start if points.shape[0] > 1 else np.zeros_like(points)
-    relative = centres[:, None, :] - start[None]                        # (k, m, 3)
-    length2 = np.einsum("mi,mi->m", edge, edge)
-    along = np.einsum("kmi,mi->km", relative, edge) / np.where(length2 > 0.0, length2, 1.0)
-    nearest = start[None] + np.clip(along, 0.0, 1.0)[..., None] * edge[None]
-    distance = np.linalg.norm(centres[:, None, :] - nearest, axis=-1).min(axis=1)
-    return distance - np.asarray(radii_mm, dtype=float) - float(needle_radius_mm)
+# ------------------------------------------------------------------------------ arguments
 
 
 def _range(name: str, value, limit: float) -> tuple[float, float]:
@@ -242,7 +195,7 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
     ``control_period_s``, ``max_force_N``, ``randomize``, ``randomization``, ``sensor_noise``,
     ``bench_options``, the units, ``observation_mode``, the rendering arguments); and
     ``max_roll_rate_deg_s`` (> 0, deg/s), ``target_x_range_mm``, ``target_y_range_mm`` ((low, high)
-    [mm] within +-4 and +-16 mm), ``obstacles`` (:func:`obstacle_spheres`), the reward weights
+    [mm] within +-4 and +-16 mm), ``obstacles`` (module docstring), the reward weights
     ``line_weight`` [1/mm^2], ``target_weight`` [1/mm], ``rotation_weight`` [per half-turn],
     ``force_weight`` [1/(N^2 mm)], ``obstacle_weight`` [1/mm^2] (>= 0).
     """
@@ -259,11 +212,12 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
         self.max_roll_rate_deg_s = float(validation.positive("max_roll_rate_deg_s", max_roll_rate_deg_s))
         self.target_x_range_mm = _range("target_x_range_mm", target_x_range_mm, TIP_X_RANGE_MM)
         self.target_y_range_mm = _range("target_y_range_mm", target_y_range_mm, TIP_Y_RANGE_MM)
-        self._obstacle_centres, self._obstacle_radii, self.obstacle_names = obstacle_spheres(obstacles)
-        self.obstacles = [{"center_mm": centre.tolist(), "radius_mm": float(radius), "name": name}
-                          for centre, radius, name in zip(self._obstacle_centres, self._obstacle_radii,
-                                                          self.obstacle_names)]
-        """The obstacles as given (validated, plain lists)."""
+        nominal = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        self.obstacles = nominal.obstacles if obstacles is None else parse_obstacles(obstacles)
+        """The obstacles (:class:`needlesim.scenario.Obstacle`, module docstring)."""
+        self.obstacle_names = tuple(o.name for o in self.obstacles)
+        self._solids = [(solid(o), o.clearance_mm) for o in self.obstacles]
+        self._needle_radius_mm = 0.5 * nominal.needle.outer_diameter_mm
         weights = {name: float(validation.nonnegative(name, value)) for name, value in (
             ("line_weight", line_weight), ("target_weight", target_weight), ("rotation_weight", rotation_weight),
             ("force_weight", force_weight), ("obstacle_weight", obstacle_weight))}
@@ -295,7 +249,7 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
         observation, info["observation_clipped"] = self._observation()
         del info["inputs"]   # the planar variants' inputs; the action rows are ACTIONS here
         info.update(self._truth_info(), target_depth_mm=float(self._backend.step_depths_mm[-1]),
-                    max_roll_rate_deg_s=self.max_roll_rate_deg_s, obstacles=[dict(o) for o in self.obstacles])
+                    max_roll_rate_deg_s=self.max_roll_rate_deg_s, obstacles=[dataclasses.asdict(o) for o in self.obstacles])
         return observation, info
 
     def step(self, action):
@@ -321,7 +275,7 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
             "reward_obstacle": 0.0,
         }
         info = {"action_clipped": clipped}
-        if self._obstacle_radii.size:
+        if self._solids:
             clearance = self._clearance()
             self._min_clearance = min(self._min_clearance, clearance)
             terms["reward_obstacle"] = -w["obstacle_weight"] * max(0.0, -clearance) * advanced
@@ -348,7 +302,7 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
         metrics = {"target_error_mm": math.sqrt(dx * dx + dy * dy + dz * dz), "lateral_error_mm": math.hypot(dx, dy),
                    "tip_final_xy_mm": np.array(truth.tip_xy_mm), "target_xy_mm": self._target.copy(),
                    "roll_turned_deg": self._roll_turned, "peak_abs_force_N": self._peak_force}
-        if self._obstacle_radii.size:
+        if self._solids:
             metrics["min_obstacle_clearance_mm"] = min(self._min_clearance, self._clearance())
         return metrics
 
@@ -402,7 +356,7 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
                 "bevel_xy": np.array(truth.bevel_xy), "lateral_force_N": np.array(truth.lateral_force_N),
                 "roll_deg": self._backend.measurement_3d().rotation_deg, "time_s": truth.time_s,
                 "target_xy_mm": self._target.copy()}
-        if self._obstacle_radii.size:
+        if self._solids:
             info["min_obstacle_clearance_mm"] = self._clearance()
         return info
 
@@ -410,8 +364,9 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
         """``min_obstacle_clearance_mm`` now (module docstring; once per step)."""
         time_s = self._backend.time_s
         if self._clearance_now is None or self._clearance_now[0] != time_s:
-            self._clearance_now = (time_s, float(np.min(sphere_clearance_mm(
-                self._backend.centreline_mm(), self._obstacle_centres, self._obstacle_radii))))
+            points = self._backend.centreline_mm()
+            self._clearance_now = (time_s, min(polyline_distance_mm(shape, points) - self._needle_radius_mm - margin
+                                               for shape, margin in self._solids))
         return self._clearance_now[1]
 
     # ------------------------------------------------------------------------------- rendering
@@ -425,7 +380,7 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
         line_z = np.linspace(c, c + final_depth, 200)
         half = self.height // 2
         for axis, view in ((1, image[:half]), (0, image[half:])):           # y on top, x below
-            marks = [(c + o[2], o[axis], (230, 140, 20)) for o in self._obstacle_centres]
+            marks = [(c + o.center_mm[2], o.center_mm[axis], (230, 140, 20)) for o in self.obstacles]
             marks += [(c + final_depth, self._target[axis], (40, 60, 220)),
                       (c + truth.tip_depth_mm, truth.tip_xy_mm[axis], (220, 30, 30)),
                       (c + measured.depth_mm, measured.tip_xy_mm[axis], (30, 170, 30))]
