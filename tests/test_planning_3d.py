@@ -9,7 +9,7 @@ import pytest
 import needlesim
 from needlesim.controllers.bang_bang_3d import BangBang3D, run_bang_bang_3d
 from needlesim.conventions import bevel_direction
-from needlesim.models.planning_3d import Plan3D, evaluate_plan_3d, plan_steering_3d
+from needlesim.models.planning_3d import _Decoder, Plan3D, evaluate_plan_3d, plan_steering_3d
 from needlesim.scenario import ScenarioError, load_scenario
 
 UNSTEERED = Plan3D((), 0.0, 90.0, 0.0, 0.0)
@@ -45,6 +45,22 @@ def test_planner_small_budget_returns_a_consistent_plan_within_its_bounds():
     again = needlesim.run(load_scenario("beyond/pubic-arch", {"insertion.step_mm": 5.0, "model.max_step_mm": 2.0,
                                                               **plan.steering_overrides()}))
     assert again.metrics["target_error_mm"] == pytest.approx(error, abs=1e-12)
+
+
+def test_planner_plans_the_duty_cycle_within_the_servo_limit():
+    """The spin's duty cycle is a decision variable: 0, or at least the servo's smallest (a full turn
+    in DC x 10 mm at 5 mm/s and 1800 deg/s: 0.1); the plan's prediction is its re-run."""
+    scenario = load_scenario("beyond/target-3d", {"insertion.step_mm": 5.0, "model.max_step_mm": 2.0})
+    decoder = _Decoder(scenario, 4.0, False, 0, (10.0, 60.0), True)
+    assert decoder.min_duty_cycle == pytest.approx(0.1)
+    base = [1.0, 90.0, 10.0, 20.0]
+    assert [decoder.plan(base + [dc]).duty_cycle for dc in (0.02, 0.06, 0.5, 1.0)] == [0.0, 0.1, 0.5, 1.0]
+    plan = plan_steering_3d(scenario, max_force_N=4.0, pre_roll=True, duty_cycle=True, max_evaluations=18,
+                            popsize=3, force_window_mm=(10.0, 60.0), seed=2)
+    assert plan.duty_cycle == 0.0 or 0.1 <= plan.duty_cycle <= 1.0
+    again = needlesim.run(load_scenario("beyond/target-3d", {"insertion.step_mm": 5.0, "model.max_step_mm": 2.0,
+                                                             **plan.steering_overrides()}))
+    assert again.metrics["target_error_mm"] == pytest.approx(plan.target_error_mm, abs=1e-12)
 
 
 def test_planner_refuses_a_scenario_without_a_target_at_the_final_depth():

@@ -10,10 +10,16 @@ scenario schema's 3D steering (:mod:`needlesim.steering`):
   ``n_rotations`` further events ``(depth_i, angle_i)`` (relative turns, as ``steering.rotations``);
 * one guide force pulse of magnitude ``0 <= F <= max_force_N`` along ``direction_deg`` (the
   schema's ``steering.lateral`` with a direction), held for ``start_mm <= d < end_mm`` inside the
-  window ``force_window_mm``.
+  window ``force_window_mm``;
+* with ``duty_cycle=True``, the duty cycle of a spin over the whole run (``steering.duty_cycle``
+  with the scenario's ``steering.spin_period_mm``): it scales how much the bevel curves the path,
+  ``(1 - DC)`` (benchmarks/duty_cycle.py), in the direction the roll events leave it. The servo
+  limits the spin (:data:`~needlesim.steering.MAX_ROTATION_SPEED_DEG_S`): a duty cycle below the
+  smallest it can turn, ``DC_min = 360 v / (omega_max P)``, is searched as 0 below ``DC_min / 2``
+  and as ``DC_min`` above.
 
 The rotation budget is the count of events (the pre-run turn included), ``1 + n_rotations`` at most
-(``pre_roll=False``: ``n_rotations``); no duty-cycled spin. The prediction model is the model engine
+(``pre_roll=False``: ``n_rotations``); the spin's turns are not counted in it. The prediction model is the model engine
 itself, the 3D energy model (:class:`~needlesim.models.energy_3d.InsertionModel3D`) with the
 scenario's tissue physics (:func:`~needlesim.experiments.common.model_engine_options`), the rotation
 servo turning over depth and the obstacles' clearance measured along the predicted shape after every
@@ -53,6 +59,7 @@ from scipy.optimize import differential_evolution, minimize
 
 from needlesim import validation
 from needlesim.scenario import LateralSegment, RotationEvent, Scenario, ScenarioError
+from needlesim.steering import MAX_ROTATION_SPEED_DEG_S
 
 
 @dataclass(frozen=True)
@@ -61,7 +68,7 @@ class Plan3D:
 
     ``rotations``: ``(depth_mm, angle_deg)`` relative turns in increasing depth (depth 0: before the
     run); ``force_N`` along ``direction_deg`` for ``start_mm <= d < end_mm`` (``force_N = 0``: no guide
-    force). ``target_error_mm``, ``min_clearance_mm`` (None without obstacles) and ``cost`` are the
+    force); ``duty_cycle``: the spin's (``steering.duty_cycle``; 0: none). ``target_error_mm``, ``min_clearance_mm`` (None without obstacles) and ``cost`` are the
     model engine's for this steering; ``evaluations`` the model runs the search took.
     """
 
@@ -70,6 +77,7 @@ class Plan3D:
     direction_deg: float
     start_mm: float
     end_mm: float
+    duty_cycle: float = 0.0
     target_error_mm: float = math.nan
     min_clearance_mm: float | None = None
     cost: float = math.nan
@@ -77,10 +85,10 @@ class Plan3D:
 
     def steering_overrides(self) -> dict:
         """The plan as scenario overrides (:func:`needlesim.scenario.load_scenario`): the whole
-        ``[steering]`` rotation and force schedule (``rotations_mm`` emptied, no spin)."""
+        ``[steering]`` rotation, spin and force schedule (``rotations_mm`` emptied)."""
         lateral = [] if self.force_N <= 0 else [{"start_mm": self.start_mm, "end_mm": self.end_mm,
                                                  "force_N": self.force_N, "direction_deg": self.direction_deg}]
-        return {"steering.rotations_mm": [], "steering.duty_cycle": 0.0,
+        return {"steering.rotations_mm": [], "steering.duty_cycle": self.duty_cycle,
                 "steering.rotations": [{"depth_mm": d, "angle_deg": a} for d, a in self.rotations],
                 "steering.lateral": lateral}
 
@@ -88,7 +96,7 @@ class Plan3D:
         """``scenario`` with this steering (the rest of its ``[steering]``, the servo's ramp, kept)."""
         lateral = () if self.force_N <= 0 else (LateralSegment(self.start_mm, self.end_mm, self.force_N,
                                                                self.direction_deg),)
-        steering = dataclasses.replace(scenario.steering, rotations_mm=(), duty_cycle=0.0, lateral=lateral,
+        steering = dataclasses.replace(scenario.steering, rotations_mm=(), duty_cycle=self.duty_cycle, lateral=lateral,
                                        rotations=tuple(RotationEvent(d, a) for d, a in self.rotations))
         return dataclasses.replace(scenario, steering=steering)
 
@@ -104,16 +112,22 @@ def evaluate_plan_3d(scenario: Scenario, plan: Plan3D) -> tuple[float, float | N
 
 class _Decoder:
     """The search vector ``x`` <-> a :class:`Plan3D` (module docstring): ``[phi_0]`` (pre_roll),
-    ``(depth_i, angle_i)`` per extra rotation, then ``F, direction, start, length``."""
+    ``(depth_i, angle_i)`` per extra rotation, ``F, direction, start, length``, then ``[DC]``
+    (duty_cycle)."""
 
-    def __init__(self, scenario: Scenario, max_force_N: float, pre_roll: bool, n_rotations: int, window):
+    def __init__(self, scenario: Scenario, max_force_N: float, pre_roll: bool, n_rotations: int, window,
+                 duty_cycle: bool):
         ins = scenario.insertion
-        self.pre_roll, self.n_rotations = pre_roll, n_rotations
+        self.pre_roll, self.n_rotations, self.duty_cycle = pre_roll, n_rotations, duty_cycle
         self.final_mm = ins.depth_mm
+        # the least duty cycle the servo can spin (a full turn in DC P at v), rounded up to 0.01
+        self.min_duty_cycle = math.ceil(100.0 * 360.0 * ins.speed_mm_s
+                                        / (MAX_ROTATION_SPEED_DEG_S * scenario.steering.spin_period_mm)) / 100.0
         lo, hi = window
         bounds = [(-180.0, 180.0)] if pre_roll else []
         bounds += [(ins.pre_insertion_mm, ins.depth_mm), (-180.0, 180.0)] * n_rotations
         bounds += [(0.0, max_force_N), (-180.0, 180.0), (lo, hi), (1.0, hi - lo)]
+        bounds += [(0.0, 1.0)] if duty_cycle else []
         self.bounds = bounds
 
     def plan(self, x) -> Plan3D:
@@ -130,14 +144,19 @@ class _Decoder:
         rotations = tuple((d, a) for d, a in sorted(events.items()) if a != 0.0)
         force, direction = round(x[i], 2), round(x[i + 1], 1)
         start = round(x[i + 2], 1)
-        end = round(min(start + x[i + 3], self.bounds[-2][1]), 1)
+        end = round(min(start + x[i + 3], self.bounds[i + 2][1]), 1)
         if force <= 0 or end <= start:
             force, direction, start, end = 0.0, 90.0, 0.0, 0.0
-        return Plan3D(rotations, force, direction, start, end)
+        duty = 0.0
+        if self.duty_cycle:
+            duty = round(x[i + 4], 2)
+            duty = 0.0 if duty < 0.5 * self.min_duty_cycle else max(duty, self.min_duty_cycle)
+        return Plan3D(rotations, force, direction, start, end, duty)
 
 
 def plan_steering_3d(scenario: Scenario, *, max_force_N: float | None = None, pre_roll: bool = True,
-                     n_rotations: int = 0, force_window_mm: tuple[float, float] | None = None,
+                     n_rotations: int = 0, duty_cycle: bool = False,
+                     force_window_mm: tuple[float, float] | None = None,
                      clearance_margin_mm: float = 0.25, penalty_weight: float = 20.0,
                      max_evaluations: int = 400, polish_evaluations: int = 0, popsize: int = 8,
                      seed: int = 0) -> Plan3D:
@@ -146,7 +165,7 @@ def plan_steering_3d(scenario: Scenario, *, max_force_N: float | None = None, pr
     ``scenario``: an ``insertion`` scenario with a ``[target]`` at its final depth (its own steering
     is replaced); ``max_force_N``: the guide force limit (default the scenario's
     ``planned_steering`` ``F_l,max``, 8 N, Section 7.2); ``pre_roll`` and ``n_rotations``: the
-    rotation budget; ``force_window_mm``: where the pulse may act (default the run,
+    rotation budget; ``duty_cycle``: plan a spin's duty cycle too; ``force_window_mm``: where the pulse may act (default the run,
     ``[pre_insertion_mm, depth_mm]``); ``clearance_margin_mm``, ``penalty_weight``: the clearance
     penalty; ``max_evaluations``: the differential evolution's budget of model runs (its population
     ``popsize`` times the number of parameters per generation); ``polish_evaluations``: a Nelder-Mead
@@ -169,12 +188,12 @@ def plan_steering_3d(scenario: Scenario, *, max_force_N: float | None = None, pr
     window = force_window_mm or (ins.pre_insertion_mm, ins.depth_mm)
     if not ins.pre_insertion_mm <= window[0] < window[1] <= ins.depth_mm:
         raise ValueError(f"force_window_mm must lie within [{ins.pre_insertion_mm}, {ins.depth_mm}], got {window}")
-    decoder = _Decoder(scenario, max_force_N, bool(pre_roll), n_rotations, window)
+    decoder = _Decoder(scenario, max_force_N, bool(pre_roll), n_rotations, window, bool(duty_cycle))
     cache: dict[tuple, tuple[float, float, float | None]] = {}  # one model run per distinct rounded plan
 
     def run(x) -> tuple[Plan3D, tuple[float, float, float | None]]:
         plan = decoder.plan(x)
-        key = (plan.rotations, plan.force_N, plan.direction_deg, plan.start_mm, plan.end_mm)
+        key = (plan.rotations, plan.force_N, plan.direction_deg, plan.start_mm, plan.end_mm, plan.duty_cycle)
         if key not in cache:
             error, clearance = evaluate_plan_3d(scenario, plan)
             shortfall = 0.0 if clearance is None else max(0.0, clearance_margin_mm - clearance)
