@@ -78,7 +78,7 @@ def step_depths(scenario, step_mm: float) -> np.ndarray:
 @pytest.mark.parametrize("case", CASES)
 def test_matches_the_fe_beam_run_per_axis(case, rule):
     """1 mm steps, default modes. Measured max |model - FE| (distance in the lateral plane):
-    roll 90: 0.007 mm (tip_heading), 0.002 mm (tip_position); guide at 45: 0.012, 0.002 mm."""
+    roll 90: 0.008 mm (tip_heading), 0.002 mm (tip_position); guide at 45: 0.012, 0.002 mm."""
     scenario = bench_scenario(rule)
     depth = step_depths(scenario, 1.0)
     guide, roll = steering(case, depth)
@@ -162,8 +162,8 @@ def model_fed(record: dict) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("case", CASES)
 def test_matches_the_testbed_fed_its_loads(testbed_runs, case, rule):
     """Largest distance between the testbed's tip and the model's at every millimetre, switches
-    included. Measured: roll 90: 0.011 mm (tip_heading), 0.047 mm (tip_position); guide at 45:
-    0.014, 0.038 mm."""
+    included. Measured: roll 90: 0.018 mm (tip_heading), 0.047 mm (tip_position); guide at 45:
+    0.029, 0.038 mm."""
     record = testbed_runs(rule, case)
     depth, tips = model_fed(record)
     grid = np.arange(math.ceil(depth[0]), FINAL_MM + 1e-9, 1.0)
