@@ -25,6 +25,20 @@ def test_mpc_3d_beats_unsteered_and_bang_bang_on_the_model_engine():
     assert abs(controller.bias_mm).max() < 1e-9   # its model is the model engine's
 
 
+def test_mpc_3d_keeps_clear_of_the_pubic_arch_on_the_model_engine():
+    """``beyond/pubic-arch``'s target without its steering, a 5 mm control sample (cheap): the
+    obstacle cost sees the transient shapes while the tip passes the bone, so the needle stays
+    outside the 1 mm margin all the way (measured +0.36 mm; +0.25 mm at the default 2 mm, where
+    the final-shape-only cost gave -0.32 mm) and still meets the target within 0.05 mm (measured
+    0.006 mm)."""
+    scenario = load_scenario("beyond/pubic-arch")
+    result = run_mpc_3d(scenario, MPC3D(_unsteered(scenario), sample_mm=5.0))
+    assert result["min_obstacle_clearance_mm"] > 0.0
+    assert result["target_error_mm"] < 0.05
+    assert result["rotations"] <= 3
+    assert result["peak_abs_force_N"] <= 8.0 + 1e-9
+
+
 def test_mpc_3d_rejects_invalid_arguments():
     scenario = load_scenario("beyond/target-3d")
     for options in ({"sample_mm": 0.0}, {"n_angles": 0}, {"max_rotations": -1}, {"force_weight": -1.0},
