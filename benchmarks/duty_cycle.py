@@ -44,10 +44,9 @@ import time
 
 import numpy as np
 
-from needlesim.experiments.common import layers_of, model_engine_options, step_depths
-from needlesim.models.energy_3d import InsertionModel3D
+from needlesim.experiments.common import bench_model_3d, schedule_3d, step_depths
 from needlesim.scenario import load_scenario
-from needlesim.steering import SteeringSchedule, rotation_speed_deg_s, spin_rate_deg_s
+from needlesim.steering import SteeringSchedule, spin_rate_deg_s
 
 DUTY_CYCLES = tuple(round(0.1 * k, 1) for k in range(11))
 WINDOW_MM = (25.0, 125.0)
@@ -73,19 +72,15 @@ def path_curvature_per_m(depth_mm, y_mm, window=WINDOW_MM) -> float:
 
 
 def run_model(duty_cycle: float, path_rule: str | None = None) -> dict:
-    """The model engine's 3D insertion (:func:`needlesim.experiments.insertion._run_insertion_3d`'s
-    loop) at one duty cycle; its cut path and tip trajectory in tissue coordinates [mm]."""
+    """The model engine's 3D insertion (the grid and model of
+    :func:`needlesim.experiments.common.schedule_3d` and :func:`~needlesim.experiments.common.bench_model_3d`,
+    as the insertion experiment steps them) at one duty cycle; its cut path and tip trajectory in
+    tissue coordinates [mm]."""
     scenario = bench_scenario(duty_cycle, path_rule)
-    setup, insertion = scenario.setup, scenario.insertion
-    schedule = SteeringSchedule.of(scenario)
-    rate = rotation_speed_deg_s(scenario.steering, insertion.speed_mm_s) / insertion.speed_mm_s
-    depth = schedule.model_depths(step_depths(scenario), rate)
-    roll = schedule.servo_roll_deg(depth, rate)
-    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
-    model.reset(insertion.pre_insertion_mm)
+    depth, roll, fx, fy = schedule_3d(scenario, step_depths(scenario))
+    model = bench_model_3d(scenario)
     for k in range(depth.size):
-        model.step(depth[k], (0.0, 0.0), scenario.tissue.tip_force_N, roll[k])
+        model.step(depth[k], (fx[k], fy[k]), scenario.tissue.tip_force_N, roll[k])
     path, tip = model.tip_path, model.tip_trajectory
     return {"path": (path.depth_mm, path.x_mm, path.y_mm), "tip": (tip.depth_mm, tip.x_mm, tip.y_mm)}
 

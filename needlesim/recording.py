@@ -747,22 +747,14 @@ def _replayed_frames_3d(scenario, series, time, surface, recorder, spacing_mm):
     frames taken at the series' samples the recorder's rate allows (and the last one); ``None`` if a
     replayed tip does not reproduce ``series["tip_x_mm"]``, ``series["tip_mm"]``."""
     from needlesim.conventions import bevel_direction
-    from needlesim.experiments.common import layers_of, model_engine_options
-    from needlesim.models.energy_3d import InsertionModel3D
-    from needlesim.steering import SteeringSchedule, rotation_speed_deg_s
+    from needlesim.experiments.common import bench_model_3d, schedule_3d
 
-    setup, insertion = scenario.setup, scenario.insertion
+    setup = scenario.setup
     samples = series["depth_mm"]
     if setup.kind != "template" or "tip_x_mm" not in series or samples.size < 1:
         return None
-    schedule = SteeringSchedule.of(scenario)
-    rate = rotation_speed_deg_s(scenario.steering, insertion.speed_mm_s) / insertion.speed_mm_s
-    depth = schedule.model_depths(samples, rate)
-    roll = schedule.servo_roll_deg(depth, rate)
-    fx, fy = schedule.guide_force_profile_N(depth)
-    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
-    model.reset(insertion.pre_insertion_mm)
+    depth, roll, fx, fy = schedule_3d(scenario, samples)
+    model = bench_model_3d(scenario)
     at = np.searchsorted(depth, samples)
     if not np.array_equal(depth[np.minimum(at, depth.size - 1)], samples):
         return None

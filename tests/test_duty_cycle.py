@@ -15,10 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from needlesim.experiments.common import layers_of, model_engine_options, step_depths
-from needlesim.models.energy_3d import InsertionModel3D
+from needlesim.experiments.common import bench_model_3d, schedule_3d, step_depths
 from needlesim.scenario import load_scenario
-from needlesim.steering import SteeringSchedule, rotation_speed_deg_s
 
 DUTY_CYCLES = (0.0, 0.3, 0.5, 0.7, 1.0)
 WINDOW_MM = (25.0, 125.0)
@@ -29,16 +27,10 @@ def cut_path_curvature_per_m(duty_cycle: float) -> float:
     in-plane curvature over :data:`WINDOW_MM` [1/m] (module docstring)."""
     scenario = load_scenario("ch6/scenario1", {"steering.spin_period_mm": 10.0, "insertion.depth_mm": 135.0,
                                                "steering.duty_cycle": duty_cycle})
-    setup, insertion = scenario.setup, scenario.insertion
-    schedule = SteeringSchedule.of(scenario)
-    rate = rotation_speed_deg_s(scenario.steering, insertion.speed_mm_s) / insertion.speed_mm_s
-    depth = schedule.model_depths(step_depths(scenario), rate)
-    roll = schedule.servo_roll_deg(depth, rate)
-    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
-    model.reset(insertion.pre_insertion_mm)
-    for d, r in zip(depth, roll):
-        model.step(d, (0.0, 0.0), scenario.tissue.tip_force_N, r)
+    depth, roll, fx, fy = schedule_3d(scenario, step_depths(scenario))
+    model = bench_model_3d(scenario)
+    for d, r, gx, gy in zip(depth, roll, fx, fy):
+        model.step(d, (gx, gy), scenario.tissue.tip_force_N, r)
     path = model.tip_path
     inside = (path.depth_mm >= WINDOW_MM[0]) & (path.depth_mm <= WINDOW_MM[1])
     assert np.count_nonzero(inside) > 50

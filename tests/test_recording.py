@@ -107,17 +107,20 @@ def test_model_run_needle_shape_and_tip_path(insertion):
     assert np.sign(force[1]) == np.sign(saved["series"]["lateral_force_N"][-1])
 
 
-def test_recording_carries_a_blueprint_with_the_3d_image_and_plot_views(insertion):
-    path = insertion[-1]
+def plot_origins(path):
     reader = RrdReader(path)
     (blueprint,) = reader.blueprints()
     origins = set()
     for chunk in reader.stream(store=blueprint):
         record = chunk.to_record_batch()
         if "ViewBlueprint:space_origin" in record.schema.names:
-            origins.update(value[0] for value in record.column("ViewBlueprint:space_origin").to_pylist() if value)
+            origins.update("/" + v[0].lstrip("/") for v in record.column("ViewBlueprint:space_origin").to_pylist() if v)
+    return origins
+
+
+def test_recording_carries_a_blueprint_with_the_3d_image_and_plot_views(insertion):
     assert {"/world", "/ultrasound", "/plots/tip_mm", "/plots/tip_error_mm", "/plots/lateral_force_N",
-            "/plots/base_force_N", "/plots/bevel_sign"} <= {"/" + o.lstrip("/") for o in origins}
+            "/plots/base_force_N", "/plots/bevel_sign"} <= plot_origins(insertion[-1])
 
 
 def test_estimation_models_shapes_errors_and_base_moment(tmp_path):
@@ -462,17 +465,6 @@ def rotate(quaternion_xyzw, vector):
     q = np.array([x, y, z])
     v = np.asarray(vector, dtype=float)
     return v + 2.0 * np.cross(q, np.cross(q, v) + w * v)
-
-
-def plot_origins(path):
-    reader = RrdReader(path)
-    (blueprint,) = reader.blueprints()
-    origins = set()
-    for chunk in reader.stream(store=blueprint):
-        record = chunk.to_record_batch()
-        if "ViewBlueprint:space_origin" in record.schema.names:
-            origins.update("/" + v[0].lstrip("/") for v in record.column("ViewBlueprint:space_origin").to_pylist() if v)
-    return origins
 
 
 def check_target_and_obstacles(path, scenario):

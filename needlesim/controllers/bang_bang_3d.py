@@ -30,6 +30,7 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.conventions import bevel_direction
+from needlesim.experiments.common import bench_model_3d, roll_rate_deg_per_mm
 from needlesim.models.control import THRESHOLD_MM
 
 
@@ -116,27 +117,6 @@ def closed_loop_3d(scenario, controller, policy, engine: str) -> dict:
     if "min_obstacle_clearance_mm" in metrics:
         out["min_obstacle_clearance_mm"] = metrics["min_obstacle_clearance_mm"]
     return out
-
-
-def bench_model_3d(scenario):
-    """The model engine's 3D energy model of the scenario's bench (its tissue physics,
-    :func:`~needlesim.experiments.common.model_engine_options`), reset to the pre-insertion."""
-    from needlesim.experiments.common import layers_of, model_engine_options
-    from needlesim.models.energy_3d import InsertionModel3D
-
-    setup, ins = scenario.setup, scenario.insertion
-    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
-    model.reset(ins.pre_insertion_mm)
-    return model
-
-
-def roll_rate_deg_per_mm(scenario) -> float:
-    """The rotation servo's speed per depth inserted [deg/mm]."""
-    from needlesim.steering import rotation_speed_deg_s
-
-    speed = scenario.insertion.speed_mm_s
-    return rotation_speed_deg_s(scenario.steering, speed) / speed
 
 
 def advance_3d(model, to_mm: float, roll_deg: float, command_deg: float, rate_deg_per_mm: float,

@@ -73,7 +73,8 @@ import math
 import numpy as np
 
 from needlesim import validation
-from needlesim.controllers.bang_bang_3d import advance_3d, bench_model_3d, closed_loop_3d, roll_rate_deg_per_mm
+from needlesim.controllers.bang_bang_3d import advance_3d, closed_loop_3d
+from needlesim.experiments.common import bench_model_3d, roll_rate_deg_per_mm
 
 
 class MPC3D:

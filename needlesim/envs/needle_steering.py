@@ -350,9 +350,26 @@ class NeedleSteeringEnv(gym.Env):
             self._record()
         return observation, info
 
-    def step(self, action):
+    reward_terms = REWARD_TERMS
+    """The reward's terms, each in ``info``; the reward is their sum, in this order."""
+
+    def _require_running(self) -> None:
         if not self._started or self._backend.done:
             raise RuntimeError("the episode is over (or was never started); call reset()")
+
+    def _finish_step(self, observation, terms: dict, terminated: bool, info: dict):
+        """The step's return: the reward (the sum of :attr:`reward_terms`), the terms added to
+        ``info``, the Rerun frame recorded (and the recording closed at the end)."""
+        reward = sum(terms[name] for name in self.reward_terms)
+        info.update(terms)
+        if self.render_mode == "rerun":
+            self._record()
+            if terminated:
+                self._recorder.close()
+        return observation, float(reward), terminated, False, info
+
+    def step(self, action):
+        self._require_running()
         force, request, clipped = self._decode(action)
         rotate = request and not self._previous_request
         self._previous_request = request
@@ -376,14 +393,7 @@ class NeedleSteeringEnv(gym.Env):
             final = self.final_metrics()
             terms["reward_area"] = -w["area_weight"] * final["area_mm2"]
             info["final"] = final
-        reward = (terms["reward_deflection"] + terms["reward_area"] + terms["reward_rotation"]
-                  + terms["reward_force"])
-        info.update(terms)
-        if self.render_mode == "rerun":
-            self._record()
-            if terminated:
-                self._recorder.close()
-        return observation, float(reward), terminated, False, info
+        return self._finish_step(observation, terms, terminated, info)
 
     def final_metrics(self) -> dict:
         """Metrics of the needle now (meant for the final depth): ``tip_final_mm``, ``area_mm2``,

@@ -252,9 +252,10 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
                     max_roll_rate_deg_s=self.max_roll_rate_deg_s, obstacles=[dataclasses.asdict(o) for o in self.obstacles])
         return observation, info
 
+    reward_terms = REWARD_TERMS
+
     def step(self, action):
-        if not self._started or self._backend.done:
-            raise RuntimeError("the episode is over (or was never started); call reset()")
+        self._require_running()
         values, clipped = self._clip_action(action)
         fx, fy, rate = (self.action_offset + self.action_scale * values).tolist()
         roll = rate * self.control_period_s
@@ -286,13 +287,7 @@ class NeedleSteering3DEnv(NeedleSteeringEnv):
             final = self.final_metrics()
             terms["reward_target"] = -w["target_weight"] * final["target_error_mm"]
             info["final"] = final
-        reward = sum(terms[name] for name in REWARD_TERMS)
-        info.update(terms)
-        if self.render_mode == "rerun":
-            self._record()
-            if terminated:
-                self._recorder.close()
-        return observation, float(reward), terminated, False, info
+        return self._finish_step(observation, terms, terminated, info)
 
     def final_metrics(self) -> dict:
         """Metrics of the needle now (meant for the final depth; module docstring, ``final``)."""

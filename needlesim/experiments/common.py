@@ -7,9 +7,10 @@ import math
 import numpy as np
 
 from needlesim.models.energy import InsertionModel, insertion_depths
+from needlesim.models.energy_3d import InsertionModel3D
 from needlesim.models.profiles import bevel_sign, lateral_force_profile
 from needlesim.scenario import Scenario
-from needlesim.steering import SteeringSchedule
+from needlesim.steering import SteeringSchedule, rotation_speed_deg_s
 
 REPORT_DEPTHS_MM = (30.0, 60.0, 80.0, 90.0, 100.0, 120.0, 140.0)
 """Depths at which tip values are reported (those of Tables 6.2 and 8.2)."""
@@ -41,6 +42,34 @@ def energy_model(scenario: Scenario, stiffness_scale: float = 1.0, *, bench: boo
     layers = [(start, k * stiffness_scale) for start, k in layers_of(scenario)]
     return InsertionModel(scenario.setup.template_to_tissue_mm, scenario.setup.guide_mm, layers,
                           EI_Nm2=scenario.needle.EI_Nm2, **(model_engine_options(scenario) if bench else {}))
+
+
+def bench_model_3d(scenario: Scenario) -> InsertionModel3D:
+    """The model engine's 3D energy model of the scenario's template bench (its tissue physics,
+    :func:`model_engine_options`), reset to the pre-insertion."""
+    setup = scenario.setup
+    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
+                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
+    model.reset(scenario.insertion.pre_insertion_mm)
+    return model
+
+
+def roll_rate_deg_per_mm(scenario: Scenario) -> float:
+    """The rotation servo's speed per depth inserted [deg/mm]."""
+    speed = scenario.insertion.speed_mm_s
+    return rotation_speed_deg_s(scenario.steering, speed) / speed
+
+
+def schedule_3d(scenario: Scenario, samples_mm: np.ndarray):
+    """What the model engine steps a 3D scenario through: ``(depth_mm, roll_deg, fx_N, fy_N)`` on
+    the samples refined by the steering schedule (:meth:`SteeringSchedule.model_depths
+    <needlesim.steering.SteeringSchedule.model_depths>`: at most a few degrees of the servo's roll
+    per step), the servo's roll and the guide force there."""
+    schedule = SteeringSchedule.of(scenario)
+    rate = roll_rate_deg_per_mm(scenario)
+    depth = schedule.model_depths(samples_mm, rate)
+    fx, fy = schedule.guide_force_profile_N(depth)
+    return depth, schedule.servo_roll_deg(depth, rate), fx, fy
 
 
 def step_depths(scenario: Scenario) -> np.ndarray:

@@ -25,14 +25,13 @@ from __future__ import annotations
 import numpy as np
 
 from needlesim.conventions import bevel_direction
-from needlesim.experiments.common import (layers_of, metrics_3d, model_engine_options, step_depths, steering_inputs,
-                                          values_at)
+from needlesim.experiments.common import (bench_model_3d, layers_of, metrics_3d, model_engine_options, schedule_3d,
+                                          step_depths, steering_inputs, values_at)
 from needlesim.models.energy import simulate_insertion
 from needlesim.models.energy_3d import InsertionModel3D
 from needlesim.obstacles import ClearanceTracker
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario
-from needlesim.steering import SteeringSchedule, rotation_speed_deg_s
 
 SHAPE_SPACING_MM = 1.0
 """Spacing of the model's shape samples [mm]: the final shape, and the centreline measured against
@@ -72,16 +71,10 @@ def _centreline_mm(model: InsertionModel3D, scenario: Scenario) -> np.ndarray:
 
 def _run_insertion_3d(scenario: Scenario) -> RunResult:
     """The 3D insertion on the model engine (module docstring)."""
-    setup, insertion = scenario.setup, scenario.insertion
+    setup = scenario.setup
     samples = step_depths(scenario)
-    schedule = SteeringSchedule.of(scenario)
-    rate = rotation_speed_deg_s(scenario.steering, insertion.speed_mm_s) / insertion.speed_mm_s  # deg per mm
-    depth = schedule.model_depths(samples, rate)
-    roll = schedule.servo_roll_deg(depth, rate)
-    fx, fy = schedule.guide_force_profile_N(depth)
-    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
-    model.reset(insertion.pre_insertion_mm)
+    depth, roll, fx, fy = schedule_3d(scenario, samples)
+    model = bench_model_3d(scenario)
     obstacles = ClearanceTracker(scenario.obstacles, scenario.needle.outer_diameter_mm / 2) if scenario.obstacles else None
     tips = np.zeros((depth.size, 2))
     for k in range(depth.size):
