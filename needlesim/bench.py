@@ -39,6 +39,7 @@ from needlesim import validation
 from needlesim.guide import GuideStage
 from needlesim.scenario import Scenario
 from needlesim.sensor_chain import UltrasoundFrame
+from needlesim.steering import SteeringDriver, SteeringSchedule
 from needlesim.steering import rotation_speed_deg_s as default_rotation_speed
 from needlesim.steering import spin_rate_deg_s
 
@@ -144,3 +145,79 @@ class Bench:
     def guide_gains(self) -> tuple[float, float, float]:
         """The guide force PID's (kp, ki, kd) (:data:`needlesim.guide.DEFAULT_GUIDE_GAINS`)."""
         return self._guide.gains
+
+    @property
+    def command_resolution_mm(self) -> float:
+        """The depth [mm] over which the engine resolves a command held constant: the testbed acts
+        on every time step's command (the insertion of one step), the model bench solves its model
+        every :attr:`~needlesim.model_bench.ModelBench.solve_interval_mm`. A driver that changes a
+        command continuously (the duty cycle's spin) updates it at least this often."""
+        return self.insertion_speed_mm_s * self.timestep_s
+
+    def warnings(self) -> dict[str, int]:
+        """Numerical warnings the engine raised since its last reset (name: count; none here, the
+        testbed reports MuJoCo's)."""
+        return {}
+
+    @property
+    def has_guide(self) -> bool:
+        """Whether the bench has the actuated guide (the template bench)."""
+        return self._chain.has_guide
+
+    # ------------------------------------------------------------------ the scenario's steering
+
+    def _reset_steering(self) -> None:
+        """Forget what :meth:`apply_steering` has commanded (each engine's ``reset`` calls it)."""
+        self._steering = SteeringDriver(SteeringSchedule.of(self.scenario), self.has_guide)
+
+    def apply_steering(self) -> tuple[float, float] | None:
+        """Command the scenario's open-loop steering for the current depth
+        (:class:`needlesim.steering.SteeringDriver`): the guide force of the lateral segments, the
+        rotation events passed, the duty cycle's spin. The testbed's :meth:`~needlesim.testbed.Testbed.run` and the
+        experiments (:func:`needlesim.experiments.bench_run.run_sampled`) call it before every time step; it remembers what it has commanded since
+        :meth:`reset`. Returns the guide force (x, y) [N] commanded, or None where the scenario
+        commands no guide force (no segments, or no guide)."""
+        return self._steering.update(self, self.depth_mm)
+
+    # ------------------------------------------------------------------ ultrasound probe
+
+    @property
+    def probe_offset_mm(self) -> float:
+        """How far behind the tip the imaging plane follows it [mm]."""
+        return self._chain.probe_offset_mm
+
+    @probe_offset_mm.setter
+    def probe_offset_mm(self, value: float) -> None:
+        self._chain.probe_offset_mm = float(validation.nonnegative("probe_offset_mm", value))
+
+    @property
+    def probe_mode(self) -> str:
+        """The probe's mode: ``"follow_tip"``, ``"scan_back"`` or ``"scan_forward"``."""
+        return self._chain.probe_mode
+
+    def set_probe_mode(self, mode: str, speed_mm_s: float | None = None) -> None:
+        """Set the probe stage's mode from now on (:meth:`SensorChain.set_probe_mode
+        <needlesim.sensor_chain.SensorChain.set_probe_mode>`): ``"follow_tip"``, or a scan
+        starting now, ``"scan_back"`` or ``"scan_forward"``, at ``speed_mm_s`` (None: the current
+        speed, ``sensors.probe_speed_mm_s`` after reset); hold the insertion while scanning."""
+        self._chain.set_probe_mode(mode, speed_mm_s, self)
+
+    def start_scan_back(self, speed_mm_s: float | None = None) -> None:
+        """Scan the probe back from the tip to the entry point at ``speed_mm_s`` (None:
+        ``sensors.probe_speed_mm_s``, 15 mm/s by default as in Section 5.4.1), starting now."""
+        self.set_probe_mode("scan_back", speed_mm_s)
+
+    def scan_back(self, speed_mm_s: float | None = None) -> list[UltrasoundFrame]:
+        """Hold the needle, scan back to the entry point (:meth:`start_scan_back`) and return the
+        frames taken on the way (the last one at the entry point)."""
+        if not self._chain.has_ultrasound:
+            raise ValueError("ultrasound: this bench was built with ultrasound=False")
+        self.set_depth_command(self.depth_mm)
+        self.start_scan_back(speed_mm_s)
+        frames, hook = [], self.on_frame
+        self.on_frame = lambda frame: (frames.append(frame), hook is not None and hook(frame))
+        try:
+            self.step(self._chain.scan_samples(self))
+        finally:
+            self.on_frame = hook
+        return frames

@@ -45,8 +45,13 @@ Physics (what differs from the testbed, by design):
   ``c``, the axes' systems being the same). Within a solve interval the stage and the force evolve
   every time step against the interval's end response; the model is then solved with the
   interval's last force. (``planar=True``: in ``x`` the needle point has the same compliance and no
-  offset.) While the insertion holds (no new depth to solve at) the needle's state is frozen; the
-  guide force still follows the stage.
+  offset.) While the insertion holds (no new depth to solve at) the loads may still change (the
+  guide pushes, the base turns): each interval then solves the last advancing step again, from the
+  state before it to the same depth, with the interval's loads, so the needle answers the loads
+  quasi-statically while the tissue cut stays that of one step (its newest segment, at most
+  ``model.max_step_mm`` long, follows the new loads; the thesis's Chapter 8 identification, which
+  displaces the guide at a held depth, needs the answer). Before the first advance the needle
+  stays straight.
 * Base F/T sensor: the model's needle is held rigidly by the template, so the part behind it is
   unloaded and the chuck carries nothing: the true clamp resultants are 0 (the testbed's are small,
   what its compliant template lets through).
@@ -73,6 +78,7 @@ from needlesim.models.energy import deflections_mm
 from needlesim.models.energy_3d import InsertionModel3D
 from needlesim.scenario import Scenario
 from needlesim.scene import GUIDE_CONTACT_N_M
+from needlesim.scene import geometry as scene_geometry
 from needlesim.sensor_chain import SensorChain
 
 class ModelBench(Bench):
@@ -107,6 +113,9 @@ class ModelBench(Bench):
         self._init_drives(scenario, rotation_speed_deg_s, guide_gains, guide_feedback)
         setup = scenario.setup
         self._surface_mm = setup.template_to_tissue_mm
+        self.geometry = scene_geometry(scenario)
+        """Where things are (:class:`needlesim.scene.SceneGeometry`: the testbed's world frame, the
+        same whatever the engine; its needle-discretisation fields are the testbed's default)."""
         self._solve_mm = min(scenario.insertion.step_mm, scenario.model.max_step_mm)
         # one model for every episode: they step through the same depths, whose assembly it reuses
         self._model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
@@ -125,6 +134,7 @@ class ModelBench(Bench):
         pre = self.scenario.insertion.pre_insertion_mm
         self._model.reset(pre)
         self._previous = self._model         # the solution at the start of the current interval
+        self._held_from = None               # the model before the last advancing solve (None: none yet)
         self._interval = (0.0, 0.0)          # its start and end time [s]
         self._samples = 0                    # time steps since reset: the clock, time_s = samples dt
         self._depth_mm = pre                 # the stage's depth now (the model's after the next solve)
@@ -133,6 +143,7 @@ class ModelBench(Bench):
         self._rotation_target_deg = 0.0
         self._rotation_deg = 0.0
         self._guide.reset()
+        self._reset_steering()
         self._set_guide_line((0.0, 0.0), 0.0)  # the needle at the guide: u(c2) = a + c F
         self._fx = self._fy = 0.0            # the guide's contact force now [N]
         self._chain.reset(seed)
@@ -187,6 +198,11 @@ class ModelBench(Bench):
         return float(array[0]), float(array[1])
 
     @property
+    def command_resolution_mm(self) -> float:
+        """The solve interval (:attr:`Bench.command_resolution_mm <needlesim.bench.Bench.command_resolution_mm>`)."""
+        return self._solve_mm
+
+    @property
     def solve_interval_mm(self) -> float:
         """Depth [mm] between two solutions of the model within a :meth:`step` call:
         ``insertion.step_mm``, at most ``model.max_step_mm``."""
@@ -224,8 +240,10 @@ class ModelBench(Bench):
                 bx, by = bevel_direction(angles[end])
                 bevel_force = (tip_force * bx, tip_force * by)
             advancing = end_depth > self._model.depth_mm
-            if advancing:
-                self._set_guide_line(*self._model.guide_response(end_depth, bevel_force, None))
+            # held: the last solve again from its start, with the loads of now (module docstring)
+            start = self._model if advancing else self._held_from
+            if start is not None:
+                self._set_guide_line(*start.guide_response(end_depth, bevel_force, None))
             # the guide and the force sensors over the interval, against the needle's response at its end
             forces, readings = [], []
             for _ in range(i, end + 1):
@@ -234,15 +252,18 @@ class ModelBench(Bench):
                 chain.sample_forces(self)
                 readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
             start_time = self.time_s if i == 0 else times[i - 1]
+            lateral = (0.0 if self.planar else self._fx, self._fy)
             if advancing:
-                self._previous = self._model.copy()
-                self._model.step(end_depth, (0.0 if self.planar else self._fx, self._fy), bevel_force, None)
+                self._previous = self._held_from = self._model.copy()
+                self._model.step(end_depth, lateral, bevel_force, None)
                 while self._next_solve_mm <= end_depth + 1e-9:
                     self._next_solve_mm += self._solve_mm
-                self._interval = (start_time, times[end])
+            elif start is not None:
+                self._previous, self._model = self._model, start.copy()
+                self._model.step(end_depth, lateral, bevel_force, None)
             else:
                 self._previous = self._model
-                self._interval = (start_time, start_time)
+            self._interval = (start_time, times[end] if start is not None else start_time)
             # the interval's samples again, now that its end is solved: the state at each sample where
             # something reads it (an ultrasound frame, the on_step hook), and at the interval's end
             for k in range(i, end + 1):
@@ -305,6 +326,11 @@ class ModelBench(Bench):
     def tip_mm(self) -> float:
         """True tip deflection ``y`` [mm] (interpolated between the solutions around now)."""
         return self._between(lambda models: [model.y.tip_mm for model in models])
+
+    @property
+    def tip_x_mm(self) -> float:
+        """True tip deflection ``x`` [mm], the second lateral axis (interpolated likewise)."""
+        return self._lateral_now(lambda model: model.tip_mm)
 
     @property
     def tip_position_mm(self) -> np.ndarray:

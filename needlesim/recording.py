@@ -1,17 +1,15 @@
 """Rerun recordings of a needle insertion: :class:`NeedleRecorder` (plain numpy arrays in, ``.rrd`` out).
 
 The recorder writes a Rerun (``rerun-sdk`` 0.41) recording straight to a file: no viewer, no display,
-no network. It knows nothing about the command line; an engine feeds it arrays every step: the model
-engine through :func:`record_run` (after the run), the MuJoCo testbed through
-:meth:`NeedleRecorder.attach` (during the run, from the testbed's ``on_step`` and ``on_frame`` hooks,
-then :func:`record_result_series` adds the lockstep models' curves from the result).
+no network. It knows nothing about the command line; a bench of either engine (:mod:`needlesim.bench`:
+the MuJoCo testbed or the energy-model bench) feeds it through :meth:`NeedleRecorder.attach` (during
+the run, from the bench's ``on_step`` and ``on_frame`` hooks), then :func:`record_result_series` adds
+the lockstep models' curves from the result (:func:`run_recorded` does both).
 
 Frames and units: world coordinates are those of :mod:`needlesim.conventions` in mm (``z`` the
-insertion axis from the clamp, ``y`` the steering plane); the base-clamped bench's clamp moves with
-the needle, so there the world origin is the clamp's position at the final depth (the tissue is
-fixed in the world). A recording of the testbed (:meth:`NeedleRecorder.attach`) uses the scene's own
-world frame (:mod:`needlesim.scene`) in mm: on the base-clamped bench ``z = 0`` is there the clamp's
-*initial* position. Values in plots carry their unit in the quantity name (``tip_mm``).
+insertion axis, ``y`` the steering plane): the scene's world frame (:mod:`needlesim.scene`) in mm,
+the template's tissue-side face at ``z = 0``; on the base-clamped bench, whose clamp moves with the
+needle (the tissue is fixed in the world), ``z = 0`` is the clamp's *initial* position. Values in plots carry their unit in the quantity name (``tip_mm``).
 
 Timelines: ``sim_time`` (a duration, seconds of simulated time) and ``depth_um`` (a sequence: the
 insertion depth in integer micrometres, because Rerun sequences are integers; 140 mm is 140000).
@@ -530,17 +528,18 @@ class NeedleRecorder:
             self._send_columns(_plot_path(key), t[keep], d[keep], v[keep])
         self._rows.clear()
 
-    # ------------------------------------------------------------------ the MuJoCo testbed
+    # ------------------------------------------------------------------ a bench, as it runs
 
     def attach(self, testbed) -> None:
-        """Record ``testbed`` (a :class:`needlesim.testbed.Testbed`, usually just reset) from now on.
+        """Record ``testbed`` (a bench of either engine, :mod:`needlesim.bench`, usually just reset)
+        from now on.
 
         Logs its static scene (tissue block and layers from the scene geometry, the template, the
         scenario's target and obstacles on the template bench), its current state and latest
         ultrasound frame (frame 0 after a reset), then through the testbed's hooks (any hook
         already set is still called, after the recorder):
 
-        * ``on_step``, every physics step: the plots ``tip_mm/truth`` (``testbed.tip_mm``; with
+        * ``on_step``, every time step: the plots ``tip_mm/truth`` (``testbed.tip_mm``; with
           ``three_d`` also ``tip_x_mm/truth``, ``testbed.tip_x_mm``),
           ``base_force_N/measured`` and ``sensor_moment_Nm/measured`` (the base sensor's ``F`` and
           ``M_R``, y), ``lateral_force_N/measured`` (guide sensor, y) and ``lateral_force_N/setpoint``
@@ -555,10 +554,10 @@ class NeedleRecorder:
         Times are ``testbed.time_s`` and depths ``testbed.depth_mm``; the world is the scene's frame in
         mm (module docstring).
         """
-        for name in ("on_step", "on_frame", "scene", "scenario", "polyline_m", "measurements"):
+        for name in ("on_step", "on_frame", "geometry", "scenario", "polyline_m", "measurements"):
             if not hasattr(testbed, name):
-                raise ValueError(f"testbed must be a needlesim.testbed.Testbed (it has no {name!r})")
-        geometry = testbed.scene.geometry
+                raise ValueError(f"testbed must be a bench of needlesim.bench (it has no {name!r})")
+        geometry = testbed.geometry
         self.log_scene(tissue_z_mm=(geometry.surface_z_m / MM, geometry.tissue_end_z_m / MM),
                        layer_starts_mm=np.asarray(geometry.layer_start_m) / MM,
                        layer_labels=[f"K = {layer.stiffness_kPa:g} kPa" for layer in testbed.scenario.tissue.layers],
@@ -616,7 +615,7 @@ class NeedleRecorder:
         needle = testbed.polyline_m() / MM
         if not np.all(np.isfinite(needle)):
             return None
-        geometry = testbed.scene.geometry
+        geometry = testbed.geometry
         guide_mm = lateral_force_N = clamp_mm = None
         if geometry.guide_z_m is not None:
             sensors = testbed.sensors
@@ -662,11 +661,11 @@ class NeedleRecorder:
         self.close()
 
 
-# ---------------------------------------------------------------------- the model engine
+# ---------------------------------------------------------------------- a run's curves
 
 
 def _plot_keys(series: dict) -> dict[str, str]:
-    """``{series key: "quantity/source"}`` for the run's series (see :func:`record_run`)."""
+    """``{series key: "quantity/source"}`` for the run's series (:func:`record_result_series`)."""
     fixed = {"tip_mm": "tip_mm/truth", "lateral_force_N": "lateral_force_N/commanded",
              "bevel_sign": "bevel_sign/commanded", "base_force_N": "base_force_N/measured",
              "sensor_moment_Nm": "sensor_moment_Nm/measured", "tip_x_mm": "tip_x_mm/truth",
@@ -684,190 +683,22 @@ def _plot_keys(series: dict) -> dict[str, str]:
     return keys
 
 
-def _world(z_mm, u_mm, shift_mm: float) -> np.ndarray:
-    """World points (x = 0, y = u, z + shift) [mm] of a planar shape; ``shift_mm`` moves the
-    base-clamped bench's clamp frame into the tissue-fixed world (see the module docstring)."""
-    return np.column_stack([np.zeros_like(z_mm), u_mm, np.asarray(z_mm, dtype=float) + shift_mm])
-
-
-def _replayed_frames(scenario, series, values, estimators, time, surface, final_depth, recorder, spacing_mm):
-    """``[(args, kwargs) for NeedleRecorder.log_frame]`` from the replayed truth at the frames the
-    recorder's rate allows (and the last step), or ``None`` when the replay is unavailable or its
-    tips do not reproduce ``series["tip_mm"]``.
-
-    The replay re-runs the ground-truth insertion (the Chapter 6 energy model of the template bench,
-    or its base-clamped variant, with the scenario's tissue physics) from the pre-insertion with the
-    series' loads: guide force
-    ``lateral_force_N`` and tip force ``bevel_sign * tissue.tip_force_N``.
-    """
-    from needlesim.experiments.common import energy_model, layers_of, model_engine_options
-    from needlesim.models.energy import InsertionModel
-    from needlesim.models.quasistatic import estimate_shape
-
-    depth, truth = series["depth_mm"], series["tip_mm"]
-    if depth.size < 2:
-        return None
-    base_clamped = scenario.setup.kind == "base_clamped"
-    model = (InsertionModel.base_clamped(scenario.setup.free_length_mm, layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
-                                         **model_engine_options(scenario))
-             if base_clamped else energy_model(scenario, bench=True))
-    model.reset(scenario.insertion.pre_insertion_mm)
-    tip_force = series["bevel_sign"] * scenario.tissue.tip_force_N
-    tolerance = 1e-6 * max(1.0, float(np.max(np.abs(truth))))
-    frames, last_frame_s = [], -math.inf
-    for k in range(depth.size):
-        if abs(model.step(depth[k], series["lateral_force_N"][k], tip_force[k]) - truth[k]) > tolerance:
-            return None
-        if k < depth.size - 1 and time[k] - last_frame_s < recorder.scene_period_s - 1e-12:
-            continue
-        last_frame_s = time[k]
-        d = float(depth[k])
-        shift = d - final_depth if base_clamped else 0.0
-        z, u = model.sampled_shape(spacing_mm)
-        shapes = {}
-        for name, number in estimators.items():
-            estimate = estimate_shape(float(series["base_force_N"][k]), float(values["base_moment_Nm/measured"][k]), d,
-                                      scenario.setup.free_length_mm, z, model=number, EI_Nm2=scenario.needle.EI_Nm2)
-            shapes[name] = _world(z, estimate, shift)
-        kwargs = {"lateral_force_N": series["lateral_force_N"][k], "bevel_sign": series["bevel_sign"][k],
-                  "probe_z_mm": max(z[-1] + shift - 1.0, surface), "model_shapes_mm": shapes}
-        if base_clamped:
-            kwargs["clamp_mm"] = [0.0, 0.0, shift]
-        else:
-            guide_z = scenario.setup.guide_mm
-            kwargs["guide_mm"] = [0.0, float(model.shape(guide_z)), guide_z]
-        frames.append(((time[k], d, _world(z, u, shift)), kwargs))
-    return frames
-
-
-def _replayed_frames_3d(scenario, series, time, surface, recorder, spacing_mm):
-    """:func:`_replayed_frames` of a 3D scenario on the model engine: the 3D insertion of
-    :mod:`needlesim.experiments.insertion` (:class:`~needlesim.models.energy_3d.InsertionModel3D`
-    with the steering schedule's guide force and servo roll, on its refined depth grid) re-run, its
-    frames taken at the series' samples the recorder's rate allows (and the last one); ``None`` if a
-    replayed tip does not reproduce ``series["tip_x_mm"]``, ``series["tip_mm"]``."""
-    from needlesim.conventions import bevel_direction
-    from needlesim.experiments.common import bench_model_3d, schedule_3d
-
-    setup = scenario.setup
-    samples = series["depth_mm"]
-    if setup.kind != "template" or "tip_x_mm" not in series or samples.size < 1:
-        return None
-    depth, roll, fx, fy = schedule_3d(scenario, samples)
-    model = bench_model_3d(scenario)
-    at = np.searchsorted(depth, samples)
-    if not np.array_equal(depth[np.minimum(at, depth.size - 1)], samples):
-        return None
-    sample_of = {int(k): i for i, k in enumerate(at)}
-    truth = np.column_stack((series["tip_x_mm"], series["tip_mm"]))
-    tolerance = 1e-6 * max(1.0, float(np.max(np.abs(truth))))
-    frames, last_frame_s = [], -math.inf
-    for k in range(depth.size):
-        tip = model.step(depth[k], (fx[k], fy[k]), scenario.tissue.tip_force_N, roll[k])
-        i = sample_of.get(k)
-        if i is None:
-            continue
-        if np.max(np.abs(np.asarray(tip) - truth[i])) > tolerance:
-            return None
-        if i < samples.size - 1 and time[i] - last_frame_s < recorder.scene_period_s - 1e-12:
-            continue
-        last_frame_s = time[i]
-        z, u = model.sampled_shape(spacing_mm)
-        guide_z = setup.guide_mm
-        gx, gy = model.shape(guide_z)
-        bx, by = bevel_direction(roll[k])
-        kwargs = {"lateral_force_N": (fx[k], fy[k]), "bevel_direction": (bx, by, 0.0),
-                  "probe_z_mm": max(z[-1] - 1.0, surface), "guide_mm": [float(gx), float(gy), guide_z]}
-        frames.append(((time[i], float(samples[i]), np.column_stack((u[:, 0], u[:, 1], z))), kwargs))
-    return frames
-
-
-def record_run(result, scenario, path: str | Path, *, scene_rate_hz: float = 20.0,
-               shape_spacing_mm: float = 1.0) -> dict:
-    """Record a model-engine :class:`~needlesim.results.RunResult` of ``scenario`` to ``path``.
-
-    Plots: every series at every sample against ``sim_time = depth / insertion.speed_mm_s`` and
-    depth (tip truth and each model's tip, their error to the truth, commanded lateral force, bevel
-    sign, base force/moment where the experiment has them). 3D: the ground-truth insertion is
-    replayed step by step with the recorded loads (the energy model is cheap) to draw the needle
-    shape, guide, force and bevel at ``scene_rate_hz``; if a replayed tip differs from the series
-    (or the experiment has no stepped truth) only the final shape is drawn, at the last sample.
-    Estimation runs also draw each estimator's shape (Models 1-5, from the base force/moment).
-    3D scenarios replay the 3D model (:func:`_replayed_frames_3d`: the needle and tip path in both
-    lateral axes, ``plots/tip_x_mm/truth``) and draw the target and obstacles on the template bench.
-
-    Returns ``{"frames": 3D frames written, "replayed": bool, "path": Path}``.
-    """
-    from needlesim.models.quasistatic import clamp_moment
-
-    series = {k: np.asarray(v, dtype=float) for k, v in result.series.items()}
-    depth = series["depth_mm"]
-    truth = series["tip_mm"]
-    time = depth / scenario.insertion.speed_mm_s
-    base_clamped = scenario.setup.kind == "base_clamped"
-    final_depth = float(depth[-1])
-    surface = scenario.setup.free_length_mm - final_depth if base_clamped else scenario.setup.template_to_tissue_mm
-    values = {plot: series[key] for key, plot in _plot_keys(series).items()}
-    for key, plot in _plot_keys(series).items():
-        if plot.startswith("tip_mm/") and plot != "tip_mm/truth":
-            values[f"tip_error_mm/{plot.split('/')[1]}"] = series[key] - truth
-    if "base_force_N" in series and "sensor_moment_Nm" in series and base_clamped:
-        values["base_moment_Nm/measured"] = clamp_moment(series["sensor_moment_Nm"], series["base_force_N"],
-                                                         scenario.setup.sensor_offset_mm)
-    estimators = {plot.split("/")[1]: int(plot.split("/")[1][5:]) for plot in values
-                  if re.fullmatch(r"tip_mm/model[1-5]", plot)} if "base_force_N" in series else {}
-
-    layers = scenario.tissue.layers
-    frames = 0
-    three_d = scenario.is_3d
-    with NeedleRecorder(path, scene_rate_hz=scene_rate_hz, name=str(result.scenario), three_d=three_d) as recorder:
-        recorder.log_scene(tissue_z_mm=(surface, surface + final_depth + 20.0),
-                           layer_starts_mm=[layer.start_mm for layer in layers],
-                           layer_labels=[f"K = {layer.stiffness_kPa:g} kPa" for layer in layers],
-                           template_z_mm=None if base_clamped else 0.0)
-        if not base_clamped:
-            recorder.log_scenario_objects(scenario, surface_z_mm=surface)
-        recorder.log_series(time, depth, values)
-        frame_args = (_replayed_frames_3d(scenario, series, time, surface, recorder, shape_spacing_mm) if three_d else
-                      _replayed_frames(scenario, series, values, estimators, time, surface, final_depth,
-                                       recorder, shape_spacing_mm))
-        replayed = frame_args is not None
-        for args, kwargs in frame_args or ():
-            recorder.log_frame(*args, **kwargs, force=True)
-            frames += 1
-        if not replayed:
-            z = np.asarray(result.final_shape["z_mm"], dtype=float)
-            u = np.asarray(result.final_shape["u_mm"], dtype=float)
-            x = np.asarray(result.final_shape.get("x_mm", np.zeros_like(z)), dtype=float)
-            guide = None if base_clamped else [float(np.interp(scenario.setup.guide_mm, z, x)),
-                                               float(np.interp(scenario.setup.guide_mm, z, u)),
-                                               scenario.setup.guide_mm]
-            needle = _world(z, u, 0.0)
-            needle[:, 0] = x
-            recorder.log_frame(time[-1], final_depth, needle, guide_mm=guide,
-                               lateral_force_N=series["lateral_force_N"][-1], bevel_sign=series["bevel_sign"][-1],
-                               probe_z_mm=max(z[-1] - 1.0, surface), force=True,
-                               clamp_mm=[0.0, 0.0, 0.0] if base_clamped else None)
-            frames += 1
-    return {"frames": frames, "replayed": replayed, "path": Path(path)}
-
-
 def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
-    """Add a sim-engine result's lockstep model curves to ``recorder`` (attached to the run's testbed).
+    """Add a result's lockstep model curves to ``recorder`` (attached to the run's bench).
 
     Every model tip series of ``result.series`` (``model_tip_mm``, ``model<k>_estimate_tip_mm``, any
     ``<name>_tip_mm``) becomes ``plots/tip_mm/<name>`` (``model``, ``model5``, ...) and its error to the
     sampled truth ``series["tip_mm"]``, ``plots/tip_error_mm/<name>`` [mm], at the model steps:
-    ``sim_time`` = ``series["time_s"]`` (the physics step at which the sample was taken, at most one
+    ``sim_time`` = ``series["time_s"]`` (the time step at which the sample was taken, at most one
     step after the depth was reached) and ``depth_mm``. The truth itself is already plotted at every
-    physics step by :meth:`NeedleRecorder.attach`, and so is a source the recorder already plots
+    time step by :meth:`NeedleRecorder.attach`, and so is a source the recorder already plots
     (``ultrasound``: every frame's detected tip): then only its error is added. Returns
     ``{series key: plot}`` of the curves added.
     """
     series = {key: np.asarray(value, dtype=float) for key, value in result.series.items()}
     for key in ("depth_mm", "time_s", "tip_mm"):
         if key not in series:
-            raise ValueError(f"result must be a sim-engine result with a {key!r} series, got keys {sorted(series)}")
+            raise ValueError(f"result must be a run's result with a {key!r} series, got keys {sorted(series)}")
     plots = {key: plot for key, plot in _plot_keys(series).items()
              if plot.startswith("tip_mm/") and plot != "tip_mm/truth"}
     values = {f"tip_error_mm/{plot.split('/')[1]}": series[key] - series["tip_mm"] for key, plot in plots.items()}
@@ -880,19 +711,15 @@ def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
 def run_recorded(scenario, engine: str, path: str | Path, runs: int = 1):
     """Run ``scenario`` on ``engine`` and record it to ``path``; returns the run's result.
 
-    Sim engine: a recorder is attached to the (first) testbed, so every physics step and ultrasound
-    frame is logged as it happens, then the lockstep models' curves are added from the result; the
-    recording is closed (readable) even when the run is interrupted. Model engine: the result is
-    recorded afterwards (:func:`record_run`).
+    A recorder is attached to the (first) bench of the run, so every time step and ultrasound frame
+    is logged as it happens, then the lockstep models' curves are added from the result
+    (:func:`record_result_series`); the recording is closed (readable) even when the run is
+    interrupted.
     """
     from needlesim.runner import run
 
-    if engine != "sim":
-        result = run(scenario, engine=engine, runs=runs)
-        record_run(result, scenario, path)
-        return result
     with NeedleRecorder(path, scene_rate_hz=SIM_SCENE_RATE_HZ, name=str(scenario.source or scenario.name),
                         three_d=scenario.is_3d) as recorder:
-        result = run(scenario, engine="sim", runs=runs, recorder=recorder)
+        result = run(scenario, engine=engine, runs=runs, recorder=recorder)
         record_result_series(recorder, result)
     return result

@@ -16,19 +16,16 @@ from needlesim.scenario import bundled_scenarios, load_scenario
 from needlesim.sweep import is_sweep_file, load_sweep, run_sweep
 
 REPORT_ENGINES = ("model", "sim")
-"""Engines the report runs: every scenario on the model engine, and on the MuJoCo testbed where its
-experiment kind has a sim runner (:data:`needlesim.experiments.SIM_EXPERIMENTS`)."""
+"""Engines the report runs: every scenario on both (sweeps on the model engine only)."""
 
 
 def _jobs(names: list[str], engines, figure_dir: str, record: bool) -> list[tuple[str, str, str, bool]]:
     """(name, engine, figure folder, record?) for every scenario and every engine that can run it."""
-    from needlesim.experiments import SIM_EXPERIMENTS
-
     jobs = []
     for name in names:
-        kind = "sweep" if is_sweep_file(name) else load_scenario(name).experiment
+        sweep = is_sweep_file(name)
         for engine in engines:
-            if engine == "model" or (kind != "sweep" and kind in SIM_EXPERIMENTS):
+            if engine == "model" or not sweep:
                 jobs.append((name, engine, figure_dir, record))
     # the slow simulations first, so the pool is not left waiting on one at the end
     return sorted(jobs, key=lambda job: job[1] != "sim")

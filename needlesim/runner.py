@@ -16,10 +16,10 @@ import numpy as np
 from needlesim.results import RunResult, build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, load_scenario
 
-ENGINES = ("model", "sim")
+from needlesim.experiments.bench_run import ENGINES  # the engines, defined with their benches
 
 MAX_RUNS = 100
-"""Most repeated trials of one sim-engine run (``--runs``): each is a full simulation."""
+"""Most repeated trials of one run (``--runs``): each is a full simulation."""
 
 SMALL_SLOPE_LIMIT = 0.2
 """Largest needle slope ``|du/dz|`` for which the analytic models (small-deflection Euler-Bernoulli
@@ -50,42 +50,36 @@ class SimulationDiverged(ScenarioError):
 
 
 def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None = None, *,
-        runs: int = 1, seed: int = 0, testbed_options: dict | None = None, recorder=None) -> RunResult:
+        runs: int = 1, seed: int = 0, bench_options: dict | None = None, recorder=None) -> RunResult:
     """Run one scenario (a :class:`Scenario`, a path, or a bundled name) on an engine.
 
-    ``engine="model"`` runs the thesis's analytic models (fast, deterministic). ``engine="sim"``
-    runs the MuJoCo testbed with the models in lockstep, fed by its simulated sensors
-    (:mod:`needlesim.experiments.sim_bench`); ``runs`` repeated trials (seeded sensor noise from
+    Every experiment is one procedure on the bench interface (:mod:`needlesim.experiments`): the
+    engine's bench inserts with the scenario's steering or controllers, read through the same
+    sensor chain, the thesis's models in lockstep (:mod:`needlesim.experiments.bench_run`).
+    ``engine="model"``: the energy-model bench (:class:`needlesim.model_bench.ModelBench`: the
+    Chapter 6 model stepped in time, fast); ``engine="sim"``: the MuJoCo testbed
+    (:class:`needlesim.testbed.Testbed`). ``runs`` repeated trials (seeded sensor noise from
     ``seed`` on, tissue drawn around the scenario's) report the mean and standard deviation of the
-    metrics; ``testbed_options`` are keyword arguments of :class:`needlesim.testbed.Testbed`
-    (``n_segments``, ``timestep_s``, ...); ``recorder``, a :class:`needlesim.recording.NeedleRecorder`,
-    logs the (first) simulated run step by step. Experiment kinds without a sim runner raise
-    :class:`ScenarioError` naming those that have one.
+    metrics; ``bench_options`` are keyword arguments of the engine's bench (the testbed's
+    ``n_segments``, ``timestep_s``, ...; the model bench's ``n_modes``, ...); ``recorder``, a
+    :class:`needlesim.recording.NeedleRecorder`, logs the (first) run step by step.
     """
-    from needlesim.experiments import EXPERIMENTS, SIM_EXPERIMENTS
+    from needlesim.experiments import EXPERIMENTS
 
     if engine not in ENGINES:
         raise ScenarioError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if isinstance(runs, bool) or not isinstance(runs, int) or not 1 <= runs <= MAX_RUNS:
         raise ScenarioError(f"runs must be an integer within [1, {MAX_RUNS}], got {runs!r}")
-    if engine == "model" and (runs != 1 or testbed_options or recorder is not None):
-        raise ScenarioError("runs, testbed_options and recorder apply to engine 'sim' (the model engine is "
-                            "deterministic; record it from its result with needlesim.recording.record_run)")
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario, overrides)
     elif overrides:
         raise ScenarioError("overrides apply when loading; pass a name or path, or use scenario_from_dict")
-    runners = EXPERIMENTS if engine == "model" else SIM_EXPERIMENTS
-    if scenario.experiment not in runners:
-        raise ScenarioError(
-            f"experiment {scenario.experiment!r} has no {engine}-engine runner in this version "
-            f"(available: {', '.join(sorted(runners))})"
-        )
-    if engine == "model":
-        result, sim_warnings = runners[scenario.experiment](scenario), []
-    else:
-        result, sim_warnings = _run_sim(runners[scenario.experiment], scenario, runs, seed, testbed_options, recorder)
-    result.warnings = physics_warnings(scenario) + model_domain_warnings(result) + sim_warnings
+    if scenario.experiment not in EXPERIMENTS:
+        raise ScenarioError(f"experiment {scenario.experiment!r} has no runner in this version "
+                            f"(available: {', '.join(sorted(EXPERIMENTS))})")
+    result, bench_warnings = _run_on_bench(EXPERIMENTS[scenario.experiment], scenario, engine, runs, seed,
+                                           bench_options, recorder)
+    result.warnings = physics_warnings(scenario) + model_domain_warnings(result) + bench_warnings
     result.engine = engine
     result.reference = scenario.reference
     result.settings = scenario.to_dict()
@@ -93,46 +87,49 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
     return result
 
 
-def _run_sim(runner, scenario: Scenario, runs: int, seed: int, testbed_options: dict | None, recorder):
-    """Run a sim-engine experiment; its result and warnings: every MuJoCo warning any of its testbeds
-    raised, and a physics step that advances the tip more than the tissue path resolution. A
-    divergence becomes :class:`SimulationDiverged`."""
-    from needlesim.experiments.sim_bench import watch_testbeds
+def _run_on_bench(runner, scenario: Scenario, engine: str, runs: int, seed: int, bench_options: dict | None,
+                  recorder):
+    """Run an experiment on ``engine``; its result and warnings: every numerical warning any of its
+    benches raised (the testbed's MuJoCo warnings), and, on the testbed, a physics step that advances
+    the tip more than the tissue path resolution. A divergence becomes :class:`SimulationDiverged`."""
+    from needlesim.experiments.bench_run import watch_benches
     from needlesim.testbed import PATH_RESOLUTION_MM, SimulationDivergedError
 
-    with watch_testbeds() as benches:
+    with watch_benches() as benches:
         try:
-            result = runner(scenario, runs=runs, seed=seed, testbed_options=testbed_options, recorder=recorder)
+            result = runner(scenario, engine=engine, runs=runs, seed=seed, bench_options=bench_options,
+                            recorder=recorder)
         except SimulationDivergedError as error:
             raise SimulationDiverged(f"{error}; the scenario keys most likely at fault: "
-                                     f"{', '.join(divergence_suspects(scenario, testbed_options))}") from error
+                                     f"{', '.join(divergence_suspects(scenario, bench_options))}") from error
         except ValueError as error:
             if isinstance(error, ScenarioError) or not str(error).startswith("Error:"):
                 raise
             # MuJoCo's compiler ("Error: mass and inertia of moving bodies must be larger than mjMINVAL ...")
             raise SimulationDiverged(f"the testbed cannot be built for this scenario (MuJoCo: {' '.join(str(error).split())}); "
                                      "the scenario keys most likely at fault: "
-                                     f"{', '.join(divergence_suspects(scenario, testbed_options))}") from error
+                                     f"{', '.join(divergence_suspects(scenario, bench_options))}") from error
         counts: dict[str, int] = {}
         for bench in benches:
             for name, count in bench.warnings().items():
                 counts[name] = counts.get(name, 0) + count
     warnings = [f"MuJoCo warning {name} ({MUJOCO_WARNINGS.get(name, 'see the MuJoCo documentation')}) raised "
-                f"{count} times: check {', '.join(divergence_suspects(scenario, testbed_options))}"
+                f"{count} times: check {', '.join(divergence_suspects(scenario, bench_options))}"
                 for name, count in sorted(counts.items())]
-    timestep_s = (testbed_options or {}).get("timestep_s", scenario.sim.timestep_s)
-    advance_mm = scenario.insertion.speed_mm_s * timestep_s
-    if advance_mm > PATH_RESOLUTION_MM * (1 + 1e-9):
-        warnings.append(f"one physics step advances the needle {advance_mm:.3g} mm, more than the tissue path "
-                        f"resolution ({PATH_RESOLUTION_MM} mm): lower insertion.speed_mm_s or sim.timestep_s")
+    if engine == "sim":
+        timestep_s = (bench_options or {}).get("timestep_s", scenario.sim.timestep_s)
+        advance_mm = scenario.insertion.speed_mm_s * timestep_s
+        if advance_mm > PATH_RESOLUTION_MM * (1 + 1e-9):
+            warnings.append(f"one physics step advances the needle {advance_mm:.3g} mm, more than the tissue path "
+                            f"resolution ({PATH_RESOLUTION_MM} mm): lower insertion.speed_mm_s or sim.timestep_s")
     return result, warnings
 
 
-def divergence_suspects(scenario: Scenario, testbed_options: dict | None = None, count: int = 3) -> list[str]:
+def divergence_suspects(scenario: Scenario, bench_options: dict | None = None, count: int = 3) -> list[str]:
     """The :data:`DIVERGENCE_SUSPECTS` furthest from their defaults (by factor; at most ``count``,
     only those off by more than 2x), then ``sim.timestep_s`` (a smaller step is always worth a try)."""
     values, defaults = _flat_settings(scenario), _flat_settings(Scenario())
-    values.update((f"sim.{k}", v) for k, v in (testbed_options or {}).items())
+    values.update((f"sim.{k}", v) for k, v in (bench_options or {}).items())
     factors = []
     for key in DIVERGENCE_SUSPECTS:
         value, default = values.get(key), defaults.get(key)

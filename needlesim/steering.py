@@ -146,6 +146,16 @@ class SteeringSchedule:
             count += math.ceil(self.spin_deg(depth_mm) / 360.0 - 1e-12)
         return count
 
+    def next_change_mm(self, depth_mm: float, resolution_mm: float) -> float:
+        """The next depth beyond ``depth_mm`` where the commands change [mm]: a segment's start or
+        end, a rotation event, or, while a duty cycle spins, ``depth_mm + resolution_mm`` (the
+        depth over which a bench resolves a held command; :func:`math.inf` when nothing changes)."""
+        knots = [d for start, end, *_ in self.segments for d in (start, end)] + [d for d, _ in self.events]
+        later = [d for d in knots if d > depth_mm]
+        if self.duty_cycle > 0:
+            later.append(depth_mm + float(resolution_mm))
+        return min(later, default=math.inf)
+
     def _knots(self, end_mm: float) -> tuple[list[float], list[float], list[float]]:
         """Where the commanded angle changes its course over ``[start_mm, end_mm]``: depths,
         jumps there (event turns) and the slope after them [deg/mm] (0 or the spin's)."""

@@ -104,8 +104,7 @@ from needlesim.scene import (
     Scene,
     build_scene,
 )
-from needlesim.sensor_chain import SensorChain, UltrasoundFrame
-from needlesim.steering import SteeringDriver, SteeringSchedule
+from needlesim.sensor_chain import SensorChain
 from needlesim.ultrasound import needle_cross_section_m
 
 TEMPLATE_STIFFNESS_N_M = 1e7
@@ -279,7 +278,7 @@ class Testbed(Bench):
         self._rotation_target = 0.0
         self._rotation_cmd = 0.0
         self._tip_force_on = True
-        self._steering = SteeringDriver(SteeringSchedule.of(self.scenario), self._has_guide)
+        self._reset_steering()
         self._guide.reset()
         if not self._has_guide:
             self._guide.release()
@@ -597,15 +596,6 @@ class Testbed(Bench):
             if self.on_step is not None:
                 self.on_step(self)
 
-    def apply_steering(self) -> tuple[float, float] | None:
-        """Command the scenario's open-loop steering for the current depth
-        (:class:`needlesim.steering.SteeringDriver`): the guide force of the lateral segments, the
-        rotation events passed, the duty cycle's spin. :meth:`run` calls it before every physics
-        step, as do the sim-engine experiments; it remembers what it has commanded since
-        :meth:`reset`. Returns the guide force (x, y) [N] commanded, or None where the scenario
-        commands no guide force (no segments, or no guide)."""
-        return self._steering.update(self, self.depth_mm)
-
     def run(self, until_depth_mm: float | None = None) -> RunRecord:
         """Insert at the scenario speed with the scenario's own steering (:meth:`apply_steering`
         before every step: lateral guide force segments, rotation events, duty-cycled spin) until
@@ -653,47 +643,6 @@ class Testbed(Bench):
                                    else frame.detected_xy_mm[1])
 
     # ------------------------------------------------------------------ ultrasound
-
-    @property
-    def probe_offset_mm(self) -> float:
-        """How far behind the tip the imaging plane follows it [mm]."""
-        return self._chain.probe_offset_mm
-
-    @probe_offset_mm.setter
-    def probe_offset_mm(self, value: float) -> None:
-        self._chain.probe_offset_mm = float(validation.nonnegative("probe_offset_mm", value))
-
-    @property
-    def probe_mode(self) -> str:
-        """The probe's mode: ``"follow_tip"``, ``"scan_back"`` or ``"scan_forward"``."""
-        return self._chain.probe_mode
-
-    def set_probe_mode(self, mode: str, speed_mm_s: float | None = None) -> None:
-        """Set the probe stage's mode from now on (:meth:`SensorChain.set_probe_mode
-        <needlesim.sensor_chain.SensorChain.set_probe_mode>`): ``"follow_tip"``, or a scan
-        starting now, ``"scan_back"`` or ``"scan_forward"``, at ``speed_mm_s`` (None: the current
-        speed, ``sensors.probe_speed_mm_s`` after reset); hold the insertion while scanning."""
-        self._chain.set_probe_mode(mode, speed_mm_s, self)
-
-    def start_scan_back(self, speed_mm_s: float | None = None) -> None:
-        """Scan the probe back from the tip to the entry point at ``speed_mm_s`` (None:
-        ``sensors.probe_speed_mm_s``, 15 mm/s by default as in Section 5.4.1), starting now."""
-        self.set_probe_mode("scan_back", speed_mm_s)
-
-    def scan_back(self, speed_mm_s: float | None = None) -> list[UltrasoundFrame]:
-        """Hold the needle, scan back to the entry point (:meth:`start_scan_back`) and return the
-        frames taken on the way (the last one at the entry point)."""
-        if not self._chain.has_ultrasound:
-            raise ValueError("ultrasound: this Testbed was built with ultrasound=False")
-        self.set_depth_command(self.depth_mm)
-        self.start_scan_back(speed_mm_s)
-        frames, hook = [], self.on_frame
-        self.on_frame = lambda frame: (frames.append(frame), hook is not None and hook(frame))
-        try:
-            self.step(self._chain.scan_samples(self))
-        finally:
-            self.on_frame = hook
-        return frames
 
     # ------------------------------------------------------------------ rendering
 
@@ -782,6 +731,11 @@ class Testbed(Bench):
         self._tip_force_on = bool(value)
 
     # ------------------------------------------------------------------ ground truth
+
+    @property
+    def geometry(self):
+        """Where things are (:class:`needlesim.scene.SceneGeometry`, the scene's world frame)."""
+        return self.scene.geometry
 
     @property
     def timestep_s(self) -> float:

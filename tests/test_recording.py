@@ -275,7 +275,7 @@ def sim_insertion(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sim")
     scenario = needlesim.load_scenario("ch6/scenario1", {"insertion.depth_mm": 30.0})
     with KeepingRecorder(folder / "sim.rrd") as recorder:
-        result = needlesim.run(scenario, engine="sim", testbed_options={"n_segments": 20}, recorder=recorder)
+        result = needlesim.run(scenario, engine="sim", bench_options={"n_segments": 20}, recorder=recorder)
         plots = record_result_series(recorder, result)
     written = write_run(result, folder / "out", scenario.published)
     return scenario, json.loads((written / "result.json").read_text()), recorder, plots, read_back(folder / "sim.rrd")
@@ -541,7 +541,7 @@ def test_sim_3d_run_records_target_obstacles_and_both_axes(tmp_path):
 
     scenario = needlesim.load_scenario("beyond/pubic-arch", {"insertion.depth_mm": 40.0, "target.depth_mm": 40.0})
     with KeepingRecorder(tmp_path / "sim3d.rrd", three_d=True) as recorder:
-        result = needlesim.run(scenario, engine="sim", testbed_options={"n_segments": 20}, recorder=recorder)
+        result = needlesim.run(scenario, engine="sim", bench_options={"n_segments": 20}, recorder=recorder)
         record_result_series(recorder, result)
     path = tmp_path / "sim3d.rrd"
     entities = read_back(path)

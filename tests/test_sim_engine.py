@@ -59,7 +59,7 @@ def test_energy_model_follows_the_simulated_tip_over_the_whole_insertion(name):
     stays within 0.5 mm of the testbed's tip from the pre-insertion to 140 mm, away from the single
     1 mm step at each switch (scenario 3 at 20 and 100 mm: the model's step jumps the load, the
     testbed's guide and rotation servo take a few tenths of a second)."""
-    result = needlesim.run(name, engine="sim", overrides=thesis(name), testbed_options=FINE)
+    result = needlesim.run(name, engine="sim", overrides=thesis(name), bench_options=FINE)
     tip = np.asarray(result.series["tip_mm"])
     model = np.asarray(result.series["model_tip_mm"])
     depth = np.asarray(result.series["depth_mm"])
@@ -81,7 +81,7 @@ def test_energy_model_follows_the_simulated_tip_over_the_whole_insertion(name):
 def test_scenario_3_guide_force_is_the_measured_one():
     """The guide tracks -2.5 N from 20 to 100 mm (force mode, PID in the testbed) and the series
     holds the measured force; the bevel turns at 100 mm."""
-    result = needlesim.run("ch6/scenario3", engine="sim", testbed_options=COARSE)
+    result = needlesim.run("ch6/scenario3", engine="sim", bench_options=COARSE)
     depth = np.asarray(result.series["depth_mm"])
     force = np.asarray(result.series["lateral_force_N"])
     sign = np.asarray(result.series["bevel_sign"])
@@ -107,7 +107,7 @@ def test_model_5_tracks_the_tip_from_the_noisy_simulated_sensor():
 
 
 def test_repeated_runs_report_mean_and_std_and_write_result_json(tmp_path):
-    result = needlesim.run("ch6/scenario1", engine="sim", runs=2, seed=3, testbed_options=COARSE)
+    result = needlesim.run("ch6/scenario1", engine="sim", runs=2, seed=3, bench_options=COARSE)
     assert result.metrics["runs"] == 2
     tissues = result.metrics["trial_tissue"]
     assert [t["seed"] for t in tissues] == [3, 4]
@@ -179,7 +179,7 @@ def test_prediction_on_the_testbed_follows_the_true_tip():
     """Table 8.2 setup (d_K = 30 mm, d_s = 50 mm): F_t identified on the ultrasound tip is within
     10 % of the simulation's, and the prediction beyond d_s stays within 0.5 mm (MAE) of the
     testbed's true tip, whose deflection grows to several mm."""
-    result = needlesim.run("ch8/prediction-50mm", engine="sim", overrides=thesis("ch8/prediction-50mm"), testbed_options={"n_segments": 40})
+    result = needlesim.run("ch8/prediction-50mm", engine="sim", overrides=thesis("ch8/prediction-50mm"), bench_options={"n_segments": 40})
     metrics = result.metrics
     assert metrics["tip_force_N"] == pytest.approx(metrics["true_tip_force_N"], rel=0.10)
     assert metrics["tip_mm_at"]["140"] > 5.0
@@ -207,7 +207,7 @@ def test_control_closes_the_loop_on_the_simulated_ultrasound():
     assert np.max(np.abs(ultrasound - tip)) < 0.3 and not np.allclose(ultrasound, tip, atol=1e-3)
     sign = np.asarray(result.series["bevel_sign"])
     assert sign[0] == pytest.approx(1.0) and sign[-1] < 0  # odd number of turns (the last still turning)
-    unsteered = needlesim.run("ch6/control1", engine="sim", overrides=thesis("ch6/control1"), testbed_options=COARSE)
+    unsteered = needlesim.run("ch6/control1", engine="sim", overrides=thesis("ch6/control1"), bench_options=COARSE)
     assert unsteered.metrics["rotations"] == 0 and unsteered.metrics["tip_mm_at"]["140"] > 10.0
 
 
@@ -239,7 +239,7 @@ def test_scan_back_measures_the_final_shape_with_the_ultrasound():
     """Section 5.4.1: with ``sensors.probe_mode = "scan_back"`` the probe scans the held needle at
     15 mm/s; the detected shape (one frame per 0.75 mm at 20 Hz) follows the true shape within
     0.2 mm and gives the Table 5.2 metrics within 0.2 mm / 10 % of the true needle's."""
-    result = needlesim.run("ch5/scenario1", engine="sim", testbed_options=COARSE,
+    result = needlesim.run("ch5/scenario1", engine="sim", bench_options=COARSE,
                            overrides={"sensors.probe_mode": "scan_back"})
     metrics = result.metrics
     scan = result.extra_series["ultrasound_scan"]
@@ -250,7 +250,7 @@ def test_scan_back_measures_the_final_shape_with_the_ultrasound():
     shape = metrics["ultrasound_shape"]
     assert shape["max_abs_shape_mm"] == pytest.approx(metrics["max_abs_shape_mm"], abs=0.2)
     assert shape["area_mm2"] == pytest.approx(metrics["area_mm2"], rel=0.1)
-    plain = needlesim.run("ch5/scenario1", engine="sim", testbed_options=COARSE,
+    plain = needlesim.run("ch5/scenario1", engine="sim", bench_options=COARSE,
                           overrides={"sensors.probe_mode": "follow_tip"})
     assert "ultrasound_shape" not in plain.metrics
 
@@ -270,7 +270,7 @@ def test_bicycle_fit_and_rotation_on_the_testbed():
     the measured tip, Section 4.2); the rotation depth is on the 2 mm grid of Algorithm 4.1; the
     rotated insertion's bevel (the rotation stage's encoder) turns there; the prediction before the
     rotation is within the thesis's Table 4.2 MAE (at most 1.01 mm)."""
-    result = needlesim.run("ch4/sec42-tissue1", engine="sim", overrides=THESIS_TISSUE_4, testbed_options=BICYCLE_TESTBED)
+    result = needlesim.run("ch4/sec42-tissue1", engine="sim", overrides=THESIS_TISSUE_4, bench_options=BICYCLE_TESTBED)
     metrics = result.metrics
     fit_run = {key: np.asarray(value) for key, value in result.extra_series["fit_run"].items()}
     depth, estimate, truth = fit_run["depth_mm"], fit_run["estimate_tip_mm"], fit_run["tip_mm"]

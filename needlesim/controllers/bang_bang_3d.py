@@ -14,10 +14,10 @@ than ``angle_tolerance_deg`` away from ``e``, the base is turned to the roll who
 Interface (plain, for a 3D env to wrap later): :meth:`BangBang3D.reset` with the target and the
 starting roll, then :meth:`BangBang3D.act` with the observation ``[depth_mm, tip_x_mm, tip_y_mm]``
 (physical units) returns the commanded absolute roll [deg] of the needle base
-(:meth:`needlesim.testbed.Testbed.set_rotation_deg`); :attr:`rotations` counts the turns commanded.
+(``set_rotation_deg`` of :mod:`needlesim.bench`); :attr:`rotations` counts the turns commanded.
 
-Closed loop on both engines: :func:`run_bang_bang_3d` (model engine: the 3D energy model stepped
-with the servo's roll; sim: the testbed, the command set at every 1 mm sample of the run). The tip
+Closed loop on both engines: :func:`run_bang_bang_3d` drives the engine's bench
+(:mod:`needlesim.experiments.bench_run`), the command set at every 1 mm sample of the run. The tip
 fed back is the bench's true tip (a 3D tip sensor is not modelled; the ultrasound measures ``y``).
 """
 
@@ -30,7 +30,6 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.conventions import bevel_direction
-from needlesim.experiments.common import bench_model_3d, roll_rate_deg_per_mm
 from needlesim.models.control import THRESHOLD_MM
 
 
@@ -105,12 +104,9 @@ def closed_loop_3d(scenario, controller, policy, engine: str) -> dict:
     target = scenario.target
     if not target.defined:
         raise ValueError("the 3D closed loop needs a scenario with a [target]")
-    if engine not in ("model", "sim"):
-        raise ValueError(f"engine must be 'model' or 'sim', got {engine!r}")
     controller.reset((target.x_mm, target.y_mm, target.depth_mm))
     depth = step_depths(scenario)
-    loop = _model_loop if engine == "model" else _sim_loop
-    tip_x, tip_y, clearance, peak = loop(scenario, policy, depth)
+    tip_x, tip_y, clearance, peak = _bench_loop(scenario, policy, depth, engine)
     metrics = metrics_3d(scenario, depth, tip_x, tip_y, clearance, peak)
     out = {"target_error_mm": metrics["target_error_mm"], "tip_final_mm": (float(tip_x[-1]), float(tip_y[-1])),
            "rotations": controller.rotations, "peak_abs_force_N": peak}
@@ -143,43 +139,23 @@ def advance_3d(model, to_mm: float, roll_deg: float, command_deg: float, rate_de
     return roll, tip
 
 
-def _model_loop(scenario, policy, depth):
-    """The model engine: the 3D energy model of the scenario's bench, the policy sampled at each
-    step depth, the servo turning at the testbed's speed over depth (:func:`advance_3d`)."""
-    from needlesim.experiments.insertion import _centreline_mm
-    from needlesim.obstacles import ClearanceTracker
+def _bench_loop(scenario, policy, depth, engine: str):
+    """The engine's bench (:func:`~needlesim.experiments.bench_run.make_bench`, noise seed 0): the
+    scenario's insertion sampled at each step depth, the commands set there (the peak guide force is
+    the bench's true one)."""
+    from needlesim.experiments.bench_run import make_bench, run_sampled
 
-    model = bench_model_3d(scenario)
-    rate = roll_rate_deg_per_mm(scenario)
-    tracker = ClearanceTracker(scenario.obstacles, scenario.needle.outer_diameter_mm / 2) if scenario.obstacles else None
-    on_step = None if tracker is None else (lambda m: tracker.update(_centreline_mm(m, scenario)))
-    tips = np.zeros((depth.size, 2))
-    roll, tip, peak = 0.0, np.zeros(2), 0.0
-    for k, target_depth in enumerate(depth):
-        command, force = policy((model.depth_mm, *tip))
-        force = (0.0, 0.0) if force is None else (float(force[0]), float(force[1]))
-        peak = max(peak, math.hypot(*force))
-        roll, tip = advance_3d(model, target_depth, roll, command, rate, force, scenario.tissue.tip_force_N, on_step)
-        tips[k] = tip
-    return tips[:, 0], tips[:, 1], {} if tracker is None else tracker.clearance_mm, peak
-
-
-def _sim_loop(scenario, policy, depth):
-    """The testbed: the scenario's insertion sampled at each step depth, the commands set there (the
-    peak guide force is the testbed's true one)."""
-    from needlesim.experiments.sim_bench import make_testbed, run_sampled
-
-    testbed = make_testbed(scenario, 0, None)
+    bench = make_bench(scenario, engine, 0)
 
     def command(observation):
         roll, force = policy(observation)
-        testbed.set_rotation_deg(roll)
+        bench.set_rotation_deg(roll)
         if force is not None:
-            testbed.set_guide_force((float(force[0]), float(force[1])))
+            bench.set_guide_force((float(force[0]), float(force[1])))
 
     def on_sample(k, sample):
         command((sample["depth_mm"], sample["tip_x_mm"], sample["tip_mm"]))
 
     command((scenario.insertion.pre_insertion_mm, 0.0, 0.0))
-    sampled = run_sampled(testbed, depth, on_sample)
+    sampled = run_sampled(bench, depth, on_sample)
     return sampled.tip_x_mm, sampled.tip_mm, sampled.obstacle_clearance_mm, sampled.peak_abs_force_N

@@ -1,9 +1,11 @@
-"""One function per experiment kind and engine: ``Scenario -> RunResult``.
+"""One function per experiment kind, ``Scenario -> RunResult``, on either engine.
 
-``EXPERIMENTS`` maps ``scenario.experiment`` to the model-engine function; ``SIM_EXPERIMENTS`` to
-the sim-engine one (the MuJoCo testbed with the models in lockstep; keyword arguments ``runs``,
-``seed`` and ``testbed_options``). :func:`needlesim.runner.run` adds the engine name, the published
-comparison and the scenario settings.
+``EXPERIMENTS`` maps ``scenario.experiment`` to its function, ``run_X(scenario, engine="model",
+runs=1, seed=0, bench_options=None, recorder=None)``: each experiment is one procedure written on
+the bench interface (:mod:`needlesim.bench`, driven by :mod:`needlesim.experiments.bench_run`), run
+on the engine's bench (``"model"``: the energy-model bench; ``"sim"``: the MuJoCo testbed) with the
+thesis's models in lockstep. :func:`needlesim.runner.run` adds the published comparison and the
+scenario settings.
 """
 
 from needlesim.experiments.bicycle import run_bicycle
@@ -12,12 +14,6 @@ from needlesim.experiments.estimation import run_estimation
 from needlesim.experiments.identification import run_identification, run_prediction
 from needlesim.experiments.insertion import run_insertion
 from needlesim.experiments.planned import run_planned_steering
-from needlesim.experiments.sim_bicycle import run_sim_bicycle
-from needlesim.experiments.sim_control import run_sim_control
-from needlesim.experiments.sim_estimation import run_sim_estimation
-from needlesim.experiments.sim_identification import run_sim_identification, run_sim_prediction
-from needlesim.experiments.sim_insertion import run_sim_insertion
-from needlesim.experiments.sim_planned import run_sim_planned_steering
 
 EXPERIMENTS = {
     "insertion": run_insertion,
@@ -27,14 +23,4 @@ EXPERIMENTS = {
     "planned_steering": run_planned_steering,
     "estimation": run_estimation,
     "bicycle": run_bicycle,
-}
-
-SIM_EXPERIMENTS = {
-    "insertion": run_sim_insertion,
-    "estimation": run_sim_estimation,
-    "control": run_sim_control,
-    "identification": run_sim_identification,
-    "prediction": run_sim_prediction,
-    "planned_steering": run_sim_planned_steering,
-    "bicycle": run_sim_bicycle,
 }

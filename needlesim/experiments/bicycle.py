@@ -1,15 +1,19 @@
 """``experiment = "bicycle"`` (thesis Chapter 4, Algorithm 4.1): fit, predict, rotate, check.
 
-The procedure (:func:`run_chapter4`, shared by both engines, which differ only in how the two
-insertions are produced, see :func:`run_bicycle` and
-:func:`~needlesim.experiments.sim_bicycle.run_sim_bicycle`):
+The procedure (:func:`run_bicycle`, either engine: the two insertions are made on the base-clamped
+bench, each a fresh bench of the trial's tissue and noise seed driven by
+:func:`~needlesim.experiments.bench_run.run_sampled`; the estimator is fed the *measured* base
+force and moment ``M_R``, noisy, filtered and averaged over each model step as in
+:mod:`~needlesim.experiments.estimation`):
 
 1. An unrotated insertion to ``options.fit_depth_mm`` on the base-clamped bench; the tip trajectory
    is *estimated* from the base sensor (the thesis uses the Section 3.2 estimator, Model 3), not
    taken from the ground truth.
 2. The bicycle model is fitted to the (Savitzky-Golay smoothed) estimate and the optimal rotation
    depth for the target is searched on the ``grid_mm`` grid.
-3. A second insertion to ``insertion.depth_mm`` with one 180-degree rotation at that depth; the
+3. A second insertion to ``insertion.depth_mm`` with one 180-degree rotation at that depth (the
+   scenario with ``steering.rotations_mm`` set to it, so the bench's stage turns there and its
+   encoder gives ``series.bevel_sign``); the
    targeting error is the ground-truth tip at the target depth minus the target offset, and the
    bicycle prediction is compared with the ground truth before and after the rotation (Table 4.2).
 
@@ -18,8 +22,8 @@ The fit, the target and the targeting error are taken relative to the tip at the
 pre-inserted so that an initial needle location can be observed). The start is the mean over the
 first :data:`START_WINDOW_MM` of the run (:func:`start_reference`), of the estimate for the fit and
 of the ground truth for the rotated insertion: a single sample would carry the sensor noise and
-the filter's start-up transient of the sim engine into every fitted offset. On the base-clamped
-model the long free needle takes most of its first deflection when the bevel force comes on (about
+the filter's start-up transient into every fitted offset. On the base-clamped
+bench the long free needle takes most of its first deflection when the bevel force comes on (about
 ``F_t L^3 / 3 EI``); relative to that start the trajectory is the smooth, curving path the bicycle
 model describes. Series and shape stay in absolute deflection; the bicycle prediction is drawn from
 the start position.
@@ -27,15 +31,14 @@ the start position.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+import dataclasses
 
 import numpy as np
 
+from needlesim.experiments.bench_run import SampledRun, make_bench, run_sampled, run_trials
 from needlesim.experiments.common import step_depths
-from needlesim.experiments.estimation import base_clamped_insertion
+from needlesim.experiments.estimation import check_base_clamped
 from needlesim.models.bicycle import fit_bicycle, optimal_rotation_depth, tip_trajectory
-from needlesim.models.profiles import bevel_sign
 from needlesim.models.quasistatic import clamp_moment, estimate_tip
 from needlesim.results import RunResult, shape_metrics
 from needlesim.scenario import Scenario, ScenarioError
@@ -47,28 +50,6 @@ first four samples at the 1 mm step). Longer windows shift the reference by the 
 ch4/sec42-tissue1 by one grid step from 4 mm on; 3 mm leaves it at 70 mm."""
 
 
-@dataclass
-class BenchInsertion:
-    """One insertion on the base-clamped bench, sampled at the model-step depths (mm, N, N m).
-
-    :class:`~needlesim.experiments.sim_bench.SampledRun` has the same fields (the sim engine's)."""
-
-    depth_mm: np.ndarray
-    tip_mm: np.ndarray
-    """Ground-truth tip (steering plane y)."""
-    bevel_sign: np.ndarray
-    base_force_N: np.ndarray
-    sensor_moment_Nm: np.ndarray
-    """Base moment about the sensor centre, ``M_R``."""
-    shape_z_mm: np.ndarray
-    shape_u_mm: np.ndarray
-
-
-Insert = Callable[[np.ndarray, tuple[float, ...]], BenchInsertion]
-"""``insert(depth_mm, rotations_mm)``: an insertion through ``depth_mm`` with 180-degree rotations
-at ``rotations_mm`` (a :class:`BenchInsertion` or anything with its fields)."""
-
-
 def start_reference(depth_mm: np.ndarray, values: np.ndarray) -> float:
     """Mean of ``values`` over the first :data:`START_WINDOW_MM` of depth (from ``depth_mm[0]``,
     the first step after the pre-insertion, inclusive), the run's start position [mm]."""
@@ -76,15 +57,20 @@ def start_reference(depth_mm: np.ndarray, values: np.ndarray) -> float:
     return float(np.mean(np.asarray(values, dtype=float)[depth <= depth[0] + START_WINDOW_MM]))
 
 
-def run_chapter4(scenario: Scenario, insert: Insert, engine: str) -> RunResult:
-    """The Chapter 4 procedure (module docstring) with the two insertions made by ``insert``."""
+def _one_bicycle(scenario: Scenario, engine: str, trial: Scenario, seed: int, bench_options: dict | None,
+                 recorder=None) -> RunResult:
+    """One trial of the Chapter 4 procedure (module docstring); ``recorder`` logs its rotated insertion."""
     options, setup = scenario.options, scenario.setup
-    if setup.kind != "base_clamped":
-        raise ScenarioError("setup.kind must be 'base_clamped' for experiment 'bicycle'")
-    if scenario.steering.lateral:
-        raise ScenarioError("steering.lateral must be empty on the base-clamped bench (it has no guide)")
-    if not options.target_depth_mm <= scenario.insertion.depth_mm:
-        raise ScenarioError(f"options.target_depth_mm must be <= insertion.depth_mm={scenario.insertion.depth_mm}")
+    steps = []
+
+    def insert(depth_mm, rotations_mm) -> SampledRun:
+        steering = dataclasses.replace(trial.steering, rotations_mm=tuple(rotations_mm))
+        bench = make_bench(dataclasses.replace(trial, steering=steering), engine, seed, bench_options,
+                           recorder if rotations_mm else None)
+        sampled = run_sampled(bench, depth_mm)
+        steps.append(sampled.physics_steps)
+        return sampled
+
     depth = step_depths(scenario)
     fit_depth = depth[depth <= options.fit_depth_mm]
     if fit_depth.size < 10:
@@ -110,6 +96,7 @@ def run_chapter4(scenario: Scenario, insert: Insert, engine: str) -> RunResult:
         "bicycle": {"l_mm": fit.l_mm, "phi_rad": fit.phi_rad, "theta0_rad": fit.theta0_rad,
                     "kappa_per_mm": fit.kappa_per_mm, "fit_rms_mm": fit.rms_mm},
         "fit_estimate_mae_mm": float(np.mean(np.abs(estimated - unrotated.tip_mm))),
+        "physics_steps": sum(steps),
         "prediction_mae_mm": {"before_rotation": float(np.mean(np.abs(predicted[before] - tips[before])))
                               if before.any() else None,
                               "after_rotation": float(np.mean(np.abs(predicted[after] - tips[after])))},
@@ -126,15 +113,13 @@ def run_chapter4(scenario: Scenario, insert: Insert, engine: str) -> RunResult:
     )
 
 
-def run_bicycle(scenario: Scenario) -> RunResult:
-    """The Chapter 4 procedure on the model engine: both insertions on the base-clamped
-    :class:`~needlesim.models.energy.InsertionModel` (the ground truth), whose base resultants are
-    the sensor's readings (:func:`~needlesim.experiments.estimation.base_clamped_insertion`)."""
-    def insert(depth_mm, rotations_mm):
-        bevel = bevel_sign(depth_mm, rotations_mm, scenario.steering.rotation_ramp_mm)
-        model, tips, F_b, M_R = base_clamped_insertion(scenario, depth_mm, bevel)
-        z, u = model.sampled_shape(1.0)
-        return BenchInsertion(depth_mm=depth_mm, tip_mm=tips, bevel_sign=bevel, base_force_N=F_b,
-                              sensor_moment_Nm=M_R, shape_z_mm=z, shape_u_mm=u)
-
-    return run_chapter4(scenario, insert, "model")
+def run_bicycle(scenario: Scenario, engine: str = "model", runs: int = 1, seed: int = 0,
+                bench_options: dict | None = None, recorder=None) -> RunResult:
+    """The Chapter 4 procedure on the base-clamped bench (module docstring); ``engine``, ``runs``,
+    ``seed``, ``bench_options`` as in :func:`~needlesim.experiments.insertion.run_insertion`;
+    ``recorder`` logs the first trial's rotated insertion."""
+    check_base_clamped(scenario)
+    if not scenario.options.target_depth_mm <= scenario.insertion.depth_mm:
+        raise ScenarioError(f"options.target_depth_mm must be <= insertion.depth_mm={scenario.insertion.depth_mm}")
+    return run_trials(lambda trial, s, rec: _one_bicycle(scenario, engine, trial, s, bench_options, rec),
+                      scenario, runs, seed, recorder)

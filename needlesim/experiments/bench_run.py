@@ -1,18 +1,29 @@
-"""Sim-engine plumbing: drive the MuJoCo testbed through a scenario and sample it at the model step.
+"""Drive a bench (either engine) through a scenario and sample it at the model step: the one
+procedure every experiment is written on.
 
-The sim-engine runners (:mod:`needlesim.experiments.sim_insertion`, ...) all do the same thing:
-build :class:`needlesim.testbed.Testbed` for the scenario, insert at the scenario speed with the
-scenario's own steering (:meth:`Testbed.apply_steering <needlesim.testbed.Testbed.apply_steering>`
-before every physics step, as :meth:`Testbed.run` does: lateral guide-force segments, rotation
-events, duty-cycled spin), read the sensors after every physics step, and stop at each model step
-depth ``d_k`` (:func:`~needlesim.experiments.common.step_depths`, every ``insertion.step_mm``) to
-feed the analytic models in lockstep. The models see only *measurements*; the ground truth
-(``testbed.tip_mm``, interpolated linearly between the two physics steps around ``d_k``) is kept
-only to judge them.
+An experiment (:mod:`needlesim.experiments.insertion`, ...) builds the engine's bench
+(:func:`make_bench`: the MuJoCo :class:`~needlesim.testbed.Testbed` for ``engine = "sim"``, the
+energy-model :class:`~needlesim.model_bench.ModelBench` for ``engine = "model"``; both implement
+:mod:`needlesim.bench` and read their sensors through the same chain), inserts at the scenario
+speed with the scenario's own steering (:meth:`Bench.apply_steering
+<needlesim.bench.Bench.apply_steering>` before every time step: lateral guide-force segments,
+rotation events, duty-cycled spin), reads the sensors after every time step, and stops at each
+model step depth ``d_k`` (:func:`~needlesim.experiments.common.step_depths`, every
+``insertion.step_mm``) to feed the analytic models or a controller in lockstep. The models see only
+*measurements*; the ground truth (``bench.tip_mm``, interpolated linearly between the two time
+steps around ``d_k``) is kept only to judge them.
 
-Measurements: :attr:`Testbed.measurements` (the testbed's noisy, filtered sensor chain, seeded by
-``testbed.reset(seed)``), read after every physics step; the guide force and the base force and
-moment are averaged over the readings of each model step.
+The time steps are taken through the bench's :attr:`~needlesim.bench.Bench.on_step` hook, in calls
+of :meth:`~needlesim.bench.Bench.step` that end at each ``d_k`` and wherever the steering changes
+its commands (:meth:`SteeringSchedule.next_change_mm
+<needlesim.steering.SteeringSchedule.next_change_mm>`, at the bench's
+:attr:`~needlesim.bench.Bench.command_resolution_mm` while a duty cycle spins): on the testbed a
+call of ``n`` steps is ``n`` single steps, so this is the per-step loop; the model bench solves its
+model at the end of every call and every ``model.max_step_mm``.
+
+Measurements: :attr:`Bench.measurements <needlesim.bench.Bench.measurements>` (the noisy, filtered
+sensor chain, seeded by ``bench.reset(seed)``), read after every time step; the guide force and the
+base force and moment are averaged over the readings of each model step.
 
 Repeated runs (``runs > 1``, the thesis's repeated trials): run ``i`` uses the sensor-noise seed
 ``seed + i`` and a tissue drawn around the scenario's (each layer stiffness and the tip force
@@ -35,6 +46,7 @@ from needlesim.conventions import MM
 from needlesim.obstacles import ClearanceTracker
 from needlesim.results import RunResult
 from needlesim.scenario import Scenario
+from needlesim.steering import SteeringSchedule
 
 TISSUE_VARIATION = 0.1
 """Relative standard deviation of the layer stiffness and tip force between repeated runs."""
@@ -69,64 +81,86 @@ class SampledRun:
     """Per obstacle, the true minimum clearance over the physics steps (:mod:`needlesim.obstacles`)."""
 
 
-def run_sampled(testbed, depth_mm, on_sample=None) -> SampledRun:
-    """Insert from the testbed's current state through every depth of ``depth_mm`` (increasing, mm)
-    with the scenario's steering; ``on_sample(k, sample)`` is called at each depth with the row
-    ``k`` just filled (a dict of the :class:`SampledRun` fields), so models can step in lockstep.
+def run_sampled(bench, depth_mm, on_sample=None) -> SampledRun:
+    """Insert from the bench's current state through every depth of ``depth_mm`` (increasing, mm)
+    with the scenario's steering (module docstring); ``on_sample(k, sample)`` is called at each depth
+    with the row ``k`` just filled (a dict of the :class:`SampledRun` fields), so models and
+    controllers can step in lockstep (commands given there act from the next time step on).
     """
     depth = validation.strictly_increasing("depth_mm", depth_mm, min_samples=1)
-    scenario = testbed.scenario
-    testbed.set_depth_command(float(depth[-1]))
+    scenario = bench.scenario
+    schedule = SteeringSchedule.of(scenario)
+    bench.set_depth_command(float(depth[-1]))
     n = depth.size
     out = {name: np.zeros(n) for name in ("tip_mm", "tip_x_mm", "time_s", "guide_force_N", "guide_setpoint_N",
                                           "bevel_sign", "base_force_N", "sensor_moment_Nm")}
-    previous = (testbed.depth_mm, testbed.tip_mm, float(testbed.tip_position_mm[0]))
     clearance = ClearanceTracker(scenario.obstacles, scenario.needle.outer_diameter_mm / 2) if scenario.obstacles else None
-    surface_mm = testbed.surface_z_mm()
-    peak_force = 0.0
-    guide_sum, bevel_sum, count, steps, k = 0.0, 0.0, 0, 0, 0
-    base_sum = np.zeros(2)
+    surface_mm = bench.surface_z_mm()
     final_tolerance = 1e-6
-    setpoint = 0.0
-    while k < n:
-        commanded = testbed.apply_steering()
+    run = {"previous": (bench.depth_mm, bench.tip_mm, float(bench.tip_position_mm[0])), "k": 0, "steps": 0,
+           "peak": 0.0, "guide": 0.0, "bevel": 0.0, "count": 0, "base": np.zeros(2), "setpoint": 0.0}
+
+    def steer() -> None:
+        commanded = bench.apply_steering()
         if commanded is not None:
-            setpoint = commanded[1]
-        testbed.step()
-        steps += 1
-        reading = testbed.measurements
+            run["setpoint"] = commanded[1]
+
+    def after_step(_bench) -> None:
+        """One time step's readings, the samples it completes, then the steering for the next step."""
+        run["steps"] += 1
+        reading = bench.measurements
         guide_now = 0.0 if reading["guide_force_N"] is None else float(reading["guide_force_N"][1])
-        truth = testbed.sensors
+        truth = bench.sensors
         bevel_now = math.cos(math.radians(truth["rotation_deg"]))
-        peak_force = max(peak_force, float(np.hypot(*truth["guide_force_N"])))
+        if "guide_force_N" in truth:
+            run["peak"] = max(run["peak"], float(np.hypot(*truth["guide_force_N"])))
         if clearance is not None:
-            clearance.update(testbed.polyline_m() / MM - [0.0, 0.0, surface_mm])
-        guide_sum, bevel_sum, count = guide_sum + guide_now, bevel_sum + bevel_now, count + 1
+            clearance.update(bench.polyline_m() / MM - [0.0, 0.0, surface_mm])
+        run["guide"] += guide_now
+        run["bevel"] += bevel_now
+        run["count"] += 1
         base_now = np.array([reading["base_force_N"][1], reading["base_moment_about_sensor_Nm"][1]])
-        base_sum = base_sum + base_now
-        current = (testbed.depth_mm, testbed.tip_mm, float(testbed.tip_position_mm[0]))
+        run["base"] = run["base"] + base_now
+        current = (bench.depth_mm, bench.tip_mm, float(bench.tip_position_mm[0]))
+        previous, k, count = run["previous"], run["k"], run["count"]
         while k < n and current[0] >= depth[k] - (final_tolerance if k == n - 1 else 0.0):
             span = current[0] - previous[0]
             w = 1.0 if span <= 0 else min(max((depth[k] - previous[0]) / span, 0.0), 1.0)
             out["tip_mm"][k] = previous[1] + w * (current[1] - previous[1])
             out["tip_x_mm"][k] = previous[2] + w * (current[2] - previous[2])
-            out["time_s"][k] = testbed.time_s
-            out["guide_force_N"][k] = guide_sum / count if count else guide_now
-            out["bevel_sign"][k] = bevel_sum / count if count else bevel_now
-            out["guide_setpoint_N"][k] = setpoint
-            base = base_sum / count if count else base_now
-            out["base_force_N"][k], out["sensor_moment_Nm"][k] = base
+            out["time_s"][k] = bench.time_s
+            out["guide_force_N"][k] = run["guide"] / count if count else guide_now
+            out["bevel_sign"][k] = run["bevel"] / count if count else bevel_now
+            out["guide_setpoint_N"][k] = run["setpoint"]
+            out["base_force_N"][k], out["sensor_moment_Nm"][k] = run["base"] / count if count else base_now
+            run["k"] = k + 1
             if on_sample is not None:
                 on_sample(k, {"depth_mm": float(depth[k]), **{key: v[k] for key, v in out.items()}})
-            k += 1
-            guide_sum, bevel_sum, count, base_sum = 0.0, 0.0, 0, np.zeros(2)
-        previous = current
-        if steps > 10 * (depth[-1] + 1) / (scenario.insertion.speed_mm_s * testbed.model.opt.timestep):
-            raise RuntimeError(f"insertion stalled at {testbed.depth_mm:.2f} mm (target {depth[-1]} mm)")
-    z, u = testbed.shape_mm()
+            k, count = k + 1, 0
+            run.update(guide=0.0, bevel=0.0, count=0, base=np.zeros(2))
+        run["previous"] = current
+        if k < n:
+            steer()
+
+    speed, dt = scenario.insertion.speed_mm_s, bench.timestep_s
+    advance = speed * dt
+    limit = 10 * (depth[-1] + 1) / advance
+    hook = bench.on_step
+    bench.on_step = after_step if hook is None else (lambda b: (hook(b), after_step(b)))
+    try:
+        steer()
+        while run["k"] < n:
+            now = bench.depth_mm
+            stop = min(float(depth[run["k"]]), schedule.next_change_mm(now, bench.command_resolution_mm))
+            bench.step(max(1, math.ceil((stop - now) / advance - 1e-9)))
+            if run["steps"] > limit:
+                raise RuntimeError(f"insertion stalled at {bench.depth_mm:.2f} mm (target {depth[-1]} mm)")
+    finally:
+        bench.on_step = hook
+    z, u = bench.shape_mm()
     keep = z >= -1e-9
-    return SampledRun(depth_mm=depth.copy(), shape_z_mm=z[keep], shape_u_mm=u[keep], physics_steps=steps,
-                      peak_abs_force_N=peak_force,
+    return SampledRun(depth_mm=depth.copy(), shape_z_mm=z[keep], shape_u_mm=u[keep], physics_steps=run["steps"],
+                      peak_abs_force_N=run["peak"],
                       obstacle_clearance_mm={} if clearance is None else clearance.clearance_mm,
                       **out)
 
@@ -155,14 +189,18 @@ def trial_scenarios(scenario: Scenario, runs: int, seed: int) -> list[tuple[Scen
     return [(varied_scenario(scenario, rng), seed + i) for i in range(runs)]
 
 
+ENGINES = ("model", "sim")
+"""The engines: ``"model"``, the energy-model bench (:class:`needlesim.model_bench.ModelBench`);
+``"sim"``, the MuJoCo testbed (:class:`needlesim.testbed.Testbed`)."""
+
 _WATCHED: list[list] = []
-"""The open :func:`watch_testbeds` lists, innermost last."""
+"""The open :func:`watch_benches` lists, innermost last."""
 
 
 @contextlib.contextmanager
-def watch_testbeds():
-    """A list that collects every testbed :func:`make_testbed` makes inside the block (for their
-    :meth:`~needlesim.testbed.Testbed.warnings` after a run)."""
+def watch_benches():
+    """A list that collects every bench :func:`make_bench` makes inside the block (for their
+    :meth:`~needlesim.bench.Bench.warnings` after a run)."""
     benches: list = []
     _WATCHED.append(benches)
     try:
@@ -171,19 +209,28 @@ def watch_testbeds():
         _WATCHED.remove(benches)
 
 
-def make_testbed(scenario: Scenario, seed: int, testbed_options: dict | None, recorder=None):
-    """A reset :class:`~needlesim.testbed.Testbed` (``testbed_options``: its keyword arguments,
-    e.g. ``n_segments``, ``timestep_s``); ``recorder``, a
-    :class:`~needlesim.recording.NeedleRecorder`, is attached to it (it then logs every step)."""
-    from needlesim.testbed import Testbed
+def bench_class(engine: str):
+    """The bench class of ``engine`` (:data:`ENGINES`)."""
+    validation.one_of("engine", engine, ENGINES)
+    if engine == "sim":
+        from needlesim.testbed import Testbed
+        return Testbed
+    from needlesim.model_bench import ModelBench
+    return ModelBench
 
-    testbed = Testbed(scenario, **(testbed_options or {}))
+
+def make_bench(scenario: Scenario, engine: str, seed: int, bench_options: dict | None = None, recorder=None):
+    """A reset bench of ``engine`` for ``scenario`` (``bench_options``: keyword arguments of its
+    class, e.g. ``n_segments``, ``timestep_s`` for the testbed, ``n_modes`` for the model bench);
+    ``recorder``, a :class:`~needlesim.recording.NeedleRecorder`, is attached to it (it then logs
+    every time step)."""
+    bench = bench_class(engine)(scenario, **(bench_options or {}))
     if _WATCHED:
-        _WATCHED[-1].append(testbed)
-    testbed.reset(seed)
+        _WATCHED[-1].append(bench)
+    bench.reset(seed)
     if recorder is not None:
-        recorder.attach(testbed)
-    return testbed
+        recorder.attach(bench)
+    return bench
 
 
 def ultrasound_tip_mm(testbed, previous_mm: float) -> float:
@@ -232,6 +279,14 @@ def _numeric_tree(values: list):
         array = np.asarray(values, dtype=float)
         return float(np.mean(array)), float(np.std(array, ddof=1)) if array.size > 1 else 0.0
     return first, None
+
+
+def run_trials(one, scenario: Scenario, runs: int, seed: int, recorder=None) -> RunResult:
+    """``runs`` trials of an experiment (:func:`trial_scenarios`), aggregated (:func:`aggregate_runs`):
+    ``one(trial_scenario, noise_seed, recorder)`` runs one, the ``recorder`` given to the first only."""
+    trials = trial_scenarios(scenario, runs, seed)
+    return aggregate_runs([one(trial, s, recorder if i == 0 else None) for i, (trial, s) in enumerate(trials)],
+                          trials)
 
 
 def aggregate_runs(results: list[RunResult], trials: list[tuple[Scenario, int]]) -> RunResult:
