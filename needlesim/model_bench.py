@@ -5,8 +5,23 @@
 state, :attr:`measurements`, :attr:`ultrasound`, the ``on_step`` / ``on_frame`` hooks), and it
 feeds the same sensor chain (:class:`needlesim.sensor_chain.SensorChain`, once per time step), so a
 reading means the same on both engines. Units: mm, N, N m, s, degrees; world frame and signs of
-:mod:`needlesim.conventions` (``z`` from the template's tissue-side face; the tissue surface at
-``z = c``). Template bench only (``setup.kind = "template"``).
+:mod:`needlesim.conventions` and :mod:`needlesim.scene`. Both benches of the thesis:
+
+* ``setup.kind = "template"`` (Section 2.2, Chapters 5 to 8): the model's clamp is the fixed
+  template's tissue-side face, ``z = 0``; the tissue surface at ``z = c``, the tip at ``z = c + d``;
+  the actuated guide at ``z = c2``.
+* ``setup.kind = "base_clamped"`` (Section 2.1, Chapters 3 and 4): the model's clamp is the base
+  clamp on the insertion stage (:meth:`InsertionModel.base_clamped
+  <needlesim.models.energy.InsertionModel.base_clamped>`: free length ``L``), which starts at
+  ``z = 0`` and moves forward with the stage, ``z = d - d_pre``; the tissue surface is fixed at
+  ``z = L - d_pre`` and the tip at ``z = L + d - d_pre``. No guide: the guide commands raise
+  ValueError (as the testbed's), the chain has no guide sensor. The base F/T sensor reads the
+  chuck's load (below). ``shape_mm``, ``tip_position_mm``'s ``z`` and the model are measured from
+  the clamp, ``polyline_m`` and the sensor chain's planes are in world ``z``.
+
+What differs by bench kind is chosen once when the bench is built (the model's geometry, where
+the clamp and the surface are, whether there is a guide, whether the chuck is loaded); the
+stepping, the interpolation and the sensors are one code path.
 
 Physics (what differs from the testbed, by design):
 
@@ -47,14 +62,34 @@ Physics (what differs from the testbed, by design):
   interval's last force. (``planar=True``: in ``x`` the needle point has the same compliance and no
   offset.) While the insertion holds (no new depth to solve at) the needle's state is frozen; the
   guide force still follows the stage.
-* Base F/T sensor: the model's needle is held rigidly by the template, so the part behind it is
-  unloaded and the chuck carries nothing: the true clamp resultants are 0 (the testbed's are small,
-  what its compliant template lets through).
+* Base F/T sensor, template bench: the model's needle is held rigidly by the template, so the part
+  behind it is unloaded and the chuck carries nothing: the true clamp resultants are 0 (the
+  testbed's are small, what its compliant template lets through).
+* Base F/T sensor, base-clamped bench: the chuck carries every load on the needle, the true clamp
+  resultants are the model's base resultants ``F_b``, ``M_b = sum P z`` per axis
+  (:meth:`InsertionModel3D.base_resultants
+  <needlesim.models.energy_3d.InsertionModel3D.base_resultants>`), interpolated in time between
+  the solutions as the shape is. Their signs are the testbed's (``clamp_resultants`` of both
+  engines follow the conventions: an unsteered needle bent toward ``+y`` gives ``F_b < 0``,
+  ``M_b < 0``, the tissue pushing it back; tests/test_model_bench.py), so no conversion. With no
+  guide acting the interval's end is solved before its force samples are taken, so the F/T sensor
+  reads the interpolated load at each sample (with the guide acting it is solved after them, with
+  their last guide force; the template's chuck load is 0 anyway). The model has no axial force or
+  torsion: ``sensors["base_force_N"]``'s ``z`` and ``base_moment_Nm``'s ``z`` are 0 (the testbed's
+  carry the stage's axial reaction and the rotation servo's torque).
+* Base-clamped bench, what the small-deflection model leaves out: the bent needle's foreshortening.
+  The model's tip is at ``z = L`` from the clamp whatever the deflection, so its depth is the
+  stage's travel plus the pre-insertion; the testbed's rod is inextensible, its tip's ``z`` falls
+  short of ``L`` by about ``int u'^2 / 2`` (1.0 mm at 11 mm of deflection, Section 3.2.2 Tissue 1 at
+  60 mm), so for the same depth command its stage travels that much further, and at the same time
+  its tip is that much shallower. Its entry excursion (the long free needle's dynamic jump as the
+  bevel force builds up, :data:`needlesim.scene.NEEDLE_MASS_SCALE`) is absent here too.
 * Ultrasound: the needle's cross-section ``(x, y)`` in the imaging plane from the model's shape,
   imaged and tracked by the same chain as on the testbed.
 
 Sensors: the same chain as the testbed's, in both axes: the base F/T sensor's ``x`` and ``y`` rows
-(noise around 0 here), the guide sensor's ``(x, y)``, the tracker's ``(x, y)``.
+(noise around 0 on the template bench), the guide sensor's ``(x, y)`` (template bench), the
+tracker's ``(x, y)``.
 """
 
 from __future__ import annotations
@@ -76,8 +111,8 @@ from needlesim.scene import GUIDE_CONTACT_N_M
 from needlesim.sensor_chain import SensorChain
 
 class ModelBench(Bench):
-    """The energy-model bench for one template-bench scenario (module docstring), the ``"model"``
-    engine of :mod:`needlesim.bench`.
+    """The energy-model bench for one scenario, template or base-clamped (module docstring), the
+    ``"model"`` engine of :mod:`needlesim.bench`.
 
     ``timestep_s``: the time step of :meth:`step` and of the sensor samples (None: the scenario's
     ``sim.timestep_s``, the testbed's); ``n_modes``: Rayleigh-Ritz modes (None: the energy model's
@@ -85,7 +120,8 @@ class ModelBench(Bench):
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0); ``guide_gains``
     and ``guide_feedback`` (``"measured"`` or ``"true"``): the guide's PID, as for the testbed;
     ``ultrasound``: False leaves the probe out; ``planar``: True runs the steering-plane model
-    (module docstring; default False, both axes).
+    (module docstring; default False, both axes). On the base-clamped bench the guide's arguments
+    are unused (no guide).
     """
 
     engine = "model"
@@ -96,9 +132,6 @@ class ModelBench(Bench):
                  guide_feedback: str = "measured", ultrasound: bool = True, planar: bool = False):
         if not isinstance(scenario, Scenario):
             raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")  # noqa: TRY004
-        if scenario.setup.kind != "template":
-            raise ValueError(f"scenario: the model bench runs the template bench (setup.kind = 'template'), "
-                             f"got {scenario.setup.kind!r}")
         self.scenario = scenario
         self.planar = validation.one_of("planar", planar, {False, True})
         """Whether the bench runs the steering-plane model (module docstring)."""
@@ -106,26 +139,38 @@ class ModelBench(Bench):
             "timestep_s", scenario.sim.timestep_s if timestep_s is None else timestep_s))
         self._init_drives(scenario, rotation_speed_deg_s, guide_gains, guide_feedback)
         setup = scenario.setup
-        self._surface_mm = setup.template_to_tissue_mm
+        self._pre_mm = scenario.insertion.pre_insertion_mm
+        # what differs by bench kind (module docstring): the model's geometry, the fixed tissue
+        # surface's world z, whether the clamp travels with the stage, has a guide, carries a load
+        base_clamped = setup.kind == "base_clamped"
+        if base_clamped:
+            geometry = {"tissue_mm": 0.0, "guide_mm": 0.0, "free_length_mm": setup.free_length_mm}
+            self._surface_mm = setup.free_length_mm - self._pre_mm
+        else:
+            geometry = {"tissue_mm": setup.template_to_tissue_mm, "guide_mm": setup.guide_mm}
+            self._surface_mm = setup.template_to_tissue_mm
+        self._clamp_travels = self._chuck_loaded = base_clamped
+        self._has_guide = not base_clamped
         self._solve_mm = min(scenario.insertion.step_mm, scenario.model.max_step_mm)
         # one model for every episode: they step through the same depths, whose assembly it reuses
-        self._model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                                       scenario.needle.EI_Nm2, n_modes, reuse_geometry=True,
-                                       **model_engine_options(scenario))
+        self._model = InsertionModel3D(**geometry, layers=layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
+                                       n_modes=n_modes, reuse_geometry=True, **model_engine_options(scenario))
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
-                                  has_guide=True, ultrasound=bool(ultrasound))
+                                  has_guide=self._has_guide, ultrasound=bool(ultrasound))
         self.reset()
 
     # ------------------------------------------------------------------ episode
 
     def reset(self, seed: int | None = None) -> None:
         """Back to the start: straight needle at the pre-insertion depth, guide in force mode at
-        0 N, no rotation; ``seed`` (None: fresh entropy) seeds the sensor chain and :attr:`rng`."""
+        0 N (no guide: off), no rotation; ``seed`` (None: fresh entropy) seeds the sensor chain and
+        :attr:`rng`."""
         self.rng = np.random.default_rng(seed)
-        pre = self.scenario.insertion.pre_insertion_mm
+        pre = self._pre_mm
         self._model.reset(pre)
         self._previous = self._model         # the solution at the start of the current interval
         self._interval = (0.0, 0.0)          # its start and end time [s]
+        self._chuck = (_UNLOADED, _UNLOADED)  # the clamp resultants of both solutions (clamp_resultants)
         self._samples = 0                    # time steps since reset: the clock, time_s = samples dt
         self._depth_mm = pre                 # the stage's depth now (the model's after the next solve)
         self._depth_target_mm = pre
@@ -133,6 +178,8 @@ class ModelBench(Bench):
         self._rotation_target_deg = 0.0
         self._rotation_deg = 0.0
         self._guide.reset()
+        if not self._has_guide:
+            self._guide.release()
         self._set_guide_line((0.0, 0.0), 0.0)  # the needle at the guide: u(c2) = a + c F
         self._fx = self._fy = 0.0            # the guide's contact force now [N]
         self._chain.reset(seed)
@@ -147,18 +194,26 @@ class ModelBench(Bench):
 
     def set_guide_force(self, force_N) -> None:
         """Force-control the guide: the lateral force [N] it applies to the needle, a scalar (y) or
-        (x, y) (``planar``: x = 0), clipped to the guide's force limit."""
+        (x, y) (``planar``: x = 0), clipped to the guide's force limit (ValueError without a
+        guide)."""
+        self._require_guide()
         self._guide.set_force(self._lateral("force_N", force_N), (self._fx, self._fy))
 
     def set_guide_displacement(self, displacement_mm) -> None:
         """Hold the guide at a lateral displacement [mm] from the axis: a scalar (y) or (x, y)
-        (``planar``: x = 0)."""
+        (``planar``: x = 0; ValueError without a guide)."""
+        self._require_guide()
         self._guide.set_displacement(self._lateral("displacement_mm", displacement_mm))
 
     def release_guide(self) -> None:
-        """Retract the guide from the needle (no contact force)."""
+        """Retract the guide from the needle (no contact force; ValueError without a guide)."""
+        self._require_guide()
         self._guide.release()
         self._fx = self._fy = 0.0
+
+    def _require_guide(self) -> None:
+        if not self._has_guide:
+            raise ValueError(f"guide: the {self.scenario.setup.kind} setup has no actuated guide")
 
     def set_rotation_deg(self, angle_deg: float) -> None:
         """Turn the needle base to ``angle_deg`` about the needle axis (right-handed about +z,
@@ -224,25 +279,25 @@ class ModelBench(Bench):
                 bx, by = bevel_direction(angles[end])
                 bevel_force = (tip_force * bx, tip_force * by)
             advancing = end_depth > self._model.depth_mm
-            if advancing:
+            if advancing and self._has_guide:
                 self._set_guide_line(*self._model.guide_response(end_depth, bevel_force, None))
+            start_time = self.time_s if i == 0 else times[i - 1]
+            # the interval's end is solved with its last guide force: after its samples while the guide
+            # acts, before them (the force being 0 throughout) while it does not, so that the F/T sensor
+            # reads the chuck's load interpolated over the interval (module docstring)
+            solve_first = not self._guide.active
+            if solve_first:
+                self._solve(advancing, end_depth, bevel_force, (start_time, times[end]))
             # the guide and the force sensors over the interval, against the needle's response at its end
             forces, readings = [], []
-            for _ in range(i, end + 1):
+            for k in range(i, end + 1):
+                self._samples, self._depth_mm, self._rotation_deg = samples0 + k + 1, depths[k], angles[k]
                 self._move_guide()
                 forces.append((self._fx, self._fy))
                 chain.sample_forces(self)
                 readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
-            start_time = self.time_s if i == 0 else times[i - 1]
-            if advancing:
-                self._previous = self._model.copy()
-                self._model.step(end_depth, (0.0 if self.planar else self._fx, self._fy), bevel_force, None)
-                while self._next_solve_mm <= end_depth + 1e-9:
-                    self._next_solve_mm += self._solve_mm
-                self._interval = (start_time, times[end])
-            else:
-                self._previous = self._model
-                self._interval = (start_time, start_time)
+            if not solve_first:
+                self._solve(advancing, end_depth, bevel_force, (start_time, times[end]))
             # the interval's samples again, now that its end is solved: the state at each sample where
             # something reads it (an ultrasound frame, the on_step hook), and at the interval's end
             for k in range(i, end + 1):
@@ -255,6 +310,31 @@ class ModelBench(Bench):
                 if self.on_step is not None:
                     self.on_step(self)
             i = end + 1
+
+    def _solve(self, advancing: bool, depth_mm: float, bevel_force: tuple[float, float],
+               interval: tuple[float, float]) -> None:
+        """The solution at the end of a solve interval (``interval``: its start and end time [s]):
+        the model stepped to ``depth_mm`` with the guide's force now and ``bevel_force`` (x, y)
+        [N]; ``advancing`` False (no new depth): the state held, frozen over the interval."""
+        if not advancing:
+            self._previous = self._model
+            self._interval = (interval[0], interval[0])
+            self._chuck = (self._chuck[1], self._chuck[1])
+            return
+        self._previous = self._model.copy()
+        self._model.step(depth_mm, (0.0 if self.planar else self._fx, self._fy), bevel_force, None)
+        while self._next_solve_mm <= depth_mm + 1e-9:
+            self._next_solve_mm += self._solve_mm
+        self._interval = interval
+        self._chuck = (self._chuck[1], self._chuck_load(self._model))
+
+    def _chuck_load(self, model: InsertionModel3D) -> np.ndarray:
+        """The clamp resultants ``(F_bx, F_by, M_bx, M_by)`` [N, N m] of a solution (module
+        docstring): the model's base resultants on the base-clamped bench, 0 on the template's."""
+        if not self._chuck_loaded:
+            return _UNLOADED
+        force, moment = model.base_resultants()
+        return np.concatenate((force, moment))
 
     def _set_guide_line(self, offset_mm, compliance_mm_per_N: float) -> None:
         """The needle at the guide for the coming interval, ``u(c2) = a + c F`` per axis (``a``
@@ -308,8 +388,9 @@ class ModelBench(Bench):
 
     @property
     def tip_position_mm(self) -> np.ndarray:
-        """True tip (x, y, z) [mm], z from the template face (conventions)."""
-        return np.array([self._lateral_now(lambda model: model.tip_mm), self.tip_mm, self.tip_z_mm()])
+        """True tip (x, y, z) [mm], z from the clamp (the template face, or the base clamp;
+        conventions)."""
+        return np.array([self._lateral_now(lambda model: model.tip_mm), self.tip_mm, self._beam_length_mm()])
 
     def _lateral_now(self, value) -> float:
         """The ``x`` quantity ``value(planar x model)`` now, interpolated as :meth:`_between`
@@ -319,26 +400,36 @@ class ModelBench(Bench):
         return self._between(lambda models: [value(model.x) for model in models])
 
     def shape_mm(self) -> tuple[np.ndarray, np.ndarray]:
-        """True needle shape ``(z_mm from the template, y_mm)`` from the template face to the tip,
-        sampled every 1 mm (and at the tip)."""
+        """True needle shape ``(z_mm from the clamp, y_mm)`` from the clamp (the template face, or
+        the base clamp) to the tip, sampled every 1 mm (and at the tip)."""
         z = self._shape_z()
         return z, self._between(lambda models: [model.y.shape(np.minimum(z, model.length_mm)) for model in models])
 
+    def _clamp_z_mm(self) -> float:
+        """World z of the model's clamp: the template face (0), or the base clamp, at 0 at reset
+        and moving with the stage."""
+        return self._depth_mm - self._pre_mm if self._clamp_travels else 0.0
+
+    def _beam_length_mm(self) -> float:
+        """The needle from the clamp to the tip now [mm]: ``c + d`` (template), ``L`` (base clamp)."""
+        return self.tip_z_mm() - self._clamp_z_mm()
+
     def _shape_z(self) -> np.ndarray:
-        length = self.tip_z_mm()
+        """Positions from the clamp [mm] every 1 mm to the tip (and at the tip)."""
+        length = self._beam_length_mm()
         return np.union1d(np.arange(0.0, length, 1.0), [length])
 
     def polyline_m(self) -> np.ndarray:
-        """The needle's centreline [m], (N, 3) world points (x, y, z) from the template face to the
-        tip every 1 mm (and at the tip), as :meth:`Testbed.polyline_m
-        <needlesim.testbed.Testbed.polyline_m>` (whose points also run behind the template)."""
+        """The needle's centreline [m], (N, 3) world points (x, y, z) from the clamp to the tip
+        every 1 mm (and at the tip), as :meth:`Testbed.polyline_m
+        <needlesim.testbed.Testbed.polyline_m>` (whose points also run behind the clamp)."""
         z = self._shape_z()
         y = self._between(lambda models: [model.y.shape(np.minimum(z, model.length_mm)) for model in models])
         if self._model.x_idle and self._previous.x_idle:
             x = np.zeros_like(y)
         else:
             x = self._between(lambda models: [model.x.shape(np.minimum(z, model.length_mm)) for model in models])
-        return np.stack((x, y, z), axis=1) * MM
+        return np.stack((x, y, z + self._clamp_z_mm()), axis=1) * MM
 
     @property
     def bevel_direction(self) -> np.ndarray:
@@ -349,24 +440,36 @@ class ModelBench(Bench):
     @property
     def sensors(self) -> dict:
         """True values before noise, as :attr:`Testbed.sensors <needlesim.testbed.Testbed.sensors>`
-        names them: ``base_force_N`` (x, y, z), ``base_moment_Nm`` (x, y, z), ``base_Mb_Nm`` (x, y),
-        ``guide_force_N`` (x, y), ``carriage_mm`` (stage travel since reset), ``rotation_deg``."""
-        return {"base_force_N": np.zeros(3), "base_moment_Nm": np.zeros(3), "base_Mb_Nm": np.zeros(2),
+        names and signs them: ``base_force_N`` (x, y, z): the needle's force on the base clamp
+        (:meth:`clamp_resultants`' ``F_b``; z, the axial force, 0: the model has none);
+        ``base_moment_Nm`` (x, y, z): its vector moment about the clamp tip, ``(-M_by, M_bx, 0)``
+        (z, the torsion, 0); ``base_Mb_Nm`` (x, y): the conventions' clamp moment ``M_b``;
+        ``guide_force_N``, ``guide_position_mm`` (x, y; 0 without a guide); ``carriage_mm``
+        (stage travel since reset); ``rotation_deg``. All 0 at the base on the template bench."""
+        fx, fy, mx, my = self.clamp_resultants()
+        return {"base_force_N": np.array([fx, fy, 0.0]),
+                "base_moment_Nm": np.array([0.0 - my, mx, 0.0]),  # 0.0 - my: +0.0 where my is 0
+                "base_Mb_Nm": np.array([mx, my]),
                 "guide_force_N": np.array([self._fx, self._fy]),
                 "guide_position_mm": np.array([self._guide.x_m, self._guide.y_m]) / MM,
-                "carriage_mm": self._depth_mm - self.scenario.insertion.pre_insertion_mm,
+                "carriage_mm": self._depth_mm - self._pre_mm,
                 "rotation_deg": self._rotation_deg}
 
     # ------------------------------------------------------------------ what the sensor chain reads
     # (the needlesim.sensor_chain.BenchSource protocol)
 
     def clamp_resultants(self) -> tuple[float, float, float, float]:
-        """The chuck's true load: 0 (module docstring)."""
-        return 0.0, 0.0, 0.0, 0.0
+        """The chuck's true load ``F_b`` (x, y) [N] and ``M_b`` (x, y) [N m] (conventions, the
+        testbed's signs): the model's base resultants on the base-clamped bench, interpolated in
+        time between the solutions around now; 0 on the template bench (module docstring)."""
+        before, now = self._chuck
+        w = self._weight()
+        fx, fy, mx, my = now if w >= 1.0 else (1.0 - w) * before + w * now
+        return float(fx), float(fy), float(mx), float(my)
 
-    def guide_contact_force(self) -> tuple[float, float]:
-        """The force (x, y) [N] the guide applies to the needle."""
-        return self._fx, self._fy
+    def guide_contact_force(self) -> tuple[float, float] | None:
+        """The force (x, y) [N] the guide applies to the needle (None without a guide)."""
+        return (self._fx, self._fy) if self._has_guide else None
 
     def tip_z_mm(self) -> float:
         return self._surface_mm + self._depth_mm
@@ -375,9 +478,12 @@ class ModelBench(Bench):
         return self._surface_mm
 
     def cross_section_mm(self, z_mm: float) -> tuple[float, float] | None:
-        """The needle's centre (x, y) in the plane ``z = z_mm`` (None beyond the tip)."""
-        if not 0.0 <= z_mm <= self.tip_z_mm():
-            return None if z_mm > self.tip_z_mm() else (0.0, 0.0)
+        """The needle's centre (x, y) in the world plane ``z = z_mm`` (None beyond the tip; on the
+        axis behind the clamp)."""
+        z_mm = z_mm - self._clamp_z_mm()   # from the clamp, the model's z
+        length = self._beam_length_mm()
+        if not 0.0 <= z_mm <= length:
+            return None if z_mm > length else (0.0, 0.0)
         if self._model.x_idle and self._previous.x_idle:
             return 0.0, self._between(lambda models: deflections_mm([model.y for model in models], z_mm))
         x, y = self._between(lambda models: _pairs(deflections_mm(  # both axes in one evaluation of the modes
@@ -386,6 +492,10 @@ class ModelBench(Bench):
 
     def move_probe(self, z_mm: float) -> None:
         """No scene to show the probe stage in."""
+
+
+_UNLOADED = np.zeros(4)
+"""Clamp resultants ``(F_bx, F_by, M_bx, M_by)`` of an unloaded chuck (never mutated)."""
 
 
 def _pairs(values: list[float]) -> list[np.ndarray]:
