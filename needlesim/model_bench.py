@@ -82,8 +82,13 @@ Physics (what differs from the testbed, by design):
   stage's travel plus the pre-insertion; the testbed's rod is inextensible, its tip's ``z`` falls
   short of ``L`` by about ``int u'^2 / 2`` (1.0 mm at 11 mm of deflection, Section 3.2.2 Tissue 1 at
   60 mm), so for the same depth command its stage travels that much further, and at the same time
-  its tip is that much shallower. Its entry excursion (the long free needle's dynamic jump as the
-  bevel force builds up, :data:`needlesim.scene.NEEDLE_MASS_SCALE`) is absent here too.
+  its tip is that much shallower. Nor has it the testbed's large-deflection geometry or its entry
+  excursion (the long free needle's dynamic jump as the bevel force builds up,
+  :data:`needlesim.scene.NEEDLE_MASS_SCALE`). Measured (tests/test_model_bench.py, noise off, same
+  commands, row by row): Section 3.3.3's Tissue 1 to 60 mm within 0.065 mm (tip), 0.006 N (F/T
+  force), 0.0004 N m (moment about the sensor); Section 3.2.2's Tissue 1 (11 mm of deflection)
+  within 0.47 mm, 0.03 N, 0.003 N m beyond 10 mm of depth (0.38 mm held at 60 mm), up to 4.2 mm
+  in the first 5 mm.
 * Ultrasound: the needle's cross-section ``(x, y)`` in the imaging plane from the model's shape,
   imaged and tracked by the same chain as on the testbed.
 

@@ -15,6 +15,7 @@ import pytest
 
 from needlesim import load_scenario
 from needlesim.experiments.common import energy_model
+from needlesim.experiments.estimation import base_clamped_insertion
 from needlesim.model_bench import ModelBench
 from needlesim.testbed import Testbed as SimBench
 
@@ -231,9 +232,134 @@ def test_bad_commands_name_what_is_wrong(planar, call, match):
         call(bench)
 
 
-def test_base_clamped_scenarios_are_refused():
-    with pytest.raises(ValueError, match="^scenario: the model bench runs the template bench"):
-        ModelBench(load_scenario("ch3/sec322-tissue1-20mm_s"))
+# ------------------------------------------------------------------------------ base-clamped bench
+
+
+def test_base_clamped_insertion_is_the_energy_model_and_the_sensor_reads_its_base_resultants():
+    """The base-clamped bench (Chapters 3 and 4) is the model engine's base-clamped model
+    (experiments.estimation.base_clamped_insertion) run directly at the same depths: the tips, and
+    the chuck's true load its base resultants ``F_b``, ``M_b`` at every solution; once the sensor's
+    Butterworth has settled on a held insertion it reports ``F_b`` and ``M_R = M_b + F_b c``."""
+    scenario = load_scenario("ch3/sec322-tissue1-20mm_s", NOISE_OFF)
+    bench = ModelBench(scenario, ultrasound=False)
+    bench.reset(seed=0)
+    bench.set_depth_command(60.0)
+    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    depths, tips, loads = [], [], []
+    while bench.depth_mm < 60.0 - 1e-9:
+        bench.step(per_solve)
+        depths.append(bench.depth_mm)
+        tips.append(bench.tip_mm)
+        loads.append(bench.clamp_resultants())
+    _, reference_tips, F_b, M_R = base_clamped_insertion(scenario, np.array(depths), np.ones(len(depths)))
+    np.testing.assert_allclose(tips, reference_tips, rtol=0, atol=1e-9)
+    loads = np.array(loads)
+    offset_m = scenario.setup.sensor_offset_mm * 1e-3
+    np.testing.assert_allclose(loads[:, 1], F_b, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(loads[:, 3] + loads[:, 1] * offset_m, M_R, rtol=0, atol=1e-12)
+    assert not np.any(loads[:, [0, 2]])                  # the x axis idle
+    assert F_b[-1] < -0.3 and M_R[-1] < -0.03            # the tissue pushes the needle back toward -y
+    bench.step(400)                                      # held: the Butterworth (30 Hz) settles
+    reading = bench.measurements
+    assert bench.depth_mm == 60.0 and bench.tip_mm == tips[-1]
+    np.testing.assert_allclose(reading["base_force_N"], [0.0, F_b[-1]], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(reading["base_moment_about_sensor_Nm"], [0.0, M_R[-1]], rtol=0, atol=1e-10)
+    assert reading["base_sensor_offset_mm"] == scenario.setup.sensor_offset_mm
+    true = bench.sensors   # the testbed's keys and signs: the vector moment about the clamp is (-M_by, M_bx)
+    np.testing.assert_array_equal(true["base_force_N"], [0.0, F_b[-1], 0.0])
+    np.testing.assert_allclose(true["base_Mb_Nm"], [0.0, loads[-1, 3]], rtol=0, atol=0)
+    np.testing.assert_allclose(true["base_moment_Nm"], [-loads[-1, 3], 0.0, 0.0], rtol=0, atol=0)
+    assert true["carriage_mm"] == 60.0 and set(true) == set(SimBench(scenario, ultrasound=False).sensors)
+
+
+def test_base_clamped_world_frame_is_the_testbeds():
+    """World z as the base-clamped testbed's (scene): the clamp starts at z = 0 and travels with the
+    stage, the tissue surface stays at L - pre-insertion; shape and tip z from the clamp; the
+    chuck's load interpolated in time between the solutions, as the shape."""
+    scenario = load_scenario("ch3/sec333-tissue1", NOISE_OFF)
+    L, pre = scenario.setup.free_length_mm, scenario.insertion.pre_insertion_mm
+    bench = inserted(scenario, 50.0, 500)
+    carriage = bench.sensors["carriage_mm"]
+    assert carriage == pytest.approx(500 * scenario.insertion.speed_mm_s * bench.timestep_s)
+    assert bench.surface_z_mm() == L - pre and bench.tip_z_mm() == pytest.approx(L + carriage)
+    assert bench.depth_mm == pytest.approx(pre + carriage)
+    assert bench.tip_position_mm[2] == pytest.approx(L)
+    z, y = bench.shape_mm()
+    assert z[0] == 0.0 and z[-1] == pytest.approx(L) and abs(y[0]) < 1e-12 and y[-1] == pytest.approx(bench.tip_mm)
+    polyline = bench.polyline_m() / 1e-3
+    np.testing.assert_allclose(polyline[:, 2], z + carriage, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(polyline[:, 1], y, rtol=0, atol=1e-12)
+    world = carriage + 120.0
+    assert bench.cross_section_mm(world)[1] == pytest.approx(y[np.searchsorted(z, 120.0)], abs=1e-12)
+    assert bench.cross_section_mm(bench.tip_z_mm() + 0.1) is None
+    assert bench.cross_section_mm(carriage - 1.0) == (0.0, 0.0)          # behind the clamp: on the axis
+    seen = []
+    bench.on_step = lambda b: seen.append((b.tip_mm, *b.clamp_resultants()))
+    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    before = np.array((bench.tip_mm, *bench.clamp_resultants()))
+    bench.set_depth_command(60.0)
+    bench.step(per_solve)
+    after = np.array(seen[-1])
+    weights = np.arange(1, per_solve + 1)[:, None] / per_solve
+    np.testing.assert_allclose(seen, before + (after - before) * weights, rtol=0, atol=1e-12)
+
+
+def drive_base_clamped(bench, depth_mm: float, hold: int) -> np.ndarray:
+    """Insert a base-clamped bench (noise off) to ``depth_mm`` and hold ``hold`` steps, logged every
+    step: time, true tip y [mm], tracked tip y [mm], F/T force y [N], moment about the sensor y
+    [N m], the clamp moment ``M_b`` y [N m], depth [mm]."""
+    scenario = bench.scenario
+    bench.reset(seed=0)
+    bench.set_depth_command(depth_mm)
+    log = []
+
+    def sample(b):
+        reading, frame = b.measurements, b.ultrasound
+        assert reading["guide_force_N"] is None
+        log.append((b.time_s, b.tip_mm, frame.detected_xy_mm[1], reading["base_force_N"][1],
+                    reading["base_moment_about_sensor_Nm"][1], b.sensors["base_Mb_Nm"][1], b.depth_mm))
+
+    bench.on_step = sample
+    steps = round((depth_mm - scenario.insertion.pre_insertion_mm) / (scenario.insertion.speed_mm_s * bench.timestep_s))
+    bench.step(steps + hold)
+    return np.array(log)
+
+
+def test_base_clamped_same_commands_on_both_engines_give_the_same_readings():
+    """Section 3.3.3's Tissue 1 to 60 mm and held 2 s on both engines (noise off), row by row: the
+    issue's tolerances (0.1 mm, 0.05 N, 0.005 N m) hold over the whole run. Measured: true tip
+    0.065 mm, tracked tip 0.064 mm, F/T force 0.0059 N, moment about the sensor 0.0004 N m, clamp
+    moment 0.0001 N m; the testbed's tip is up to 0.14 mm shallower while inserting (its bent,
+    inextensible rod foreshortens; the model's tip is at L from the clamp). A larger deflection
+    shows both: Section 3.2.2's Tissue 1 (11 mm at 60 mm, 20 mm/s) differs beyond 10 mm by 0.47 mm,
+    0.03 N and 0.003 N m (0.38 mm held at 60 mm), its depth by 1.0 mm, and by up to 4.2 mm in the
+    first 5 mm (the long free needle's entry excursion, dynamic on the testbed's real-mass rod)."""
+    scenario = load_scenario("ch3/sec333-tissue1", NOISE_OFF)
+    model = drive_base_clamped(ModelBench(scenario), 60.0, 200)
+    sim = drive_base_clamped(SimBench(scenario), 60.0, 200)
+    assert model.shape == sim.shape
+    np.testing.assert_allclose(model[:, 0], sim[:, 0], atol=1e-9)
+    assert np.max(np.abs(model[:, 1] - sim[:, 1])) < 0.1        # true tip [mm]
+    assert np.max(np.abs(model[:, 2] - sim[:, 2])) < 0.1        # tracked tip [mm]
+    assert np.max(np.abs(model[:, 3] - sim[:, 3])) < 0.02       # base force [N]
+    assert np.max(np.abs(model[:, 4] - sim[:, 4])) < 0.002      # moment about the sensor [N m]
+    assert np.max(np.abs(model[:, 5] - sim[:, 5])) < 0.001      # clamp moment M_b [N m]
+    assert np.max(np.abs(model[:, 6] - sim[:, 6])) < 0.2        # depth: the testbed's rod foreshortens
+    assert model[-1, 3] < -0.15 and model[-1, 4] < -0.015       # the same signs, well away from 0
+    assert model[-1, 6] == 60.0 and sim[-1, 6] == pytest.approx(60.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("call", [
+    lambda b: b.set_guide_force(1.0),
+    lambda b: b.set_guide_displacement((0.5, 1.0)),
+    lambda b: b.release_guide(),
+])
+def test_base_clamped_bench_has_no_guide(call):
+    bench = ModelBench(load_scenario("ch3/sec322-tissue1-20mm_s"), ultrasound=False)
+    with pytest.raises(ValueError, match="^guide: the base_clamped setup has no actuated guide"):
+        call(bench)
+    assert bench.guide_contact_force() is None and bench.guide_mode == "off"
+    assert bench.measurements["guide_force_N"] is None
 
 
 # ------------------------------------------------------------------------------ both lateral axes
