@@ -500,7 +500,8 @@ class ModelBench(Bench):
 
 
 _UNLOADED = np.zeros(4)
-"""Clamp resultants ``(F_bx, F_by, M_bx, M_by)`` of an unloaded chuck (never mutated)."""
+_UNLOADED.setflags(write=False)
+"""Clamp resultants ``(F_bx, F_by, M_bx, M_by)`` of an unloaded chuck (read-only)."""
 
 
 def _pairs(values: list[float]) -> list[np.ndarray]:
