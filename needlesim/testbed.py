@@ -182,6 +182,8 @@ class Testbed(Bench):
     ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
     """
 
+    engine = "sim"
+
     def __init__(self, scenario: Scenario, *, n_segments: int | None = None,
                  timestep_s: float | None = None, mass_scale: float | None = None,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,

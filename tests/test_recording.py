@@ -15,7 +15,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 import needlesim
-from needlesim.recording import NeedleRecorder, record_run
+from needlesim.recording import NeedleRecorder
 from needlesim.runner import write_run
 
 NS = 1e-9
@@ -53,109 +53,26 @@ def scalars(entry):
     return np.array([row[0] for row in entry["Scalars:scalars"]])
 
 
-@pytest.fixture(scope="module")
-def insertion(tmp_path_factory):
-    """Table 6.1 scenario 3 (lateral force and a rotation at 100 mm), shortened to 110 mm."""
-    folder = tmp_path_factory.mktemp("insertion")
-    scenario = needlesim.load_scenario("ch6/scenario3", {"insertion.depth_mm": 110.0})
-    result = needlesim.run(scenario)
-    written = write_run(result, folder / "out", scenario.published)
-    info = record_run(result, scenario, folder / "run.rrd")
-    return scenario, json.loads((written / "result.json").read_text()), info, read_back(folder / "run.rrd"), \
-        folder / "run.rrd"
+def test_base_clamped_run_records_the_clamp_and_the_estimators(tmp_path):
+    from needlesim.recording import run_recorded
 
-
-def test_model_run_entity_paths_timelines_and_tip_values(insertion):
-    scenario, saved, info, entities, _ = insertion
-    for path in ("world/needle", "world/tip_path", "world/tissue/layer_0", "world/template", "world/guide",
-                 "world/probe", "world/bevel", "world/lateral_force", "plots/tip_mm/truth",
-                 "plots/lateral_force_N/commanded", "plots/bevel_sign/commanded"):
-        assert path in entities, path
-    assert entities["world/template"]["static"] and entities["world/tissue/layer_0"]["static"]
-    series = saved["series"]
-    depth = np.array(series["depth_mm"])
-    truth = entities["plots/tip_mm/truth"]
-    assert len(truth["sim_time_s"]) == len(truth["depth_um"]) == depth.size
-    np.testing.assert_array_equal(scalars(truth), series["tip_mm"])
-    np.testing.assert_allclose(truth["sim_time_s"], depth / scenario.insertion.speed_mm_s, atol=1e-9)
-    np.testing.assert_array_equal(truth["depth_um"], np.round(depth * 1000).astype(int))
-    np.testing.assert_array_equal(scalars(entities["plots/lateral_force_N/commanded"]), series["lateral_force_N"])
-    np.testing.assert_array_equal(scalars(entities["plots/bevel_sign/commanded"]), series["bevel_sign"])
-    # 1 mm steps at 5 mm/s are 5 Hz, below the 20 Hz scene rate: one 3D frame per step
-    assert info["replayed"] and info["frames"] == depth.size
-    assert len(entities["world/needle"]["sim_time_s"]) == depth.size
-
-
-def test_model_run_needle_shape_and_tip_path(insertion):
-    scenario, saved, _, entities, _ = insertion
-    strips = entities["world/needle"]["LineStrips3D:strips"]
-    last = np.array(strips[-1][0])
-    shape = saved["final_shape"]
-    np.testing.assert_allclose(last[:, 2], shape["z_mm"], atol=1e-4)   # float32 in the file
-    np.testing.assert_allclose(last[:, 1], shape["u_mm"], atol=1e-4)
-    np.testing.assert_array_equal(last[:, 0], 0.0)
-    path = np.array(entities["world/tip_path"]["LineStrips3D:strips"][-1][0])
-    c = scenario.setup.template_to_tissue_mm
-    np.testing.assert_allclose(path[:, 2], c + np.array(saved["series"]["depth_mm"]), atol=1e-4)
-    np.testing.assert_allclose(path[:, 1], saved["series"]["tip_mm"], atol=1e-4)
-    # the guide rides on the needle at c2 = c - c1, the lateral-force arrow starts there
-    guide = np.array(entities["world/guide"]["Boxes3D:centers"][-1][0])
-    c2 = scenario.setup.template_to_tissue_mm - scenario.setup.guide_to_tissue_mm
-    assert guide[2] == pytest.approx(c2)
-    assert guide[1] == pytest.approx(np.interp(c2, shape["z_mm"], shape["u_mm"]), abs=1e-3)
-    force = np.array(entities["world/lateral_force"]["Arrows3D:vectors"][-1][0])
-    assert np.sign(force[1]) == np.sign(saved["series"]["lateral_force_N"][-1])
-
-
-def plot_origins(path):
-    reader = RrdReader(path)
-    (blueprint,) = reader.blueprints()
-    origins = set()
-    for chunk in reader.stream(store=blueprint):
-        record = chunk.to_record_batch()
-        if "ViewBlueprint:space_origin" in record.schema.names:
-            origins.update("/" + v[0].lstrip("/") for v in record.column("ViewBlueprint:space_origin").to_pylist() if v)
-    return origins
-
-
-def test_recording_carries_a_blueprint_with_the_3d_image_and_plot_views(insertion):
-    assert {"/world", "/ultrasound", "/plots/tip_mm", "/plots/tip_error_mm", "/plots/lateral_force_N",
-            "/plots/base_force_N", "/plots/bevel_sign"} <= plot_origins(insertion[-1])
-
-
-def test_estimation_models_shapes_errors_and_base_moment(tmp_path):
-    scenario = needlesim.load_scenario("ch3/sec333-tissue1", {"insertion.depth_mm": 60.0})
-    result = needlesim.run(scenario)
+    scenario = needlesim.load_scenario("ch3/sec333-tissue1", {"insertion.depth_mm": 30.0})
+    result = run_recorded(scenario, "model", tmp_path / "est.rrd")
     series = {k: np.asarray(v, dtype=float) for k, v in result.to_json()["series"].items()}
-    info = record_run(result, scenario, tmp_path / "est.rrd")
     entities = read_back(tmp_path / "est.rrd")
-    assert info["replayed"] and "world/clamp" in entities and "world/template" not in entities
+    assert "world/clamp" in entities and "world/template" not in entities
     for number in scenario.options.models:
         name = f"model{number}"
-        assert f"world/models/{name}" in entities
         np.testing.assert_array_equal(scalars(entities[f"plots/tip_mm/{name}"]), series[f"{name}_estimate_tip_mm"])
         np.testing.assert_allclose(scalars(entities[f"plots/tip_error_mm/{name}"]),
                                    series[f"{name}_estimate_tip_mm"] - series["tip_mm"], atol=1e-12)
-        # the estimated shape's tip is the estimated tip (float32 in the file)
-        tips = [np.array(row[0])[-1, 1] for row in entities[f"world/models/{name}"]["LineStrips3D:strips"]]
-        np.testing.assert_allclose(tips, series[f"{name}_estimate_tip_mm"], atol=1e-4)
-    # conventions: M_b = M_R - F_b c with c the sensor offset
-    expected = series["sensor_moment_Nm"] - series["base_force_N"] * scenario.setup.sensor_offset_mm * 1e-3
-    np.testing.assert_allclose(scalars(entities["plots/base_moment_Nm/measured"]), expected, rtol=1e-12, atol=1e-15)
-    # the clamp is the world origin at the final depth: the final needle runs from z = 0 to L
+    # the clamp travels with the stage (scene frame: z = 0 is its initial position): the final needle
+    # runs from the clamp, at the stage's travel, to L beyond it
     last = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
-    assert last[0, 2] == pytest.approx(0.0, abs=1e-4)
-    assert last[-1, 2] == pytest.approx(scenario.setup.free_length_mm, abs=1e-4)
-
-
-def test_single_sample_experiment_records_its_final_shape(tmp_path):
-    scenario = needlesim.load_scenario("ch8/identification-20mm")
-    result = needlesim.run(scenario)
-    info = record_run(result, scenario, tmp_path / "id.rrd")
-    entities = read_back(tmp_path / "id.rrd")
-    assert not info["replayed"] and info["frames"] == 1
-    last = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
-    np.testing.assert_allclose(last[:, 1], result.final_shape["u_mm"], atol=1e-4)
+    travel = scenario.insertion.depth_mm - scenario.insertion.pre_insertion_mm
+    assert last[0, 2] == pytest.approx(travel, abs=1e-3)
+    assert last[-1, 2] == pytest.approx(travel + scenario.setup.free_length_mm, abs=1e-3)
+    assert len(entities["plots/base_force_N/measured"]["sim_time_s"]) == result.metrics["physics_steps"] + 1
 
 
 def test_scene_rate_decimates_frames_but_not_plots(tmp_path):
@@ -243,7 +160,9 @@ def test_cli_record_then_view_without_a_display(tmp_path):
     assert ran.returncode == 0, ran.stderr
     saved = json.loads((tmp_path / "res" / "result.json").read_text())
     entities = read_back(tmp_path / "rec" / "run.rrd")
-    np.testing.assert_array_equal(scalars(entities["plots/tip_mm/truth"]), saved["series"]["tip_mm"])
+    # the reset state and every time step of the model bench
+    assert len(entities["plots/tip_mm/truth"]["sim_time_s"]) == saved["metrics"]["physics_steps"] + 1
+    np.testing.assert_allclose(scalars(entities["plots/tip_mm/ultrasound"])[-1], saved["series"]["ultrasound_tip_mm"][-1])
     viewed = needlesim_cmd("view", "rec/run.rrd", cwd=tmp_path)
     assert viewed.returncode == 2
     lines = viewed.stderr.strip().splitlines()
@@ -254,7 +173,7 @@ def test_cli_record_then_view_without_a_display(tmp_path):
     assert sweep.returncode == 2 and "--record" in sweep.stderr
 
 
-# ---------------------------------------------------------------------- the sim engine (MuJoCo testbed)
+# ---------------------------------------------------------------------- a bench as it runs (either engine)
 
 
 class KeepingRecorder(NeedleRecorder):
@@ -267,22 +186,47 @@ class KeepingRecorder(NeedleRecorder):
         super().attach(testbed)
 
 
-@pytest.fixture(scope="module")
-def sim_insertion(tmp_path_factory):
-    """Table 6.1 scenario 1 on the testbed, shortened to 30 mm, 20 segments."""
+@pytest.fixture(scope="module", params=["model", "sim"])
+def sim_insertion(request, tmp_path_factory):
+    """Table 6.1 scenario 1, shortened to 30 mm, recorded as it runs on each engine's bench (the
+    testbed at 20 segments)."""
     from needlesim.recording import record_result_series
 
-    folder = tmp_path_factory.mktemp("sim")
+    engine = request.param
+    folder = tmp_path_factory.mktemp(engine)
     scenario = needlesim.load_scenario("ch6/scenario1", {"insertion.depth_mm": 30.0})
-    with KeepingRecorder(folder / "sim.rrd") as recorder:
-        result = needlesim.run(scenario, engine="sim", bench_options={"n_segments": 20}, recorder=recorder)
+    options = {"n_segments": 20} if engine == "sim" else None
+    with KeepingRecorder(folder / "run.rrd") as recorder:
+        result = needlesim.run(scenario, engine=engine, bench_options=options, recorder=recorder)
         plots = record_result_series(recorder, result)
     written = write_run(result, folder / "out", scenario.published)
-    return scenario, json.loads((written / "result.json").read_text()), recorder, plots, read_back(folder / "sim.rrd")
+    return scenario, json.loads((written / "result.json").read_text()), recorder, plots, \
+        read_back(folder / "run.rrd"), folder / "run.rrd"
+
+
+def plot_origins(path):
+    reader = RrdReader(path)
+    (blueprint,) = reader.blueprints()
+    origins = set()
+    for chunk in reader.stream(store=blueprint):
+        record = chunk.to_record_batch()
+        if "ViewBlueprint:space_origin" in record.schema.names:
+            origins.update("/" + v[0].lstrip("/") for v in record.column("ViewBlueprint:space_origin").to_pylist() if v)
+    return origins
+
+
+def test_recording_carries_a_blueprint_with_the_3d_image_and_plot_views(sim_insertion):
+    assert {"/world", "/ultrasound", "/plots/tip_mm", "/plots/tip_error_mm", "/plots/lateral_force_N",
+            "/plots/base_force_N", "/plots/bevel_sign"} <= plot_origins(sim_insertion[-1])
+
+
+def test_planar_recording_has_no_3d_plot_view(sim_insertion):
+    assert "/plots/tip_x_mm" not in plot_origins(sim_insertion[-1])
+    assert not any(e.startswith(("world/obstacles", "world/target", "plots/tip_x_mm")) for e in sim_insertion[4])
 
 
 def test_sim_run_entity_paths(sim_insertion):
-    _, _, _, plots, entities = sim_insertion
+    _, _, _, plots, entities, _ = sim_insertion
     assert plots == {"model_tip_mm": "tip_mm/model", "model_identified_tip_mm": "tip_mm/model_identified"}
     for path in ("world/needle", "world/tip_path", "world/tissue/layer_0", "world/template", "world/guide",
                  "world/probe", "world/bevel", "world/lateral_force", "ultrasound/image", "ultrasound/detected",
@@ -296,12 +240,12 @@ def test_sim_run_entity_paths(sim_insertion):
 
 
 def test_sim_run_truth_per_step_matches_result_json(sim_insertion):
-    _, saved, recorder, _, entities = sim_insertion
+    _, saved, recorder, _, entities, _ = sim_insertion
     series = {k: np.array(v) for k, v in saved["series"].items()}
     truth = entities["plots/tip_mm/truth"]
     # the state at attach (after reset) and one row per physics step
     assert len(truth["sim_time_s"]) == saved["metrics"]["physics_steps"] + 1
-    np.testing.assert_allclose(np.diff(truth["sim_time_s"]), recorder.testbed.model.opt.timestep, rtol=1e-6)
+    np.testing.assert_allclose(np.diff(truth["sim_time_s"]), recorder.testbed.timestep_s, rtol=1e-6)
     # the runner samples the truth by linear interpolation between the physics steps around each depth;
     # the depth timeline holds whole micrometres, so each end of a step may be off by 0.5 um in depth
     # (each sample's tolerance: that step's slope times 1 um)
@@ -319,11 +263,15 @@ def test_sim_run_truth_per_step_matches_result_json(sim_insertion):
     np.testing.assert_array_equal(model["depth_um"], np.round(series["depth_mm"] * 1000).astype(int))
     np.testing.assert_allclose(scalars(entities["plots/tip_error_mm/model"]), series["model_tip_mm"] - series["tip_mm"],
                                atol=1e-12)
-    # before any rotation the bevel pushes along +y (conventions), normal to the tip: the final arrow
-    # (10 mm) is normal to the last segment of result.json's final shape
+    # before any rotation the bevel pushes along +y (conventions): on the testbed normal to the tip, the
+    # final arrow (10 mm) normal to the last segment of result.json's final shape; on the model bench
+    # along the base angle's +y (the small-deflection model's lateral load)
     bevel_y = scalars(entities["plots/bevel_sign/truth"])  # cos of the tip's slope (a few degrees)
     assert np.all((bevel_y > 0.99) & (bevel_y <= 1.0 + 1e-12))
     arrow = np.array(entities["world/bevel"]["Arrows3D:vectors"][-1][0])
+    if recorder.testbed.engine == "model":
+        assert arrow == pytest.approx([0.0, 10.0, 0.0], abs=1e-5)
+        return
     z, u = (np.array(saved["final_shape"][key][-2:]) for key in ("z_mm", "u_mm"))
     tangent = np.array([0.0, u[1] - u[0], z[1] - z[0]]) / np.hypot(u[1] - u[0], z[1] - z[0])
     assert np.linalg.norm(arrow) == pytest.approx(10.0, rel=1e-5)
@@ -332,7 +280,7 @@ def test_sim_run_truth_per_step_matches_result_json(sim_insertion):
 
 
 def test_sim_run_final_needle_and_guide(sim_insertion):
-    scenario, saved, recorder, _, entities = sim_insertion
+    scenario, saved, recorder, _, entities, _ = sim_insertion
     last = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
     inside = last[:, 2] >= 0.0                  # template bench: world z = 0 is the template face (scene)
     np.testing.assert_allclose(last[inside, 2], saved["final_shape"]["z_mm"], atol=1e-4)
@@ -345,7 +293,7 @@ def test_sim_run_final_needle_and_guide(sim_insertion):
 
 
 def test_sim_run_records_every_ultrasound_frame(sim_insertion):
-    _, _, recorder, _, entities = sim_insertion
+    _, _, recorder, _, entities, _ = sim_insertion
     testbed, frames = recorder.testbed, recorder.frames
     count = testbed.ultrasound.frame + 1                      # frames 0..k since the reset
     image = entities["ultrasound/image"]
@@ -392,12 +340,14 @@ def test_ctrl_c_mid_sim_run_leaves_a_readable_recording(tmp_path):
 
 
 def test_attach_rejects_a_non_testbed(tmp_path):
+    from types import SimpleNamespace
+
     with NeedleRecorder(tmp_path / "x.rrd") as recorder, pytest.raises(ValueError, match="^testbed"):
         recorder.attach(object())
     from needlesim.recording import record_result_series
 
     with NeedleRecorder(tmp_path / "y.rrd") as recorder, pytest.raises(ValueError, match="^result"):
-        record_result_series(recorder, needlesim.run("ch6/control1", overrides={"insertion.depth_mm": 20.0}))
+        record_result_series(recorder, SimpleNamespace(series={"depth_mm": [1.0], "tip_mm": [0.0]}))  # no time_s
 
 
 def test_cli_sim_record_and_ctrl_c(tmp_path):
@@ -509,39 +459,14 @@ def test_box_obstacle_matches_the_scene_geom(tmp_path):
     assert recorded["Boxes3D:half_sizes"][0] == pytest.approx(geom.size / MM, abs=1e-4)
 
 
-def test_model_3d_run_records_target_obstacles_and_both_axes(tmp_path):
-    scenario = needlesim.load_scenario("beyond/pubic-arch")
-    result = needlesim.run(scenario)
-    info = record_run(result, scenario, tmp_path / "pa.rrd")
-    entities = read_back(tmp_path / "pa.rrd")
-    assert info["replayed"]
-    check_target_and_obstacles(tmp_path / "pa.rrd", scenario)
-    series = {k: np.asarray(v) for k, v in result.series.items()}
-    np.testing.assert_array_equal(scalars(entities["plots/tip_x_mm/truth"]), series["tip_x_mm"])
-    np.testing.assert_array_equal(scalars(entities["plots/tip_mm/truth"]), series["tip_mm"])
-    assert "plots/tip_y_mm/run" not in entities
-    c = scenario.setup.template_to_tissue_mm
-    path = np.array(entities["world/tip_path"]["LineStrips3D:strips"][-1][0])
-    np.testing.assert_allclose(path[-1], [series["tip_x_mm"][-1], series["tip_mm"][-1], c + series["depth_mm"][-1]],
-                               atol=1e-4)
-    assert np.ptp(path[:, 0]) > 1.0 and np.ptp(path[:, 1]) > 1.0   # both axes move
-    needle = np.array(entities["world/needle"]["LineStrips3D:strips"][-1][0])
-    np.testing.assert_allclose(needle[:, 0], result.final_shape["x_mm"], atol=1e-4)
-    np.testing.assert_allclose(needle[:, 1], result.final_shape["u_mm"], atol=1e-4)
-    assert "/plots/tip_x_mm" in plot_origins(tmp_path / "pa.rrd")
-
-
-def test_planar_recording_has_no_3d_plot_view(insertion):
-    assert "/plots/tip_x_mm" not in plot_origins(insertion[-1])
-    assert not any(e.startswith(("world/obstacles", "world/target", "plots/tip_x_mm")) for e in insertion[3])
-
-
-def test_sim_3d_run_records_target_obstacles_and_both_axes(tmp_path):
+@pytest.mark.parametrize("engine", ["model", "sim"])
+def test_3d_run_records_target_obstacles_and_both_axes(tmp_path, engine):
     from needlesim.recording import record_result_series
 
     scenario = needlesim.load_scenario("beyond/pubic-arch", {"insertion.depth_mm": 40.0, "target.depth_mm": 40.0})
     with KeepingRecorder(tmp_path / "sim3d.rrd", three_d=True) as recorder:
-        result = needlesim.run(scenario, engine="sim", bench_options={"n_segments": 20}, recorder=recorder)
+        result = needlesim.run(scenario, engine=engine, bench_options={"n_segments": 20} if engine == "sim" else None,
+                               recorder=recorder)
         record_result_series(recorder, result)
     path = tmp_path / "sim3d.rrd"
     entities = read_back(path)

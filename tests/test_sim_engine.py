@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import needlesim
-from needlesim.experiments.sim_bench import run_sampled, trial_scenarios, varied_scenario
+from needlesim.experiments.bench_run import run_sampled, trial_scenarios, varied_scenario
 from needlesim.runner import write_run
 from needlesim.scenario import ScenarioError, load_scenario
 from thesis_physics import THESIS_PHYSICS  # see tests/thesis_physics.py
