@@ -22,7 +22,7 @@ def test_mpc_3d_beats_unsteered_and_bang_bang_on_the_model_engine():
     assert result["target_error_mm"] < 0.2 < bang_bang < unsteered
     assert result["rotations"] <= 3
     assert 0.0 < result["peak_abs_force_N"] <= 4.0 + 1e-9
-    assert abs(controller.bias_mm).max() < 1e-9   # its model is the model engine's
+    assert abs(controller.bias_mm).max() < 0.15   # its model is the bench's energy model: the bias is the guide PID and stepping (0.08 mm)
 
 
 def test_mpc_3d_keeps_clear_of_the_pubic_arch_on_the_model_engine():

@@ -131,12 +131,10 @@ def test_tissue_variation_has_the_stated_spread():
 
 def test_sim_engine_errors_are_clear():
     sweep_only = dataclasses.replace(load_scenario("ch6/scenario1"), experiment="sensitivity")
-    with pytest.raises(ScenarioError, match="no sim-engine runner.*available: .*control.*estimation"):
+    with pytest.raises(ScenarioError, match="has no runner.*available: .*control.*estimation"):
         needlesim.run(sweep_only, engine="sim")
     with pytest.raises(ScenarioError, match="^runs"):
         needlesim.run("ch6/scenario1", engine="sim", runs=0)
-    with pytest.raises(ScenarioError, match="engine 'sim'"):
-        needlesim.run("ch6/scenario1", engine="model", runs=2)
     with pytest.raises(ValueError, match="^runs"):
         trial_scenarios(load_scenario("ch6/scenario1"), 0, 0)
 

@@ -74,6 +74,8 @@ class SampledRun:
     """Measured base moment about the sensor centre, ``M_R`` (y), mean over the step likewise."""
     shape_z_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
     shape_u_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
+    shape_x_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
+    """The final shape's second lateral axis (x) at the points of ``shape_z_mm``."""
     physics_steps: int = 0
     peak_abs_force_N: float = 0.0
     """The largest magnitude of the true guide force (x, y) over the physics steps."""
@@ -158,8 +160,10 @@ def run_sampled(bench, depth_mm, on_sample=None) -> SampledRun:
     finally:
         bench.on_step = hook
     z, u = bench.shape_mm()
+    x = bench.polyline_m()[:, 0] / MM    # the same points as shape_mm on both engines
     keep = z >= -1e-9
-    return SampledRun(depth_mm=depth.copy(), shape_z_mm=z[keep], shape_u_mm=u[keep], physics_steps=run["steps"],
+    return SampledRun(depth_mm=depth.copy(), shape_z_mm=z[keep], shape_u_mm=u[keep], shape_x_mm=x[keep],
+                      physics_steps=run["steps"],
                       peak_abs_force_N=run["peak"],
                       obstacle_clearance_mm={} if clearance is None else clearance.clearance_mm,
                       **out)

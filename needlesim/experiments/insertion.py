@@ -26,7 +26,7 @@ model with it gives ``model_identified_tip_mm`` (``model_identified_mae_mm``,
 scenarios).
 
 3D scenarios (:attr:`~needlesim.scenario.Scenario.three_d_keys`) add the tip's ``x`` to the series
-(``tip_x_mm``, ``tip_y_mm`` = ``tip_mm``) and the metrics of
+(``tip_x_mm``, ``tip_y_mm`` = ``tip_mm``), the final shape's ``x_mm``, and the metrics of
 :func:`~needlesim.experiments.common.metrics_3d`, from the ground truth: the target error of the
 tip at the final depth, the true minimum clearance of the needle's polyline to each obstacle over
 every time step, the peak true guide force. The lockstep model stays the planar thesis model
@@ -115,7 +115,8 @@ def _one_insertion(nominal: Scenario, engine: str, trial: Scenario, seed: int, b
         extra["ultrasound_scan"] = {"z_mm": scan_z, "u_mm": scan_u}
     return RunResult(
         scenario=nominal.source or nominal.name, engine=engine, series=series,
-        final_shape={"z_mm": sampled.shape_z_mm, "u_mm": sampled.shape_u_mm}, metrics=metrics,
+        final_shape={"z_mm": sampled.shape_z_mm, "u_mm": sampled.shape_u_mm,
+                     **({"x_mm": sampled.shape_x_mm} if nominal.is_3d else {})}, metrics=metrics,
         extra_series=extra,
     )
 
