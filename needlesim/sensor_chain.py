@@ -65,6 +65,15 @@ def image_shape_px(sensors: Sensors) -> tuple[int, int]:
     return int(pixels[0]), int(pixels[1])
 
 
+@functools.lru_cache(maxsize=8)
+def _probe(shape_px: tuple[int, int], pixel_mm: float, speckle: bool) -> UltrasoundProbe:
+    """The chain's probe (speckle seed 0) for an image shape, pixel size and speckle setting, made
+    once per process: its speckle tile and needle stamps cost tens of milliseconds, which a bench
+    rebuilt every episode (randomized tissue, :mod:`needlesim.envs`) would pay at every reset. A
+    probe is immutable (:class:`~needlesim.ultrasound.UltrasoundProbe`), so the chains share it."""
+    return UltrasoundProbe(shape_px=shape_px, pixel_mm=pixel_mm, speckle=speckle, seed=0)
+
+
 class BenchSource(Protocol):
     """The true quantities a bench engine gives its sensor chain (mm, N, N m, s; world frame)."""
 
@@ -149,8 +158,8 @@ class SensorChain:
         self._frame_period = 1.0 / sensors.ultrasound_rate_Hz
         self._probe = None
         if ultrasound:
-            self._probe = UltrasoundProbe(shape_px=image_shape_px(sensors), pixel_mm=sensors.ultrasound_pixel_mm,
-                                          speckle=sensors.ultrasound_speckle, seed=0)
+            self._probe = _probe(image_shape_px(sensors), float(sensors.ultrasound_pixel_mm),
+                                 bool(sensors.ultrasound_speckle))
         self.reset(None)
 
     # ------------------------------------------------------------------ episode

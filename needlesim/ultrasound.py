@@ -167,6 +167,7 @@ class UltrasoundProbe:
     ``tissue_level`` (mean background ``b``); ``needle_level`` (``n``); ``tail_level`` (``t_0``)
     and ``tail_decay_mm`` (``L``) of the comet tail; ``speckle`` (False: uniform background, a
     clean image); ``seed`` of the speckle; ``phases`` (``Q``) sub-pixel stamp positions per pixel.
+    A probe is immutable once made (its images depend on their arguments only), so it may be shared.
     """
 
     def __init__(self, *, shape_px=(128, 128), pixel_mm=PIXEL_MM, centre_mm=(0.0, 0.0),
@@ -206,6 +207,9 @@ class UltrasoundProbe:
                                   rng.integers(0, cols + 1, _OFFSET_TABLE).tolist()))
         self._phases = int(q)
         self._stamps, self._anchor = self._needle_stamps(sigma_px, int(q))
+        # immutable once made (frames copy the tile), so one probe may serve many sensor chains
+        self._background.setflags(write=False)
+        self._stamps.setflags(write=False)
 
     def _speckle_tile(self, rng, sigma_px, speckle) -> np.ndarray:
         rows, cols = self.geometry.shape_px

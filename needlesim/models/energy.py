@@ -124,6 +124,7 @@ Units: SI inside; the public API speaks mm, N, kPa and N m^2 (see :mod:`needlesi
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 from collections.abc import Iterator
@@ -172,6 +173,7 @@ def default_n_modes(path_rule: str = "tip_position", base_clamped: bool = False)
 _GAUSS_T, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_T = 0.5 * (_GAUSS_T + 1.0)  # nodes on [0, 1]
 _GAUSS_W = 0.5 * _GAUSS_W
+_GAUSS_T_FLOATS, _GAUSS_W_FLOATS = _GAUSS_T.tolist(), _GAUSS_W.tolist()
 _MAX_ROWS = 1 << 18  # Gauss points assembled at once (bounds memory for long insertions)
 _GEOMETRY_ROWS = 1 << 17
 """Gauss points, summed over the kept steps, of the assembled systems an :class:`InsertionModel`
@@ -311,7 +313,7 @@ class _Setup:
     """Geometry, tissue, needle and tissue physics of one model, in SI (immutable)."""
 
     __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "heading",
-                 "bevel")
+                 "bevel", "bending", "_layers")
 
     def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None,
                  path_rule="tip_position", bevel_length_mm=0.0):
@@ -329,6 +331,8 @@ class _Setup:
         self.modes = _modes(_validated_n_modes(n_modes))
         self.heading = validation.one_of("path_rule", path_rule, PATH_RULES) == "tip_heading"
         self.bevel = float(validation.nonnegative("bevel_length_mm", bevel_length_mm)) * MM
+        self.bending = self.EI * self.modes.strain  # EI int q''^2, the strain part of Phi times l^3
+        self._layers = (self.layer_start.tolist(), self.layer_k.tolist())  # for segment_points
 
     def bevel_factor(self, depth, pre_insertion=0.0):
         """``min(1, max(0, d - d_pre) / b)`` at depths ``depth`` [m] (> 0) after a pre-insertion
@@ -362,6 +366,20 @@ class _Setup:
         if self.free_length is None:
             return self.tissue + np.asarray(depth, dtype=float)
         return self.entry(depth) + depth
+
+    def segment_points(self, s_prev: float, s_new: float, segment: int) -> _Points:
+        """:meth:`points` of the one segment from ``s_prev`` to ``s_new`` [m] (the path segment
+        ``segment``), the same numbers: the per-step path of :class:`InsertionModel`, which works on
+        floats when the segment is one piece (no layer boundary inside, not split)."""
+        starts, stiffness = self._layers
+        length = s_new - s_prev
+        longest = float(self.length(s_new)) / float(self.modes.beta[-1])
+        if math.ceil(length / longest - 1e-9) > 1 or any(s_prev < start < s_new for start in starts[1:]):
+            return self.points(np.array([s_prev, s_new]), first_segment=segment)
+        k = stiffness[bisect.bisect_right(starts, s_prev + 0.5 * length) - 1]
+        s = [s_prev + length * t for t in _GAUSS_T_FLOATS]
+        return _Points(np.array(s), np.array([length * (w * k) for w in _GAUSS_W_FLOATS]),
+                       np.full(len(s), segment), np.array([(x - s_prev) / length for x in s]))
 
     def points(self, node_s: np.ndarray, first_segment: int = 0) -> _Points:
         """Gauss points of the path segments between the nodes ``node_s`` (depths [m], strictly
@@ -464,7 +482,7 @@ def _assemble(setup: _Setup, points: _Points, node_s: np.ndarray, node: np.ndarr
         padded_qw = np.zeros_like(padded_q)
         padded_qw[step, row] = qw
         phi = padded_qw.transpose(0, 2, 1) @ padded_q
-    phi.reshape(node.size, n * n)[:, ::n + 1] += setup.EI * setup.modes.strain / length[:, None] ** 3  # the diagonals
+    phi.reshape(node.size, n * n)[:, ::n + 1] += setup.bending / length[:, None] ** 3  # the diagonals
     return _Systems(node, length, phi, guide, qw, row, block)
 
 
@@ -730,7 +748,7 @@ class InsertionModel:
         key = None if self._geometry is None else node_s.tobytes()
         assembled = None if key is None else self._geometry.steps.get(key)
         if assembled is None:
-            new = setup.points(node_s[-2:], first_segment=k - 1)
+            new = setup.segment_points(float(self._node_s[-1]), s_new, k - 1)
             points = self._points.extended(new)
             assembled = (new, points, _assemble(setup, points, node_s, np.array([k])))
             if key is not None:
@@ -783,10 +801,11 @@ class InsertionModel:
     def _sub_depths(self, depth_mm) -> np.ndarray:
         """The depths [mm] of the sub-steps from the current depth to ``depth_mm`` (its own depth
         only, when the advance is at most ``max_step_mm`` or there is no cap)."""
-        depth = float(validation.finite("depth_mm", depth_mm))
-        if self._max_step_mm is None or not depth > self.depth_mm:  # _next names a bad depth
+        depth, current = float(validation.finite("depth_mm", depth_mm)), self.depth_mm
+        if (self._max_step_mm is None or not depth > current  # _next names a bad depth
+                or math.ceil((depth - current) / self._max_step_mm - 1e-9) <= 1):  # one sub-step
             return np.array([depth])
-        return _sub_step_depths(np.array([depth]), self.depth_mm, self._max_step_mm)[0]
+        return _sub_step_depths(np.array([depth]), current, self._max_step_mm)[0]
 
     def _superposed(self, depth_mm: float, z_mm: float) -> np.ndarray:
         """``[[tip, u(z)] per unit F_l, per unit signed full F_t, unloaded]`` [mm] after the
