@@ -9,7 +9,15 @@ env (MuJoCo testbed, 40 segments) at >= 20x real time per episode on one core (s
 per wall second, the testbed's build at reset included). The model env's figure is a warm env's:
 its bench reuses the energy model's assembly of earlier episodes (the same depths every episode of
 a scenario; ``InsertionModel(reuse_geometry=True)``); also timed, a new env's first episode, which
-assembles every step (as every episode with randomized tissue, a new bench each). Also timed: whole
+assembles every step, and episodes with randomized tissue (``randomize=True``: a new bench each,
+which assembles every step; its reset, the bench's build, timed apart and with the steps). Measured
+on the 2-core development host, medians of three alternating runs against the code before
+(b1c2f56): warm 2757 steps/s (was 2635), first episode 1893 (1805), randomized 2026 (1766), 1973
+with its reset (1150; the reset 3.6 ms, was 82 ms: the ultrasound probe is no longer rebuilt with
+the bench). What a new bench still pays per step, about 160 us beyond the warm env's, is the
+energy model's assembly, mostly the modes' values at every Gauss point (the beam length, and with
+it every mode value, changes each step; np.sin and np.cos on them dominate). ``python benchmarks/bench_envs.py model`` runs
+only these model-env lines. Also timed: whole
 episodes with random actions, gymnasium.vector with 1 worker (sync) and 2 workers (async
 processes) on both engines, the sim reset (testbed reused: same tissue; rebuilt: randomized
 tissue), and one episode of each baseline controller on the model engine (per-step cost included).
@@ -20,6 +28,7 @@ is timed on both engines, warm, zero and random actions, with the planar model e
 
 import statistics
 import sys
+import time
 
 import gymnasium
 import numpy as np
@@ -48,6 +57,24 @@ def first_episode_seconds(action_for):
     env = gymnasium.make(ENV_ID, engine="model").unwrapped
     env.reset(seed=0)
     return median_seconds(lambda: episode(env, action_for), 1)
+
+
+def randomized_seconds(action_for, episodes):
+    """Median wall times [s] of the steps of a model-engine episode with randomized tissue (a new
+    bench each, which assembles every step) and of its reset (the bench's build), over
+    ``episodes`` seeds."""
+    env = gymnasium.make(ENV_ID, engine="model", randomize=True).unwrapped
+    steps, resets = [], []
+    for seed in range(episodes):
+        start = time.perf_counter()
+        env.reset(seed=seed)
+        middle = time.perf_counter()
+        done = False
+        while not done:
+            _, _, done, _, _ = env.step(action_for())
+        resets.append(middle - start)
+        steps.append(time.perf_counter() - middle)
+    return statistics.median(steps), statistics.median(resets)
 
 
 def vector_steps_per_s(num_envs, mode, engine, steps):
@@ -117,12 +144,9 @@ def figures_3d():
               f"({simulated / seconds:.1f}x real time), random actions {steps / random_seconds:.0f} steps/s")
 
 
-def main():
-    if sys.argv[1:] == ["3d"]:
-        figures_3d()
-        return
-    figures_3d()
-    sim_figures()
+def model_figures():
+    """The planar model env, zero actions: warm, a new env's first episode, randomized tissue;
+    returns the warm env and its steps per episode."""
     env = gymnasium.make(ENV_ID, engine="model").unwrapped
     zero = np.zeros(2, np.float32)
     steps = episode(env, lambda: zero)
@@ -132,6 +156,23 @@ def main():
           f"{rate:.0f} steps/s (target >= {TARGET_STEPS_S:.0f}; {rate / TARGET_STEPS_S:.2f}x)")
     first = statistics.median(first_episode_seconds(lambda: zero) for _ in range(5))
     print(f"env, zero actions, a new env's first episode (assembles every step): {steps / first:.0f} steps/s")
+    randomized, reset = randomized_seconds(lambda: zero, 5)
+    print(f"env, zero actions, randomized tissue (a new bench each episode, assembles every step): "
+          f"{steps / randomized:.0f} steps/s, {steps / (randomized + reset):.0f} with its reset "
+          f"({reset * 1e3:.1f} ms median)")
+    return env, steps
+
+
+def main():
+    if sys.argv[1:] == ["3d"]:
+        figures_3d()
+        return
+    if sys.argv[1:] == ["model"]:
+        model_figures()
+        return
+    figures_3d()
+    sim_figures()
+    env, steps = model_figures()
     env.action_space.seed(0)
     seconds = median_seconds(lambda: episode(env, env.action_space.sample), 15)
     print(f"env, random actions: {steps / seconds:.0f} steps/s")

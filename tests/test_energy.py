@@ -530,6 +530,20 @@ def test_reused_geometry_gives_the_same_insertions(monkeypatch):
     assert depths.size < len(assembled) < 2 * depths.size  # the first steps reused, not the later
 
 
+def test_segment_points_are_the_points_of_the_segment():
+    """The stepping model's per-segment Gauss points (``_Setup.segment_points``, on floats) are
+    those of ``_Setup.points`` bit for bit: one piece in one layer or the next, a layer boundary
+    inside (two pieces), a segment long enough to be split, the base-clamped bench."""
+    template = energy._Setup(42.0, 33.0, [(0.0, 21.59), (50.0, 13.36), (50.7, 30.0)], 0.2, 8)
+    clamped = energy._Setup(0.0, 0.0, [(0.0, 21.59), (50.0, 13.36)], 0.2, 8, free_length_mm=190.0)
+    for setup in (template, clamped):
+        for s_prev, s_new, segment in ((5e-3, 5.5e-3, 1), (49.5e-3, 50e-3, 90), (50e-3, 50.5e-3, 91),
+                                       (50.5e-3, 51e-3, 92), (0.0, 5e-3, 0), (60.1e-3, 60.6e-3, 7)):
+            expected = setup.points(np.array([s_prev, s_new]), first_segment=segment)
+            for got, want in zip(setup.segment_points(s_prev, s_new, segment), expected):
+                assert got.dtype == want.dtype and np.array_equal(got, want)
+
+
 def test_deflections_of_models_at_one_plane_are_their_shapes():
     model = InsertionModel(**SINGLE)
     model.reset(pre_insertion_mm=5.0)
