@@ -176,7 +176,7 @@ def _add_parallel(command: argparse.ArgumentParser) -> None:
 
 def _add_common(command: argparse.ArgumentParser) -> None:
     command.add_argument("scenario", metavar="SCENARIO", help="a bundled name such as ch6/scenario3, or a TOML path")
-    command.add_argument("--engine", default="sim", help="sim (the MuJoCo testbed with the models in lockstep; default) or model (the analytic models alone: milliseconds)")
+    command.add_argument("--engine", default="sim", help="the bench the models run in lockstep on: sim (the MuJoCo testbed; default) or model (the energy-model bench: a fraction of a second)")
     command.add_argument("--out", type=Path, help="result directory (default: out/<scenario>)")
     command.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                          help="override a scenario key, e.g. --set tissue.tip_force_N=0.3 (TOML value syntax)")
@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--record", type=Path, metavar="FILE.rrd",
                      help="also write a Rerun recording of the run (headless; open it with needlesim view)")
     run.add_argument("--runs", type=int, default=1, metavar="N",
-                     help="sim engine: N trials with seeded sensor noise and varied tissue; mean and std")
+                     help="N trials with seeded sensor noise and varied tissue; mean and std")
     _add_parallel(run)
     run.set_defaults(handler=_cmd_run)
     sweep = commands.add_parser("sweep", help="run a sweep file in parallel processes and print one summary table")

@@ -77,10 +77,10 @@ import numpy as np
 from needlesim import validation
 from needlesim.conventions import MM
 from needlesim.envs.randomization import EpisodeParams
+from needlesim.experiments.bench_run import ENGINES, bench_class
 from needlesim.models.energy import insertion_depths
 from needlesim.scenario import Layer, Scenario
 
-ENGINES = ("model", "sim")
 DEFAULT_ENGINE = "sim"
 """The default engine: the MuJoCo testbed (:mod:`needlesim.envs.needle_steering` says why)."""
 
@@ -187,7 +187,7 @@ class BenchBackend:
             raise ValueError(f"bench_options must be a dict of keyword arguments of the {engine} engine's "
                              f"bench, got {bench_options!r}")
         self.bench_options = dict(bench_options or {})
-        allowed = set(inspect.signature(_bench_class(self.engine)).parameters) - {"scenario"}
+        allowed = set(inspect.signature(bench_class(self.engine)).parameters) - {"scenario"}
         unknown = sorted(set(self.bench_options) - allowed)
         if unknown:
             raise ValueError(f"bench_options: the {self.engine} engine's bench takes {sorted(allowed)}, "
@@ -219,7 +219,7 @@ class BenchBackend:
         scenario = episode_scenario(self.scenario, params, self.sensor_noise)
         if self.bench is None or self.bench.scenario != scenario:
             self.close()
-            self.bench = _bench_class(self.engine)(scenario, **self.bench_options)
+            self.bench = bench_class(self.engine)(scenario, **self.bench_options)
             self.bench.on_frame = self._on_frame
         self._frame_tip, self._frame_time, self._frame_x = 0.0, 0.0, 0.0
         self.bench.reset(seed)
@@ -348,18 +348,6 @@ class BenchBackend:
         grid = np.arange(0.0, float(z[-1]), float(spacing_mm))
         zs = np.union1d(grid, z[inside])
         return zs, np.interp(zs, z, u)
-
-
-def _bench_class(engine: str):
-    """The bench class of ``engine``: :class:`needlesim.testbed.Testbed` or
-    :class:`needlesim.model_bench.ModelBench`."""
-    if engine == "sim":
-        from needlesim.testbed import Testbed
-
-        return Testbed
-    from needlesim.model_bench import ModelBench
-
-    return ModelBench
 
 
 def make_backend(engine: str, scenario: Scenario, control_period_s: float, sensor_noise: bool = True,
