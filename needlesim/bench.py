@@ -16,7 +16,8 @@ Each engine implements, over its own physics:
   (a scalar, ``y``, or ``(x, y)``), ``release_guide()``, ``set_rotation_deg(angle_deg)`` and
   ``rotate(delta_deg)`` (the base's roll angle, any angle, at the servo speed
   ``rotation_speed_deg_s``);
-* true state: ``depth_mm``, ``tip_mm`` (steering plane ``y``), ``tip_position_mm`` (``(x, y, z)``,
+* true state: ``depth_mm``, ``tip_mm`` (steering plane ``y``), ``tip_x_mm`` (the other lateral
+  axis), ``rotation_deg`` (the base's roll, the stage encoder), ``tip_position_mm`` (``(x, y, z)``,
   ``z`` from the template face), ``shape_mm()`` (``(z_mm, y_mm)`` from the template face),
   ``polyline_m()`` (the centreline's world points ``(x, y, z)`` [m], both lateral axes),
   ``bevel_direction`` (unit vector at the tip), ``sensors`` (true values before noise:

@@ -417,6 +417,11 @@ class ModelBench(Bench):
         return self._between(lambda models: [model.y.tip_mm for model in models])
 
     @property
+    def rotation_deg(self) -> float:
+        """The needle base's roll angle [deg] (``sensors["rotation_deg"]``)."""
+        return self._rotation_deg
+
+    @property
     def tip_x_mm(self) -> float:
         """True tip deflection ``x`` [mm], the second lateral axis (interpolated likewise)."""
         return self._lateral_now(lambda model: model.tip_mm)

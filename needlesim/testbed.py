@@ -735,6 +735,11 @@ class Testbed(Bench):
     # ------------------------------------------------------------------ ground truth
 
     @property
+    def rotation_deg(self) -> float:
+        """The needle base's roll angle [deg], the rotation stage's encoder (``sensors["rotation_deg"]``)."""
+        return math.degrees(self.data.qpos[self._rot_qadr])
+
+    @property
     def geometry(self):
         """Where things are (:class:`needlesim.scene.SceneGeometry`, the scene's world frame)."""
         return self.scene.geometry

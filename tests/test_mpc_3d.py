@@ -12,7 +12,7 @@ from needlesim.scenario import load_scenario
 
 def test_mpc_3d_beats_unsteered_and_bang_bang_on_the_model_engine():
     """``beyond/target-3d``'s target without its steering, a 5 mm control sample (cheap): within
-    0.2 mm (measured 0.01 mm at the default 2 mm), against 5.86 mm unsteered and 1.48 mm for the
+    0.2 mm (measured 0.025 mm at the default 2 mm), against 5.86 mm unsteered and 1.47 mm for the
     bang-bang, with few rotations and the force within its limit."""
     scenario = load_scenario("beyond/target-3d")
     controller = MPC3D(_unsteered(scenario), sample_mm=5.0, max_force_N=4.0)

@@ -181,8 +181,8 @@ def test_planar_scenarios_are_unchanged():
 
 
 def test_target_3d_both_engines_agree_at_the_final_depth():
-    """``beyond/target-3d``: the 3D energy model against the testbed, tip (x, y) at 130 mm (measured
-    0.18 mm apart; target errors 0.22 and 0.36 mm)."""
+    """``beyond/target-3d``: the 3D energy model's bench against the testbed, tip (x, y) at 130 mm
+    (measured 0.06 mm apart; target errors 0.41 and 0.36 mm)."""
     model, sim = (needlesim.run("beyond/target-3d", engine=engine) for engine in ("model", "sim"))
     for result in (model, sim):
         m = result.metrics

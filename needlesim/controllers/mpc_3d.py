@@ -48,15 +48,16 @@ closed-form force moved by 0.25 to 8 N (9 steps) along the direction that most i
 predicted clearance (the signed distance's gradient at its worst point times the guide compliance
 there), each projected onto the force disk, and ``J`` is minimised over all (roll, force) pairs.
 On ``beyond/pubic-arch`` without the line search (roll only) the target error is 0.14 mm with 3
-rotations and 8 N; with it 0.005 mm, 1 rotation, 5.22 N. The servo's finite speed is ignored in the prediction (a turn
+rotations and 8 N (model run directly); with it, on the model engine's bench, 0.025 mm, 1 rotation, 5.54 N. The servo's finite speed is ignored in the prediction (a turn
 takes 1.25 mm of depth per 180 degrees at 720 deg/s and 5 mm/s) but not in the lockstep model.
 
 Synchronisation. The controller steps its model in lockstep with the commands it gave (the force
-held, the servo turning at the scenario's speed over depth, as the model engine does,
+held, the servo turning at the scenario's speed over depth,
 :func:`~needlesim.controllers.bang_bang_3d.advance_3d`) to each observed depth, and the bias
 ``beta`` is the measured minus modelled tip now, added to the predicted final tip (a constant
-offset; the shape is not corrected). On the model engine ``beta`` is 0 to rounding; on the testbed
-it absorbs the model's mismatch as it shows.
+offset; the shape is not corrected). On the model engine ``beta`` is what the bench's guide PID and time stepping
+add (below 0.1 mm on ``beyond/target-3d``); on the testbed it also absorbs the model's mismatch as
+it shows.
 
 Interface: ``MPC3D(scenario, ...)`` (the nominal scenario: geometry, tissue, physics, obstacles),
 :meth:`MPC3D.reset` with the target and the roll now, :meth:`MPC3D.act` with the observation

@@ -99,7 +99,7 @@ def run_sampled(bench, depth_mm, on_sample=None) -> SampledRun:
     clearance = ClearanceTracker(scenario.obstacles, scenario.needle.outer_diameter_mm / 2) if scenario.obstacles else None
     surface_mm = bench.surface_z_mm()
     final_tolerance = 1e-6
-    run = {"previous": (bench.depth_mm, bench.tip_mm, float(bench.tip_position_mm[0])), "k": 0, "steps": 0,
+    run = {"previous": (bench.depth_mm, bench.tip_mm, bench.tip_x_mm), "k": 0, "steps": 0,
            "peak": 0.0, "guide": 0.0, "bevel": 0.0, "count": 0, "base": np.zeros(2), "setpoint": 0.0}
 
     def steer() -> None:
@@ -112,10 +112,10 @@ def run_sampled(bench, depth_mm, on_sample=None) -> SampledRun:
         run["steps"] += 1
         reading = bench.measurements
         guide_now = 0.0 if reading["guide_force_N"] is None else float(reading["guide_force_N"][1])
-        truth = bench.sensors
-        bevel_now = math.cos(math.radians(truth["rotation_deg"]))
-        if "guide_force_N" in truth:
-            run["peak"] = max(run["peak"], float(np.hypot(*truth["guide_force_N"])))
+        bevel_now = math.cos(math.radians(bench.rotation_deg))
+        guide_true = bench.guide_contact_force()
+        if guide_true is not None:
+            run["peak"] = max(run["peak"], float(np.hypot(*guide_true)))
         if clearance is not None:
             clearance.update(bench.polyline_m() / MM - [0.0, 0.0, surface_mm])
         run["guide"] += guide_now
@@ -123,7 +123,7 @@ def run_sampled(bench, depth_mm, on_sample=None) -> SampledRun:
         run["count"] += 1
         base_now = np.array([reading["base_force_N"][1], reading["base_moment_about_sensor_Nm"][1]])
         run["base"] = run["base"] + base_now
-        current = (bench.depth_mm, bench.tip_mm, float(bench.tip_position_mm[0]))
+        current = (bench.depth_mm, bench.tip_mm, bench.tip_x_mm)
         previous, k, count = run["previous"], run["k"], run["count"]
         while k < n and current[0] >= depth[k] - (final_tolerance if k == n - 1 else 0.0):
             span = current[0] - previous[0]
