@@ -4,8 +4,8 @@ Prints medians over repeats. The model engine is the energy-model bench stepped 
 full sensor chain (100 Hz F/T and guide sensors with the guide PID, 20 Hz ultrasound image and
 tracker) and the lockstep models, the same procedure as the testbed's (issue 12), so a run costs
 what 28 s of bench time cost there. Targets: a 140 mm insertion (28 s of bench time) at least 50x
-faster than real time, under 0.56 s; the Section 6.5 sweep (21 points + baseline) end to end under
-10 s on 2 cores. (The thesis's models run directly, without bench or sensors, as a library:
+faster than real time, under 0.56 s (measured 0.33 s, 85x); the Section 6.5 sweep (21 points +
+baseline) end to end under 5 s on 2 cores (measured 4.1 s from the CLI, 2.9 s in-process). (The thesis's models run directly, without bench or sensors, as a library:
 ``benchmarks/bench_energy.py``, 7.7 ms for the same insertion.)
 """
 
@@ -33,7 +33,7 @@ def main() -> None:
     command = [sys.executable, "-m", "needlesim", "sweep", "ch6/sensitivity", "--engine", "model",
                "--out", "/tmp/needlesim-bench-sweep"]
     cli_s = median_seconds(lambda: subprocess.run(command, check=True, capture_output=True), 3)
-    print(f"`needlesim sweep ch6/sensitivity` end to end (CLI)    median {cli_s:8.3f} s   (target < 10 s)")
+    print(f"`needlesim sweep ch6/sensitivity` end to end (CLI)    median {cli_s:8.3f} s   (target < 5 s)")
 
 
 if __name__ == "__main__":

@@ -7,15 +7,18 @@ for each refinement, and the largest change from the default:
 * sim engine (MuJoCo testbed): twice the segments, half the time step, half the cut path's
   recording interval (``needlesim.testbed.PATH_RESOLUTION_MM``), half the insertion speed (half
   the depth advanced per physics step);
-* model engine (energy model): half and a quarter of its step (``model.max_step_mm``, the
-  longest depth advance it solves at once, its cut-path interval).
+* model engine (the energy-model bench): half and a quarter of its step (``model.max_step_mm``,
+  the longest depth advance it solves at once, its cut-path interval), and half its time step (the
+  sensors' and the guide controller's sample period).
 
 The targets of the ground-truth issue: changes of at most 0.05 mm on the template benches and 1 %
-on the base-clamped bench. Run as ``python benchmarks/convergence.py`` (about 2 minutes on 2
-cores); prints Markdown.
+on the base-clamped bench. Run as ``python benchmarks/convergence.py [sim] [model]`` (both by default, about 2 minutes on
+2 cores); prints Markdown.
 """
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 
@@ -48,8 +51,8 @@ def sim_tips(name: str, overrides: dict | None = None, path_scale: float = 1.0, 
     return np.interp(depths, record["depth_mm"], record["tip_y_mm"])
 
 
-def model_tips(name: str, overrides: dict | None = None) -> np.ndarray:
-    result = needlesim.run(load_scenario(name, overrides or {}), engine="model")
+def model_tips(name: str, overrides: dict | None = None, **knobs) -> np.ndarray:
+    result = needlesim.run(load_scenario(name, overrides or {}), engine="model", bench_options=knobs or None)
     depth, tip = np.asarray(result.series["depth_mm"]), np.asarray(result.series["tip_mm"])
     return np.interp([d for d in DEPTHS_MM if d <= depth[-1]], depth, tip)
 
@@ -66,23 +69,34 @@ def table(title: str, rows: dict[str, np.ndarray], base_clamped: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def sim_table(title: str, name: str, scenario, base_clamped: bool) -> str:
+    sim = {
+        "default": sim_tips(name),
+        "2x segments": sim_tips(name, n_segments=2 * scenario.sim.n_segments),
+        "dt / 2": sim_tips(name, timestep_s=scenario.sim.timestep_s / 2),
+        "cut path interval / 2": sim_tips(name, path_scale=0.5),
+        "insertion speed / 2": sim_tips(name, {"insertion.speed_mm_s": scenario.insertion.speed_mm_s / 2}),
+    }
+    return table(f"sim: {title}", sim, base_clamped)
+
+
+def model_table(title: str, name: str, scenario, base_clamped: bool) -> str:
+    step = scenario.model.max_step_mm
+    model = {"default": model_tips(name), "model step / 2": model_tips(name, {"model.max_step_mm": step / 2}),
+             "model step / 4": model_tips(name, {"model.max_step_mm": step / 4}),
+             "dt / 2": model_tips(name, timestep_s=scenario.sim.timestep_s / 2)}
+    return table(f"model: {title}", model, base_clamped)
+
+
+def main(engines: tuple[str, ...] = ("sim", "model")) -> None:
     for title, name in BENCHES.items():
         scenario = load_scenario(name)
         base_clamped = scenario.setup.kind == "base_clamped"
-        sim = {
-            "default": sim_tips(name),
-            "2x segments": sim_tips(name, n_segments=2 * scenario.sim.n_segments),
-            "dt / 2": sim_tips(name, timestep_s=scenario.sim.timestep_s / 2),
-            "cut path interval / 2": sim_tips(name, path_scale=0.5),
-            "insertion speed / 2": sim_tips(name, {"insertion.speed_mm_s": scenario.insertion.speed_mm_s / 2}),
-        }
-        print(table(f"sim: {title}", sim, base_clamped))
-        step = scenario.model.max_step_mm
-        model = {"default": model_tips(name), "model step / 2": model_tips(name, {"model.max_step_mm": step / 2}),
-                 "model step / 4": model_tips(name, {"model.max_step_mm": step / 4})}
-        print(table(f"model: {title}", model, base_clamped), flush=True)
+        if "sim" in engines:
+            print(sim_table(title, name, scenario, base_clamped))
+        if "model" in engines:
+            print(model_table(title, name, scenario, base_clamped), flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    main(tuple(sys.argv[1:]) or ("sim", "model"))

@@ -502,6 +502,8 @@ class ModelBench(Bench):
         """The chuck's true load ``F_b`` (x, y) [N] and ``M_b`` (x, y) [N m] (conventions, the
         testbed's signs): the model's base resultants on the base-clamped bench, interpolated in
         time between the solutions around now; 0 on the template bench (module docstring)."""
+        if not self._chuck_loaded:
+            return 0.0, 0.0, 0.0, 0.0
         before, now = self._chuck
         w = self._weight()
         fx, fy, mx, my = now if w >= 1.0 else (1.0 - w) * before + w * now
