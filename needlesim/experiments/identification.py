@@ -23,14 +23,15 @@ Identification (Section 8.2) on the template bench (the MuJoCo testbed or the en
    both shape models: ``metrics.stiffness_kPa_by_shape_model``.
 
 Which shape model: ``metrics.stiffness_kPa`` is ``options.shape_model``'s (the bundled Chapter 8
-scenarios choose **"beam"**). On the testbed at 80 segments it
-recovers K = 16.23 kPa within +0.8 % at d_K = 20, 30 and 40 mm (ch8/identification-*), while the
-thesis's polynomials (eqs. 8.7, 8.8) are off by -1.6 %, -11 % and -22 % (their first-order shape
-error, see :mod:`needlesim.models.identification`; the thesis's own Table 8.1 falls likewise,
-16.53, 14.0, 13.94 kPa against K_REF 16.23), so only "beam" meets the 10 % check of issue 5 at
-every depth. The identification needs a fine needle: the guide's force comes from the short spans
-between template, guide and tissue, and K_beam was -29 % at 20 segments, -6 % at 40 and -0.1 % at
-80 (ch8/identification-30mm), so the Chapter 8 scenarios set ``sim.n_segments = 80``.
+scenarios choose **"beam"**). Measured at d_K = 20, 30 and 40 mm (ch8/identification-*, K_REF =
+16.23 kPa): on the model engine's bench "beam" recovers 16.23, 16.22 and 16.20 kPa (the needle is
+the energy model the shape model is consistent with), the thesis's polynomials (eqs. 8.7, 8.8)
+19.9, 15.5 and 11.0 kPa (their first-order shape error, see :mod:`needlesim.models.identification`;
+the thesis's own Table 8.1 falls likewise, 16.53, 14.0, 13.94 kPa); on the testbed "beam" gives
+14.9, 15.2 and 15.1 kPa (-6 to -8 %, within the 10 % check of issue 5 at every depth) and the
+polynomials 16.4, 14.1 and 12.1 kPa. On the testbed K_beam hardly depends on the needle's
+discretisation any more (ch8/identification-30mm: 15.24, 15.49, 15.18, 15.38 kPa at 20, 40, 80,
+160 segments); the Chapter 8 scenarios keep ``sim.n_segments = 80``.
 
 Prediction (Section 8.3), in the same insertion: K identified at ``d_K`` as above; the guide is
 freed again, the probe follows the tip, and the insertion goes on from ``d_K``. The tip trajectory
