@@ -7,8 +7,9 @@ natural curvature, the spin's bevel force averaging to zero over a turn. This be
 that law on the bench of ``scenarios/beyond/duty-cycle.toml`` (ch6/scenario1: template-clamped
 18G needle, single-layer plastisol, a 10 mm spin period counted from the 5 mm pre-insertion,
 135 mm deep, bevel toward +y in every dwell) for DC = 0, 0.1, ..., 1 on the energy model
-(:class:`~needlesim.models.energy_3d.InsertionModel3D` driven by the steering schedule, as the
-model engine runs it) and on the MuJoCo testbed (:class:`~needlesim.testbed.Testbed`, its own
+(:class:`~needlesim.models.energy_3d.InsertionModel3D` stepped quasi-statically through the
+steering schedule, the model engine's needle without its bench's guide PID and sensors) and on the
+MuJoCo testbed (:class:`~needlesim.testbed.Testbed`, its own
 steering each physics step, as the sim engine runs it).
 
 The measure. On this bench the needle is no free bevel-tip needle riding an arc: it is clamped
@@ -72,9 +73,9 @@ def path_curvature_per_m(depth_mm, y_mm, window=WINDOW_MM) -> float:
 
 
 def run_model(duty_cycle: float, path_rule: str | None = None) -> dict:
-    """The model engine's 3D insertion (the grid and model of
-    :func:`needlesim.experiments.common.schedule_3d` and :func:`~needlesim.experiments.common.bench_model_3d`,
-    as the insertion experiment steps them) at one duty cycle; its cut path and tip trajectory in
+    """The quasi-static 3D insertion (the grid and model of
+    :func:`needlesim.experiments.common.schedule_3d` and :func:`~needlesim.experiments.common.bench_model_3d`)
+    at one duty cycle; its cut path and tip trajectory in
     tissue coordinates [mm]."""
     scenario = bench_scenario(duty_cycle, path_rule)
     depth, roll, fx, fy = schedule_3d(scenario, step_depths(scenario))

@@ -1,7 +1,7 @@
 """Plan the open-loop steering of ``beyond/pubic-arch`` with the 3D planner (needlesim.models.planning_3d).
 
 Run: ``PYTHONPATH=. python benchmarks/plan_pubic_arch.py [--sim]``. Prints the plan (as the scenario's
-``[steering]`` keys), its model-engine prediction, the unsteered runs, and with ``--sim`` the testbed's
+``[steering]`` keys), the planner's prediction, the unsteered runs, and with ``--sim`` the testbed's
 result of the plan. The bundled scenario's steering is this script's output (seed 0, default budget).
 """
 

@@ -3,10 +3,11 @@
 :class:`SteeringSchedule` turns a scenario's ``[steering]`` table into the two inputs of the bench
 at any insertion depth ``d`` [mm]: the guide's lateral force vector ``(F_x, F_y)`` [N] and the
 commanded roll angle ``phi`` [deg] of the needle base (axes, signs and angles of
-:mod:`needlesim.conventions`). The MuJoCo testbed executes it through :class:`SteeringDriver`
-(:meth:`needlesim.testbed.Testbed.apply_steering`, every physics step), the model engine through
-:meth:`SteeringSchedule.guide_force_profile_N` and :meth:`SteeringSchedule.servo_roll_deg` on its
-depth grid (:mod:`needlesim.experiments.insertion`).
+:mod:`needlesim.conventions`). Both benches execute it through :class:`SteeringDriver`
+(:meth:`needlesim.bench.Bench.apply_steering`, every time step); the quasi-static 3D energy model
+(the 3D planner's prediction, :func:`needlesim.experiments.common.schedule_3d`) through
+:meth:`SteeringSchedule.guide_force_profile_N` and :meth:`SteeringSchedule.servo_roll_deg` on a
+depth grid.
 
 Guide force. Each lateral segment applies ``force_N`` along ``direction_deg`` (the unit vector
 :func:`~needlesim.conventions.force_direction`, ``(cos theta, sin theta)``; 90, the default, is the
@@ -30,8 +31,9 @@ Roll angle. The commanded angle is the sum of
 
 Rotation servo. Each bench turns the base toward the commanded angle at its servo speed
 (:func:`rotation_speed_deg_s`): the testbed in time, each physics step
-(:meth:`needlesim.testbed.Testbed.rotate`), the model engine in depth, at that speed over the
-insertion speed (:meth:`SteeringSchedule.servo_roll_deg`, the same rule written for depth). The
+(:meth:`needlesim.bench.Bench.rotate`, both engines), the quasi-static 3D model in depth, at
+that speed over the insertion speed (:meth:`SteeringSchedule.servo_roll_deg`, the same rule
+written for depth). The
 default speed is the testbed's, 180 degrees over ``steering.rotation_ramp_mm`` of insertion, or
 720 deg/s when that ramp is 0, raised to the spin rate where that is faster; the scenario loader
 refuses a spin faster than :data:`MAX_ROTATION_SPEED_DEG_S`.
@@ -58,7 +60,7 @@ DEFAULT_ROTATION_SPEED_DEG_S = 720.0
 """The rotation servo's speed without a ``steering.rotation_ramp_mm`` [deg/s] (180 degrees in 0.25 s)."""
 
 MODEL_ROLL_STEP_DEG = 10.0
-"""The most the roll angle turns within one step of the model engine's 3D insertion [deg]
+"""The most the roll angle turns within one step of the quasi-static 3D model's insertion [deg]
 (:meth:`SteeringSchedule.model_depths`): a spin is solved at 36 angles per turn."""
 
 
@@ -221,7 +223,7 @@ class SteeringSchedule:
         return np.interp(depth, *knots)
 
     def model_depths(self, sample_depths_mm, rate_deg_per_mm: float) -> np.ndarray:
-        """The model engine's step depths for a 3D insertion through ``sample_depths_mm``
+        """The quasi-static 3D model's step depths for an insertion through ``sample_depths_mm``
         (increasing, beyond the start of the run): those samples, the servo's knots
         (:meth:`servo_roll_knots`), and more steps where it turns, so that the angle moves at most
         :data:`MODEL_ROLL_STEP_DEG` per step (points within 1 nm of another are left out)."""

@@ -42,9 +42,10 @@ def test_planner_small_budget_returns_a_consistent_plan_within_its_bounds():
     assert (error, clearance) == (plan.target_error_mm, plan.min_clearance_mm)
     assert plan.cost == pytest.approx(error + 20.0 * max(0.0, 0.25 - clearance))
     # the plan as overrides is the same steering
-    again = needlesim.run(load_scenario("beyond/pubic-arch", {"insertion.step_mm": 5.0, "model.max_step_mm": 2.0,
-                                                              **plan.steering_overrides()}))
-    assert again.metrics["target_error_mm"] == pytest.approx(error, abs=1e-12)
+    coarse = {"insertion.step_mm": 5.0, "model.max_step_mm": 2.0}
+    again = load_scenario("beyond/pubic-arch", {**coarse, **plan.steering_overrides()})
+    assert again.steering == plan.apply(load_scenario("beyond/pubic-arch", coarse)).steering
+    assert evaluate_plan_3d(again, plan) == (error, clearance)
 
 
 def test_planner_plans_the_duty_cycle_within_the_servo_limit():
@@ -58,9 +59,9 @@ def test_planner_plans_the_duty_cycle_within_the_servo_limit():
     plan = plan_steering_3d(scenario, max_force_N=4.0, pre_roll=True, duty_cycle=True, max_evaluations=18,
                             popsize=3, force_window_mm=(10.0, 60.0), seed=2)
     assert plan.duty_cycle == 0.0 or 0.1 <= plan.duty_cycle <= 1.0
-    again = needlesim.run(load_scenario("beyond/target-3d", {"insertion.step_mm": 5.0, "model.max_step_mm": 2.0,
-                                                             **plan.steering_overrides()}))
-    assert again.metrics["target_error_mm"] == pytest.approx(plan.target_error_mm, abs=1e-12)
+    coarse = {"insertion.step_mm": 5.0, "model.max_step_mm": 2.0}
+    again = load_scenario("beyond/target-3d", {**coarse, **plan.steering_overrides()})
+    assert again.steering == plan.apply(load_scenario("beyond/target-3d", coarse)).steering
 
 
 def test_planner_refuses_a_scenario_without_a_target_at_the_final_depth():

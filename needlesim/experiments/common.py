@@ -45,8 +45,9 @@ def energy_model(scenario: Scenario, stiffness_scale: float = 1.0, *, bench: boo
 
 
 def bench_model_3d(scenario: Scenario) -> InsertionModel3D:
-    """The model engine's 3D energy model of the scenario's template bench (its tissue physics,
-    :func:`model_engine_options`), reset to the pre-insertion."""
+    """The 3D energy model of the scenario's template bench with the model engine's tissue physics
+    (:func:`model_engine_options`), reset to the pre-insertion: the model engine's needle without
+    its bench, as the 3D planner and MPC predict with it."""
     setup = scenario.setup
     model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
                              EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
@@ -61,7 +62,8 @@ def roll_rate_deg_per_mm(scenario: Scenario) -> float:
 
 
 def schedule_3d(scenario: Scenario, samples_mm: np.ndarray):
-    """What the model engine steps a 3D scenario through: ``(depth_mm, roll_deg, fx_N, fy_N)`` on
+    """What the quasi-static 3D model (:func:`bench_model_3d`; the 3D planner's prediction, the
+    duty-cycle benchmark) steps a 3D scenario through: ``(depth_mm, roll_deg, fx_N, fy_N)`` on
     the samples refined by the steering schedule (:meth:`SteeringSchedule.model_depths
     <needlesim.steering.SteeringSchedule.model_depths>`: at most a few degrees of the servo's roll
     per step), the servo's roll and the guide force there."""
@@ -73,7 +75,8 @@ def schedule_3d(scenario: Scenario, samples_mm: np.ndarray):
 
 
 def step_depths(scenario: Scenario) -> np.ndarray:
-    """The model-engine step depths from the pre-insertion to the final depth."""
+    """The experiments' sample depths from the pre-insertion to the final depth (every
+    ``insertion.step_mm``)."""
     ins = scenario.insertion
     return insertion_depths(ins.depth_mm, ins.step_mm, ins.pre_insertion_mm)
 

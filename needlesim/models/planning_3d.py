@@ -19,12 +19,15 @@ scenario schema's 3D steering (:mod:`needlesim.steering`):
   and as ``DC_min`` above.
 
 The rotation budget is the count of events (the pre-run turn included), ``1 + n_rotations`` at most
-(``pre_roll=False``: ``n_rotations``); the spin's turns are not counted in it. The prediction model is the model engine
-itself, the 3D energy model (:class:`~needlesim.models.energy_3d.InsertionModel3D`) with the
-scenario's tissue physics (:func:`~needlesim.experiments.common.model_engine_options`), the rotation
-servo turning over depth and the obstacles' clearance measured along the predicted shape after every
-step (:func:`needlesim.experiments.insertion.run_insertion`): one evaluation is one model-engine run
-of the scenario with the candidate steering.
+(``pre_roll=False``: ``n_rotations``); the spin's turns are not counted in it. The prediction model
+(:func:`evaluate_plan_3d`) is the model engine's needle without its bench: the 3D energy model
+(:class:`~needlesim.models.energy_3d.InsertionModel3D`) with the scenario's tissue physics
+(:func:`~needlesim.experiments.common.model_engine_options`), stepped quasi-statically through the
+candidate's schedule (:func:`~needlesim.experiments.common.schedule_3d`: the rotation servo turning
+over depth, the guide force ideal, no sensors), the obstacles' clearance measured along the
+predicted shape after every step. The benches then differ from the prediction by their guide's
+PID and stepping (on ``beyond/pubic-arch``: 0.003 mm predicted, 0.33 mm on the model engine's
+bench, 0.35 mm on the testbed).
 
 Cost, minimised::
 
@@ -101,13 +104,37 @@ class Plan3D:
         return dataclasses.replace(scenario, steering=steering)
 
 
-def evaluate_plan_3d(scenario: Scenario, plan: Plan3D) -> tuple[float, float | None]:
-    """``(target_error_mm, min_obstacle_clearance_mm)`` of the model engine run of ``scenario`` with
-    the plan's steering (clearance None without obstacles)."""
-    from needlesim.experiments.insertion import run_insertion  # the experiments import the models
+SHAPE_SPACING_MM = 1.0
+"""Spacing of the predicted centreline's points measured against the obstacles [mm]."""
 
-    metrics = run_insertion(plan.apply(scenario)).metrics
-    return float(metrics["target_error_mm"]), metrics.get("min_obstacle_clearance_mm")
+
+def evaluate_plan_3d(scenario: Scenario, plan: Plan3D) -> tuple[float, float | None]:
+    """``(target_error_mm, min_obstacle_clearance_mm)`` the planner predicts for ``scenario`` with
+    the plan's steering (module docstring; clearance None without obstacles)."""
+    from needlesim.experiments.common import bench_model_3d, schedule_3d, step_depths  # they import the models
+    from needlesim.obstacles import ClearanceTracker
+
+    steered = plan.apply(scenario)
+    depth, roll, fx, fy = schedule_3d(steered, step_depths(steered))
+    model = bench_model_3d(steered)
+    tracker = ClearanceTracker(steered.obstacles, steered.needle.outer_diameter_mm / 2) if steered.obstacles else None
+    tip = model.tip_mm
+    for k in range(depth.size):
+        tip = model.step(depth[k], (fx[k], fy[k]), steered.tissue.tip_force_N, roll[k])
+        if tracker is not None:
+            tracker.update(_centreline_mm(model, steered))
+    target = steered.target
+    error = math.dist((tip[0], tip[1], depth[-1]), (target.x_mm, target.y_mm, target.depth_mm))
+    return float(error), None if tracker is None else min(tracker.clearance_mm.values())
+
+
+def _centreline_mm(model, scenario: Scenario) -> np.ndarray:
+    """The model needle's centreline in template coordinates (conventions), base to tip [mm]: its
+    sampled shape inside the template's span and beyond, straight behind the template."""
+    z, u = model.sampled_shape(SHAPE_SPACING_MM)
+    surface = scenario.setup.template_to_tissue_mm
+    base = [0.0, 0.0, model.length_mm - scenario.needle.length_mm - surface]
+    return np.vstack((base, np.column_stack((u, z - surface))))
 
 
 class _Decoder:
