@@ -17,6 +17,7 @@ from needlesim import load_scenario
 from needlesim.experiments.common import energy_model, layers_of, model_engine_options
 from needlesim.models.energy import InsertionModel
 from needlesim.model_bench import ModelBench
+from needlesim.scene import GUIDE_CONTACT_N_M
 from needlesim.testbed import Testbed as SimBench
 
 NOISE_OFF = {"sensors.force_noise_N": 0.0, "sensors.moment_noise_Nm": 0.0, "sensors.guide_noise_N": 0.0,
@@ -133,6 +134,35 @@ def test_guide_displacement_pushes_like_the_testbeds():
         forces[name] = bench.sensors["guide_force_N"][1]
         assert bench.sensors["guide_position_mm"][1] == pytest.approx(-1.0, abs=1e-9)
     assert forces["model"] < -0.5
+    assert forces["model"] == pytest.approx(forces["sim"], rel=0.05)
+
+
+def test_the_held_needle_answers_the_guide_and_returns_when_it_is_released():
+    """While the insertion holds, the model bench solves its last step again with the loads of now
+    (module docstring): a guide displacement along x at a held depth (the Chapter 8 identification)
+    bends the needle there, with the testbed's contact force within 5 %, and released the needle
+    goes back to the straight x it had (the x axis idle again)."""
+    scenario = load_scenario("ch6/scenario1", NOISE_OFF)
+    forces = {}
+    for name, bench in (("model", ModelBench(scenario, ultrasound=False)), ("sim", SimBench(scenario, ultrasound=False))):
+        bench.reset(seed=0)
+        bench.set_depth_command(30.0)
+        bench.step(600)                                     # 25 mm at 5 mm/s and 10 ms: there, and held
+        assert bench.depth_mm == pytest.approx(30.0, abs=1e-4)   # the testbed's stage settles within 0.1 um
+        bench.set_guide_displacement((-1.0, float(bench.sensors["guide_position_mm"][1])))
+        bench.step(100)
+        forces[name] = bench.sensors["guide_force_N"][0]
+        assert bench.depth_mm == pytest.approx(30.0, abs=1e-4)   # the testbed's stage settles within 0.1 um
+        if name == "model":
+            guide_z = scenario.setup.guide_mm
+            x_at_guide = bench.cross_section_mm(guide_z)[0]
+            # the contact spring: F = k (g - u(c2)), the stage at -1 mm
+            assert forces[name] == pytest.approx(GUIDE_CONTACT_N_M * (-1.0 - x_at_guide) * 1e-3, rel=1e-6)
+            assert bench.tip_x_mm < -0.05
+            bench.release_guide()
+            bench.step(10)
+            assert bench.tip_x_mm == 0.0 and bench.cross_section_mm(guide_z)[0] == 0.0
+    assert forces["model"] < -1.0
     assert forces["model"] == pytest.approx(forces["sim"], rel=0.05)
 
 

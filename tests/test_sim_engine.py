@@ -155,12 +155,15 @@ K_REF_SAMPLE_1_KPA = 16.23
 """Thesis Section 8.4.2: K_REF of tissue sample 1 (indentation), the scenario's stiffness."""
 
 
-def test_stiffness_identified_on_the_testbed_within_10_percent():
+@pytest.mark.parametrize("engine", ["sim", "model"])
+def test_stiffness_identified_on_the_bench_within_10_percent(engine):
     """Issue 5 CI check: K identified from the measured guide force, the guide stage and the
     detected ultrasound shape at d_K = 30 mm is within 10 % of the simulation's K with either shape
-    model ("beam", the default, and the thesis's polynomials; measured -6 % and -2 %; the thesis's
-    own Table 8.1 gives 14.0 kPa against K_REF 16.23 at this depth)."""
-    result = needlesim.run("ch8/identification-30mm", engine="sim", overrides=thesis("ch8/identification-30mm"))
+    model ("beam", the scenario's, and the thesis's polynomials; measured -6 % and -2 % on the
+    testbed, -1 % and -6 % on the model bench; the thesis's own Table 8.1 gives 14.0 kPa against
+    K_REF 16.23 at this depth). The same procedure on both engines (the model bench answers the
+    guide at the held depth, :mod:`needlesim.model_bench`)."""
+    result = needlesim.run("ch8/identification-30mm", engine=engine, overrides=thesis("ch8/identification-30mm"))
     metrics = result.metrics
     assert metrics["true_stiffness_kPa"] == K_REF_SAMPLE_1_KPA
     assert metrics["stiffness_kPa"] == pytest.approx(K_REF_SAMPLE_1_KPA, rel=0.10)
@@ -173,11 +176,13 @@ def test_stiffness_identified_on_the_testbed_within_10_percent():
     assert {row["quantity"] for row in result.comparison} == {"stiffness_kPa"}
 
 
-def test_prediction_on_the_testbed_follows_the_true_tip():
+@pytest.mark.parametrize("engine", ["sim", "model"])
+def test_prediction_on_the_bench_follows_the_true_tip(engine):
     """Table 8.2 setup (d_K = 30 mm, d_s = 50 mm): F_t identified on the ultrasound tip is within
     10 % of the simulation's, and the prediction beyond d_s stays within 0.5 mm (MAE) of the
-    testbed's true tip, whose deflection grows to several mm."""
-    result = needlesim.run("ch8/prediction-50mm", engine="sim", overrides=thesis("ch8/prediction-50mm"), bench_options={"n_segments": 40})
+    bench's true tip, whose deflection grows to several mm (model bench: F_t -3 %, MAE 0.13 mm)."""
+    result = needlesim.run("ch8/prediction-50mm", engine=engine, overrides=thesis("ch8/prediction-50mm"),
+                           bench_options={"n_segments": 40} if engine == "sim" else None)
     metrics = result.metrics
     assert metrics["tip_force_N"] == pytest.approx(metrics["true_tip_force_N"], rel=0.10)
     assert metrics["tip_mm_at"]["140"] > 5.0
@@ -292,3 +297,28 @@ def test_bicycle_fit_and_rotation_on_the_testbed():
     assert np.all(sign[rotated_depth >= rotation + 10.0] < -0.95)
     assert metrics["prediction_mae_mm"]["before_rotation"] < 1.01
     assert metrics["physics_steps"] > 0
+
+
+# ---------------------------------------------------------------- one procedure, two engines
+
+ENGINE_AGREEMENT = {
+    "ch6/scenario1": {"tip_final_mm": 0.2, "model_mae_mm": 0.05},            # 11.30 / 11.41 mm; 0.26 / 0.24
+    "ch3/sec333-tissue1": {"tip_final_mm": 0.4},                             # 13.70 / 13.94 mm
+    "ch6/control4": {"rotations": 0, "max_abs_tip_mm": 0.1},                 # 3 / 3; 1.10 / 1.11 mm
+    "ch7/steering": {"reduction_pct": 2.0, "unsteered_tip_final_mm": 0.2},   # 19.73 / 19.73 %; 10.34 / 10.42 mm
+    "ch8/identification-30mm": {"stiffness_kPa": 1.5},                       # 16.22 / 15.18 kPa
+    "ch8/prediction-50mm": {"tip_force_N": 0.01, "prediction_mae_mm": 0.1},  # 0.263 / 0.262 N; 0.91 / 0.94 mm
+    "ch4/sec42-tissue1": {"rotation_depth_mm": 4.0},                         # 96 / 98 mm
+}
+"""Per scenario, each metric's largest model-minus-sim difference (its unit; measured in the comments,
+model / sim)."""
+
+
+@pytest.mark.parametrize("name", sorted(ENGINE_AGREEMENT))
+def test_the_model_engine_stands_in_for_the_testbed_on_every_experiment_kind(name):
+    """Every experiment kind is one procedure on the bench interface: run on the energy-model bench and
+    on the MuJoCo testbed (default settings, the same seed), its headline metrics agree within the
+    engines' physics differences (the small-deflection model against the exact rod)."""
+    model, sim = (needlesim.run(name, engine=engine).metrics for engine in ("model", "sim"))
+    for key, tolerance in ENGINE_AGREEMENT[name].items():
+        assert abs(model[key] - sim[key]) <= tolerance, (key, model[key], sim[key])

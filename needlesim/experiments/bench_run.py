@@ -54,7 +54,7 @@ TISSUE_VARIATION = 0.1
 
 @dataclass
 class SampledRun:
-    """The testbed sampled at the model-step depths (mm, N, N m, s); arrays of one row per sample."""
+    """A bench sampled at the model-step depths (mm, N, N m, s); arrays of one row per sample."""
 
     depth_mm: np.ndarray
     tip_mm: np.ndarray
@@ -77,10 +77,11 @@ class SampledRun:
     shape_x_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
     """The final shape's second lateral axis (x) at the points of ``shape_z_mm``."""
     physics_steps: int = 0
+    """Time steps the bench took (physics steps of the testbed; the results' ``physics_steps``)."""
     peak_abs_force_N: float = 0.0
-    """The largest magnitude of the true guide force (x, y) over the physics steps."""
+    """The largest magnitude of the true guide force (x, y) over the time steps."""
     obstacle_clearance_mm: dict = field(default_factory=dict)
-    """Per obstacle, the true minimum clearance over the physics steps (:mod:`needlesim.obstacles`)."""
+    """Per obstacle, the true minimum clearance over the time steps (:mod:`needlesim.obstacles`)."""
 
 
 def run_sampled(bench, depth_mm, on_sample=None) -> SampledRun:
@@ -237,22 +238,22 @@ def make_bench(scenario: Scenario, engine: str, seed: int, bench_options: dict |
     return bench
 
 
-def ultrasound_tip_mm(testbed, previous_mm: float) -> float:
+def ultrasound_tip_mm(bench, previous_mm: float) -> float:
     """The tip deflection (y, mm) the ultrasound measures now: the latest frame's detected y (held
     between frames), or ``previous_mm`` when the tracker has lost the needle or there is no frame."""
-    frame = testbed.ultrasound
+    frame = bench.ultrasound
     return previous_mm if frame is None or frame.detected_xy_mm is None else float(frame.detected_xy_mm[1])
 
 
-def scan_shape_mm(testbed, entry_mm: float, speed_mm_s: float | None = None, axis: int = 1):
+def scan_shape_mm(bench, entry_mm: float, speed_mm_s: float | None = None, axis: int = 1):
     """The needle shape the ultrasound measures (Section 5.4.1): hold the needle, scan the probe
-    back from the tip to the entry point (:meth:`Testbed.scan_back`, ``speed_mm_s`` None: the
+    back from the tip to the entry point (:meth:`Bench.scan_back <needlesim.bench.Bench.scan_back>`, ``speed_mm_s`` None: the
     scenario's ``sensors.probe_speed_mm_s``, 15 mm/s) and return ``(z_mm, u_mm)`` of the frames
     that detected the needle inside tissue, ``z`` = ``entry_mm`` + the plane's depth below the
     surface (from the template or clamp, as ``shape_mm``), ``u`` the detected coordinate
     ``axis`` (1: y, the steering plane; 0: x), increasing in z."""
-    frames = testbed.scan_back(speed_mm_s)
-    inserted = testbed.depth_mm
+    frames = bench.scan_back(speed_mm_s)
+    inserted = bench.depth_mm
     rows = sorted((entry_mm + f.probe_depth_mm, f.detected_xy_mm[axis]) for f in frames
                   if f.detected_xy_mm is not None and 0.0 < f.probe_depth_mm <= inserted)
     z = np.array([r[0] for r in rows])
