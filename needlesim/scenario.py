@@ -121,8 +121,8 @@ class Insertion:
     depth_mm: float = field(default=140.0, metadata=_key("mm", "final insertion depth", positive=True))
     speed_mm_s: float = field(default=5.0, metadata=_key("mm/s", "insertion speed", minimum=0.5, maximum=100.0))
     step_mm: float = field(default=1.0, metadata=_key(
-        "mm", "depth step of the experiments: model-engine samples, control period step_mm / speed_mm_s, "
-              "estimation windows", minimum=0.05, maximum=10.0))
+        "mm", "depth step of the experiments: the lockstep models' samples, control period "
+              "step_mm / speed_mm_s, estimation windows", minimum=0.05, maximum=10.0))
     pre_insertion_mm: float = field(
         default=0.0, metadata=_key("mm", "inserted straight (no bevel force) before the run; thesis: 5-15 mm", minimum=0.0)
     )
@@ -207,7 +207,7 @@ class Obstacle:
 
 @dataclass(frozen=True)
 class Sensors:
-    """Sensor models of the simulated bench (sim engine; Sections 2.1 to 2.3)."""
+    """Sensor models of the simulated bench, either engine (Sections 2.1 to 2.3)."""
 
     force_noise_N: float = field(default=0.02, metadata=_key("N", "base F/T sensor force noise (std per sample)", minimum=0.0))
     moment_noise_Nm: float = field(default=0.0005, metadata=_key("N m", "base F/T sensor moment noise (std per sample)", minimum=0.0))
@@ -233,11 +233,11 @@ class Simulation:
 
 @dataclass(frozen=True)
 class ModelEngine:
-    """Numerical settings of the model engine (the energy model standing in for the bench)."""
+    """Numerical settings of the model engine (the energy-model bench)."""
 
     max_step_mm: float = field(default=0.5, metadata=_key(
         "mm", "longest depth advance the model engine solves as one step (its cut-path interval); "
-              "longer insertion steps are divided", minimum=0.01, maximum=10.0))
+              "longer steps are divided", minimum=0.01, maximum=10.0))
 
 
 @dataclass(frozen=True)
