@@ -17,7 +17,7 @@ insertion depth in integer micrometres, because Rerun sequences are integers; 14
 Entity paths (outside scripts rely on them):
 
 * ``world/needle`` (line strip), ``world/tip_path`` (the path the tip has cut), ``world/models/<name>``
-  (each lockstep model's shape), ``world/tissue/layer_<i>`` (transparent boxes), ``world/template``
+  (a model's shape a caller gives :meth:`NeedleRecorder.log_frame`), ``world/tissue/layer_<i>`` (transparent boxes), ``world/template``
   (or ``world/clamp`` on the base-clamped bench), ``world/guide``, ``world/probe`` (imaging plane),
   ``world/bevel`` and ``world/lateral_force`` (arrows), ``world/axes`` (labelled axes);
   ``world/target`` (a point, the scenario's ``[target]``) and ``world/obstacles/<name>`` (each of its

@@ -90,6 +90,18 @@ def test_scene_rate_decimates_frames_but_not_plots(tmp_path):
     assert "plots/other_quantity/probe" not in entities          # only NaN: nothing logged
 
 
+def test_frames_carry_the_model_shapes_they_are_given(tmp_path):
+    """``log_frame(model_shapes_mm=...)``: each named shape at ``world/models/<name>`` (a script's
+    own estimator, say); names that are no entity path are refused."""
+    needle = [[0.0, 0.0, 0.0], [0.0, 1.0, 50.0]]
+    with NeedleRecorder(tmp_path / "m.rrd") as recorder:
+        recorder.log_frame(0.0, 0.0, needle, model_shapes_mm={"model5": [[0.0, 0.0, 0.0], [0.0, 1.2, 50.0]]}, force=True)
+        with pytest.raises(ValueError, match="^model_shapes_mm names"):
+            recorder.log_frame(0.1, 0.5, needle, model_shapes_mm={"bad name": needle}, force=True)
+    strip = np.array(read_back(tmp_path / "m.rrd")["world/models/model5"]["LineStrips3D:strips"][0][0])
+    np.testing.assert_allclose(strip, [[0.0, 0.0, 0.0], [0.0, 1.2, 50.0]], atol=1e-6)
+
+
 def test_ctrl_c_mid_run_leaves_a_readable_recording(tmp_path):
     path = tmp_path / "interrupted.rrd"
     with pytest.raises(KeyboardInterrupt), NeedleRecorder(path, scene_rate_hz=20.0) as recorder:
