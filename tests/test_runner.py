@@ -151,3 +151,15 @@ def test_the_thesis_models_use_their_own_bevel_force():
     plan, reference = plan_for(scenario), plan_for(same_force)
     assert plan.tip_force_N == reference.tip_force_N == 0.25
     assert plan.lateral_force_N == reference.lateral_force_N and plan.start_depth_mm == reference.start_depth_mm
+
+
+def test_repeated_trials_run_on_the_model_engine_too():
+    """``runs`` trials (seeded noise, tissue drawn around the scenario's) on the model engine, as on
+    the sim: mean metrics, their standard deviation and each trial's tissue."""
+    result = needlesim.run("ch6/scenario1", runs=3, seed=4, overrides={"insertion.depth_mm": 40.0})
+    metrics = result.metrics
+    assert metrics["runs"] == 3 and len(metrics["trial_tissue"]) == 3
+    assert [trial["seed"] for trial in metrics["trial_tissue"]] == [4, 5, 6]
+    assert metrics["std"]["tip_final_mm"] > 0.0
+    single = needlesim.run("ch6/scenario1", seed=4, overrides={"insertion.depth_mm": 40.0})
+    assert single.metrics["tip_final_mm"] != metrics["tip_final_mm"]   # the nominal tissue, not a trial's
