@@ -27,7 +27,8 @@ Each engine implements, over its own physics:
 :class:`Bench` holds what is the same on every engine, written once here: the sensor chain
 (:class:`needlesim.sensor_chain.SensorChain`: base F/T sensor, guide sensor, ultrasound probe and
 tracker) and the guide stage with its force controller (:class:`needlesim.guide.GuideStage`), and
-the readings and hooks built on them. A subclass creates ``self._chain`` and ``self._guide``.
+the readings and hooks built on them. A subclass creates ``self._chain`` and ``self._guide`` and
+keeps the guide's contact force now in ``self._fx``, ``self._fy`` [N].
 """
 
 from __future__ import annotations
@@ -165,11 +166,26 @@ class Bench:
         """Whether the bench has the actuated guide (the template bench)."""
         return self._chain.has_guide
 
-    # ------------------------------------------------------------------ the scenario's steering
+    def release_guide(self) -> None:
+        """Retract the guide from the needle (no contact force; ValueError without a guide)."""
+        self._require_guide()
+        self._guide.release()
+        self._fx = self._fy = 0.0
 
-    def _reset_steering(self) -> None:
-        """Forget what :meth:`apply_steering` has commanded (each engine's ``reset`` calls it)."""
+    def _require_guide(self) -> None:
+        if not self.has_guide:
+            raise ValueError(f"guide: the {self.scenario.setup.kind} setup has no actuated guide")
+
+    def _reset_guide_and_steering(self) -> None:
+        """What every engine's ``reset`` starts its drives from: the guide centred in force mode at
+        0 N (retracted on a bench without one) and the steering's memory of what
+        :meth:`apply_steering` has commanded cleared."""
+        self._guide.reset()
+        if not self.has_guide:
+            self._guide.release()
         self._steering = SteeringDriver(SteeringSchedule.of(self.scenario), self.has_guide)
+
+    # ------------------------------------------------------------------ the scenario's steering
 
     def apply_steering(self) -> tuple[float, float] | None:
         """Command the scenario's open-loop steering for the current depth

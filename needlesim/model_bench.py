@@ -161,7 +161,6 @@ class ModelBench(Bench):
             geometry = {"tissue_mm": setup.template_to_tissue_mm, "guide_mm": setup.guide_mm}
             self._surface_mm = setup.template_to_tissue_mm
         self._clamp_travels = self._chuck_loaded = base_clamped
-        self._has_guide = not base_clamped
         self.geometry = scene_geometry(scenario)
         """Where things are (:class:`needlesim.scene.SceneGeometry`: the testbed's world frame, the
         same whatever the engine; its needle-discretisation fields are the testbed's default)."""
@@ -170,7 +169,7 @@ class ModelBench(Bench):
         self._model = InsertionModel3D(**geometry, layers=layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
                                        n_modes=n_modes, reuse_geometry=True, **model_engine_options(scenario))
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
-                                  has_guide=self._has_guide, ultrasound=bool(ultrasound))
+                                  has_guide=not base_clamped, ultrasound=bool(ultrasound))
         self.reset()
 
     # ------------------------------------------------------------------ episode
@@ -192,10 +191,7 @@ class ModelBench(Bench):
         self._next_solve_mm = pre + self._solve_mm
         self._rotation_target_deg = 0.0
         self._rotation_deg = 0.0
-        self._guide.reset()
-        self._reset_steering()
-        if not self._has_guide:
-            self._guide.release()
+        self._reset_guide_and_steering()
         self._set_guide_line((0.0, 0.0), 0.0)  # the needle at the guide: u(c2) = a + c F
         self._fx = self._fy = 0.0            # the guide's contact force now [N]
         self._chain.reset(seed)
@@ -220,16 +216,6 @@ class ModelBench(Bench):
         (``planar``: x = 0; ValueError without a guide)."""
         self._require_guide()
         self._guide.set_displacement(self._lateral("displacement_mm", displacement_mm))
-
-    def release_guide(self) -> None:
-        """Retract the guide from the needle (no contact force; ValueError without a guide)."""
-        self._require_guide()
-        self._guide.release()
-        self._fx = self._fy = 0.0
-
-    def _require_guide(self) -> None:
-        if not self._has_guide:
-            raise ValueError(f"guide: the {self.scenario.setup.kind} setup has no actuated guide")
 
     def set_rotation_deg(self, angle_deg: float) -> None:
         """Turn the needle base to ``angle_deg`` about the needle axis (right-handed about +z,
@@ -302,7 +288,7 @@ class ModelBench(Bench):
             advancing = end_depth > self._model.depth_mm
             # held: the last advancing solve again from its start, with the loads of now (module docstring)
             start = self._model if advancing else self._held_from
-            if start is not None and self._has_guide:
+            if start is not None and self.has_guide:
                 self._set_guide_line(*start.guide_response(end_depth, bevel_force, None))
             start_time = self.time_s if i == 0 else times[i - 1]
             # the interval's end is solved with its last guide force: after its samples while the guide
@@ -511,7 +497,7 @@ class ModelBench(Bench):
 
     def guide_contact_force(self) -> tuple[float, float] | None:
         """The force (x, y) [N] the guide applies to the needle (None without a guide)."""
-        return (self._fx, self._fy) if self._has_guide else None
+        return (self._fx, self._fy) if self.has_guide else None
 
     def tip_z_mm(self) -> float:
         return self._surface_mm + self._depth_mm

@@ -664,23 +664,11 @@ class NeedleRecorder:
 # ---------------------------------------------------------------------- a run's curves
 
 
-def _plot_keys(series: dict) -> dict[str, str]:
-    """``{series key: "quantity/source"}`` for the run's series (:func:`record_result_series`)."""
-    fixed = {"tip_mm": "tip_mm/truth", "lateral_force_N": "lateral_force_N/commanded",
-             "bevel_sign": "bevel_sign/commanded", "base_force_N": "base_force_N/measured",
-             "sensor_moment_Nm": "sensor_moment_Nm/measured", "tip_x_mm": "tip_x_mm/truth",
-             "lateral_force_x_N": "lateral_force_x_N/commanded", "roll_deg": "roll_deg/commanded"}
-    keys = {}
-    for key in series:
-        if key in ("depth_mm", "tip_y_mm"):   # tip_y_mm: the 3D runs' copy of tip_mm
-            continue
-        if key in fixed:
-            keys[key] = fixed[key]
-        elif key.endswith("_tip_mm"):
-            keys[key] = f"tip_mm/{key[:-len('_tip_mm')].removesuffix('_estimate')}"
-        else:
-            keys[key] = f"{key}/run"
-    return keys
+def _model_tip_plots(series: dict) -> dict[str, str]:
+    """``{series key: "tip_mm/<name>"}`` for the run's model tip series, ``<name>_tip_mm`` (an
+    estimator's ``model<k>_estimate_tip_mm`` as ``model<k>``)."""
+    return {key: f"tip_mm/{key[:-len('_tip_mm')].removesuffix('_estimate')}" for key in series
+            if key.endswith("_tip_mm")}
 
 
 def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
@@ -699,8 +687,7 @@ def record_result_series(recorder: NeedleRecorder, result) -> dict[str, str]:
     for key in ("depth_mm", "time_s", "tip_mm"):
         if key not in series:
             raise ValueError(f"result must be a run's result with a {key!r} series, got keys {sorted(series)}")
-    plots = {key: plot for key, plot in _plot_keys(series).items()
-             if plot.startswith("tip_mm/") and plot != "tip_mm/truth"}
+    plots = _model_tip_plots(series)
     values = {f"tip_error_mm/{plot.split('/')[1]}": series[key] - series["tip_mm"] for key, plot in plots.items()}
     plots = {key: plot for key, plot in plots.items() if plot not in recorder._plot_keys}
     values.update({plot: series[key] for key, plot in plots.items()})

@@ -226,7 +226,6 @@ class Testbed(Bench):
         self._twist_tip = int(s.twist_qadr[-1])
         self._rot_qadr = int(s.twist_qadr[0])
         self._rot_dof = int(m.jnt_dofadr[s.rotation_jnt])
-        self._has_guide = s.guide_mocap >= 0
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
         self._badqacc_warning = d.warning[self._badqacc]
         # live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout)
@@ -242,7 +241,7 @@ class Testbed(Bench):
         self._spring_x, self._spring_y = m.qpos_spring[xs], m.qpos_spring[ys]
         self._plastic_tip = d.plastic[plastic_tip:plastic_tip + 6]
         self._xfrc_tip = d.xfrc_applied[self._tip_body]
-        self._guide_mocap_pos = d.mocap_pos[s.guide_mocap] if self._has_guide else None
+        self._guide_mocap_pos = d.mocap_pos[s.guide_mocap] if self.has_guide else None
         self._probe_mocap_pos = d.mocap_pos[s.probe_mocap]
         self._x0q, self._x1q = int(self._xq[0]), int(self._xq[1])
         self._y0q, self._y1q = int(self._yq[0]), int(self._yq[1])
@@ -280,10 +279,7 @@ class Testbed(Bench):
         self._rotation_target = 0.0
         self._rotation_cmd = 0.0
         self._tip_force_on = True
-        self._reset_steering()
-        self._guide.reset()
-        if not self._has_guide:
-            self._guide.release()
+        self._reset_guide_and_steering()
         self._fx = self._fy = 0.0
         self._guide_index = 0
         self._guide_weight = (0.0, 0.0)
@@ -518,7 +514,7 @@ class Testbed(Bench):
 
     def guide_contact_force(self) -> tuple[float, float] | None:
         """True force (x, y) [N] the guide applies to the needle (None without a guide)."""
-        return (self._fx, self._fy) if self._has_guide else None
+        return (self._fx, self._fy) if self.has_guide else None
 
     def tip_z_mm(self) -> float:
         """World z of the tip [mm]."""
@@ -696,16 +692,6 @@ class Testbed(Bench):
         value = validation.finite("displacement_mm", displacement_mm)
         value = np.array([0.0, float(value)]) if value.ndim == 0 else _pair("displacement_mm", value)
         self._guide.set_displacement((float(value[0]), float(value[1])))
-
-    def release_guide(self) -> None:
-        """Retract the guide from the needle (no contact force)."""
-        self._require_guide()
-        self._guide.release()
-        self._fx = self._fy = 0.0
-
-    def _require_guide(self) -> None:
-        if not self._has_guide:
-            raise ValueError("guide: the base_clamped setup has no actuated guide")
 
     def set_rotation_deg(self, angle_deg: float) -> None:
         """Turn the needle base to ``angle_deg`` about the needle axis (right-handed about +z; 180

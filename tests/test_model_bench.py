@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from needlesim import load_scenario
-from needlesim.experiments.common import energy_model, layers_of, model_engine_options
+from needlesim.experiments.common import bench_model_3d, layers_of, model_engine_options
 from needlesim.models.energy import InsertionModel
 from needlesim.model_bench import ModelBench
 from needlesim.scene import GUIDE_CONTACT_N_M
@@ -30,15 +30,14 @@ def test_insertion_is_the_energy_model_fed_the_applied_guide_force():
     bench.reset(seed=0)
     bench.set_guide_force(-1.0)
     bench.set_depth_command(60.0)
-    reference = energy_model(scenario, bench=True)
-    reference.reset(scenario.insertion.pre_insertion_mm)
+    reference = bench_model_3d(scenario)     # the model engine's needle, reset to the pre-insertion
     assert bench.solve_interval_mm == min(scenario.insertion.step_mm, scenario.model.max_step_mm)
     per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
     while bench.depth_mm < 60.0 - 1e-9:
         bench.step(per_solve)
-        applied = bench.sensors["guide_force_N"][1]
-        assert bench.tip_mm == pytest.approx(
-            reference.step(bench.depth_mm, applied, scenario.tissue.tip_force_N), abs=1e-9)
+        applied = bench.sensors["guide_force_N"]
+        tip = reference.step(bench.depth_mm, applied, scenario.tissue.tip_force_N, 0.0)
+        assert (bench.tip_x_mm, bench.tip_mm) == pytest.approx(tuple(tip), abs=1e-9)
     assert bench.depth_mm == pytest.approx(60.0, abs=1e-9)
     assert bench.sensors["guide_force_N"][1] == pytest.approx(-1.0, abs=5e-3)  # the PID follows
     assert bench.time_s == pytest.approx((60.0 - scenario.insertion.pre_insertion_mm) / scenario.insertion.speed_mm_s)

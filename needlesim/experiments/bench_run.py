@@ -160,14 +160,22 @@ def run_sampled(bench, depth_mm, on_sample=None) -> SampledRun:
                 raise RuntimeError(f"insertion stalled at {bench.depth_mm:.2f} mm (target {depth[-1]} mm)")
     finally:
         bench.on_step = hook
-    z, u = bench.shape_mm()
-    x = bench.polyline_m()[:, 0] / MM    # the same points as shape_mm on both engines
-    keep = z >= -1e-9
-    return SampledRun(depth_mm=depth.copy(), shape_z_mm=z[keep], shape_u_mm=u[keep], shape_x_mm=x[keep],
+    z, u, x = shape_mm(bench)
+    return SampledRun(depth_mm=depth.copy(), shape_z_mm=z, shape_u_mm=u, shape_x_mm=x,
                       physics_steps=run["steps"],
                       peak_abs_force_N=run["peak"],
                       obstacle_clearance_mm={} if clearance is None else clearance.clearance_mm,
                       **out)
+
+
+def shape_mm(bench) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The bench's needle now from its clamp to the tip: ``(z_mm, y_mm, x_mm)``, ``z`` from the clamp
+    (:meth:`shape_mm <needlesim.bench.Bench.shape_mm>`'s points, those behind the clamp left out) and
+    both lateral axes there (``x`` from the polyline, whose points are ``shape_mm``'s on both engines)."""
+    z, y = bench.shape_mm()
+    x = bench.polyline_m()[:, 0] / MM
+    keep = z >= -1e-9
+    return z[keep], y[keep], x[keep]
 
 
 def varied_scenario(scenario: Scenario, rng: np.random.Generator,

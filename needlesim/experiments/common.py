@@ -32,16 +32,14 @@ def model_engine_options(scenario: Scenario) -> dict:
             "max_step_mm": scenario.model.max_step_mm}
 
 
-def energy_model(scenario: Scenario, stiffness_scale: float = 1.0, *, bench: bool = False) -> InsertionModel:
-    """The Chapter 6 model of the scenario's template bench (optionally with scaled stiffness).
-
-    ``bench=True``: the model engine's bench, with the scenario's tissue physics
-    (:func:`model_engine_options`). Otherwise the thesis's model as controllers, estimators and the
-    lockstep models use it: ``tip_position`` and the full bevel force from entry (conventions).
-    """
+def energy_model(scenario: Scenario, stiffness_scale: float = 1.0) -> InsertionModel:
+    """The Chapter 6 model of the scenario's template bench (optionally with scaled stiffness), the
+    thesis's model as the lockstep models and predictors use it: ``tip_position`` and the full bevel
+    force from entry (conventions; the model engine's needle with the scenario's tissue physics is
+    :func:`bench_model_3d`)."""
     layers = [(start, k * stiffness_scale) for start, k in layers_of(scenario)]
     return InsertionModel(scenario.setup.template_to_tissue_mm, scenario.setup.guide_mm, layers,
-                          EI_Nm2=scenario.needle.EI_Nm2, **(model_engine_options(scenario) if bench else {}))
+                          EI_Nm2=scenario.needle.EI_Nm2)
 
 
 def bench_model_3d(scenario: Scenario) -> InsertionModel3D:

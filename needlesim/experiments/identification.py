@@ -49,7 +49,8 @@ from __future__ import annotations
 import numpy as np
 
 from needlesim.experiments.common import energy_model, step_depths, values_at
-from needlesim.experiments.bench_run import make_bench, run_sampled, run_trials, scan_shape_mm, ultrasound_tip_mm
+from needlesim.experiments.bench_run import (make_bench, run_sampled, run_trials, scan_shape_mm, shape_mm,
+                                             ultrasound_tip_mm)
 from needlesim.models.energy import identify_tip_force
 from needlesim.models.identification import SHAPE_MODELS, identify_stiffness
 from needlesim.results import RunResult, shape_metrics
@@ -89,14 +90,12 @@ def identify_on_bench(bench, scenario: Scenario) -> dict:
     stiffness = {model: identify_stiffness(z, u, force, displacement, setup.guide_mm, setup.template_to_tissue_mm,
                                            inserted, EI_Nm2=scenario.needle.EI_Nm2, shape_model=model)
                  for model in SHAPE_MODELS}
-    shape_z, _ = bench.shape_mm()
-    shape_x = bench.polyline_m()[:, 0] / MM
-    keep = shape_z >= -1e-9
+    shape_z, _, shape_x = shape_mm(bench)
     bench.set_guide_force(0.0)
     bench.set_probe_mode("follow_tip")
     return {"stiffness_kPa_by_shape_model": stiffness, "guide_force_N": force,
             "guide_displacement_mm": displacement, "samples": int(z.size), "z_mm": z, "u_mm": u,
-            "shape_z_mm": shape_z[keep], "shape_x_mm": shape_x[keep]}
+            "shape_z_mm": shape_z, "shape_x_mm": shape_x}
 
 
 def _identification_metrics(identified: dict, true_k: float, shape_model: str) -> dict:
