@@ -341,6 +341,7 @@ class NeedleTracker:
         self.min_blob_px = int(validation.positive("min_blob_px", min_blob_px))
         self.position_mm = (float(start[0]), float(start[1]))
         self.lost = False
+        self._ones = np.ones(2 * self.roi_half_px + 1, dtype=np.float32)  # at least an ROI side long
         self._window = (None, None)  # ((position_mm, roi_half_px), their roi_window)
 
     def roi_window(self) -> tuple[int, int, int, int]:
@@ -385,13 +386,18 @@ class NeedleTracker:
         low, peak = float(roi.min()), float(roi.max())
         if peak < self.min_peak:
             return None
-        blob = roi >= low + (peak - low) * self._relative_threshold
-        row_counts = blob.sum(axis=1).tolist()
+        # the blob's pixels as 1.0 (0.0 elsewhere): its pixel counts per row and per column as two
+        # products with ones (exact: whole numbers far below 2^24), quicker than boolean sums
+        blob = (roi >= low + (peak - low) * self._relative_threshold).astype(np.float32)
+        if self._ones.size < max(blob.shape):
+            self._ones = np.ones(max(blob.shape), dtype=np.float32)
+        ones = self._ones
+        row_counts = (blob @ ones[:blob.shape[1]]).tolist()
         total = sum(row_counts)
         if total < self.min_blob_px:
             return None
         blob_row = _area_median(row_counts, total)
-        blob_col = _area_median(blob.sum(axis=0).tolist(), total)
+        blob_col = _area_median((ones[:blob.shape[0]] @ blob).tolist(), total)
         self.position_mm = self.geometry.mm_of(r_lo + blob_row, c_lo + blob_col)
         self.lost = False
         return self.position_mm

@@ -132,6 +132,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from scipy.linalg import lapack
 from scipy.optimize import brentq
 
 from needlesim import validation
@@ -313,7 +314,7 @@ class _Setup:
     """Geometry, tissue, needle and tissue physics of one model, in SI (immutable)."""
 
     __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "heading",
-                 "bevel", "bending", "_layers")
+                 "bevel", "bending", "_layers", "_unit_anchor")
 
     def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None,
                  path_rule="tip_position", bevel_length_mm=0.0):
@@ -333,11 +334,15 @@ class _Setup:
         self.bevel = float(validation.nonnegative("bevel_length_mm", bevel_length_mm)) * MM
         self.bending = self.EI * self.modes.strain  # EI int q''^2, the strain part of Phi times l^3
         self._layers = (self.layer_start.tolist(), self.layer_k.tolist())  # for segment_points
+        self._unit_anchor = np.ones(self.modes.beta.shape)  # anchor's e of one tip-position step (read-only)
+        self._unit_anchor.setflags(write=False)
 
     def bevel_factor(self, depth, pre_insertion=0.0):
         """``min(1, max(0, d - d_pre) / b)`` at depths ``depth`` [m] (> 0) after a pre-insertion
         to ``pre_insertion`` [m] (``d_pre``): the part of the bevel force acting (conventions,
         "Bevel force"; ``b = 0``: 1, the full force)."""
+        if isinstance(depth, float):  # one depth (the per-step paths): float arithmetic, the same numbers
+            return min(1.0, max(0.0, depth - pre_insertion) / self.bevel) if self.bevel > 0 else 1.0
         depth = np.asarray(depth, dtype=float)
         if not self.bevel > 0:
             return np.ones_like(depth)
@@ -351,7 +356,7 @@ class _Setup:
         previous configuration and is added by the caller)."""
         length = np.asarray(length, dtype=float)
         if not self.heading:
-            return 0.0, np.ones(length.shape + self.modes.beta.shape)
+            return 0.0, self._unit_anchor if length.ndim == 0 else np.ones(length.shape + self.modes.beta.shape)
         return 1.0, (0.5 * np.asarray(advance, dtype=float) / length)[..., None] * self.modes.slope
 
     def entry(self, depth):
@@ -363,6 +368,8 @@ class _Setup:
 
     def length(self, depth):
         """Modelled beam length [m] at depth ``depth`` [m]: ``c + d`` (template) or ``L``."""
+        if isinstance(depth, float):  # one depth (the per-step paths): float arithmetic, the same numbers
+            return self.tissue + depth if self.free_length is None else (self.free_length - depth) + depth
         if self.free_length is None:
             return self.tissue + np.asarray(depth, dtype=float)
         return self.entry(depth) + depth
@@ -506,6 +513,16 @@ def _path_at(points: _Points, node_u: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------- stepping model
 
 
+def _solve_small(matrix: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """``matrix^-1 right`` for one small system (``(n, n)``, ``(n, k)``): LAPACK's LU (getrf,
+    getrs), as ``np.linalg.solve`` factors it, without its batching layer (a per-step path, a
+    few microseconds less per solve). LinAlgError for a singular matrix."""
+    lu, pivots, info = lapack.dgetrf(matrix)
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return lapack.dgetrs(lu, pivots, right)[0]
+
+
 class TipPath(NamedTuple):
     """A path in fixed tissue coordinates: depths [mm] below the surface and lateral positions [mm]
     (the cut path, or the tip's trajectory; under ``tip_position`` the two are the same)."""
@@ -543,7 +560,7 @@ class _Step(NamedTuple):
         matrix, path = self._system()
         right = np.empty((path.size, 3))
         right[:, 0], right[:, 1], right[:, 2] = self.guide, self.bevel, path
-        return np.linalg.solve(matrix, right)
+        return _solve_small(matrix, right)
 
     def bordered(self, unknown: str, known_force, tip):
         """Mode weights and the unknown load (``"lateral"`` or ``"tip"``, the full signed F_t) for
@@ -952,7 +969,7 @@ def deflections_mm(models, z_mm: float) -> list[float]:
         length = model.length_mm
         x.append(min(min(max(float(z_mm), 0.0), length) / length, 1.0))  # as _deflection, on floats
     values = _mode_values(np.array(x), models[0]._setup.modes)
-    return [float((values[i:i + 1] @ model._g)[0] / MM) for i, model in enumerate(models)]
+    return [float(values[i] @ model._g) / MM for i, model in enumerate(models)]
 
 
 # -------------------------------------------------------------------------- whole insertions

@@ -63,7 +63,7 @@ same).
 
 from __future__ import annotations
 
-import copy as _copy
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -82,11 +82,17 @@ class TipPath3D(NamedTuple):
     y_mm: np.ndarray
 
 
-def _pair(name: str, value) -> np.ndarray:
+def _pair(name: str, value) -> tuple[float, float]:
+    """``value`` as two finite floats ``(x, y)``; ValueError naming ``name`` otherwise (a tuple of
+    two finite floats, what the per-step callers pass, is taken as it is)."""
+    if type(value) is tuple and len(value) == 2:
+        x, y = value
+        if type(x) is float and type(y) is float and math.isfinite(x) and math.isfinite(y):
+            return value
     pair = validation.finite(name, value)
     if pair.shape != (2,):
         raise ValueError(f"{name} must be (x, y), got shape {pair.shape}")
-    return pair
+    return float(pair[0]), float(pair[1])
 
 
 def _tip_force_components(tip_force_N: float, roll_deg: float) -> tuple[float, float]:
@@ -101,8 +107,7 @@ def _tip_forces(tip_force_N, roll_deg) -> tuple[float, float]:
     """The lateral bevel force ``(x, y)`` [N]: :func:`_tip_force_components` of the magnitude and the
     roll angle, or (``roll_deg`` None) ``tip_force_N`` itself, an ``(x, y)`` pair."""
     if roll_deg is None:
-        tx, ty = _pair("tip_force_N", tip_force_N)
-        return float(tx), float(ty)
+        return _pair("tip_force_N", tip_force_N)
     return _tip_force_components(tip_force_N, roll_deg)
 
 
@@ -149,7 +154,8 @@ class InsertionModel3D:
 
     def copy(self) -> InsertionModel3D:
         """An independent copy of the model and its state (cheap, as the planar copies)."""
-        other = _copy.copy(self)
+        other = object.__new__(type(self))
+        other.__dict__.update(self.__dict__)
         other._y = self._y.copy()
         other._x = None if self._x is None else self._x.copy()
         return other
