@@ -57,7 +57,11 @@ uses; per section with input ``x`` and state ``(z0, z1)``::
 The per-sample path evaluates this recursion on Python floats (about 1 us for one channel and
 4 us for four per call, 7 to 25 times faster than one ``sosfilt`` call per sample; see
 ``benchmarks/bench_sensors.py``); the block path calls ``sosfilt`` with the carried state and gives
-the same numbers as the per-sample path (same operations in the same order).
+the same numbers as the per-sample path (same operations in the same order). A sensor filters its
+true inputs and its noise apart and adds them (``H(true + noise) = H(true) + H(noise)``, the filter
+being linear and starting at rest; the same reading to rounding): the noise as blocks of
+:data:`_NOISE_BLOCK` samples, and a true input that stays exactly zero (the template's chuck) with
+no arithmetic at all.
 """
 
 from __future__ import annotations
@@ -162,6 +166,13 @@ class StreamingButterworth:
         self._state = [
             [[float(z0 * v), float(z1 * v)] for z0, z1 in self._zi_unit] for v in level
         ]
+        self._at_rest = not level.any()
+
+    @property
+    def at_rest(self) -> bool:
+        """Whether the state is exactly zero because the filter has seen only zeros since a reset
+        to rest (then a zero input gives a zero output and leaves it at rest, with no arithmetic)."""
+        return self._at_rest
 
     def update(self, sample):
         """Filter one sample of every channel and return the filtered sample.
@@ -180,6 +191,10 @@ class StreamingButterworth:
 
     def _step(self, values: list[float]) -> list[float]:
         """The per-sample recursion on already checked floats, one per channel."""
+        if self._at_rest:
+            if not any(values):
+                return [0.0] * len(values)
+            self._at_rest = False
         coefficients = self._coefficients
         out = []
         for x, sections in zip(values, self._state):
@@ -205,6 +220,10 @@ class StreamingButterworth:
         else:
             expected = "(n,) or (n, 1)" if self.channels == 1 else f"(n, {self.channels})"
             raise ValueError(f"block must have shape {expected}, got shape {x.shape}")
+        if self._at_rest:
+            if not x.any():
+                return np.zeros(x.shape)
+            self._at_rest = False
         y, zf = signal.sosfilt(self._sos, x, axis=0, zi=zi)
         if zf.ndim == 2:
             zf = zf[:, :, None]
@@ -213,7 +232,13 @@ class StreamingButterworth:
 
 
 class _NoisySensor:
-    """Shared core: seeded white Gaussian noise of per-channel std, then an optional filter."""
+    """Shared core: seeded white Gaussian noise of per-channel std, then an optional filter.
+
+    The filter is linear and starts at rest, so the reading ``H(true + noise)`` is computed as
+    ``H(true) + H(noise)`` (superposition; the same numbers to rounding): the noise is drawn
+    :data:`_NOISE_BLOCK` samples at a time and filtered as a block by a twin of the filter, and
+    ``filter`` filters the true inputs alone. On a bench whose true load stays exactly zero (the
+    template's chuck) the filter stays at rest and a sample costs no filter arithmetic."""
 
     def __init__(self, noise_std, filter, seed, default_filter_channels):
         if isinstance(filter, str) and filter == THESIS_FILTER:
@@ -227,6 +252,8 @@ class _NoisySensor:
                 raise ValueError(
                     f"filter must have channels={len(noise_std)}, got channels={filter.channels}")
         self.filter = filter
+        self._noise_filter = None if filter is None else StreamingButterworth(
+            filter.order, filter.cutoff_hz, filter.sample_rate_hz, filter.channels)
         self._noise_std = np.array([float(sd) for sd in noise_std])
         self._seed_sequence = self._seed_sequence_for(seed)
         self.reset()
@@ -245,37 +272,63 @@ class _NoisySensor:
         if seed is not None:
             self._seed_sequence = self._seed_sequence_for(seed)
         self._rng = np.random.default_rng(self._seed_sequence)
-        self._pending: list[list[float]] = []  # drawn noise samples (times the std) not used yet, next last
+        # drawn noise samples (times the std) not used yet, next last: (noise, filtered noise) rows
+        self._pending: list[tuple[list[float], list[float]]] = []
         if self.filter is not None:
             self.filter.reset()
-        self.raw = None
+            self._noise_filter.reset()
+        self._last = None  # (true, noise) of the last reading
+
+    @property
+    def raw(self):
+        """The last noisy reading before the filter (a list of floats, or an ``(n, channels)``
+        array after a block; None before the first reading or after :meth:`reset`)."""
+        if self._last is None:
+            return None
+        true, noise = self._last
+        return true + noise if isinstance(true, np.ndarray) else [t + n for t, n in zip(true, noise)]
+
+    def _draw(self, n: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The next ``n`` noise samples ``(n, channels)`` and the noise filter's response to them
+        (None without a filter)."""
+        noise = self._rng.standard_normal((n, self._noise_std.size)) * self._noise_std
+        return noise, None if self._noise_filter is None else self._noise_filter.process(noise)
 
     def sense_sample(self, true: list[float]) -> list[float]:
-        """One sample (checked floats, one per channel): add noise, keep the raw, filter.
+        """One sample (checked floats, one per channel): add noise, filter (class docstring).
 
         The noise is drawn :data:`_NOISE_BLOCK` samples at a time (one generator call instead of
-        one per sample, scaled by the channels' std there): numpy's generator gives the same stream
-        either way."""
+        one per sample): numpy's generator gives the same stream either way."""
         if not self._pending:
-            block = (self._rng.standard_normal((_NOISE_BLOCK, self._noise_std.size)) * self._noise_std).tolist()
-            block.reverse()
-            self._pending = block
-        raw = [t + noise for t, noise in zip(true, self._pending.pop())]
-        self.raw = raw
-        return raw if self.filter is None else self.filter._step(raw)
+            noise, filtered = self._draw(_NOISE_BLOCK)
+            rows = noise.tolist()
+            self._pending = list(zip(rows, rows if filtered is None else filtered.tolist()))
+            self._pending.reverse()
+        noise, filtered_noise = self._pending.pop()
+        self._last = (true, noise)
+        if self.filter is None:
+            return [t + n for t, n in zip(true, noise)]
+        if self.filter.at_rest and not any(true):
+            return filtered_noise  # H(0) = 0 from rest
+        return [a + b for a, b in zip(self.filter._step(true), filtered_noise)]
 
     def sense_block(self, true: np.ndarray) -> np.ndarray:
         """``(n, channels)`` samples in a row: the numbers of ``n`` :meth:`sense_sample` calls."""
         n = true.shape[0]
         drawn = self._pending[::-1][:n]
         del self._pending[max(len(self._pending) - n, 0):]
-        noise = np.empty(true.shape)
+        noise, filtered = np.empty(true.shape), np.empty(true.shape)
         if drawn:
-            noise[:len(drawn)] = drawn
-        noise[len(drawn):] = self._rng.standard_normal((n - len(drawn), true.shape[1])) * self._noise_std
-        raw = true + noise
-        self.raw = raw
-        return raw.copy() if self.filter is None else self.filter.process(raw)
+            noise[:len(drawn)] = [row for row, _ in drawn]
+            filtered[:len(drawn)] = [row for _, row in drawn]
+        if n > len(drawn):
+            new_noise, new_filtered = self._draw(n - len(drawn))
+            noise[len(drawn):] = new_noise
+            filtered[len(drawn):] = new_noise if new_filtered is None else new_filtered
+        self._last = (true.copy(), noise)
+        if self.filter is None:
+            return true + noise
+        return self.filter.process(true) + filtered
 
 
 def _is_pair(value) -> bool:
@@ -316,7 +369,8 @@ class ForceTorqueSensor:
 
     @property
     def filter(self) -> StreamingButterworth | None:
-        """The filter in use (``None``: unfiltered)."""
+        """The filter in use (``None``: unfiltered); its state is that of the true inputs (the
+        noise goes through a twin of it, module docstring)."""
         return self._core.filter
 
     def reset(self, seed=None) -> None:
