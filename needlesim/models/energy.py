@@ -186,13 +186,17 @@ about 80 000)."""
 
 
 class _Modes(NamedTuple):
-    beta: np.ndarray     # roots of cos(b) cosh(b) = -1
-    grow: np.ndarray     # coefficient of exp(-b (1 - x)), divided by phi(1)
-    decay: np.ndarray    # coefficient of exp(-b x), divided by phi(1)
-    cos: np.ndarray      # coefficient of cos(b x): -1 / phi(1)
-    sin: np.ndarray      # coefficient of sin(b x): sigma / phi(1)
-    strain: np.ndarray   # int_0^1 q''(x)^2 dx = b^4 / phi(1)^2
-    slope: np.ndarray    # q'(1): the tip slope of each mode, times l
+    """The clamped-free modes (6.9), normalised ``q_i(1) = 1``, in the form :func:`_mode_values`
+    evaluates: ``q(x) = grow E + shrink / E + amplitude cos(b x - phase)`` with
+    ``E = exp(-b (1 - x))`` (one exponential, at most 1, for both hyperbolic parts)."""
+
+    beta: np.ndarray       # roots of cos(b) cosh(b) = -1
+    grow: np.ndarray       # coefficient of exp(-b (1 - x)), divided by phi(1)
+    shrink: np.ndarray     # coefficient of exp(-b x) times exp(-b) (that of 1 / E), divided by phi(1)
+    amplitude: np.ndarray  # R = hypot(C, S) of the trig part C cos(b x) + S sin(b x) = R cos(b x - phase)
+    phase: np.ndarray      # atan2(S, C), with C = -1 / phi(1) and S = sigma / phi(1)
+    strain: np.ndarray     # int_0^1 q''(x)^2 dx = b^4 / phi(1)^2
+    slope: np.ndarray      # q'(1): the tip slope of each mode, times l
 
 
 def _validated_n_modes(n_modes) -> int:
@@ -214,8 +218,9 @@ def _modes(n_modes: int) -> _Modes:
     grow = (np.sin(beta) - np.cos(beta) - e) / denominator  # (1 - sigma) e^{b} / 2
     decay = 0.5 * (1.0 + sigma)
     tip = grow + decay * e - np.cos(beta) + sigma * np.sin(beta)
-    modes = _Modes(beta, grow / tip, decay / tip, -1.0 / tip, sigma / tip, beta**4 / tip**2,
-                   np.zeros_like(beta))
+    cos, sin = -1.0 / tip, sigma / tip
+    modes = _Modes(beta, grow / tip, decay * e / tip, np.hypot(cos, sin), np.arctan2(sin, cos),
+                   beta**4 / tip**2, np.zeros_like(beta))
     modes = modes._replace(slope=_mode_values(np.array(1.0), modes, 1))
     for array in modes:
         array.setflags(write=False)
@@ -223,28 +228,21 @@ def _modes(n_modes: int) -> _Modes:
 
 
 def _mode_values(x: np.ndarray, modes: _Modes, derivative: int = 0) -> np.ndarray:
-    """``d^k q_i / dx^k`` at the points ``x`` (any shape, in [0, 1]); shape ``x.shape + (n,)``."""
+    """``d^k q_i / dx^k`` at the points ``x`` (any shape, in [0, 1]); shape ``x.shape + (n,)``.
+
+    From the form of :class:`_Modes`: ``d^k/dx^k`` multiplies ``E`` by ``b^k``, ``1 / E`` by
+    ``(-b)^k`` and shifts the cosine's phase by ``k pi / 2`` (three transcendental functions per
+    point and mode)."""
     beta = modes.beta
     bx = np.multiply.outer(np.asarray(x, dtype=float), beta)
-    value = np.exp(bx - beta)
-    value *= modes.grow
-    decay = np.exp(-bx)
-    decay *= modes.decay if derivative % 2 == 0 else -modes.decay
-    value += decay
-    cos, sin = np.cos(bx), np.sin(bx, out=bx)
-    # d/dx (C cos + S sin) = b (S cos - C sin); d2/dx2 = -b^2 (C cos + S sin)
-    if derivative % 2 == 0:
-        cos *= modes.cos
-        sin *= modes.sin
-    else:
-        cos *= modes.sin
-        sin *= -modes.cos
-    if derivative in (0, 1):
-        value += cos
-        value += sin
-    else:
-        value -= cos
-        value -= sin
+    grow = np.exp(bx - beta)
+    value = np.divide(modes.shrink if derivative % 2 == 0 else -modes.shrink, grow)
+    grow *= modes.grow
+    value += grow
+    bx -= modes.phase - derivative * (0.5 * math.pi)
+    wave = np.cos(bx, out=bx)
+    wave *= modes.amplitude
+    value += wave
     return value * beta**derivative if derivative else value
 
 
