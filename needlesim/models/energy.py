@@ -511,16 +511,6 @@ def _path_at(points: _Points, node_u: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------- stepping model
 
 
-def _solve_small(matrix: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """``matrix^-1 right`` for one small system (``(n, n)``, ``(n, k)``): LAPACK's LU (getrf,
-    getrs), as ``np.linalg.solve`` factors it, without its batching layer (a per-step path, a
-    few microseconds less per solve). LinAlgError for a singular matrix."""
-    lu, pivots, info = lapack.dgetrf(matrix)
-    if info > 0:
-        raise np.linalg.LinAlgError("Singular matrix")
-    return lapack.dgetrs(lu, pivots, right)[0]
-
-
 class TipPath(NamedTuple):
     """A path in fixed tissue coordinates: depths [mm] below the surface and lateral positions [mm]
     (the cut path, or the tip's trajectory; under ``tip_position`` the two are the same)."""
@@ -545,20 +535,29 @@ class _Step(NamedTuple):
     points: _Points       # the newest segment's Gauss points
     node_s: np.ndarray    # the path's node depths [m] with the new depth (the state once committed)
     path_points: _Points  # the Gauss points of the whole path with the newest segment
+    factors: list         # one cell: the LU factors of _matrix() once forward() made them
+    # (the matrix depends on the geometry only, so a kept assembly shares its cell: _Geometry)
 
-    def _system(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(Phi - w e^T, Omega_known + (alpha u_prev + o) w)``: (6.14) with the newest point
-        eliminated."""
-        return (self.phi - self.newest[:, None] * self.anchor,
-                self.omega + (self.alpha * self.u_prev + self.offset) * self.newest)
+    # (6.14) with the newest point eliminated: matrix Phi - w e^T, path part Omega_known + (alpha u_prev + o) w
+    def _matrix(self) -> np.ndarray:
+        return self.phi - self.newest[:, None] * self.anchor
+
+    def _path(self) -> np.ndarray:
+        return self.omega + (self.alpha * self.u_prev + self.offset) * self.newest
 
     def forward(self) -> np.ndarray:
         """Mode weights per load, ``g = G @ [F_l, F_t, 1]``: columns for F_l, the full signed F_t
-        and the path."""
-        matrix, path = self._system()
-        right = np.empty((path.size, 3))
-        right[:, 0], right[:, 1], right[:, 2] = self.guide, self.bevel, path
-        return _solve_small(matrix, right)
+        and the path (the matrix's LU factors made once per geometry, LAPACK's getrf and getrs as
+        ``np.linalg.solve`` uses them, without its batching layer: a per-step path)."""
+        if self.factors[0] is None:
+            lu, pivots, info = lapack.dgetrf(self._matrix())
+            if info > 0:
+                raise np.linalg.LinAlgError("Singular matrix")
+            self.factors[0] = (lu, pivots)
+        right = np.empty((self.guide.size, 3))
+        right[:, 0], right[:, 1] = self.guide, self.bevel
+        right[:, 2] = self._path()
+        return lapack.dgetrs(*self.factors[0], right)[0]
 
     def bordered(self, unknown: str, known_force, tip):
         """Mode weights and the unknown load (``"lateral"`` or ``"tip"``, the full signed F_t) for
@@ -569,8 +568,7 @@ class _Step(NamedTuple):
             direction, rhs = self.guide, known * tip_force
         else:
             direction, rhs = tip_force, known * self.guide
-        matrix, path = self._system()
-        return bordered_solve(matrix, rhs + path, direction, np.asarray(tip, dtype=float))
+        return bordered_solve(self._matrix(), rhs + self._path(), direction, np.asarray(tip, dtype=float))
 
     def path_point(self, g: np.ndarray) -> float:
         """The newest path point [m] for the mode weights ``g``."""
@@ -765,10 +763,10 @@ class InsertionModel:
         if assembled is None:
             new = setup.segment_points(float(self._node_s[-1]), s_new, k - 1)
             points = self._points.extended(new)
-            assembled = (new, points, _assemble(setup, points, node_s, np.array([k])))
+            assembled = (new, points, _assemble(setup, points, node_s, np.array([k])), [None])
             if key is not None:
                 self._geometry.keep(key, assembled)
-        new, points, systems = assembled
+        new, points, systems, factors = assembled
         u_prev = float(self._node_u[-1])
         path = np.concatenate((self._path, (1.0 - new.t) * u_prev))
         qw = systems.qw
@@ -777,7 +775,7 @@ class InsertionModel:
         offset = 0.5 * advance * self._heading() if setup.heading else 0.0
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
                      qw[self._path.size:].T @ new.t, alpha, offset, anchor, u_prev,
-                     float(setup.bevel_factor(s_new, self._pre)), new, node_s, points)
+                     float(setup.bevel_factor(s_new, self._pre)), new, node_s, points, factors)
 
     def _heading(self) -> float:
         """The tip slope ``theta_prev`` of the last configuration (module notes): from its mode
@@ -942,13 +940,14 @@ class InsertionModel:
 class _Geometry:
     """The assembled steps an :class:`InsertionModel` with ``reuse_geometry`` keeps: ``steps`` maps
     the path's node depths with the new one (bytes of the float64 array [m]) to that step's
-    ``(newest segment's Gauss points, the path's Gauss points, _Systems)``."""
+    ``(newest segment's Gauss points, the path's Gauss points, _Systems, the cell of its system
+    matrix's LU factors)`` (:attr:`_Step.factors`)."""
 
     def __init__(self):
-        self.steps: dict[bytes, tuple[_Points, _Points, _Systems]] = {}
+        self.steps: dict[bytes, tuple[_Points, _Points, _Systems, list]] = {}
         self.rows = 0
 
-    def keep(self, key: bytes, assembled: tuple[_Points, _Points, _Systems]) -> None:
+    def keep(self, key: bytes, assembled: tuple[_Points, _Points, _Systems, list]) -> None:
         """Keep a step's assembly while fewer than :data:`_GEOMETRY_ROWS` Gauss points are kept."""
         rows = assembled[1].s.size
         if self.rows + rows <= _GEOMETRY_ROWS:
