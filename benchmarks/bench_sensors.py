@@ -1,7 +1,10 @@
 """Benchmark of needlesim.sensors (thesis Sections 2.1, 2.2): median per-sample costs.
 
 Compares the streaming filter's per-sample path (pure-Python biquad recursion) with calling
-scipy.signal.sosfilt once per sample, and with the block path on a 28000-sample block.
+scipy.signal.sosfilt once per sample, and with the block path on a 28000-sample block; and the
+sensors' per-sample paths, the F/T sensor's also with a true load that stays exactly zero (the
+template's chuck, whose filter stays at rest: the noise only, filtered in blocks; about 1 us against
+about 4 us with a load, on the development host).
 
 Run: python benchmarks/bench_sensors.py
 """
@@ -56,6 +59,8 @@ def main():
 
     ft = ForceTorqueSensor(seed=1)
     ft_block = ForceTorqueSensor(seed=1)
+    ft_unloaded = ForceTorqueSensor(seed=1)  # the template's chuck: its filter stays at rest
+    force_lists, moment_lists = [F.tolist() for F in forces], [M.tolist() for M in moments]
     guide = GuideForceSensor(seed=2)
     guide_filtered = GuideForceSensor(filter="thesis", seed=2)
     block_F, block_M = rng.normal(0.0, 0.5, (BLOCK, 2)), rng.normal(0.0, 0.02, (BLOCK, 2))
@@ -77,6 +82,10 @@ def main():
          lambda: f4.process(block4), BLOCK),
         ("ForceTorqueSensor.measure, per sample (noise + filter)",
          lambda: [ft.measure(F, M) for F, M in zip(forces, moments)], CALLS),
+        ("ForceTorqueSensor.measure_sample, per sample (floats)",
+         lambda: [ft.measure_sample(*F, *M) for F, M in zip(force_lists, moment_lists)], CALLS),
+        ("ForceTorqueSensor.measure_sample, zero load (noise only)",
+         lambda: [ft_unloaded.measure_sample(0.0, 0.0, 0.0, 0.0) for _ in range(CALLS)], CALLS),
         ("ForceTorqueSensor.measure, 28000-sample block",
          lambda: ft_block.measure(block_F, block_M), BLOCK),
         ("GuideForceSensor.measure, per sample, no filter",

@@ -229,6 +229,52 @@ def test_seed_determinism_reset_and_block_equivalence():
     np.testing.assert_array_equal(unseeded.measure(F, M)[0], first)
 
 
+def test_reading_is_the_filter_of_the_raw_sample_through_rest_and_load():
+    """The sensor filters its true inputs and its noise apart (superposition): the readings are
+    still the filter of the raw samples (true + noise), checked against sosfilt on the raw series
+    for a load that is exactly zero first (the filter kept at rest, no arithmetic) and then
+    applied, per sample and as blocks, for both sensors; the filter's rest state and its end."""
+    sos = reference_sos()
+    rng = np.random.default_rng(4)
+    F, M = rng.normal(0.0, 0.5, (900, 2)), rng.normal(0.0, 0.02, (900, 2))
+    F[:400], M[:400] = 0.0, 0.0  # the template's chuck until sample 400
+    ft = ForceTorqueSensor(seed=8)
+    guide = GuideForceSensor(noise_N=0.1, filter="thesis", seed=8)
+    readings, raws, guide_readings, guide_raws = [], [], [], []
+    for k in range(F.shape[0]):
+        if k == 400:
+            assert ft.filter.at_rest and guide.filter.at_rest  # zero loads so far
+        readings.append(ft.measure_sample(*F[k].tolist(), *M[k].tolist()))
+        raws.append(np.concatenate(ft.raw))
+        guide_readings.append(guide.measure_sample(*F[k].tolist()))
+        guide_raws.append(guide.raw)
+    assert not ft.filter.at_rest
+    np.testing.assert_allclose(readings, signal.sosfilt(sos, np.array(raws), axis=0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(guide_readings, signal.sosfilt(sos, np.array(guide_raws), axis=0),
+                               rtol=0, atol=1e-12)
+    ft.reset()
+    assert ft.filter.at_rest
+    block_F, block_M = ft.measure(F, M)
+    raw_F, raw_M = ft.raw
+    np.testing.assert_allclose(np.column_stack((block_F, block_M)),
+                               signal.sosfilt(sos, np.column_stack((raw_F, raw_M)), axis=0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.column_stack((block_F, block_M)), readings, rtol=0, atol=1e-12)
+
+
+def test_filter_at_rest_passes_zeros_without_leaving_rest():
+    filt = StreamingButterworth(ORDER, FC_HZ, FS_HZ, channels=2)
+    assert filt.at_rest
+    assert filt.update([0.0, 0.0]).tolist() == [0.0, 0.0] and filt.process(np.zeros((5, 2))).tolist() == [[0.0] * 2] * 5
+    assert filt.at_rest and not filt.state.any()
+    assert filt.update([0.0, 1.0])[1] > 0.0 and not filt.at_rest
+    filt.reset(initial_value=[0.0, 2.0])  # a steady state: not at rest
+    assert not filt.at_rest
+    np.testing.assert_allclose(filt.process(np.zeros((3, 2)))[:, 1], signal.sosfilt(
+        reference_sos(), np.zeros(3), zi=signal.sosfilt_zi(reference_sos()) * 2.0)[0], rtol=0, atol=1e-12)
+    filt.reset()
+    assert filt.at_rest
+
+
 def test_interleaved_samples_and_blocks_read_one_noise_stream():
     """Samples and blocks in any order (across the sensors' batched noise draws) read the same
     noise stream as one block, for both sensors and for the plain-float path."""
