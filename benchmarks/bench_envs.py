@@ -11,13 +11,21 @@ its bench reuses the energy model's assembly of earlier episodes (the same depth
 a scenario; ``InsertionModel(reuse_geometry=True)``); also timed, a new env's first episode, which
 assembles every step, and episodes with randomized tissue (``randomize=True``: a new bench each,
 which assembles every step; its reset, the bench's build, timed apart and with the steps). Measured
-on the 2-core development host, medians of three alternating runs against the code before
-(b1c2f56): warm 2757 steps/s (was 2635), first episode 1893 (1805), randomized 2026 (1766), 1973
-with its reset (1150; the reset 3.6 ms, was 82 ms: the ultrasound probe is no longer rebuilt with
-the bench). What a new bench still pays per step, about 160 us beyond the warm env's, is the
-energy model's assembly, mostly the modes' values at every Gauss point (the beam length, and with
-it every mode value, changes each step; np.sin and np.cos on them dominate). ``python benchmarks/bench_envs.py model`` runs
-only these model-env lines. Also timed: whole
+on the 2-core development host, whose load moves these absolute figures by tens of percent within
+an hour (six runs of the warm figure in one hour: 2234 to 3255 steps/s, medians of 15 episodes;
+the sim env 18.8x real time at the slowest moment, 22x on a quiet host): compare code with
+``benchmarks/ab_envs.py`` (episodes alternating between two processes, a same-moment ratio).
+Against 2711d84 this gives 1.15 to 1.20 warm (3100 to 3200 steps/s where 2711d84 gave 2700 to
+2800), 1.16 for a first episode and 1.13 to 1.17 randomized (about 2000 to 2250 steps/s); the sim
+env unchanged (0.93 and 1.01 in two runs of 6 and 10 pairs). What made it: the F/T sensor filters
+the true load and the noise apart (the template's chuck carries exactly 0: its filter stays at
+rest, the noise is filtered in blocks; ``bench_sensors.py``), the energy model's modes with three
+transcendental functions per point instead of four (the assembly of a new geometry a third
+faster), its step matrix factored once per kept geometry through LAPACK directly, and its per-step
+arithmetic on floats. The ultrasound frames (image in the tracker's ROI, tracker, the needle's
+cross-section between two solutions) are now 45 % of a warm step (5580 steps/s with
+``bench_options={"ultrasound": False}`` against 3090 at the same moment).
+``python benchmarks/bench_envs.py model`` runs only these model-env lines. Also timed: whole
 episodes with random actions, gymnasium.vector with 1 worker (sync) and 2 workers (async
 processes) on both engines, the sim reset (testbed reused: same tissue; rebuilt: randomized
 tissue), and one episode of each baseline controller on the model engine (per-step cost included).
