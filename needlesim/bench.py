@@ -152,7 +152,7 @@ class Bench:
     def command_resolution_mm(self) -> float:
         """The depth [mm] over which the engine resolves a command held constant: the testbed acts
         on every time step's command (the insertion of one step), the model bench solves its model
-        every :attr:`~needlesim.model_bench.ModelBench.solve_interval_mm`. A driver that changes a
+        every ``insertion.step_mm`` of depth, at most ``model.max_step_mm`` (its solve interval). A driver that changes a
         command continuously (the duty cycle's spin) updates it at least this often."""
         return self.insertion_speed_mm_s * self.timestep_s
 

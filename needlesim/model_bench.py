@@ -245,12 +245,8 @@ class ModelBench(Bench):
 
     @property
     def command_resolution_mm(self) -> float:
-        """The solve interval (:attr:`Bench.command_resolution_mm <needlesim.bench.Bench.command_resolution_mm>`)."""
-        return self._solve_mm
-
-    @property
-    def solve_interval_mm(self) -> float:
-        """Depth [mm] between two solutions of the model within a :meth:`step` call:
+        """The solve interval (:attr:`Bench.command_resolution_mm <needlesim.bench.Bench.command_resolution_mm>`):
+        the depth [mm] between two solutions of the model within a :meth:`step` call,
         ``insertion.step_mm``, at most ``model.max_step_mm``."""
         return self._solve_mm
 

@@ -31,8 +31,8 @@ def test_insertion_is_the_energy_model_fed_the_applied_guide_force():
     bench.set_guide_force(-1.0)
     bench.set_depth_command(60.0)
     reference = bench_model_3d(scenario)     # the model engine's needle, reset to the pre-insertion
-    assert bench.solve_interval_mm == min(scenario.insertion.step_mm, scenario.model.max_step_mm)
-    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    assert bench.command_resolution_mm == min(scenario.insertion.step_mm, scenario.model.max_step_mm)
+    per_solve = int(round(bench.command_resolution_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
     while bench.depth_mm < 60.0 - 1e-9:
         bench.step(per_solve)
         applied = bench.sensors["guide_force_N"]
@@ -58,7 +58,7 @@ def test_samples_between_solutions_interpolate_in_time():
     seen = []
     bench.on_step = lambda b: seen.append((b.time_s, b.tip_mm))
     before = bench.tip_mm
-    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    per_solve = int(round(bench.command_resolution_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
     bench.step(per_solve)
     after = bench.tip_mm
     times, tips = np.array(seen).T
@@ -289,7 +289,7 @@ def test_base_clamped_insertion_is_the_energy_model_and_the_sensor_reads_its_bas
     bench = ModelBench(scenario, ultrasound=False)
     bench.reset(seed=0)
     bench.set_depth_command(60.0)
-    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    per_solve = int(round(bench.command_resolution_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
     depths, tips, loads = [], [], []
     while bench.depth_mm < 60.0 - 1e-9:
         bench.step(per_solve)
@@ -340,7 +340,7 @@ def test_base_clamped_world_frame_is_the_testbeds():
     assert bench.cross_section_mm(carriage - 1.0) == (0.0, 0.0)          # behind the clamp: on the axis
     seen = []
     bench.on_step = lambda b: seen.append((b.tip_mm, *b.clamp_resultants()))
-    per_solve = int(round(bench.solve_interval_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
+    per_solve = int(round(bench.command_resolution_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
     before = np.array((bench.tip_mm, *bench.clamp_resultants()))
     bench.set_depth_command(60.0)
     bench.step(per_solve)
