@@ -54,7 +54,13 @@ the insertion (5 mm/s) is slow against the needle's lowest mode (about 37 Hz in 
 Rayleigh damping is 0.01 s, and inserting at 1 mm/s instead of 5 moved the tip by 0.013 mm; the
 convergence tests (time step, segment count, mass scaling) bound what remains, see
 tests/test_testbed.py. Gravity is off (the Chapter 6 model has none). A diverging step raises
-:class:`SimulationDivergedError` naming the step and time.
+:class:`SimulationDivergedError` naming the step and time. What counts as diverging does not rest on
+one MuJoCo release's handling of bad numbers (4.0 reset the state on a NaN force and warned
+``mjWARN_BADQACC``; 4.2's discrete Newton solver steps on with a finite state and no warning): after
+every step the state (``qpos``, ``qvel``, ``qacc``) and the generalised forces that entered it
+(``qfrc_smooth``: passive, applied, actuator and bias forces) must be finite, no "bad state" warning
+(:data:`DIVERGENCE_WARNINGS`) may have been counted since the reset, and no vertex may stray beyond
+:data:`DIVERGENCE_LIMIT_MM` off the axis.
 
 Sensor chain: :class:`needlesim.sensor_chain.SensorChain` (written once for every engine; the base
 F/T sensor on the clamp resultants, the guide sensor, the ultrasound probe and tracker; seeded by
@@ -121,6 +127,11 @@ PATH_RESOLUTION_MM = 0.05
 DIVERGENCE_LIMIT_MM = 50.0
 """A lateral vertex displacement beyond this is treated as divergence."""
 
+DIVERGENCE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                       mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL)
+"""MuJoCo's warnings of a bad state or input (it may reset the state after them): any of them counted
+during a step is a divergence."""
+
 _TINY = 1e-300  # stands in for a zero stiffness when dividing out the spring anchors
 
 _GAUSS_T = 0.5 + np.array([-0.5, 0.5]) / math.sqrt(3.0)  # 2-point Gauss-Legendre nodes on [0, 1]
@@ -179,6 +190,7 @@ class Testbed(Bench):
     cycle's spin rate (:func:`needlesim.steering.rotation_speed_deg_s`).
     ``guide_feedback``: ``"measured"`` (default) or ``"true"``, see :data:`needlesim.bench.GUIDE_FEEDBACK`.
     ``ultrasound``: False skips the probe (no frames; saves its ~0.1 s build and ~7 % of a run).
+    ``seed``: the first :meth:`reset`'s (None: fresh entropy).
     ValueError when ``sensors.filter_cutoff_Hz`` is not below the physics Nyquist frequency.
     """
 
@@ -188,7 +200,7 @@ class Testbed(Bench):
                  timestep_s: float | None = None, mass_scale: float | None = None,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
                  rotation_speed_deg_s: float | None = None, guide_feedback: str = "measured",
-                 ultrasound: bool = True):
+                 ultrasound: bool = True, seed: int | None = None):
         self.scenario = scenario
         n_segments = scenario.sim.n_segments if n_segments is None else n_segments
         timestep_s = scenario.sim.timestep_s if timestep_s is None else timestep_s
@@ -200,7 +212,7 @@ class Testbed(Bench):
                                   has_guide=self.scene.guide_mocap >= 0, ultrasound=bool(ultrasound))
         self._prepare_indices()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
-        self.reset()
+        self.reset(seed)
 
     # ------------------------------------------------------------------ setup and state
 
@@ -226,8 +238,7 @@ class Testbed(Bench):
         self._twist_tip = int(s.twist_qadr[-1])
         self._rot_qadr = int(s.twist_qadr[0])
         self._rot_dof = int(m.jnt_dofadr[s.rotation_jnt])
-        self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
-        self._badqacc_warning = d.warning[self._badqacc]
+        self._bad_state = [(d.warning[int(w)], int(w)) for w in DIVERGENCE_WARNINGS]
         # live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout)
         xs, ys, zs = (_strided(f"vertex_qadr[:, {k}]", s.vertex_qadr[:, k]) for k in range(3))
         self._qpos, self._qpos_spring = d.qpos, m.qpos_spring
@@ -285,7 +296,7 @@ class Testbed(Bench):
         self._guide_weight = (0.0, 0.0)
         self._guide_anchor = ((0.0, 0.0), (0.0, 0.0))
         self._warnings0 = self._warning_counts()
-        self._badqacc0 = int(self._warnings0[self._badqacc])
+        self._bad_state0 = sum(int(self._warnings0[i]) for _, i in self._bad_state)
         mujoco.mj_forward(m, d)
         self._update_springs()
         self._measure_guide()
@@ -560,14 +571,20 @@ class Testbed(Bench):
             self._path_n = n + 1
 
     def _check(self) -> None:
+        """Raise :class:`SimulationDivergedError` if the last step diverged (module docstring)."""
         lateral = self._abs
         np.abs(self._qxy, out=lateral)
         worst = float(lateral.max())
-        if self._badqacc_warning.number > self._badqacc0:
-            reason = "MuJoCo reported bad accelerations and reset the state"
-        elif not (math.isfinite(worst) and math.isfinite(self._qpos[self._ztq])
-                  and math.isfinite(self._qpos[self._twist_tip])):
-            reason = "non-finite positions"
+        d = self.data
+        # a sum is finite only if every term is (inf - inf is NaN): one pass per array
+        finite = math.isfinite(worst + float(d.qpos.sum()) + float(d.qvel.sum()) + float(d.qacc.sum())
+                               + float(d.qfrc_smooth.sum()))
+        bad = sum(warning.number for warning, _ in self._bad_state) - self._bad_state0
+        if bad:
+            names = [mujoco.mjtWarning(i).name for w, i in self._bad_state if w.number > self._warnings0[i]]
+            reason = f"MuJoCo reported a bad state ({', '.join(names)})"
+        elif not finite:
+            reason = "non-finite positions, velocities, accelerations or forces"
         elif worst > DIVERGENCE_LIMIT_MM * MM:
             reason = f"a needle vertex is {worst / MM:.1f} mm off the axis (limit {DIVERGENCE_LIMIT_MM} mm)"
         else:
