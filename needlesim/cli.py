@@ -4,7 +4,8 @@ Each subcommand is a small function that parses nothing itself; argument parsing
 :func:`build_parser`. Errors a user can fix (a bad value, an unknown name, a path that cannot be
 written, a simulation that diverges) print one line, ``needlesim: error: ...``, and exit with
 status 2. Ctrl-C (SIGINT) exits with 130 and SIGTERM with 143, both after closing a recording so it
-stays readable, and neither leaves a result directory. Warnings about a run's validity (a model
+stays readable (a signal never cuts one of its writes: :mod:`needlesim.interrupts`), and neither
+leaves a result directory. Warnings about a run's validity (a model
 outside its domain, a MuJoCo warning) are printed on stderr, ``needlesim: warning: ...``, and kept in
 the result's ``warnings``.
 """
@@ -12,11 +13,11 @@ the result's ``warnings``.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 
 from needlesim import __version__
+from needlesim.interrupts import Terminated, handle_stop_signals
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -232,14 +233,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (``timeout``, containers, schedulers), raised like Ctrl-C so that the same clean-up runs."""
-
-
-def _on_sigterm(signum, frame):
-    raise Terminated()
-
-
 def _one_line(error: BaseException) -> str:
     """The message of an error a user can act on, on one line (OS errors name their file)."""
     if isinstance(error, OSError):
@@ -266,9 +259,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "handler", None):
         parser.print_help()
         return 0
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        return args.handler(args)
+        with handle_stop_signals():
+            return args.handler(args)
     except _user_errors() as error:
         print(f"needlesim: error: {_one_line(error)}", file=sys.stderr)
         return 2
@@ -277,5 +270,3 @@ def main(argv: list[str] | None = None) -> int:
         notes = "".join(f"; {note}" for note in getattr(stop, "__notes__", ()))
         print(f"needlesim: {'terminated' if terminated else 'interrupted'}{notes}", file=sys.stderr)
         return 143 if terminated else 130
-    finally:
-        signal.signal(signal.SIGTERM, previous)

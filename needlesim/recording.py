@@ -39,7 +39,9 @@ Entity paths (outside scripts rely on them):
 Cost: the 3D scene is logged at most ``scene_rate_hz`` times per simulated second (a call in between
 returns at once; the newest skipped frame is written on :meth:`NeedleRecorder.close`, so the final
 state is always there; the testbed's skipped frames are not even computed, the newest state is
-drawn on close); frames and scalars are buffered and sent as columns. The tip path keeps the
+drawn on close); frames and scalars are buffered and sent as columns. Every write (one time step's
+rows, a frame, a flush, closing) is one atomic section of :mod:`needlesim.interrupts`: a stop signal
+lands between two of them, never inside, so the buffered columns stay consistent. The tip path keeps the
 frames' tips, one per ``tip_path_spacing_mm`` of tip travel at most. :meth:`close` runs in ``__exit__``, so a run interrupted with
 Ctrl-C inside ``with NeedleRecorder(...)`` leaves a readable file of what was logged so far.
 """
@@ -57,6 +59,7 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.conventions import MM
+from needlesim.interrupts import atomic
 
 TIME = "sim_time"
 DEPTH = "depth_um"
@@ -191,6 +194,7 @@ class NeedleRecorder:
     docstring). Use as a context manager, or call :meth:`close`.
     """
 
+    @atomic
     def __init__(self, path: str | Path, *, scene_rate_hz: float = 20.0, tip_path_spacing_mm: float = 0.5,
                  probe_half_size_mm: float = 4.1, name: str = "needlesim", three_d: bool = False):
         rr = _rerun()
@@ -223,6 +227,7 @@ class NeedleRecorder:
 
     # ------------------------------------------------------------------ time and static scene
 
+    @atomic
     def log_scene(self, *, tissue_z_mm: tuple[float, float], layer_starts_mm=(0.0,), layer_labels=None,
                   template_z_mm: float | None = None, half_width_mm: float = 30.0) -> None:
         """The static scene: the tissue block from ``tissue_z_mm = (surface, far end)`` [mm], cut into
@@ -252,6 +257,7 @@ class NeedleRecorder:
                                                        colors=[(150, 150, 160, 160)], fill_mode="solid",
                                                        labels=["fixed template"]), static=True)
 
+    @atomic
     def log_target(self, target_mm, *, surface_z_mm: float) -> None:
         """``world/target``: the point ``target_mm = (x, y, depth)`` [mm] in template coordinates
         (conventions), drawn at world ``(x, y, surface_z_mm + depth)`` as a small sphere (static)."""
@@ -262,6 +268,7 @@ class NeedleRecorder:
                                                   colors=[_TARGET_COLOUR], labels=["target"], show_labels=True),
                       static=True)
 
+    @atomic
     def log_obstacles(self, obstacles, *, surface_z_mm: float) -> None:
         """``world/obstacles/<name>``: each of a scenario's ``obstacles``
         (:class:`~needlesim.scenario.Obstacle`, template coordinates) as a solid cylinder or box in
@@ -285,6 +292,7 @@ class NeedleRecorder:
                 archetype = rr.Boxes3D(half_sizes=[shape.half_size], **common)
             self._rec.log(f"world/obstacles/{obstacle.name}", archetype, static=True)
 
+    @atomic
     def log_scenario_objects(self, scenario, *, surface_z_mm: float) -> None:
         """:meth:`log_target` (if the scenario has a ``[target]``) and :meth:`log_obstacles` of
         ``scenario``, with the tissue surface at world ``z = surface_z_mm`` [mm]."""
@@ -300,6 +308,7 @@ class NeedleRecorder:
         caller can skip computing a shape nobody records."""
         return time_s - self._last_frame_s >= self.scene_period_s - 1e-12
 
+    @atomic
     def log_frame(self, time_s: float, depth_mm: float, needle_mm, *, guide_mm=None, lateral_force_N=None,
                   bevel_sign=None, probe_z_mm=None, clamp_mm=None,
                   model_shapes_mm: dict | None = None, bevel_direction=None, force: bool = False) -> bool:
@@ -419,6 +428,7 @@ class NeedleRecorder:
 
     # ------------------------------------------------------------------ 2D ultrasound
 
+    @atomic
     def log_ultrasound(self, time_s: float, image, detected_xy_mm, true_xy_mm, *, depth_mm: float,
                        pixel_mm: float | None = None, centre_mm=(0.0, 0.0)) -> None:
         """One ultrasound frame: ``image`` (rows along x, columns along y, float in [0, 1] or uint8; see
@@ -471,6 +481,7 @@ class NeedleRecorder:
 
     # ------------------------------------------------------------------ plots
 
+    @atomic
     def log_scalars(self, time_s: float, depth_mm: float, values: dict) -> None:
         """One sample of several plots: ``values`` maps ``"quantity/source"`` to a number; non-finite
         values (NaN: not available at this sample) are skipped. Buffered, sent as columns."""
@@ -484,6 +495,7 @@ class NeedleRecorder:
         if time_s - self._flushed_s >= FLUSH_PERIOD_S:
             self.flush(time_s)
 
+    @atomic
     def flush(self, time_s: float | None = None) -> None:
         """Send everything buffered and flush the file (done every :data:`FLUSH_PERIOD_S` of
         simulated time by :meth:`log_scalars`; ``time_s``: the time reached)."""
@@ -493,6 +505,7 @@ class NeedleRecorder:
         if time_s is not None:
             self._flushed_s = time_s
 
+    @atomic
     def log_series(self, time_s, depth_mm, values: dict) -> None:
         """Whole curves at once: ``time_s`` [s] and ``depth_mm`` [mm] are equal-length arrays and
         ``values`` maps ``"quantity/source"`` to an array of the same length (NaN entries skipped)."""
@@ -581,6 +594,7 @@ class NeedleRecorder:
             self._record_ultrasound(testbed, testbed.ultrasound)
         self._record_step(testbed)
 
+    @atomic
     def _record_step(self, testbed) -> None:
         """The plots of one physics step, and the 3D frame when the scene rate allows (else only a
         note to draw the testbed's newest state on close; nothing is computed)."""
@@ -628,6 +642,7 @@ class NeedleRecorder:
         return (testbed.time_s, testbed.depth_mm, needle, guide_mm, lateral_force_N, None,
                 None if frame is None else frame.probe_z_mm, clamp_mm, None, testbed.bevel_direction)
 
+    @atomic
     def _record_ultrasound(self, testbed, frame) -> None:
         geometry = testbed.ultrasound_geometry
         self.log_ultrasound(frame.time_s, frame.image, frame.detected_xy_mm, frame.true_xy_mm,
@@ -635,6 +650,7 @@ class NeedleRecorder:
 
     # ------------------------------------------------------------------ closing
 
+    @atomic
     def close(self) -> None:
         """Write the newest skipped frame and the buffered scalars, flush and close the file
         (idempotent)."""

@@ -6,12 +6,14 @@ milliseconds; the few that need a real process (signals, a concurrent run) start
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import needlesim
@@ -128,11 +130,15 @@ def test_out_in_a_read_only_directory(tmp_path, capsys):
         locked.chmod(0o755)
 
 
-def _slow_recorded_run(tmp_path):
+STOP_MOMENTS = 20
+"""Stop signals sent to recorded runs, half SIGTERM and half SIGINT, half on each engine."""
+
+
+def _slow_recorded_run(folder: Path, engine: str):
     return subprocess.Popen(
-        [sys.executable, "-m", "needlesim", "run", "ch6/scenario3", "--engine", "sim", "--out", "res",
+        [sys.executable, "-m", "needlesim", "run", "ch6/scenario3", "--engine", engine, "--out", "res",
          "--record", "run.rrd", "--set", "insertion.speed_mm_s=1"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _wait_for(path: Path, size: int, timeout_s: float = 60.0):
@@ -140,24 +146,59 @@ def _wait_for(path: Path, size: int, timeout_s: float = 60.0):
     while time.monotonic() < end:
         if path.exists() and path.stat().st_size > size:
             return
-        time.sleep(0.1)
+        time.sleep(0.01)
     raise AssertionError(f"{path} did not grow past {size} bytes")
 
 
-def test_sigterm_finalises_the_recording_and_leaves_no_result(tmp_path):
+def _recorded_times_s(path: Path, entity: str) -> np.ndarray:
+    """The sorted ``sim_time`` [s] of every row of ``entity`` in the recording at ``path``."""
     from rerun.chunk import RrdReader
 
-    process = _slow_recorded_run(tmp_path)
-    _wait_for(tmp_path / "run.rrd", 2_000_000)
-    process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=60)
-    assert process.returncode == 143, err
-    assert err.strip() == "needlesim: terminated; run.rrd holds the run so far"
-    verify = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", "run.rrd"],
-                            cwd=tmp_path, capture_output=True, text=True)
-    assert verify.returncode == 0, verify.stderr          # footer written: a finalised file
-    assert [e.application_id for e in RrdReader(tmp_path / "run.rrd").recordings()] == ["needlesim"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]   # no result, staging or lock
+    times = [t for chunk in RrdReader(path).stream() if chunk.entity_path.lstrip("/") == entity
+             and not chunk.is_static for t in chunk.to_record_batch().column("sim_time").cast("int64").to_pylist()]
+    return np.sort(np.array(times, dtype=float)) * 1e-9
+
+
+def test_stop_signals_at_random_moments_leave_complete_recordings(tmp_path):
+    """SIGTERM and SIGINT at STOP_MOMENTS random moments of a recorded run, with a busy loop on each
+    core competing: every recording verifies with Rerun's own tool and holds every time step from
+    the start to the stop (no gap: a signal never cuts a write, needlesim.interrupts)."""
+    rng = random.Random(20261221)
+    cases = [(signal.SIGTERM if k % 2 == 0 else signal.SIGINT, ("sim", "model")[(k // 2) % 2], rng.uniform(0.0, 3.0))
+             for k in range(STOP_MOMENTS)]
+    dt = needlesim.load_scenario("ch6/scenario3").sim.timestep_s
+    rerun_tool = str(Path(sys.executable).with_name("rerun"))
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+    try:
+        for batch in range(0, STOP_MOMENTS, 4):
+            running = []
+            for k in range(batch, min(batch + 4, STOP_MOMENTS)):
+                folder = tmp_path / f"case{k}"
+                folder.mkdir()
+                running.append((k, folder, _slow_recorded_run(folder, cases[k][1])))
+            for k, folder, process in running:
+                signum, _, delay_s = cases[k]
+                _wait_for(folder / "run.rrd", 0)      # the recording is open: the run is under way
+                time.sleep(delay_s)
+                process.send_signal(signum)
+            for k, folder, process in running:
+                signum, engine, delay_s = cases[k]
+                where = f"case {k}: {signal.Signals(signum).name} {delay_s:.2f} s into a {engine} run"
+                _, err = process.communicate(timeout=120)
+                word, status = ("terminated", 143) if signum == signal.SIGTERM else ("interrupted", 130)
+                assert process.returncode == status, (where, err)
+                assert err.strip() == f"needlesim: {word}; run.rrd holds the run so far", (where, err)
+                verify = subprocess.run([rerun_tool, "rrd", "verify", "run.rrd"], cwd=folder,
+                                        capture_output=True, text=True)
+                assert verify.returncode == 0, (where, verify.stderr)     # footer written: a finalised file
+                times = _recorded_times_s(folder / "run.rrd", "plots/tip_mm/truth")
+                steps = np.arange(times.size) * dt
+                np.testing.assert_allclose(times, steps, rtol=0, atol=1e-6, err_msg=where)  # every step, no gap
+                assert sorted(p.name for p in folder.iterdir()) == ["run.rrd"], where  # no result, staging or lock
+    finally:
+        for process in busy:
+            process.kill()
+            process.wait()
 
 
 def test_the_recorder_flushes_every_simulated_second(tmp_path):

@@ -1,0 +1,105 @@
+"""Stop signals that never cut a write in half: SIGINT (Ctrl-C) and SIGTERM (``timeout``, ``kill``,
+container stops, schedulers).
+
+Python runs a signal handler between two bytecodes of the main thread, wherever that is. Raising
+from the handler there (Python's default for SIGINT, this project's before for SIGTERM) can stop a
+recorder halfway through buffering one row of columns, or inside Rerun's ``send_columns``, and
+the file is then closed holding columns of different lengths (Rerun: "All columns must have the
+same length"), which its own reader rejects. So:
+
+* :func:`handle_stop_signals` (the CLI's ``main``) installs :func:`_on_stop_signal` for both
+  signals;
+* code that must not be cut, a recorder's writes (one time step's rows and frame, an ultrasound
+  frame, a flush, closing the file), runs inside ``with atomic:`` (or in a function decorated
+  ``@atomic``). There the handler only records
+  the signal; the section raises it when it ends, i.e. at the next time-step boundary of the run.
+  Outside a section the handler raises at once (a simulation step, a solve, a wait on worker
+  processes carries nothing a reader could find half written), so a run stops within one time step.
+
+The exception is :class:`Interrupted` (SIGINT) or :class:`Terminated` (SIGTERM), both
+``KeyboardInterrupt`` so every ``finally`` and ``with`` on the way out runs (a recording is closed,
+a result directory's staging is removed); the CLI turns them into exit status 130 and 143.
+Signals are delivered to the main thread only; sections in other threads are atomic as well
+(the count is per process), which only delays a stop to the end of their write.
+"""
+
+from __future__ import annotations
+
+import functools
+import signal
+from contextlib import contextmanager
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""The signals that stop a command."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT (Ctrl-C): exit status 130."""
+
+    exit_status = 130
+
+
+class Terminated(Interrupted):
+    """SIGTERM: exit status 143."""
+
+    exit_status = 143
+
+
+class _Atomic:
+    """``with atomic:`` defers a stop signal to the end of the block (module docstring); blocks nest."""
+
+    __slots__ = ("depth", "pending")
+
+    def __init__(self):
+        self.depth = 0
+        self.pending: int | None = None   # the signal received inside the outermost block, if any
+
+    def __enter__(self) -> None:
+        self.depth += 1
+
+    def __exit__(self, *exc) -> None:
+        self.depth -= 1
+        if self.depth == 0 and self.pending is not None:
+            signum, self.pending = self.pending, None
+            raise _exception(signum)
+
+    def __call__(self, function):
+        """``@atomic``: the whole call is one atomic section."""
+        @functools.wraps(function)
+        def uninterrupted(*args, **kwargs):
+            with self:
+                return function(*args, **kwargs)
+        return uninterrupted
+
+
+atomic = _Atomic()
+"""The process's one atomic-section guard (module docstring)."""
+
+
+def _exception(signum: int) -> Interrupted:
+    return Terminated() if signum == signal.SIGTERM else Interrupted()
+
+
+def _on_stop_signal(signum, frame) -> None:
+    if atomic.depth:
+        if atomic.pending is None:   # the first signal decides the exit status
+            atomic.pending = signum
+        return
+    raise _exception(signum)
+
+
+@contextmanager
+def handle_stop_signals():
+    """Install the stop handler for SIGINT and SIGTERM for the duration of the block (main thread
+    only; elsewhere a no-op), and restore the previous handlers afterwards."""
+    try:
+        previous = {signum: signal.signal(signum, _on_stop_signal) for signum in STOP_SIGNALS}
+    except ValueError:   # not the main thread: signals are not ours to handle
+        yield
+        return
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        atomic.pending = None
