@@ -131,8 +131,8 @@ class ModelBench(Bench):
     ``steering.rotation_ramp_mm`` of insertion, or 720 deg/s when that ramp is 0); ``guide_gains``
     and ``guide_feedback`` (``"measured"`` or ``"true"``): the guide's PID, as for the testbed;
     ``ultrasound``: False leaves the probe out; ``planar``: True runs the steering-plane model
-    (module docstring; default False, both axes). On the base-clamped bench the guide's arguments
-    are unused (no guide).
+    (module docstring; default False, both axes); ``seed``: the first :meth:`reset`'s (None: fresh
+    entropy). On the base-clamped bench the guide's arguments are unused (no guide).
     """
 
     engine = "model"
@@ -140,7 +140,8 @@ class ModelBench(Bench):
     def __init__(self, scenario: Scenario, *, timestep_s: float | None = None, n_modes: int | None = None,
                  rotation_speed_deg_s: float | None = None,
                  guide_gains: tuple[float, float, float] = DEFAULT_GUIDE_GAINS,
-                 guide_feedback: str = "measured", ultrasound: bool = True, planar: bool = False):
+                 guide_feedback: str = "measured", ultrasound: bool = True, planar: bool = False,
+                 seed: int | None = None):
         if not isinstance(scenario, Scenario):
             raise ValueError(f"scenario must be a needlesim.scenario.Scenario, got {type(scenario).__name__}")  # noqa: TRY004
         self.scenario = scenario
@@ -170,7 +171,7 @@ class ModelBench(Bench):
                                        n_modes=n_modes, reuse_geometry=True, **model_engine_options(scenario))
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
                                   has_guide=not base_clamped, ultrasound=bool(ultrasound))
-        self.reset()
+        self.reset(seed)
 
     # ------------------------------------------------------------------ episode
 

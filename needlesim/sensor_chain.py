@@ -151,6 +151,11 @@ class SensorChain:
         self.on_frame: Callable[[UltrasoundFrame], None] | None = None
         """Optional hook, called with every new :class:`UltrasoundFrame`."""
         self._default_probe_speed = sensors.probe_speed_mm_s
+        self.draws_noise = bool(sensors.force_noise_N > 0 or sensors.moment_noise_Nm > 0
+                                or (self.has_guide and sensors.guide_noise_N > 0)
+                                or (ultrasound and sensors.ultrasound_speckle))
+        """Whether the readings carry random noise (F/T or guide noise, ultrasound speckle), i.e.
+        whether they depend on the reset's seed."""
         self._ft_sensor = ForceTorqueSensor(
             sensors.force_noise_N, sensors.moment_noise_Nm, sensor_offset_mm,
             StreamingButterworth(FILTER_ORDER, sensors.filter_cutoff_Hz, 1.0 / period, channels=4), seed=0)
@@ -167,6 +172,8 @@ class SensorChain:
     def reset(self, seed: int | None) -> None:
         """Sensors and filter at rest, probe following the tip, no frame yet; ``seed`` (None: fresh
         entropy) seeds the F/T noise, the guide noise and the speckle sequence (module docstring)."""
+        self.seed = seed
+        """The last reset's seed (None: fresh entropy, readings with noise are not reproducible)."""
         ft_seed, guide_seed, speckle_seed = (int(c.generate_state(1, np.uint64)[0] >> np.uint64(1))
                                              for c in np.random.SeedSequence(seed).spawn(3))
         self._ft_sensor.reset(ft_seed)

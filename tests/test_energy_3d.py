@@ -108,7 +108,7 @@ def drive_testbed(rule: str, case: str) -> dict:
     [mm], the applied guide force and lateral bevel force ``(x, y)`` [N], the base's roll angle
     and the tip's (the angle of the bevel direction, conventions) [deg]; and the final vertices."""
     scenario = bench_scenario(rule)
-    bench = testbed.Testbed(scenario, ultrasound=False, guide_feedback="true")
+    bench = testbed.Testbed(scenario, ultrasound=False, guide_feedback="true", seed=0)
     bench.reset(seed=0)
     bench.set_depth_command(FINAL_MM)
     rows, wanted = [], None
@@ -200,7 +200,7 @@ def test_testbed_bevel_follows_the_roll_convention_and_the_base_angle():
     see the next test). The bevel force a step applies is taken from the frame at the start of
     the step, so while turning it trails the rod by one step's rotation (7.2 degrees at 720 deg/s
     and 10 ms, for the 0.6 mm of insertion a 90-degree roll takes)."""
-    bench = testbed.Testbed(load_scenario(SCENARIO, {"insertion.depth_mm": 30.0}), ultrasound=False)
+    bench = testbed.Testbed(load_scenario(SCENARIO, {"insertion.depth_mm": 30.0}), ultrasound=False, seed=0)
     bench.reset(seed=0)
     bench.run()
     bench.set_depth_command(bench.depth_mm)

@@ -16,6 +16,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
+from conftest import unseeded_noise_allowed
 from gymnasium.utils.env_checker import check_env
 
 from needlesim.envs import ENV_3D_ID, MAX_EPISODE_STEPS, NeedleSteering3DEnv
@@ -37,9 +38,11 @@ def has_opengl() -> bool:
 
 
 def check_without_warnings(env, **kwargs):
+    env.reset(seed=0)   # the checker's own first reset() has no seed
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(env, **kwargs)
+        with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
+            check_env(env, **kwargs)
 
 
 @pytest.mark.parametrize("engine", ["model", "sim"])
@@ -63,9 +66,11 @@ def test_stable_baselines3_checker_passes_without_warnings(engine):
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker",
                                       reason="stable-baselines3 is not installed")
     env = NeedleSteering3DEnv(**(SIM if engine == "sim" else {"engine": "model"}))
+    env.reset(seed=0)   # the checker's own first reset() has no seed
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        sb3_checker.check_env(env)
+        with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
+            sb3_checker.check_env(env)
 
 
 def rollout(env, seed, action, options=None):

@@ -12,6 +12,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
+from conftest import unseeded_noise_allowed
 from test_envs import SIM_OPTIONS, check_without_warnings, sim_env  # see tests/test_envs.py
 
 from needlesim import load_scenario
@@ -130,8 +131,10 @@ def test_stable_baselines3_checker_takes_the_image_spaces(mode):
                                       reason="stable-baselines3 is not installed")
     from stable_baselines3.common.preprocessing import is_image_space
     env = NeedleSteeringEnv(engine="model", observation_mode=mode)
+    env.reset(seed=0)   # the checker's own first reset() has no seed
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        sb3_checker.check_env(env)
+        with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
+            sb3_checker.check_env(env)
     space = env.observation_space if mode == "image" else env.observation_space["image"]
     assert is_image_space(space, check_channels=True)        # CnnPolicy's image, no options

@@ -14,6 +14,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
+from conftest import unseeded_noise_allowed
 from gymnasium.utils.env_checker import check_env
 
 from needlesim import load_scenario
@@ -55,10 +56,13 @@ def has_opengl() -> bool:
 
 
 def check_without_warnings(env, skip_render_check=False):
-    """Gymnasium's checker with every warning an error."""
+    """Gymnasium's checker with every warning an error (the env seeded first: the checker's own
+    first ``reset()`` has no seed)."""
+    env.reset(seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(env, skip_render_check=skip_render_check)
+        with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
+            check_env(env, skip_render_check=skip_render_check)
 
 
 @pytest.mark.parametrize("env_id", sorted(ENV_IDS))
@@ -577,4 +581,5 @@ def test_stable_baselines3_checker_passes_without_warnings(engine):
     env = sim_env() if engine == "sim" else gymnasium.make("needlesim/NeedleSteering-v0", engine="model").unwrapped
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        sb3_checker.check_env(env)
+        with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
+            sb3_checker.check_env(env)

@@ -13,6 +13,7 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
+from conftest import unseeded_noise_allowed
 from test_envs import SIM_OPTIONS, check_without_warnings, sim_scenario  # see tests/test_envs.py
 
 from needlesim.envs import GOAL_ENV_ID, MAX_EPISODE_STEPS, NeedleSteeringEnv, NeedleSteeringGoalEnv
@@ -277,9 +278,11 @@ def test_stable_baselines3_her_learns_a_few_steps_on_it():
     sb3 = pytest.importorskip("stable_baselines3", reason="stable-baselines3 is not installed")
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
     env = gymnasium.make(GOAL_ENV_ID, engine="model", target_depth_range_mm=(8.0, 12.0))
+    env.reset(seed=0)   # the checker's own first reset() has no seed
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        sb3_check_env(env.unwrapped)
+        with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
+            sb3_check_env(env.unwrapped)
     model = sb3.SAC("MultiInputPolicy", env, replay_buffer_class=sb3.HerReplayBuffer,
                     replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
                     learning_starts=40, batch_size=32, policy_kwargs={"net_arch": [16, 16]}, seed=0)

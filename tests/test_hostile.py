@@ -382,20 +382,54 @@ def test_env_rerun_keeps_every_episode_and_leaves_no_empty_temp_folder(tmp_path,
     assert all(path.stat().st_size > 0 for path in env.unwrapped.rerun_paths)
 
 
+def _minor_series(requirement) -> tuple[int, int] | None:
+    """``(major, minor)`` when ``requirement`` is bounded to exactly one minor series, ``>=X.Y[.Z],<X.(Y+1)``."""
+    from packaging.version import Version
+
+    lower = [Version(s.version) for s in requirement.specifier if s.operator == ">="]
+    upper = [Version(s.version) for s in requirement.specifier if s.operator == "<"]
+    if len(lower) != 1 or len(upper) != 1:
+        return None
+    series = lower[0].release[:2]
+    return series if upper[0].release[:2] == (series[0], series[1] + 1) else None
+
+
 def test_license_and_pinned_dependencies():
+    """Runtime and test dependencies are each bounded to the minor series the suite passed on, the
+    constraints file lies inside those bounds, and this environment holds exactly its versions
+    (README: "Moving a pin")."""
     import tomllib
-    from importlib.metadata import version
+    from importlib.metadata import PackageNotFoundError, version
 
     from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
 
     root = Path(__file__).resolve().parents[1]
     project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
     assert project["license"] == "MIT" and project["license-files"] == ["LICENSE"]
     assert (root / "LICENSE").read_text().startswith("MIT License")
-    for line in project["dependencies"]:
+    pinned = {}
+    for line in (root / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, _, exact = line.partition("==")
+            assert exact and "," not in exact, f"constraints.txt: {line!r} is not name==version"
+            pinned[canonicalize_name(name)] = exact.strip()
+    for line in project["dependencies"] + project["optional-dependencies"]["test"]:
         requirement = Requirement(line)
-        assert any(spec.operator == "<" for spec in requirement.specifier), f"{line} has no upper bound"
-        assert requirement.specifier.contains(version(requirement.name)), f"{line} excludes the tested version"
+        assert _minor_series(requirement), f"{line} is not bounded to one minor series (>=X.Y,<X.Y+1)"
+        exact = pinned.get(canonicalize_name(requirement.name))
+        assert exact is not None, f"constraints.txt lacks {requirement.name}"
+        assert requirement.specifier.contains(exact), f"constraints.txt's {requirement.name}=={exact} is outside {line}"
+    drifted = {}
+    for name, exact in pinned.items():
+        try:
+            installed = version(name)
+        except PackageNotFoundError:
+            installed = None
+        if installed != exact:
+            drifted[name] = (exact, installed)
+    assert not drifted, (f"this environment is not the tested one, {{name: (constraints.txt, installed)}}: {drifted}; "
+                         'install with pip install -c constraints.txt ".[test]"')
 
 
 def test_sim_readme_says_what_assets_holds():

@@ -26,7 +26,7 @@ NOISE_OFF = {"sensors.force_noise_N": 0.0, "sensors.moment_noise_Nm": 0.0, "sens
 
 def test_insertion_is_the_energy_model_fed_the_applied_guide_force():
     scenario = load_scenario("ch6/scenario2", NOISE_OFF)
-    bench = ModelBench(scenario, ultrasound=False)
+    bench = ModelBench(scenario, ultrasound=False, seed=0)
     bench.reset(seed=0)
     bench.set_guide_force(-1.0)
     bench.set_depth_command(60.0)
@@ -45,7 +45,7 @@ def test_insertion_is_the_energy_model_fed_the_applied_guide_force():
 
 def inserted(scenario, depth_mm: float, steps: int) -> ModelBench:
     """A noise-free model bench (no probe) commanded to ``depth_mm`` and run ``steps`` steps."""
-    bench = ModelBench(scenario, ultrasound=False)
+    bench = ModelBench(scenario, ultrasound=False, seed=0)
     bench.reset(seed=0)
     bench.set_depth_command(depth_mm)
     bench.step(steps)
@@ -80,12 +80,12 @@ def test_rotation_turns_the_bevel_at_the_servo_speed_and_flips_its_force():
     assert bench.sensors["rotation_deg"] == pytest.approx(180.0)
     assert bench.tip_mm < unrotated.tip_mm - 1.0  # the flipped bevel bends the needle back
     with pytest.raises(ValueError, match="^delta_deg: the planar"):
-        ModelBench(scenario, ultrasound=False, planar=True).rotate(90.0)
+        ModelBench(scenario, ultrasound=False, planar=True, seed=0).rotate(90.0)
 
 
 def test_ultrasound_tracks_the_model_needle():
     scenario = load_scenario("ch6/scenario2", NOISE_OFF)
-    bench = ModelBench(scenario)
+    bench = ModelBench(scenario, seed=0)
     frames = []
     bench.on_frame = frames.append
     bench.reset(seed=3)
@@ -102,7 +102,7 @@ def test_ultrasound_tracks_the_model_needle():
 
 def test_chuck_carries_no_load_and_the_guide_settles_on_its_setpoint():
     scenario = load_scenario("ch6/scenario2")
-    bench = ModelBench(scenario, ultrasound=False)
+    bench = ModelBench(scenario, ultrasound=False, seed=0)
     bench.reset(seed=1)
     bench.set_guide_force(1.5)
     bench.set_depth_command(50.0)
@@ -124,7 +124,7 @@ def test_guide_displacement_pushes_like_the_testbeds():
     the same held displacement (the needles' stiffness at the guide) agrees within 5 %."""
     scenario = load_scenario("ch6/scenario1", NOISE_OFF)
     forces = {}
-    for name, bench in (("model", ModelBench(scenario, ultrasound=False)), ("sim", SimBench(scenario, ultrasound=False))):
+    for name, bench in (("model", ModelBench(scenario, ultrasound=False, seed=0)), ("sim", SimBench(scenario, ultrasound=False, seed=0))):
         bench.reset(seed=0)
         bench.set_depth_command(30.0)
         bench.step(300)
@@ -143,7 +143,7 @@ def test_the_held_needle_answers_the_guide_and_returns_when_it_is_released():
     goes back to the straight x it had (the x axis idle again)."""
     scenario = load_scenario("ch6/scenario1", NOISE_OFF)
     forces = {}
-    for name, bench in (("model", ModelBench(scenario, ultrasound=False)), ("sim", SimBench(scenario, ultrasound=False))):
+    for name, bench in (("model", ModelBench(scenario, ultrasound=False, seed=0)), ("sim", SimBench(scenario, ultrasound=False, seed=0))):
         bench.reset(seed=0)
         bench.set_depth_command(30.0)
         bench.step(600)                                     # 25 mm at 5 mm/s and 10 ms: there, and held
@@ -169,8 +169,8 @@ def test_same_seed_same_readings():
     """Same seed, same readings: on two benches, and on one bench reset again (its model then
     reuses the first run's assembly)."""
     scenario = load_scenario("ch6/scenario3")
-    runs, first = [], ModelBench(scenario)
-    for bench in (first, ModelBench(scenario), first):
+    runs, first = [], ModelBench(scenario, seed=0)
+    for bench in (first, ModelBench(scenario, seed=0), first):
         bench.reset(seed=7)
         bench.set_depth_command(30.0)
         log = []
@@ -189,7 +189,7 @@ def test_samples_nothing_reads_are_skipped_with_the_same_numbers():
     scenario = load_scenario("ch6/control4")
     runs = []
     for hook in (None, lambda bench: None):
-        bench, frames = ModelBench(scenario), []
+        bench, frames = ModelBench(scenario, seed=0), []
         bench.on_frame = lambda frame, bench=bench, frames=frames: frames.append(
             (frame.time_s, frame.probe_z_mm, frame.true_xy_mm, frame.detected_xy_mm, bench.depth_mm,
              bench.tip_mm, bench.measurements["base_force_N"].tolist(), bench.sensors["guide_force_N"].tolist()))
@@ -212,7 +212,7 @@ def test_same_commands_on_both_engines_give_the_same_readings():
     switch 0.14 mm and 0.12 N, the needles' compliance at the guide differing)."""
     scenario = load_scenario("ch6/control4", NOISE_OFF)
     logs = {}
-    for name, bench in (("model", ModelBench(scenario)), ("sim", SimBench(scenario))):
+    for name, bench in (("model", ModelBench(scenario, seed=0)), ("sim", SimBench(scenario, seed=0))):
         bench.reset(seed=0)
         bench.set_depth_command(100.0)
         log = []
@@ -253,10 +253,10 @@ def test_same_commands_on_both_engines_give_the_same_readings():
     (False, lambda b: b.set_guide_force((0.5, 1.0, 0.0)), "^force_N must be a scalar"),
     (False, lambda b: b.set_rotation_deg(np.nan), "^angle_deg"),
     (False, lambda b: b.step(0), "^n must"),
-    (False, lambda b: ModelBench(load_scenario("ch6/scenario1"), planar="yes"), "^planar"),
+    (False, lambda b: ModelBench(load_scenario("ch6/scenario1"), planar="yes", seed=0), "^planar"),
 ])
 def test_bad_commands_name_what_is_wrong(planar, call, match):
-    bench = ModelBench(load_scenario("ch6/scenario1"), ultrasound=False, planar=planar)
+    bench = ModelBench(load_scenario("ch6/scenario1"), ultrasound=False, planar=planar, seed=0)
     with pytest.raises(ValueError, match=match):
         call(bench)
 
@@ -286,7 +286,7 @@ def test_base_clamped_insertion_is_the_energy_model_and_the_sensor_reads_its_bas
     the chuck's true load its base resultants ``F_b``, ``M_b`` at every solution; once the sensor's
     Butterworth has settled on a held insertion it reports ``F_b`` and ``M_R = M_b + F_b c``."""
     scenario = load_scenario("ch3/sec322-tissue1-20mm_s", NOISE_OFF)
-    bench = ModelBench(scenario, ultrasound=False)
+    bench = ModelBench(scenario, ultrasound=False, seed=0)
     bench.reset(seed=0)
     bench.set_depth_command(60.0)
     per_solve = int(round(bench.command_resolution_mm / (scenario.insertion.speed_mm_s * bench.timestep_s)))
@@ -314,7 +314,7 @@ def test_base_clamped_insertion_is_the_energy_model_and_the_sensor_reads_its_bas
     np.testing.assert_array_equal(true["base_force_N"], [0.0, F_b[-1], 0.0])
     np.testing.assert_allclose(true["base_Mb_Nm"], [0.0, loads[-1, 3]], rtol=0, atol=0)
     np.testing.assert_allclose(true["base_moment_Nm"], [-loads[-1, 3], 0.0, 0.0], rtol=0, atol=0)
-    assert true["carriage_mm"] == 60.0 and set(true) == set(SimBench(scenario, ultrasound=False).sensors)
+    assert true["carriage_mm"] == 60.0 and set(true) == set(SimBench(scenario, ultrasound=False, seed=0).sensors)
 
 
 def test_base_clamped_world_frame_is_the_testbeds():
@@ -380,8 +380,8 @@ def test_base_clamped_same_commands_on_both_engines_give_the_same_readings():
     0.03 N and 0.003 N m (0.38 mm held at 60 mm), its depth by 1.0 mm, and by up to 4.2 mm in the
     first 5 mm (the long free needle's entry excursion, dynamic on the testbed's real-mass rod)."""
     scenario = load_scenario("ch3/sec333-tissue1", NOISE_OFF)
-    model = drive_base_clamped(ModelBench(scenario), 60.0, 200)
-    sim = drive_base_clamped(SimBench(scenario), 60.0, 200)
+    model = drive_base_clamped(ModelBench(scenario, seed=0), 60.0, 200)
+    sim = drive_base_clamped(SimBench(scenario, seed=0), 60.0, 200)
     assert model.shape == sim.shape
     np.testing.assert_allclose(model[:, 0], sim[:, 0], atol=1e-9)
     assert np.max(np.abs(model[:, 1] - sim[:, 1])) < 0.1        # true tip [mm]
@@ -400,7 +400,7 @@ def test_base_clamped_same_commands_on_both_engines_give_the_same_readings():
     lambda b: b.release_guide(),
 ])
 def test_base_clamped_bench_has_no_guide(call):
-    bench = ModelBench(load_scenario("ch3/sec322-tissue1-20mm_s"), ultrasound=False)
+    bench = ModelBench(load_scenario("ch3/sec322-tissue1-20mm_s"), ultrasound=False, seed=0)
     with pytest.raises(ValueError, match="^guide: the base_clamped setup has no actuated guide"):
         call(bench)
     assert bench.guide_contact_force() is None and bench.guide_mode == "off"
@@ -455,8 +455,8 @@ def test_3d_commands_on_both_engines_give_the_same_readings(case):
     tips within 0.013 mm; the F/T rows within 2e-4 N and 2e-5 N m (the chuck carries almost
     nothing on either)."""
     scenario = load_scenario("ch6/scenario1", {**NOISE_OFF, "insertion.depth_mm": 80.0})
-    model = drive_3d(ModelBench(scenario), case)
-    sim = drive_3d(SimBench(scenario), case)
+    model = drive_3d(ModelBench(scenario, seed=0), case)
+    sim = drive_3d(SimBench(scenario, seed=0), case)
     assert model.shape == sim.shape
     time = model[:, 0]
     switches = (7.0,) if case == "roll 90" else (3.0, 11.0)
@@ -484,7 +484,7 @@ def test_planar_bench_is_the_3d_bench_in_the_plane():
     scenario = load_scenario("ch6/control4", {"sensors.guide_noise_N": 0.0})
     runs = {}
     for planar in (True, False):
-        bench = ModelBench(scenario, planar=planar)
+        bench = ModelBench(scenario, planar=planar, seed=0)
         bench.reset(seed=2)
         bench.set_depth_command(120.0)
         log = []

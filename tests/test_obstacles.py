@@ -79,7 +79,7 @@ def test_obstacle_geoms_sit_at_their_template_coordinates_collide_with_nothing_a
         {"name": "arch", "kind": "cylinder", "center_mm": [6.0, 6.0, 35.0], "axis": [1.0, -1.0, 0.0],
          "radius_mm": 6.0, "length_mm": 40.0},
         {"name": "block", "kind": "box", "center_mm": [0.0, -8.0, 60.0], "half_size_mm": [3.0, 2.0, 5.0]}]})
-    testbed = Bench(scenario, ultrasound=False)
+    testbed = Bench(scenario, ultrasound=False, seed=0)
     testbed.set_depth_command(10.0)
     testbed.step(50)
     assert testbed.warnings() == {}

@@ -329,7 +329,7 @@ def test_sim_run_records_every_ultrasound_frame(sim_insertion):
 def test_ctrl_c_mid_sim_run_leaves_a_readable_recording(tmp_path):
     from needlesim.testbed import Testbed
 
-    testbed = Testbed(needlesim.load_scenario("ch6/scenario3"), n_segments=20)
+    testbed = Testbed(needlesim.load_scenario("ch6/scenario3"), n_segments=20, seed=0)
 
     def interrupt(bench):
         if bench.data.time >= 0.6 - 1e-9:

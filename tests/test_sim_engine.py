@@ -142,7 +142,7 @@ def test_sim_engine_errors_are_clear():
 def test_invalid_sample_depths_name_the_argument():
     from needlesim.testbed import Testbed
 
-    testbed = Testbed(load_scenario("ch6/scenario1"), **COARSE)
+    testbed = Testbed(load_scenario("ch6/scenario1"), seed=0, **COARSE)
     with pytest.raises(ValueError, match="^depth_mm"):
         run_sampled(testbed, [10.0, 9.0])
     with pytest.raises(ValueError, match="^depth_mm"):

@@ -124,7 +124,7 @@ def test_servo_speed_covers_the_spin_and_refuses_less():
     assert rotation_speed_deg_s(steering, 5.0) == pytest.approx(MAX_ROTATION_SPEED_DEG_S)   # 360 deg in 1 mm at 5 mm/s
     assert rotation_speed_deg_s(load_scenario("ch6/scenario1").steering, 5.0) == 720.0
     with pytest.raises(ValueError, match="rotation_speed_deg_s must be >= the duty cycle's spin rate 1800"):
-        Bench(load_scenario("ch6/scenario1", {"steering.duty_cycle": 0.1}), rotation_speed_deg_s=720.0)
+        Bench(load_scenario("ch6/scenario1", {"steering.duty_cycle": 0.1}), rotation_speed_deg_s=720.0, seed=0)
 
 
 # ----------------------------------------------------------------------------------- the testbed
@@ -132,13 +132,13 @@ def test_servo_speed_covers_the_spin_and_refuses_less():
 def test_testbed_executes_a_90_degree_rotation_event_and_a_45_degree_guide_force():
     rolled = Bench(load_scenario("ch6/scenario1", {"insertion.depth_mm": 40.0,
                                                    "steering.rotations": [{"depth_mm": 10.0, "angle_deg": 90.0}]}),
-                   ultrasound=False)
+                   ultrasound=False, seed=0)
     rolled.run()
     assert rolled.sensors["rotation_deg"] == pytest.approx(90.0)
     np.testing.assert_allclose(rolled.bevel_direction[:2], [-1.0, 0.0], atol=0.01)   # conventions: 90 -> -x
     assert rolled.tip_position_mm[0] < -0.5 and abs(rolled.tip_position_mm[1]) < 1.0
     pushed = Bench(load_scenario("ch6/scenario1", {"insertion.depth_mm": 40.0, "tissue.tip_force_N": 0.0, "steering.lateral": [
-        {"start_mm": 5.0, "force_N": 3.0, "direction_deg": 45.0}]}), ultrasound=False, guide_feedback="true")
+        {"start_mm": 5.0, "force_N": 3.0, "direction_deg": 45.0}]}), ultrasound=False, guide_feedback="true", seed=0)
     pushed.run()
     np.testing.assert_allclose(pushed.sensors["guide_force_N"], [3.0 / math.sqrt(2.0)] * 2, atol=0.01)
     x, y, _ = pushed.tip_position_mm
@@ -146,14 +146,14 @@ def test_testbed_executes_a_90_degree_rotation_event_and_a_45_degree_guide_force
 
 
 def test_testbed_spins_the_duty_cycle_and_a_180_event_equals_the_shorthand():
-    spun = Bench(load_scenario("ch6/scenario1", {"insertion.depth_mm": 25.0, "steering.duty_cycle": 0.5}), ultrasound=False)
+    spun = Bench(load_scenario("ch6/scenario1", {"insertion.depth_mm": 25.0, "steering.duty_cycle": 0.5}), ultrasound=False, seed=0)
     record = spun.run().arrays()
     assert spun.sensors["rotation_deg"] == pytest.approx(720.0, abs=1.0)                 # two periods from 5 mm
     mid = np.argmin(np.abs(record["depth_mm"] - 12.5))
     assert record["rotation_deg"][mid] == pytest.approx(180.0, abs=10.0)               # halfway through the first spin
     tips = []
     for steering in ({"steering.rotations_mm": [12.0]}, {"steering.rotations": [{"depth_mm": 12.0, "angle_deg": 180.0}]}):
-        bench = Bench(load_scenario("ch6/scenario1", {"insertion.depth_mm": 20.0, **steering}), ultrasound=False)
+        bench = Bench(load_scenario("ch6/scenario1", {"insertion.depth_mm": 20.0, **steering}), ultrasound=False, seed=0)
         bench.reset(0)
         tips.append(bench.run().arrays()["tip_y_mm"])
     np.testing.assert_array_equal(tips[0], tips[1])
@@ -168,7 +168,7 @@ def test_planar_scenarios_are_unchanged():
     differs between CPUs by a few steps (the tip by ~4e-5 mm), hence 1e-3 mm there. A planar
     scenario made 3D by a target runs as the planar one on the model engine (the same bench, its
     x axis idle)."""
-    testbed = Bench(load_scenario("ch6/scenario3"), ultrasound=False)
+    testbed = Bench(load_scenario("ch6/scenario3"), ultrasound=False, seed=0)
     testbed.reset(0)
     record = testbed.run().arrays()
     assert record["tip_y_mm"][-1] == pytest.approx(5.805486866648922, abs=1e-3)

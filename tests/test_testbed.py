@@ -65,7 +65,7 @@ def test_fe_reference_against_closed_forms():
 
 
 def _gate_run(**kwargs) -> np.ndarray:
-    testbed = Bench(load_scenario("ch6/scenario1", GATE_PHYSICS), **kwargs)
+    testbed = Bench(load_scenario("ch6/scenario1", GATE_PHYSICS), seed=0, **kwargs)
     testbed.release_guide()  # no steering: the Chapter 6 model without the guide
     record = testbed.run().arrays()
     assert testbed.warnings() == {}
@@ -86,7 +86,7 @@ def test_cantilever_in_air_matches_euler_bernoulli():
     scenario = load_scenario("ch3/sec333-tissue1", {"tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": 0.0}],
                                                      "tissue.tip_force_N": load,
                                                      "needle.bevel_length_mm": 0.0})  # full load at rest
-    testbed = Bench(scenario)
+    testbed = Bench(scenario, seed=0)
     testbed.step(400)  # 2 s: the needle's lowest mode is damped in well under 0.5 s
     length = scenario.setup.free_length_mm * 1e-3
     expected_mm = load * length**3 / (3 * EI) * 1e3
@@ -136,14 +136,14 @@ def test_every_bundled_scenario_compiles_and_steps_one_second(name):
     ``[sim]`` resolution (finer for Chapters 4 and 8) the scene also steps without warnings."""
     scenario = load_scenario(name)
     testbed = Bench(scenario, n_segments=DEFAULT_SEGMENTS,
-                    timestep_s=DEFAULT_TIMESTEP_S)
+                    timestep_s=DEFAULT_TIMESTEP_S, seed=0)
     testbed.set_depth_command(testbed.depth_mm + 10.0)
     testbed.step(round(1.0 / testbed.model.opt.timestep))  # inserting at the scenario speed
     assert testbed.warnings() == {}
     assert np.isfinite(testbed.tip_mm)
     expected = scenario.insertion.pre_insertion_mm + scenario.insertion.speed_mm_s
     assert testbed.depth_mm == pytest.approx(min(expected, scenario.insertion.pre_insertion_mm + 10.0), abs=0.3)
-    own = Bench(scenario)
+    own = Bench(scenario, seed=0)
     if own.scene.model.nv != testbed.scene.model.nv or own.model.opt.timestep != testbed.model.opt.timestep:
         own.set_depth_command(own.depth_mm + 10.0)
         own.step(round(1.0 / own.model.opt.timestep))
@@ -153,7 +153,7 @@ def test_every_bundled_scenario_compiles_and_steps_one_second(name):
 
 def test_nan_injection_raises_naming_step_and_time(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo logs the bad accelerations to MUJOCO_LOG.TXT in the cwd
-    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed = Bench(load_scenario("ch6/scenario1"), seed=0)
     testbed.step(3)
     testbed.data.qfrc_applied[5] = np.nan
     with pytest.raises(SimulationDivergedError, match=r"step \d+ \(t = [0-9.]+ s\)") as info:
@@ -162,7 +162,7 @@ def test_nan_injection_raises_naming_step_and_time(tmp_path, monkeypatch):
 
 
 def test_runaway_load_raises_instead_of_returning_garbage():
-    testbed = Bench(load_scenario("ch6/scenario1", {"tissue.tip_force_N": 1e6}))
+    testbed = Bench(load_scenario("ch6/scenario1", {"tissue.tip_force_N": 1e6}), seed=0)
     with pytest.raises(SimulationDivergedError, match="off the axis"):
         testbed.step(50)
 
@@ -179,7 +179,7 @@ def _settled(testbed: Bench, depth_mm: float) -> Bench:
 
 
 def test_base_sensor_is_the_resultant_of_the_true_loads():
-    testbed = _settled(Bench(load_scenario("ch3/sec333-tissue1")), 40.0)
+    testbed = _settled(Bench(load_scenario("ch3/sec333-tissue1"), seed=0), 40.0)
     loads = testbed.loads
     lateral = loads["tissue_N"] + loads["template_N"] + loads["guide_N"]
     tip = loads["tip_N"][:2]
@@ -196,7 +196,7 @@ def test_base_sensor_is_the_resultant_of_the_true_loads():
 
 
 def test_guide_force_sensor_reads_the_force_on_the_needle_and_tracks_its_set_point():
-    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed = Bench(load_scenario("ch6/scenario1"), seed=0)
     testbed.reset(seed=0)
     testbed.set_guide_force(-1.5)
     testbed.step(400)
@@ -211,7 +211,7 @@ def test_guide_force_sensor_reads_the_force_on_the_needle_and_tracks_its_set_poi
 
 
 def test_guide_holds_a_commanded_displacement():
-    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed = Bench(load_scenario("ch6/scenario1"), seed=0)
     testbed.tip_force_enabled = False
     testbed.set_guide_displacement(-1.2)
     testbed.step(400)
@@ -224,7 +224,7 @@ def test_guide_holds_a_commanded_displacement():
 
 def test_rotation_turns_the_bevel_and_its_force():
     testbed = Bench(load_scenario("ch6/scenario1", {"needle.bevel_length_mm": 0.0,  # full force at rest
-                                                    "tissue.tip_force_N": TIP_FORCE_N}))
+                                                    "tissue.tip_force_N": TIP_FORCE_N}), seed=0)
     assert testbed.bevel_direction[1] == pytest.approx(1.0, abs=1e-6)
     testbed.rotate(180.0)
     testbed.step(200)
@@ -241,10 +241,10 @@ def test_invalid_arguments_name_the_argument():
     with pytest.raises(ValueError, match="^n_segments"):
         build_scene(scenario, n_segments=2)
     with pytest.raises(ValueError, match="^timestep_s"):
-        Bench(scenario, timestep_s=-1.0)
+        Bench(scenario, timestep_s=-1.0, seed=0)
     with pytest.raises(ValueError, match="^mass_scale"):
-        Bench(scenario, mass_scale=0.0)
-    testbed = Bench(scenario)
+        Bench(scenario, mass_scale=0.0, seed=0)
+    testbed = Bench(scenario, seed=0)
     with pytest.raises(ValueError, match="^n "):
         testbed.step(0)
     with pytest.raises(ValueError, match="^displacement_mm"):
@@ -252,7 +252,7 @@ def test_invalid_arguments_name_the_argument():
     with pytest.raises(ValueError, match="^force_N"):
         testbed.set_guide_force(float("nan"))
     with pytest.raises(ValueError, match="^guide"):
-        Bench(load_scenario("ch3/sec333-tissue1")).set_guide_force(1.0)
+        Bench(load_scenario("ch3/sec333-tissue1"), seed=0).set_guide_force(1.0)
 
 
 # ------------------------------------------------------------------ sensor chain and ultrasound
@@ -266,7 +266,7 @@ def clean_insertion():
     frame with the plane's true crossing and the tip z, computed here from the vertices."""
     # the thesis's cut-path rule and bevel force: its tip crosses more than 8 mm of the image
     testbed = Bench(load_scenario("ch6/scenario1", {"sensors.ultrasound_speckle": False,
-                                                    "tissue.path_rule": "tip_position", "tissue.tip_force_N": 0.29}))
+                                                    "tissue.path_rule": "tip_position", "tissue.tip_force_N": 0.29}), seed=0)
     seen = []
 
     def keep(frame):
@@ -320,7 +320,7 @@ def test_probe_follows_the_tip_and_scans_back_at_the_set_speed(clean_insertion):
 
 def test_force_torque_sensor_without_noise_reads_the_true_resultant_about_its_centre():
     scenario = load_scenario("ch3/sec333-tissue1", {"sensors.force_noise_N": 0.0, "sensors.moment_noise_Nm": 0.0})
-    testbed = _settled(Bench(scenario, ultrasound=False), 40.0)
+    testbed = _settled(Bench(scenario, ultrasound=False, seed=0), 40.0)
     truth, reading = testbed.sensors, testbed.measurements
     force, moment = truth["base_force_N"][:2], truth["base_Mb_Nm"]
     c = 52.75e-3  # sensor centre to clamp tip, thesis Section 3.2.1
@@ -336,7 +336,7 @@ def test_filtered_force_noise_has_the_butterworth_noise_gain():
     from scipy import signal
     sigma = 0.05
     scenario = load_scenario("ch3/sec333-tissue1", {"sensors.force_noise_N": sigma})
-    testbed = Bench(scenario, ultrasound=False)
+    testbed = Bench(scenario, ultrasound=False, seed=0)
     testbed.reset(seed=3)
     errors = []
     for _ in range(3000):
@@ -361,7 +361,7 @@ def test_same_seed_same_measurements_and_images():
             readings.append(np.concatenate((m["base_force_N"], m["base_moment_about_sensor_Nm"], m["guide_force_N"])))
         return np.array(readings), testbed.ultrasound.image.copy(), testbed.ultrasound.detected_xy_mm
 
-    first, second = Bench(scenario), Bench(scenario)
+    first, second = Bench(scenario, seed=0), Bench(scenario, seed=0)
     a, b, c = trace(first, 7), trace(second, 7), trace(first, 8)
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
@@ -370,7 +370,7 @@ def test_same_seed_same_measurements_and_images():
 
 
 def test_guide_force_control_on_the_measured_force():
-    testbed = Bench(load_scenario("ch6/scenario1"), guide_feedback="measured", ultrasound=False)
+    testbed = Bench(load_scenario("ch6/scenario1"), guide_feedback="measured", ultrasound=False, seed=0)
     testbed.reset(seed=1)
     testbed.set_guide_force(-1.5)
     forces, positions = [], []
@@ -401,12 +401,12 @@ def test_guide_force_control_on_the_measured_force():
 def test_filter_cut_off_must_be_below_the_physics_nyquist_frequency():
     scenario = load_scenario("ch6/scenario1", {"sensors.filter_cutoff_Hz": 60.0})
     with pytest.raises(ValueError, match=r"^sensors\.filter_cutoff_Hz .*50 Hz"):
-        Bench(scenario, ultrasound=False)
-    Bench(scenario, timestep_s=0.005, ultrasound=False)  # 100 Hz Nyquist: fine
+        Bench(scenario, ultrasound=False, seed=0)
+    Bench(scenario, timestep_s=0.005, ultrasound=False, seed=0)  # 100 Hz Nyquist: fine
 
 
 def test_render_without_gl_raises_a_clear_error(monkeypatch):
-    testbed = Bench(load_scenario("ch6/scenario1"), ultrasound=False)
+    testbed = Bench(load_scenario("ch6/scenario1"), ultrasound=False, seed=0)
     for name in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
         monkeypatch.delenv(name, raising=False)
     with pytest.raises(RuntimeError, match="MUJOCO_GL=egl"):
@@ -419,7 +419,7 @@ def test_render_probe_and_side_views():
     import os
     if not os.environ.get("MUJOCO_GL"):
         pytest.skip("no OpenGL backend selected (set MUJOCO_GL=egl)")
-    testbed = Bench(load_scenario("ch6/scenario1"))
+    testbed = Bench(load_scenario("ch6/scenario1"), seed=0)
     testbed.set_depth_command(30.0)
     testbed.step(100)
     try:
@@ -434,8 +434,8 @@ def test_render_probe_and_side_views():
 def test_sensor_and_probe_arguments_are_checked():
     scenario = load_scenario("ch6/scenario1")
     with pytest.raises(ValueError, match="^guide_feedback"):
-        Bench(scenario, guide_feedback="noisy", ultrasound=False)
-    testbed = Bench(scenario, ultrasound=False)
+        Bench(scenario, guide_feedback="noisy", ultrasound=False, seed=0)
+    testbed = Bench(scenario, ultrasound=False, seed=0)
     assert testbed.ultrasound is None
     with pytest.raises(ValueError, match="^ultrasound"):
         testbed.scan_back()
@@ -448,7 +448,7 @@ def test_sensor_and_probe_arguments_are_checked():
 def test_run_scans_back_after_the_insertion_when_the_scenario_asks():
     scenario = load_scenario("ch6/scenario1", {"insertion.depth_mm": 20.0, "sensors.probe_mode": "scan_back",
                                                 "sensors.probe_speed_mm_s": 10.0})
-    testbed = Bench(scenario)
+    testbed = Bench(scenario, seed=0)
     record = testbed.run().arrays()
     surface_mm = testbed.scene.geometry.surface_z_m * 1e3
     held = record["depth_mm"] >= 20.0 - 1e-6

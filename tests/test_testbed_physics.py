@@ -40,7 +40,7 @@ def simulate(name: str, overrides: dict | None = None, **knobs) -> dict:
     no ultrasound) and return per-step arrays, the applied bevel force and the rod's worst strain."""
     scenario = load_scenario(name, overrides or {})
     tolerance = knobs.pop("solver_tolerance", None)
-    bench = Bench(scenario, ultrasound=False, guide_feedback="true", **knobs)
+    bench = Bench(scenario, ultrasound=False, guide_feedback="true", seed=0, **knobs)
     if tolerance is not None:
         bench.model.opt.tolerance = tolerance
     bench.reset(seed=0)
@@ -226,11 +226,11 @@ def test_the_speed_settings_do_not_move_the_tip(default_runs, bench, knob):
 def test_only_the_template_bench_scales_the_needle_mass():
     """The base-clamped entry is a transient whose size depends on the needle's inertia
     (needlesim.scene.NEEDLE_MASS_SCALE): that bench keeps the real mass."""
-    real = {kind: Bench(load_scenario(name), ultrasound=False, mass_scale=1.0).scene.geometry.mass_kg
+    real = {kind: Bench(load_scenario(name), ultrasound=False, mass_scale=1.0, seed=0).scene.geometry.mass_kg
             for kind, name in (("template", "ch6/scenario1"), ("base_clamped", "ch3/sec322-tissue1-20mm_s"))}
-    assert Bench(load_scenario("ch3/sec322-tissue1-20mm_s"), ultrasound=False).scene.geometry.mass_kg == \
+    assert Bench(load_scenario("ch3/sec322-tissue1-20mm_s"), ultrasound=False, seed=0).scene.geometry.mass_kg == \
         pytest.approx(real["base_clamped"], rel=1e-12)
-    assert Bench(load_scenario("ch6/scenario1"), ultrasound=False).scene.geometry.mass_kg == \
+    assert Bench(load_scenario("ch6/scenario1"), ultrasound=False, seed=0).scene.geometry.mass_kg == \
         pytest.approx(10.0 * real["template"], rel=1e-12)
 
 

@@ -187,7 +187,7 @@ class BenchBackend:
             raise ValueError(f"bench_options must be a dict of keyword arguments of the {engine} engine's "
                              f"bench, got {bench_options!r}")
         self.bench_options = dict(bench_options or {})
-        allowed = set(inspect.signature(bench_class(self.engine)).parameters) - {"scenario"}
+        allowed = set(inspect.signature(bench_class(self.engine)).parameters) - {"scenario", "seed"}
         unknown = sorted(set(self.bench_options) - allowed)
         if unknown:
             raise ValueError(f"bench_options: the {self.engine} engine's bench takes {sorted(allowed)}, "
@@ -219,7 +219,7 @@ class BenchBackend:
         scenario = episode_scenario(self.scenario, params, self.sensor_noise)
         if self.bench is None or self.bench.scenario != scenario:
             self.close()
-            self.bench = bench_class(self.engine)(scenario, **self.bench_options)
+            self.bench = bench_class(self.engine)(scenario, seed=seed, **self.bench_options)
             self.bench.on_frame = self._on_frame
         self._frame_tip, self._frame_time, self._frame_x = 0.0, 0.0, 0.0
         self.bench.reset(seed)

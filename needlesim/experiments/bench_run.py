@@ -237,10 +237,11 @@ def make_bench(scenario: Scenario, engine: str, seed: int, bench_options: dict |
     class, e.g. ``n_segments``, ``timestep_s`` for the testbed, ``n_modes`` for the model bench);
     ``recorder``, a :class:`~needlesim.recording.NeedleRecorder`, is attached to it (it then logs
     every time step)."""
-    bench = bench_class(engine)(scenario, **(bench_options or {}))
+    if bench_options and "seed" in bench_options:
+        raise ValueError("bench_options: 'seed' is the run's own (pass seed= to the run)")
+    bench = bench_class(engine)(scenario, seed=seed, **(bench_options or {}))
     if _WATCHED:
         _WATCHED[-1].append(bench)
-    bench.reset(seed)
     if recorder is not None:
         recorder.attach(bench)
     return bench
