@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -166,8 +167,6 @@ def test_stop_signals_at_random_moments_leave_complete_recordings(tmp_path):
     rng = random.Random(20261221)
     cases = [(signal.SIGTERM if k % 2 == 0 else signal.SIGINT, ("sim", "model")[(k // 2) % 2], rng.uniform(0.0, 3.0))
              for k in range(STOP_MOMENTS)]
-    dt = needlesim.load_scenario("ch6/scenario3").sim.timestep_s
-    rerun_tool = str(Path(sys.executable).with_name("rerun"))
     busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
     try:
         for batch in range(0, STOP_MOMENTS, 4):
@@ -188,17 +187,66 @@ def test_stop_signals_at_random_moments_leave_complete_recordings(tmp_path):
                 word, status = ("terminated", 143) if signum == signal.SIGTERM else ("interrupted", 130)
                 assert process.returncode == status, (where, err)
                 assert err.strip() == f"needlesim: {word}; run.rrd holds the run so far", (where, err)
-                verify = subprocess.run([rerun_tool, "rrd", "verify", "run.rrd"], cwd=folder,
-                                        capture_output=True, text=True)
-                assert verify.returncode == 0, (where, verify.stderr)     # footer written: a finalised file
-                times = _recorded_times_s(folder / "run.rrd", "plots/tip_mm/truth")
-                steps = np.arange(times.size) * dt
-                np.testing.assert_allclose(times, steps, rtol=0, atol=1e-6, err_msg=where)  # every step, no gap
+                _check_stopped_recording(folder / "run.rrd", where)
                 assert sorted(p.name for p in folder.iterdir()) == ["run.rrd"], where  # no result, staging or lock
     finally:
         for process in busy:
             process.kill()
             process.wait()
+
+
+def _check_stopped_recording(path: Path, where: str) -> None:
+    """``path`` verifies with Rerun's own tool and holds every time step from the start to the stop."""
+    verify = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(path)],
+                            capture_output=True, text=True)
+    assert verify.returncode == 0, (where, verify.stderr)          # footer written: a finalised file
+    dt = needlesim.load_scenario("ch6/scenario3").sim.timestep_s
+    times = _recorded_times_s(path, "plots/tip_mm/truth")
+    np.testing.assert_allclose(times, np.arange(times.size) * dt, rtol=0, atol=1e-6, err_msg=where)  # no gap
+
+
+def test_a_stop_signal_inside_a_recorder_write_waits_for_its_end(tmp_path, monkeypatch, capsys):
+    """SIGTERM raised at 20 random lines of the recorder's code while it writes a recorded run (the
+    moments a signal cut a write before needlesim.interrupts: a row buffered in some columns and not
+    in others, which Rerun then refuses to send, losing that batch with a RerunWarning): every run
+    exits 143 with a complete recording and no warning."""
+    import needlesim.recording
+
+    monkeypatch.chdir(tmp_path)
+    source = needlesim.recording.__file__
+
+    def recorded_run(name: str, signal_at_line: int) -> tuple[int, int]:
+        """The CLI's exit status and how many lines of the recorder ran (SIGTERM at the
+        ``signal_at_line``-th, 0: none)."""
+        executed = [0]
+
+        def local(frame, event, arg):
+            if event == "line":
+                executed[0] += 1
+                if executed[0] == signal_at_line:
+                    os.kill(os.getpid(), signal.SIGTERM)   # handled at the next bytecode: inside this write
+            return local
+
+        sys.settrace(lambda frame, event, arg: local if frame.f_code.co_filename == source else None)
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                status = main(["run", "ch6/scenario3", *QUICK, "--out", f"res-{name}", "--record", f"{name}.rrd"])
+        finally:
+            sys.settrace(None)
+        capsys.readouterr()
+        # e.g. RerunWarning "send_columns: ... All columns must have the same length": a batch lost
+        assert not caught, [str(w.message) for w in caught]
+        return status, executed[0]
+
+    status, lines = recorded_run("whole", 0)
+    assert status == 0
+    rng = random.Random(20261222)
+    for k, line in enumerate(sorted(rng.sample(range(lines // 20, lines), 20))):
+        status, _ = recorded_run(f"stop{k}", line)
+        assert status == 143, f"SIGTERM at recorder line event {line} of {lines}"
+        _check_stopped_recording(tmp_path / f"stop{k}.rrd", f"SIGTERM at recorder line event {line} of {lines}")
+        assert not (tmp_path / f"res-stop{k}").exists()
 
 
 def test_the_recorder_flushes_every_simulated_second(tmp_path):
