@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from timing import Worker, alternate, serve
 
 KINDS = ("warm", "first", "randomized", "sim")
 ENV_ID = "needlesim/NeedleSteering-v0"
@@ -57,21 +58,16 @@ def worker(kind: str) -> None:
 
     episode()
     print(f"ready {Path(needlesim.__file__).parent.parent}", flush=True)
-    for _ in sys.stdin:
-        print(*episode(), flush=True)
+    serve(episode)
 
 
-def start_worker(checkout: Path, kind: str) -> subprocess.Popen:
-    """A worker importing ``needlesim`` from ``checkout`` (run outside any checkout, so that the
-    working directory does not shadow it)."""
-    environment = dict(os.environ, PYTHONPATH=str(checkout))
-    process = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--worker", kind],
-                               cwd=Path(__file__).resolve().anchor, env=environment, text=True,
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-    ready = process.stdout.readline().split()
-    if ready[:1] != ["ready"] or Path(ready[1]).resolve() != checkout.resolve():
-        raise SystemExit(f"the worker for {checkout} imported needlesim from {ready[1:] or 'nowhere'}")
-    return process
+def start_worker(checkout: Path, kind: str) -> Worker:
+    """A worker importing ``needlesim`` from ``checkout``."""
+    worker = Worker([sys.executable, str(Path(__file__).resolve()), "--worker", kind],
+                    env=dict(os.environ, PYTHONPATH=str(checkout)))
+    if Path(worker.imported).resolve() != checkout.resolve():
+        raise SystemExit(f"the worker for {checkout} imported needlesim from {worker.imported or 'nowhere'}")
+    return worker
 
 
 def main(argv: list[str]) -> None:
@@ -87,20 +83,11 @@ def main(argv: list[str]) -> None:
     if pairs < 1:
         raise SystemExit(f"PAIRS must be >= 1, got {pairs}")
     sides = {"this": start_worker(Path(__file__).resolve().parent.parent, kind), "other": start_worker(other, kind)}
-    rates, ratios = {name: [] for name in sides}, []  # steps per second of each episode
-    for pair in range(pairs):
-        order = list(sides.items()) if pair % 2 == 0 else list(sides.items())[::-1]
-        for name, process in order:
-            process.stdin.write("go\n")
-            process.stdin.flush()
-            steps, elapsed = process.stdout.readline().split()
-            rates[name].append(int(steps) / float(elapsed))
-        ratios.append(rates["this"][-1] / rates["other"][-1])
-    for process in sides.values():
-        process.stdin.close()
-        process.wait()
-    for name in sides:
-        print(f"{name} ({kind}): median {statistics.median(rates[name]):.0f} steps/s, best {max(rates[name]):.0f}")
+    rates_this, rates_other, ratios = alternate(sides["this"], sides["other"], pairs)
+    for side in sides.values():
+        side.close()
+    for name, rates in (("this", rates_this), ("other", rates_other)):
+        print(f"{name} ({kind}): median {statistics.median(rates):.0f} steps/s, best {max(rates):.0f}")
     print(f"speed ratio this / other: median {statistics.median(ratios):.3f} over {pairs} pairs")
 
 
