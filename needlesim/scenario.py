@@ -20,10 +20,10 @@ import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from needlesim.bundled import bundled_folder
 from needlesim.conventions import MM
 from needlesim.steering import MAX_ROTATION_SPEED_DEG_S, spin_rate_deg_s
 
@@ -622,7 +622,7 @@ def parse_obstacles(items, key: str = "obstacles") -> tuple[Obstacle, ...]:
 
 
 def _bundled_root():
-    return resources.files("needlesim.scenarios")
+    return bundled_folder("scenarios")
 
 
 def bundled_scenarios() -> dict[str, Any]:

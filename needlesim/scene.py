@@ -49,12 +49,12 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from importlib import resources
 
 import mujoco
 import numpy as np
 
 from needlesim import validation
+from needlesim.bundled import bundled_folder
 from needlesim.conventions import KPA, MM
 from needlesim.obstacles import Cylinder, solid
 from needlesim.scenario import Scenario, Simulation
@@ -149,13 +149,13 @@ TISSUE_HALF_WIDTH_MM = 40.0
 PROBE_HALF_THICKNESS_MM = 4.0
 """Half the probe body's extent along x (the beam direction); its face touches the tissue's -x face."""
 
-_SIM_PACKAGE = "needlesim.sim"
 _SCENE_FILE = "testbed.xml"
 
 
 def scene_path():
-    """The bundled MJCF file (an importlib resource; ``str()`` of it is a path in a normal install)."""
-    return resources.files(_SIM_PACKAGE) / _SCENE_FILE
+    """The bundled MJCF file (an importlib resource; ``str()`` of it is a path in a normal install,
+    the repository's ``sim/testbed.xml`` in a source checkout: :mod:`needlesim.bundled`)."""
+    return bundled_folder("sim") / _SCENE_FILE
 
 
 @dataclass(frozen=True)

@@ -548,3 +548,15 @@ def test_the_ill_posed_thesis_rule_on_the_base_clamped_bench_warns():
     assert any("ill-posed" in w and "insertion.step_mm" in w for w in warned.warnings)
     assert not any("ill-posed" in w for w in needlesim.run("ch3/sec333-tissue1").warnings)
     assert not any("ill-posed" in w for w in needlesim.run("ch6/control4").warnings)  # template: well-posed
+
+
+def test_the_cli_runs_from_a_thread_other_than_the_main_one(capsys):
+    """Signals are the main thread's: elsewhere main() installs no handler instead of raising."""
+    import threading
+
+    status = []
+    worker = threading.Thread(target=lambda: status.append(main(["list"])))
+    worker.start()
+    worker.join(60)
+    assert status == [0]
+    assert "ch6/scenario3" in capsys.readouterr().out

@@ -1,6 +1,7 @@
 """Scenario loader: defaults, every bundled file, overrides, and one-line errors for bad input."""
 
 import math
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -121,8 +122,30 @@ def test_fuzzed_input_either_loads_or_raises_scenario_error(section, key, value)
 
 
 def test_readme_documents_every_schema_key():
-    from pathlib import Path
-
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
     missing = [row[0] for row in schema_rows() if f"`{row[0]}`" not in readme]
     assert not missing, f"README schema table lacks {missing}"
+
+
+def test_a_source_checkout_finds_its_scenarios_and_scene_beside_the_package(monkeypatch):
+    """Imported from the repository as it is (python -m pytest or a Ray worker at its root) there are
+    no needlesim.scenarios / needlesim.sim subpackages: the folders beside the package are used."""
+    from importlib import resources
+
+    import needlesim.bundled
+    from needlesim.scene import scene_path
+
+    installed = sorted(bundled_scenarios())
+    real_files = resources.files
+
+    def source_tree(package):
+        if package in ("needlesim.scenarios", "needlesim.sim"):
+            raise ModuleNotFoundError(f"No module named {package!r}")
+        return real_files(package)
+
+    monkeypatch.setattr(needlesim.bundled.resources, "files", source_tree)
+    root = Path(needlesim.bundled.__file__).resolve().parents[1]
+    assert needlesim.bundled.bundled_folder("scenarios") == root / "scenarios"
+    assert scene_path() == root / "sim" / "testbed.xml" and scene_path().is_file()
+    assert sorted(bundled_scenarios()) == installed
+    assert load_scenario("ch6/scenario3").name == load_scenario(str(root / "scenarios" / "ch6" / "scenario3.toml")).name

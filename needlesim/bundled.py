@@ -1,0 +1,26 @@
+"""Where the bundled data lives: the scenario files and the MuJoCo scene.
+
+The repository keeps them at its root, ``scenarios/`` and ``sim/`` (the project's layout), and the
+wheel ships them inside the package as ``needlesim.scenarios`` and ``needlesim.sim``
+(``pyproject.toml``'s ``package-dir``), which an installed or editable needlesim finds through
+:mod:`importlib.resources`. A source checkout imported as it is (``python -m pytest`` or a script
+run from the repository root, a Ray worker started there) has no such subpackages: there the
+folders beside the package are the bundled data.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+
+def bundled_folder(name: str):
+    """The bundled folder ``name`` (``"scenarios"`` or ``"sim"``): ``needlesim.<name>``'s resources,
+    or in a source checkout the repository's ``<name>/`` (module docstring)."""
+    try:
+        return resources.files(f"needlesim.{name}")
+    except ModuleNotFoundError:
+        folder = Path(__file__).resolve().parent.parent / name
+        if not folder.is_dir():
+            raise
+        return folder
