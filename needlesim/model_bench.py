@@ -111,6 +111,7 @@ import numpy as np
 
 from needlesim import validation
 from needlesim.bench import Bench
+from needlesim.blas import one_blas_thread
 from needlesim.conventions import MM, bevel_direction
 from needlesim.experiments.common import layers_of, model_engine_options
 from needlesim.guide import DEFAULT_GUIDE_GAINS
@@ -259,7 +260,11 @@ class ModelBench(Bench):
         one sensor sample per step."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
-        dt, n = self.timestep_s, int(n)
+        with one_blas_thread():   # the model's small solves: no BLAS thread pool (needlesim.blas)
+            self._step(int(n))
+
+    def _step(self, n: int) -> None:
+        dt = self.timestep_s
         depth0, angle0, samples0 = self._depth_mm, self._rotation_deg, self._samples
         # the stage and the servo at the n samples (plain floats: a call is a few samples)
         times = [dt * (samples0 + k) for k in range(1, n + 1)]

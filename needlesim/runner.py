@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from needlesim.blas import one_blas_thread
 from needlesim.results import RunResult, build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, load_scenario
 
@@ -77,8 +78,9 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
     if scenario.experiment not in EXPERIMENTS:
         raise ScenarioError(f"experiment {scenario.experiment!r} has no runner in this version "
                             f"(available: {', '.join(sorted(EXPERIMENTS))})")
-    result, bench_warnings = _run_on_bench(EXPERIMENTS[scenario.experiment], scenario, engine, runs, seed,
-                                           bench_options, recorder)
+    with one_blas_thread():   # the models' small solves: no BLAS thread pool (needlesim.blas)
+        result, bench_warnings = _run_on_bench(EXPERIMENTS[scenario.experiment], scenario, engine, runs, seed,
+                                               bench_options, recorder)
     result.warnings = physics_warnings(scenario) + model_domain_warnings(result) + bench_warnings
     result.engine = engine
     result.reference = scenario.reference

@@ -501,3 +501,29 @@ def test_planar_bench_is_the_3d_bench_in_the_plane():
     np.testing.assert_array_equal(runs[True], runs[False])
     assert runs[True, "turned"][0] == 0.0 and runs[False, "turned"][0] < -0.5
     assert runs[True, "turned"][1] == runs[False, "turned"][1]   # the axes are independent
+
+
+def _blas_threads() -> list[int]:
+    from needlesim.blas import _controller
+
+    return [info["num_threads"] for info in _controller().info() if info["user_api"] == "blas"]
+
+
+def test_the_bench_solves_on_one_blas_thread_and_restores_the_users_threads():
+    """The energy model's small solves never enter a BLAS thread pool (needlesim.blas): one thread
+    inside every step, the process's own count again outside."""
+    from needlesim.blas import one_blas_thread
+
+    before = _blas_threads()
+    inside = []
+    bench = ModelBench(load_scenario("ch6/scenario3"), ultrasound=False, seed=0)
+    bench.on_step = lambda b: inside.append(_blas_threads())
+    bench.set_depth_command(12.0)
+    bench.step(60)
+    assert len(inside) == 60 and all(threads and set(threads) == {1} for threads in inside)
+    assert _blas_threads() == before
+    with one_blas_thread():                 # blocks nest: the outermost restores
+        with one_blas_thread():
+            assert set(_blas_threads()) == {1}
+        assert set(_blas_threads()) == {1}
+    assert _blas_threads() == before
