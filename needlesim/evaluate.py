@@ -7,8 +7,9 @@ domain randomization on unless ``randomize=False`` is passed among the env keywo
 The controller is a built-in name (:data:`needlesim.controllers.CONTROLLERS`) or an outside
 policy named ``"module:attribute"`` (``needlesim evaluate mypackage.policies:make_policy``): the
 attribute (a dotted path inside the module is allowed) is a callable, called with the
-``controller_kwargs`` once per episode, that returns an object with ``act(observation) ->
-action`` and optionally ``reset(observation, info)`` (called after each ``env.reset``); a
+``controller_kwargs`` once per episode, that returns the episode's policy: an object with
+``act(observation) -> action`` and optionally ``reset(observation, info)`` (called after each
+``env.reset``), or a plain function ``act(observation) -> action``; a
 :class:`needlesim.controllers.base.Controller` subclass is such a callable. The policy sees the
 env's own conventions (normalized by default: the reset ``info`` carries the scales, and
 ``Controller`` converts through them). Its default env is ``needlesim/NeedleSteering-v0``. Every
@@ -16,8 +17,8 @@ episode imports the policy by that string in the process that runs it (a local w
 task), so nothing live is pickled: the module must be importable there (installed, on
 ``PYTHONPATH``, or on Ray shipped with the job's ``runtime_env``). Same seeds, metrics and table
 as the baselines. A bad name, a module or attribute that is missing, an object without ``act``,
-or an action of the wrong shape or not finite (naming the episode's seed and step) raise
-``ValueError``.
+a factory that returns neither an ``act`` object nor a function, or an action of the wrong shape or
+not finite (naming the episode's seed and step) raise ``ValueError``.
 
 Where the episodes run (``executor``, as for sweeps and the report): ``"local"``, local processes (:mod:`concurrent.futures`;
 ``workers=1`` runs in this process), or ``"ray"``, one Ray task per episode
@@ -106,10 +107,19 @@ def make_policy(controller: str, **kwargs):
         raise ValueError(f"controller_name {controller!r}: {attribute!r} must be a callable returning a "
                          f"policy (a function or class), got {type(target).__name__}")
     policy = target(**kwargs)
-    if not callable(getattr(policy, "act", None)):
-        raise ValueError(f"controller_name {controller!r}: {attribute}() returned "
-                         f"{type(policy).__name__}, which has no act(observation) method")
-    return policy
+    if callable(getattr(policy, "act", None)):
+        return policy
+    if callable(policy):
+        return _FunctionPolicy(policy)
+    raise ValueError(f"controller_name {controller!r}: {attribute}() returned "
+                     f"{type(policy).__name__}, which has no act(observation) method and is not a function")
+
+
+class _FunctionPolicy:
+    """A plain function ``act(observation) -> action`` as a policy (module docstring)."""
+
+    def __init__(self, act):
+        self.act = act
 
 
 def run_episode(controller: str, seed: int, env_id: str, env_kwargs: dict,

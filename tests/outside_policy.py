@@ -2,8 +2,9 @@
 tmp_path (:func:`write_policy_module`) so that it is found only through ``sys.path`` /
 ``PYTHONPATH``, as a user's own module would be. Its policies: ``wrapped_bangbang`` (a factory
 returning the built-in Section 6.4 baseline: its rows must equal ``evaluate("bangbang")``'s),
-``ConstantPush`` (a ``Controller`` subclass, -2 N) and ``make_push`` (a bare ``act`` object sending
-the normalized -0.2, the same -2 N at the 10 N limit), and broken ones for the error paths."""
+``ConstantPush`` (a ``Controller`` subclass, -2 N), ``make_push`` (a bare ``act`` object sending
+the normalized -0.2, the same -2 N at the 10 N limit) and ``make_push_function`` (the same as a
+plain function), and broken ones for the error paths."""
 
 import os
 from pathlib import Path
@@ -34,6 +35,10 @@ class _Push:
 
 def make_push():
     return _Push()
+
+
+def make_push_function():
+    return _Push().act
 
 
 class _NanOnFifthStep:

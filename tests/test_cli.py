@@ -80,7 +80,7 @@ def test_evaluate_runs_an_outside_policy_by_module_and_attribute(tmp_path):
                             "--engine", "model", "--episodes", "1", "--workers", "1", env=env)
     assert lateral.returncode == 0 and "on needlesim/NeedleSteeringLateral-v0, 1 episodes" in lateral.stdout
     for name, fragment in ((f"{module}:nan_on_fifth_step", "episode seed 4, step 5: action must be finite"),
-                           (f"{module}:no_act", "has no act(observation) method"),
+                           (f"{module}:no_act", "has no act(observation) method and is not a function"),
                            (f"{module}:missing", f"'{module}' has no attribute 'missing'"),
                            ("no_such_module_here:make", "cannot import 'no_such_module_here'"),
                            (f"{module}:", "an outside policy is module:attribute")):

@@ -201,6 +201,10 @@ def test_outside_policies_give_the_baselines_rows(outside):
     subclass = evaluate(f"{outside}:ConstantPush", episodes=1, seed=0, workers=1, verbose=False,
                         env_engine="model")
     assert bare.rows == subclass.rows and bare.rows[0]["peak_abs_force_N"] == pytest.approx(2.0)
+    # ... and so does the same act() as a plain function
+    function = evaluate(f"{outside}:make_push_function", episodes=1, seed=0, workers=1, verbose=False,
+                        env_engine="model")
+    assert function.rows == bare.rows
 
 
 def test_outside_policy_runs_on_the_sim_engine(outside):
