@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import numbers
 import re
 import tomllib
 import typing
@@ -402,7 +403,8 @@ def _shown(value) -> str:
 
 def _check_number(key: str, value, meta: dict) -> float:
     unit = f" {meta['unit']}" if meta.get("unit") else ""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    # a real number of any kind (int, float, NumPy's integers and floats), not a boolean
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ScenarioError(f"{key} must be a number ({meta.get('unit') or 'no unit'}), got {_shown(value)}")
     try:
         number = float(value)
@@ -689,6 +691,8 @@ _INDEXED = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:\[(?P<index>\d+)\])?
 def _apply_overrides(data: dict, overrides: dict[str, Any]) -> dict:
     """Set dotted keys in ``data``; a part may index a list of tables: ``steering.lateral[0].force_N``."""
     for dotted, value in overrides.items():
+        if not isinstance(dotted, str):
+            raise ScenarioError(f"override key {_shown(dotted)} is not a dotted key such as tissue.tip_force_N")
         parts = [_INDEXED.match(part) for part in dotted.split(".")]
         if not all(parts):
             raise ScenarioError(f"override key {dotted!r} is not a dotted key such as tissue.tip_force_N")
@@ -726,7 +730,7 @@ def read_scenario_data(path_or_name: str | Path) -> tuple[dict, str]:
                                 + (" (it is a directory)" if candidate.is_dir() else ""))
         source = str(candidate)
         try:
-            text = candidate.read_text(encoding="utf-8")
+            text = candidate.read_text(encoding="utf-8-sig")   # a UTF-8 byte order mark is allowed
         except UnicodeDecodeError as error:
             raise ScenarioError(f"scenario file {source!r} is not UTF-8 text (byte {error.start})") from None
         except OSError as error:
@@ -754,6 +758,8 @@ def scenario_from_dict(data: dict, overrides: dict[str, Any] | None = None, sour
     """Validate a scenario given as a (TOML-shaped) dict, after applying dotted-key overrides."""
     import copy
 
+    if overrides is not None and not isinstance(overrides, dict):
+        raise ScenarioError(f"overrides must be a dict of dotted keys to values, got {_shown(overrides)}")
     data = _apply_overrides(copy.deepcopy(data), overrides or {})
     scenario = _build(Scenario, data, "")
     _check_consistency(scenario)

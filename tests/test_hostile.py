@@ -560,3 +560,27 @@ def test_the_cli_runs_from_a_thread_other_than_the_main_one(capsys):
     worker.join(60)
     assert status == [0]
     assert "ch6/scenario3" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------ round two (issue 23)
+
+def test_a_scenario_file_with_a_utf8_byte_order_mark_loads(tmp_path, capsys):
+    marked = tmp_path / "marked.toml"
+    marked.write_bytes(b"\xef\xbb\xbf" + b'name = "marked"\nexperiment = "insertion"\n')
+    assert needlesim.load_scenario(str(marked)).name == "marked"
+    code, out, err = cli(capsys, "run", str(marked), *QUICK, "--out", str(tmp_path / "res"))
+    assert code == 0, err
+
+
+def test_numpy_numbers_are_numbers_and_overrides_must_be_a_dict_of_dotted_keys():
+    import numpy as np
+
+    scenario = needlesim.load_scenario("ch6/scenario1", {"sim.n_segments": np.int64(20),
+                                                         "tissue.tip_force_N": np.float32(0.5)})
+    assert scenario.sim.n_segments == 20 and type(scenario.sim.n_segments) is int
+    assert scenario.tissue.tip_force_N == 0.5 and type(scenario.tissue.tip_force_N) is float
+    for overrides, fragment in ((["tissue.tip_force_N"], "overrides must be a dict of dotted keys"),
+                                ({1: 2}, "override key 1 is not a dotted key"),
+                                ({"sim.n_segments": np.bool_(True)}, "sim.n_segments must be a number")):
+        with pytest.raises(ScenarioError, match=fragment):
+            needlesim.load_scenario("ch6/scenario1", overrides)
