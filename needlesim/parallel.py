@@ -36,15 +36,21 @@ def progress_bar(done: int, total: int) -> None:
     sys.stderr.flush()
 
 
+def check_executor(executor: str, workers: int | None) -> None:
+    """ValueError naming ``executor`` or ``workers`` unless :func:`map_jobs` can take them (callers
+    check before any job runs)."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+
+
 def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", workers: int | None = None,
              on_done: Callable[[int, int], None] | None = None, ray_address: str | None = None) -> list:
     """``[function(job) for job in jobs]``, in parallel on ``executor``; ``on_done(done, total)`` is
     called as jobs finish (for progress bars). ``function`` and the jobs must be picklable."""
     jobs = list(jobs)
-    if executor not in EXECUTORS:
-        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    check_executor(executor, workers)
     if executor == "ray":
         return _map_on_ray(function, jobs, on_done, ray_address)
     workers = min(workers or os.cpu_count() or 1, max(len(jobs), 1))

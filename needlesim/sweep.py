@@ -28,7 +28,7 @@ import itertools
 import math
 from dataclasses import dataclass, field
 
-from needlesim.parallel import map_jobs, progress_bar
+from needlesim.parallel import check_executor, map_jobs, progress_bar
 from needlesim.results import build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, read_scenario_data, scenario_from_dict
 
@@ -136,6 +136,7 @@ def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", p
               executor: str = "local") -> SweepResult:
     """Run every point (and the baseline) on ``engine`` ("model" or "sim"), in ``workers`` local
     processes (default: one per core) or as Ray tasks (``executor="ray"``, :mod:`needlesim.parallel`)."""
+    check_executor(executor, workers)   # before any point runs
     jobs = [(scenario, engine) for _, scenario in sweep.points]
     if sweep.baseline is not None:
         jobs.append((sweep.baseline, engine))
@@ -143,6 +144,11 @@ def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", p
     if sweep.metric not in first["metrics"]:
         raise ScenarioError(f"metric {sweep.metric!r} is not produced by this experiment; have: "
                             f"{', '.join(first['metrics'])}")
+    value = first["metrics"][sweep.metric]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        numbers = [name for name, v in first["metrics"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        raise ScenarioError(f"metric {sweep.metric!r} is not a number (a sweep summarises one number per point); "
+                            f"the numbers: {', '.join(numbers)}")
     if progress:
         progress_bar(1, len(jobs))
     report = (lambda done, total: progress_bar(done + 1, total + 1)) if progress else None
@@ -157,7 +163,7 @@ def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", p
         if baseline is not None and baseline[sweep.metric]:
             row["reduction_pct"] = 100.0 * (1.0 - abs(metrics[sweep.metric]) / abs(baseline[sweep.metric]))
         rows.append(row)
-    ours = {key: {row["label"]: row[key] for row in rows} for key in (sweep.metric, "reduction_pct")}
+    ours = {key: {row["label"]: row[key] for row in rows if key in row} for key in (sweep.metric, "reduction_pct")}
     comparison = build_comparison(_normalise_labels(sweep.published), ours)
     return SweepResult(sweep=sweep, rows=rows, baseline_metrics=baseline, comparison=comparison, warnings=warnings)
 

@@ -584,3 +584,42 @@ def test_numpy_numbers_are_numbers_and_overrides_must_be_a_dict_of_dotted_keys()
                                 ({"sim.n_segments": np.bool_(True)}, "sim.n_segments must be a number")):
         with pytest.raises(ScenarioError, match=fragment):
             needlesim.load_scenario("ch6/scenario1", overrides)
+
+
+SWEEP_WITHOUT_BASELINE = '''name = "no-baseline"
+base = "ch6/scenario1"
+metric = "METRIC"
+[set]
+"insertion.depth_mm" = 20.0
+[grid]
+"tissue.tip_force_N" = [0.2, 0.3]
+'''
+
+
+def test_a_sweep_without_baseline_writes_its_table(tmp_path, capsys):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP_WITHOUT_BASELINE.replace("METRIC", "tip_final_mm"))
+    code, out, err = cli(capsys, "sweep", str(sweep), "--out", str(tmp_path / "res"), "--workers", "1")
+    assert code == 0, err
+    rows = json.loads((tmp_path / "res" / "sweep.json").read_text())["rows"]
+    assert [row["label"] for row in rows] == ["tip_force_N=0.2", "tip_force_N=0.3"]
+    assert all("reduction_pct" not in row for row in rows)
+
+
+def test_a_sweep_refuses_a_table_metric_and_bad_workers_before_running_its_points(tmp_path, monkeypatch, capsys):
+    import needlesim.sweep
+
+    ran = []
+    run_one = needlesim.sweep._run_one
+    monkeypatch.setattr(needlesim.sweep, "_run_one", lambda job: ran.append(job) or run_one(job))
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP_WITHOUT_BASELINE.replace("METRIC", "tip_final_mm"))
+    for option, fragment in ((["--workers", "0"], "workers must be a positive integer, got 0"),
+                             (["--executor", "bogus"], "executor must be one of local, ray, got 'bogus'")):
+        one_line_error(*cli(capsys, "sweep", str(sweep), "--out", str(tmp_path / "res"), *option)[::2], fragment)
+    assert ran == []
+    sweep.write_text(SWEEP_WITHOUT_BASELINE.replace("METRIC", "tip_mm_at"))
+    one_line_error(*cli(capsys, "sweep", str(sweep), "--out", str(tmp_path / "res"), "--workers", "1")[::2],
+                   "metric 'tip_mm_at' is not a number")
+    assert len(ran) == 1                 # the first point alone, as for an unknown metric
+    assert not (tmp_path / "res").exists()
