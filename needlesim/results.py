@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import glob
+import hashlib
 import json
 import math
 import os
@@ -162,9 +162,12 @@ def _foreign_entry(folder: Path) -> str | None:
     """The first entry of ``folder`` that its marker does not list (``MARKER`` itself if it is
     missing or unreadable), or None when the folder is a needlesim result and nothing else."""
     try:
-        listed = set(json.loads((folder / MARKER).read_text(encoding="utf-8"))["files"])
+        files = json.loads((folder / MARKER).read_text(encoding="utf-8"))["files"]
     except (OSError, ValueError, KeyError, TypeError):
         return MARKER
+    if not isinstance(files, list) or not all(isinstance(name, str) and name for name in files):
+        return MARKER  # not a marker needlesim wrote (its "files" is a list of relative paths)
+    listed = set(files)
     parents = {part for name in listed for part in map(str, Path(name).parents)}
     for root, dirs, files in os.walk(folder):
         for name in dirs + files:
@@ -214,37 +217,88 @@ def check_out_dir(out_dir: str | Path, key: str = "out_dir") -> Path:
 _HELD: dict[Path, int] = {}
 """Output directories this process has claimed: their lock file descriptors."""
 
+PROCESS_TOKEN = uuid.uuid4().hex
+"""This process's token, in the name of every staging directory it makes beside an output
+directory (``.<name>.needlesim-partial-<token>-...``, ``.<name>.needlesim-replaced-<token>-...``):
+a run removes only siblings carrying its own token, never a folder of the user's."""
+
+LOCK_TEXT = "needlesim lock: the run holding this file writes the directory beside it\n"
+"""The content of a lock file (:func:`claim_out_dir`): a file of that name without it is the user's."""
+
+_NAME_BYTES = 100  # an output name longer than this is shortened in its siblings' names (limit 255)
+
+
+def sibling(out: Path, kind: str) -> Path:
+    """The hidden sibling ``.<name>.needlesim-<kind>`` of ``out`` (a long name shortened, with a hash
+    of it, so the sibling's name stays within the file system's 255 bytes)."""
+    name = out.name
+    if len(name.encode()) > _NAME_BYTES:
+        name = name.encode()[:60].decode(errors="ignore") + "-" + hashlib.sha256(out.name.encode()).hexdigest()[:16]
+    return out.parent / f".{name}.needlesim-{kind}"
+
+
+def _take_lock(lock: Path, key: str, out_dir) -> int:
+    """The descriptor of ``lock``, created (holding :data:`LOCK_TEXT`) or taken over from a finished
+    or killed run, flocked; OutputError while another run holds it or when the file is not a lock."""
+    busy = OutputError(f"{key} {out_dir} is being written by another needlesim run; "
+                       "wait for it to finish or give another path")
+    while True:
+        try:
+            descriptor = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            created = True
+        except FileExistsError:
+            try:
+                descriptor = os.open(lock, os.O_RDWR)
+            except FileNotFoundError:
+                continue  # removed meanwhile by the run that held it: try again
+            created = False
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(descriptor)
+            raise busy from None
+        try:
+            same = os.stat(lock).st_ino == os.fstat(descriptor).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:  # another run removed it and made a new one meanwhile
+            os.close(descriptor)
+            continue
+        if created:
+            os.write(descriptor, LOCK_TEXT.encode())
+            return descriptor
+        content = os.pread(descriptor, len(LOCK_TEXT) + 1, 0).decode(errors="replace")
+        if content == LOCK_TEXT:
+            return descriptor  # a finished or killed run's lock: ours now
+        os.close(descriptor)
+        if content == "":  # a run that has just created it and not written it yet
+            raise busy
+        raise OutputError(f"{key} {out_dir}: {lock} exists and is not a needlesim lock file; move it away "
+                          "or give another path")
+
 
 @contextlib.contextmanager
 def claim_out_dir(out_dir: str | Path, key: str = "out_dir") -> Iterator[Path]:
     """Check ``out_dir`` (:func:`check_out_dir`) and hold it for this process until the block ends,
     so two runs never write the same result directory: while another process holds it,
-    :class:`OutputError` at once. The lock is a file beside it, ``.<name>.needlesim-lock``, removed
-    at the end (a killed run's stale one is taken over). Re-entrant within a process."""
+    :class:`OutputError` at once. The lock is a file beside it, ``.<name>.needlesim-lock`` holding
+    :data:`LOCK_TEXT` (a finished or killed run's is taken over; a file of that name that is not a
+    lock is refused, never removed), removed at the end. Parent folders made for ``out_dir`` are
+    removed again when the block ends without it (a refused or failed run). Re-entrant within a
+    process."""
     out = check_out_dir(out_dir, key)
     if out in _HELD:
         yield out
         return
+    made = [folder for folder in (out.parent, *out.parent.parents) if not folder.exists()]
     out.parent.mkdir(parents=True, exist_ok=True)
-    lock = out.parent / f".{out.name}.needlesim-lock"
-    while True:
-        descriptor = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(descriptor)
-            raise OutputError(f"{key} {out_dir} is being written by another needlesim run; "
-                              "wait for it to finish or give another path") from None
-        try:
-            if os.stat(lock).st_ino == os.fstat(descriptor).st_ino:
-                break  # still the lock file (another run did not remove it meanwhile)
-        except FileNotFoundError:
-            pass
-        os.close(descriptor)
+    lock = sibling(out, "lock")
+    try:
+        descriptor = _take_lock(lock, key, out_dir)
+    except BaseException:
+        _remove_empty(made)
+        raise
     _HELD[out] = descriptor
-    for stale in out.parent.glob(f".{glob.escape(out.name)}.*-*"):  # left by a killed run of ours
-        if stale.name.startswith((f".{out.name}.partial-", f".{out.name}.replaced-")) and stale.is_dir():
-            shutil.rmtree(stale, ignore_errors=True)
     try:
         yield out
     finally:
@@ -252,6 +306,15 @@ def claim_out_dir(out_dir: str | Path, key: str = "out_dir") -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(lock)
         os.close(descriptor)
+        if not out.exists():
+            _remove_empty(made)
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove ``folders`` (made by this run, deepest first) where they are still empty."""
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "result.json",
@@ -265,7 +328,7 @@ def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "resul
     and is held with :func:`claim_out_dir` meanwhile; ``key`` names it in errors.
     """
     with claim_out_dir(out_dir, key) as out:
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        staging = Path(tempfile.mkdtemp(prefix=f"{sibling(out, 'partial').name}-{PROCESS_TOKEN}-", dir=out.parent))
         try:
             umask = os.umask(0)
             os.umask(umask)
@@ -289,7 +352,7 @@ def _swap_in(staging: Path, out: Path) -> None:
     if not out.exists():
         os.rename(staging, out)
         return
-    previous = out.parent / f".{out.name}.replaced-{uuid.uuid4().hex}"
+    previous = sibling(out, f"replaced-{PROCESS_TOKEN}-{uuid.uuid4().hex}")
     os.rename(out, previous)
     try:
         os.rename(staging, out)

@@ -623,3 +623,42 @@ def test_a_sweep_refuses_a_table_metric_and_bad_workers_before_running_its_point
                    "metric 'tip_mm_at' is not a number")
     assert len(ran) == 1                 # the first point alone, as for an unknown metric
     assert not (tmp_path / "res").exists()
+
+
+def test_a_run_removes_only_siblings_it_made(tmp_path, monkeypatch, capsys):
+    """The user's folders named like staging (.res.partial-mine, .res.replaced-x) and a user file
+    named like the lock survive; the lock file is refused, not removed."""
+    monkeypatch.chdir(tmp_path)
+    for folder in (".res.partial-mine", ".res.replaced-x", ".res.needlesim-partial-mine"):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "notes.txt").write_text("mine")
+    assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res")[0] == 0
+    assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res")[0] == 0     # replaced: ours
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".res.needlesim-partial-mine", ".res.partial-mine",
+                                                         ".res.replaced-x", "res"]
+    assert all((tmp_path / f / "notes.txt").read_text() == "mine"
+               for f in (".res.partial-mine", ".res.replaced-x", ".res.needlesim-partial-mine"))
+    (tmp_path / ".other.needlesim-lock").write_text("my notes")
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "other")
+    one_line_error(code, err, "exists and is not a needlesim lock file")
+    assert (tmp_path / ".other.needlesim-lock").read_text() == "my notes" and not (tmp_path / "other").exists()
+
+
+def test_a_marker_whose_files_is_not_a_list_makes_the_directory_foreign(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "res").mkdir()
+    (tmp_path / "res" / "n").write_text("mine")            # a file named like a character of the string
+    (tmp_path / "res" / MARKER).write_text(json.dumps({"written_by": "needlesim", "files": "n"}))
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res")
+    one_line_error(code, err, "is not a needlesim result directory")
+    assert (tmp_path / "res" / "n").read_text() == "mine"
+
+
+def test_a_refused_run_leaves_no_folders_and_a_long_out_name_works(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "a/b/c/res", "--record", "run.txt")
+    one_line_error(code, err, "must end in .rrd")          # refused while the run holds a/b/c/res
+    assert list(tmp_path.iterdir()) == []                  # a/b/c made for the run, removed again
+    long = "r" * 250
+    assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", long)[0] == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == [long]
