@@ -49,8 +49,10 @@ class Needle:
 
     length_mm: float = field(default=200.0, metadata=_key("mm", "needle length", positive=True))
     youngs_modulus_GPa: float = field(default=200.0, metadata=_key("GPa", "Young's modulus (steel)", positive=True))
-    outer_diameter_mm: float = field(default=1.27, metadata=_key("mm", "outer diameter (18G)", positive=True))
-    inner_diameter_mm: float = field(default=1.0, metadata=_key("mm", "inner diameter (hollow needle)", minimum=0.0))
+    outer_diameter_mm: float = field(default=1.27, metadata=_key("mm", "outer diameter (18G)", minimum=0.05,
+                                                                 maximum=20.0))
+    inner_diameter_mm: float = field(default=1.0, metadata=_key("mm", "inner diameter (hollow needle)", minimum=0.0,
+                                                                maximum=20.0))
     bevel_length_mm: float = field(
         default=3.5, metadata=_key("mm", "axial length of the bevel, D / tan(20 deg) (Sec. 6.3); the bevel force builds up over it "
                                          "(conventions; 0: full force from entry, the thesis's assumption)", minimum=0.0))
@@ -470,6 +472,8 @@ def _convert(cls, f: dataclasses.Field, value, key: str):
     if kind is dict:
         if not isinstance(value, dict):
             raise ScenarioError(f"{key} must be a table, got {_shown(value)}")
+        if f.name == "published":
+            check_published(value, key)
         return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
@@ -479,6 +483,25 @@ def _convert(cls, f: dataclasses.Field, value, key: str):
             return tuple(_build(item_type, item, f"{key}[{i}].") for i, item in enumerate(value))
         return tuple(_convert_item(item_type, f"{key}[{i}]", item, meta) for i, item in enumerate(value))
     raise AssertionError(f"unsupported schema type for {key}: {kind}")  # pragma: no cover
+
+
+def check_published(table: dict, key: str = "published") -> None:
+    """ScenarioError naming the key unless every value of a ``[published]`` table (nested tables
+    allowed, e.g. ``tip_mm_at = { "60" = 1.2 }``) is a finite number: the thesis's values, compared
+    with the run's metrics of the same dotted key after the run."""
+    for name, value in table.items():
+        where = f"{key}.{name}"
+        if isinstance(value, dict):
+            check_published(value, where)
+        elif isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ScenarioError(f"{where} must be a number (a published value) or a table of them, got {_shown(value)}")
+        else:
+            try:
+                finite = math.isfinite(float(value))
+            except OverflowError:
+                finite = False
+            if not finite:
+                raise ScenarioError(f"{where} must be a finite number (a published value), got {_shown(value)}")
 
 
 def _convert_item(kind, key: str, value, meta: dict):

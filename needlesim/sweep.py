@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 from needlesim.parallel import check_executor, map_jobs, progress_bar
 from needlesim.results import build_comparison, write_result_dir
-from needlesim.scenario import Scenario, ScenarioError, read_scenario_data, scenario_from_dict
+from needlesim.scenario import Scenario, ScenarioError, check_published, read_scenario_data, scenario_from_dict
 
 _SWEEP_KEYS = {"name", "description", "reference", "base", "metric", "set", "grid", "baseline", "published"}
 _SWEEP_TYPES = {"name": (str, "a string"), "description": (str, "a string"), "reference": (str, "a string"),
@@ -98,6 +98,7 @@ def load_sweep(path_or_name, overrides: dict | None = None) -> Sweep:
     for values in itertools.product(*(grid[k] for k in keys)):
         point_overrides = {**common, **dict(zip(keys, values))}
         points.append((values, scenario_from_dict(base, point_overrides, base_source)))
+    check_published(data.get("published", {}))
     baseline = None
     if "baseline" in data:
         baseline = scenario_from_dict(base, {**common, **data["baseline"]}, base_source)

@@ -662,3 +662,22 @@ def test_a_refused_run_leaves_no_folders_and_a_long_out_name_works(tmp_path, mon
     long = "r" * 250
     assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", long)[0] == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == [long]
+
+
+@pytest.mark.parametrize("value, fragment", [
+    ("1979-05-27", "published.tip_final_mm must be a number (a published value) or a table of them, got datetime.date"),
+    ('"ten"', "published.tip_final_mm must be a number (a published value) or a table of them, got 'ten'"),
+    ("[1, 2]", "published.tip_final_mm must be a number (a published value) or a table of them, got [1, 2]"),
+    ("1" + "0" * 400, "published.tip_final_mm must be a finite number (a published value)"),
+    ("{ model5 = true }", "published.tip_final_mm.model5 must be a number"),
+])
+def test_published_values_are_numbers_checked_before_the_run(value, fragment, tmp_path, capsys):
+    scenario = tmp_path / "published.toml"
+    scenario.write_text(f'name = "p"\nexperiment = "insertion"\n[published]\ntip_final_mm = {value}\n')
+    one_line_error(*cli(capsys, "run", str(scenario), *QUICK, "--out", str(tmp_path / "res"))[::2], fragment)
+    assert not (tmp_path / "res").exists()
+
+
+def test_a_needle_diameter_beyond_any_needle_is_refused_by_name(tmp_path, capsys):
+    one_line_error(*cli(capsys, "run", "ch6/scenario1", *QUICK, "--set", "needle.outer_diameter_mm=1e300",
+                        "--out", str(tmp_path / "res"))[::2], "needle.outer_diameter_mm must be within [0.05, 20] mm")
