@@ -583,3 +583,20 @@ def test_stable_baselines3_checker_passes_without_warnings(engine):
         warnings.simplefilter("error")
         with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
             sb3_checker.check_env(env)
+
+
+def test_step_and_render_after_close_ask_for_reset_and_reset_starts_again():
+    env = NeedleSteeringEnv(engine="model", render_mode="rgb_array")
+    env.reset(seed=0)
+    action = np.zeros(env.action_space.shape, np.float32)
+    env.step(action)
+    env.close()
+    with pytest.raises(RuntimeError, match=r"closed\); call reset\(\)"):
+        env.step(action)
+    with pytest.raises(RuntimeError, match="render: call reset"):
+        env.render()
+    env.reset(seed=0)
+    observation, *_ = env.step(action)
+    assert np.all(np.isfinite(observation)) and env.render().ndim == 3
+    env.close()
+    env.close()                                   # closing twice is harmless

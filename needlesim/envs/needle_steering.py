@@ -355,7 +355,7 @@ class NeedleSteeringEnv(gym.Env):
 
     def _require_running(self) -> None:
         if not self._started or self._backend.done:
-            raise RuntimeError("the episode is over (or was never started); call reset()")
+            raise RuntimeError("the episode is over (or was never started, or the env was closed); call reset()")
 
     def _finish_step(self, observation, terms: dict, terminated: bool, info: dict):
         """The step's return: the reward (the sum of :attr:`reward_terms`), the terms added to
@@ -415,16 +415,19 @@ class NeedleSteeringEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         if not self._started:
-            raise RuntimeError("render: call reset() first")
+            raise RuntimeError("render: call reset() first (the env is new or was closed)")
         if self.engine == "sim":
             return self._backend.bench.render(self.camera_name, self.width, self.height)
         return self._image()
 
     def close(self):
+        """Close the recording and free the bench; ``step`` and ``render`` then ask for ``reset()``
+        (which starts a new bench)."""
         if self._recorder is not None:
             self._recorder.close()
             self._recorder = None
         self._backend.close()
+        self._started = False
 
     # ------------------------------------------------------------------------------- helpers
     # (the hooks a variant with other spaces overrides: _bench_options, _action_bounds,
