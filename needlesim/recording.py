@@ -91,6 +91,13 @@ _BEVEL_ARROW_MM = 10.0
 _FORCE_ARROW_MM_PER_N = 5.0
 
 
+def _check_time(method: str, time_s, depth_mm) -> None:
+    """ValueError unless ``time_s`` and ``depth_mm`` are finite numbers: a row at a NaN time would make
+    Rerun refuse the whole batch of columns it is sent in, valid rows included."""
+    if not (math.isfinite(time_s) and math.isfinite(depth_mm)):
+        raise ValueError(f"{method}: time_s and depth_mm must be finite numbers, got {time_s!r} and {depth_mm!r}")
+
+
 def _rerun():
     import rerun
 
@@ -324,6 +331,7 @@ class NeedleRecorder:
         skipped call only keeps its arguments (not copied: the newest is written on :meth:`close`), so
         a simulation may call this every step at almost no cost.
         """
+        _check_time("log_frame", time_s, depth_mm)
         args = (float(time_s), float(depth_mm), needle_mm, guide_mm, lateral_force_N, bevel_sign, probe_z_mm,
                 clamp_mm, model_shapes_mm, bevel_direction)
         if not force and not self.frame_due(time_s):
@@ -439,6 +447,7 @@ class NeedleRecorder:
         just behind the tip), and in a 3D recording its ``x`` as ``plots/tip_x_mm/ultrasound``. The
         image's axes are drawn once, as ``ultrasound/axes``: ``y`` along the columns (right), ``x``
         along the rows (down)."""
+        _check_time("log_ultrasound", time_s, depth_mm)
         rr = _rerun()
         from needlesim.ultrasound import PIXEL_MM, ImageGeometry
 
@@ -484,7 +493,10 @@ class NeedleRecorder:
     @atomic
     def log_scalars(self, time_s: float, depth_mm: float, values: dict) -> None:
         """One sample of several plots: ``values`` maps ``"quantity/source"`` to a number; non-finite
-        values (NaN: not available at this sample) are skipped. Buffered, sent as columns."""
+        values (NaN: not available at this sample) are skipped. Buffered, sent as columns. A time or
+        depth that is not a finite number is refused (ValueError naming it), as it would make Rerun
+        refuse the whole batch it is sent in."""
+        _check_time("log_scalars", time_s, depth_mm)
         if not self._plot_keys.issuperset(values):
             for key in values:
                 _plot_path(key)

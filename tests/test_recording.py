@@ -516,3 +516,21 @@ def test_cli_records_a_3d_scenario_on_both_engines(tmp_path, engine):
     tip = np.array(entities["world/tip_path"]["LineStrips3D:strips"][-1][0])[-1]
     assert tip[:2] == pytest.approx([saved["series"]["tip_x_mm"][-1], saved["series"]["tip_mm"][-1]], abs=0.05)
     assert "/plots/tip_x_mm" in plot_origins(tmp_path / "out.rrd")
+
+
+def test_a_row_at_a_nan_time_is_refused_and_the_valid_rows_are_kept(tmp_path):
+    """Rerun refuses a batch of columns holding a NaN time, valid rows included: such a row is
+    refused when it is logged, naming the method."""
+    from needlesim.recording import NeedleRecorder
+
+    path = tmp_path / "nan.rrd"
+    with NeedleRecorder(path) as recorder:
+        recorder.log_scalars(0.0, 0.0, {"tip_mm/truth": 1.0})
+        for method, call in (("log_scalars", lambda: recorder.log_scalars(float("nan"), 0.1, {"tip_mm/truth": 2.0})),
+                             ("log_frame", lambda: recorder.log_frame(0.1, float("inf"), np.zeros((2, 3)))),
+                             ("log_ultrasound", lambda: recorder.log_ultrasound(float("nan"), np.zeros((4, 4)), None,
+                                                                                None, depth_mm=1.0))):
+            with pytest.raises(ValueError, match=f"{method}: time_s and depth_mm must be finite numbers"):
+                call()
+        recorder.log_scalars(0.01, 0.05, {"tip_mm/truth": 3.0})
+    assert scalars(read_back(path)["plots/tip_mm/truth"]).tolist() == [1.0, 3.0]
