@@ -163,3 +163,28 @@ def test_repeated_trials_run_on_the_model_engine_too():
     assert metrics["std"]["tip_final_mm"] > 0.0
     single = needlesim.run("ch6/scenario1", seed=4, overrides={"insertion.depth_mm": 40.0})
     assert single.metrics["tip_final_mm"] != metrics["tip_final_mm"]   # the nominal tissue, not a trial's
+
+
+def test_runs_in_two_threads_collect_their_own_benches():
+    """The benches a run watches for MuJoCo warnings are per thread: two runs at once in one
+    process never count each other's warnings."""
+    import threading
+
+    from needlesim.experiments.bench_run import make_bench, watch_benches
+
+    scenario = load_scenario("ch6/scenario1", {"insertion.depth_mm": 20.0})
+    both_open, seen = threading.Barrier(2), {}
+
+    def run(name):
+        with watch_benches() as benches:
+            both_open.wait()
+            make_bench(scenario, "model", seed=0)
+            both_open.wait()
+            seen[name] = list(benches)
+
+    threads = [threading.Thread(target=run, args=(name,)) for name in "ab"]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    assert len(seen["a"]) == len(seen["b"]) == 1 and seen["a"][0] is not seen["b"][0]

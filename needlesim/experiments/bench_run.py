@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -206,8 +207,15 @@ ENGINES = ("model", "sim")
 """The engines: ``"model"``, the energy-model bench (:class:`needlesim.model_bench.ModelBench`);
 ``"sim"``, the MuJoCo testbed (:class:`needlesim.testbed.Testbed`)."""
 
-_WATCHED: list[list] = []
-"""The open :func:`watch_benches` lists, innermost last."""
+_WATCHED = threading.local()
+"""Per thread, ``lists``: the open :func:`watch_benches` lists, innermost last (a run in another
+thread collects its own benches)."""
+
+
+def _watched() -> list[list]:
+    if not hasattr(_WATCHED, "lists"):
+        _WATCHED.lists = []
+    return _WATCHED.lists
 
 
 @contextlib.contextmanager
@@ -215,11 +223,11 @@ def watch_benches():
     """A list that collects every bench :func:`make_bench` makes inside the block (for their
     :meth:`~needlesim.bench.Bench.warnings` after a run)."""
     benches: list = []
-    _WATCHED.append(benches)
+    _watched().append(benches)
     try:
         yield benches
     finally:
-        _WATCHED.remove(benches)
+        _watched().remove(benches)
 
 
 def bench_class(engine: str):
@@ -240,8 +248,9 @@ def make_bench(scenario: Scenario, engine: str, seed: int, bench_options: dict |
     if bench_options and "seed" in bench_options:
         raise ValueError("bench_options: 'seed' is the run's own (pass seed= to the run)")
     bench = bench_class(engine)(scenario, seed=seed, **(bench_options or {}))
-    if _WATCHED:
-        _WATCHED[-1].append(bench)
+    watched = _watched()
+    if watched:
+        watched[-1].append(bench)
     if recorder is not None:
         recorder.attach(bench)
     return bench
