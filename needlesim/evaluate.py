@@ -17,8 +17,10 @@ episode imports the policy by that string in the process that runs it (a local w
 task), so nothing live is pickled: the module must be importable there (installed, on
 ``PYTHONPATH``, or on Ray shipped with the job's ``runtime_env``). Same seeds, metrics and table
 as the baselines. A bad name, a module or attribute that is missing, an object without ``act``,
-a factory that returns neither an ``act`` object nor a function, or an action of the wrong shape or
-not finite (naming the episode's seed and step) raise ``ValueError``.
+a factory that returns neither an ``act`` object nor a function, an outside policy whose import,
+factory, ``reset`` or ``act`` raises (or calls ``exit``), an ``env_id`` that is not a needlesim env,
+or an action of the wrong shape or not finite (naming the episode's seed and step) raise
+``ValueError``, one line each.
 
 Where the episodes run (``executor``, as for sweeps and the report): ``"local"``, local processes (:mod:`concurrent.futures`;
 ``workers=1`` runs in this process), or ``"ray"``, one Ray task per episode
@@ -82,6 +84,15 @@ OUTSIDE_ENV = "needlesim/NeedleSteering-v0"
 _POLICY_NAME = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
 
 
+def _needlesim_env(env_id) -> str:
+    """``env_id`` if it names a registered needlesim env, else ValueError listing them."""
+    spec = gymnasium.registry.get(env_id) if isinstance(env_id, str) else None
+    if spec is None or not str(spec.entry_point).startswith("needlesim."):
+        ours = sorted(name for name, s in gymnasium.registry.items() if str(s.entry_point).startswith("needlesim."))
+        raise ValueError(f"env_id must be a needlesim env, one of {', '.join(ours)}, got {env_id!r}")
+    return env_id
+
+
 def make_policy(controller: str, **kwargs):
     """The policy ``controller`` names: a built-in controller (with ``kwargs``) or the object an
     outside ``"module:attribute"`` callable returns (called with ``kwargs``; module docstring)."""
@@ -99,6 +110,9 @@ def make_policy(controller: str, **kwargs):
     except ImportError as error:
         raise ValueError(f"controller_name {controller!r}: cannot import {module_name!r} ({error}; is its "
                          "folder on PYTHONPATH?)") from None
+    except (Exception, SystemExit) as error:   # the module's own code failed
+        raise ValueError(f"controller_name {controller!r}: importing {module_name!r} raised "
+                         f"{_raised(error)}") from None
     for part in attribute.split("."):
         if not hasattr(target, part):
             raise ValueError(f"controller_name {controller!r}: {module_name!r} has no attribute {attribute!r}")
@@ -106,13 +120,22 @@ def make_policy(controller: str, **kwargs):
     if not callable(target):
         raise ValueError(f"controller_name {controller!r}: {attribute!r} must be a callable returning a "
                          f"policy (a function or class), got {type(target).__name__}")
-    policy = target(**kwargs)
+    try:
+        policy = target(**kwargs)
+    except (Exception, SystemExit) as error:   # builtins:exit included: a policy factory must return
+        raise ValueError(f"controller_name {controller!r}: {attribute}() raised {_raised(error)}") from None
     if callable(getattr(policy, "act", None)):
         return policy
     if callable(policy):
         return _FunctionPolicy(policy)
     raise ValueError(f"controller_name {controller!r}: {attribute}() returned "
                      f"{type(policy).__name__}, which has no act(observation) method and is not a function")
+
+
+def _raised(error: BaseException) -> str:
+    """``TypeName: message`` of an outside policy's exception, on one line."""
+    message = " ".join(str(error).split())
+    return f"{type(error).__name__}: {message}" if message else type(error).__name__
 
 
 class _FunctionPolicy:
@@ -130,16 +153,23 @@ def run_episode(controller: str, seed: int, env_id: str, env_kwargs: dict,
     env = gymnasium.make(env_id, max_episode_steps=-1, **env_kwargs)
     try:
         observation, info = env.reset(seed=seed)
+        where = f"{controller} on {env_id}, episode seed {seed}"
         if callable(getattr(agent, "reset", None)):
-            agent.reset(observation, info)
+            try:
+                agent.reset(observation, info)
+            except (Exception, SystemExit) as error:
+                raise ValueError(f"{where}: its reset() raised {_raised(error)}") from None
         total, done, step = 0.0, False, 0
         while not done:
-            action = agent.act(observation)
+            try:
+                action = agent.act(observation)
+            except (Exception, SystemExit) as error:
+                raise ValueError(f"{where}, step {step + 1}: its act() raised {_raised(error)}") from None
             step += 1
             try:
                 observation, reward, terminated, truncated, info = env.step(action)
             except ValueError as error:
-                raise ValueError(f"{controller} on {env_id}, episode seed {seed}, step {step}: {error}") from None
+                raise ValueError(f"{where}, step {step}: {error}") from None
             total += reward
             done = terminated or truncated
     finally:
@@ -175,7 +205,7 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
     validation.one_of("executor", executor, EXECUTORS)
     controller_kwargs = dict(controller_kwargs or {})
     make_policy(controller_name, **controller_kwargs)          # a bad name fails here, before any job
-    env_id = env_id or DEFAULT_ENV.get(controller_name, OUTSIDE_ENV)
+    env_id = _needlesim_env(env_id or DEFAULT_ENV.get(controller_name, OUTSIDE_ENV))
     env_kwargs = {"randomize": True, **env_kwargs}
     if env_engine is not None:
         env_kwargs["engine"] = env_engine

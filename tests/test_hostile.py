@@ -681,3 +681,44 @@ def test_published_values_are_numbers_checked_before_the_run(value, fragment, tm
 def test_a_needle_diameter_beyond_any_needle_is_refused_by_name(tmp_path, capsys):
     one_line_error(*cli(capsys, "run", "ch6/scenario1", *QUICK, "--set", "needle.outer_diameter_mm=1e300",
                         "--out", str(tmp_path / "res"))[::2], "needle.outer_diameter_mm must be within [0.05, 20] mm")
+
+
+RAISING_POLICIES = '''
+def factory_raises():
+    raise RuntimeError("my factory broke")
+
+
+class _ActRaises:
+    def act(self, observation):
+        raise KeyError("oops")
+
+
+def act_raises():
+    return _ActRaises()
+
+
+class _ResetRaises(_ActRaises):
+    def reset(self, observation, info):
+        raise ZeroDivisionError("bad reset")
+
+
+def reset_raises():
+    return _ResetRaises()
+'''
+
+
+@pytest.mark.parametrize("controller, args, fragment", [
+    ("bangbang", ["--env", "nope/Nope-v0"], "env_id must be a needlesim env, one of needlesim/NeedleSteering-v0"),
+    ("bangbang", ["--env", "CartPole-v1"], "env_id must be a needlesim env"),
+    ("raising_policies:factory_raises", [], "factory_raises() raised RuntimeError: my factory broke"),
+    ("raising_policies:act_raises", [], "episode seed 0, step 1: its act() raised KeyError: 'oops'"),
+    ("raising_policies:reset_raises", [], "episode seed 0: its reset() raised ZeroDivisionError: bad reset"),
+    ("builtins:exit", [], "exit() raised SystemExit"),
+])
+def test_evaluate_names_a_bad_env_or_a_failing_outside_policy_in_one_line(controller, args, fragment, tmp_path,
+                                                                           monkeypatch, capsys):
+    (tmp_path / "raising_policies.py").write_text(RAISING_POLICIES)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    code, _, err = cli(capsys, "evaluate", controller, *args, "--episodes", "1", "--engine", "model",
+                       "--workers", "1")
+    one_line_error(code, err, fragment)
