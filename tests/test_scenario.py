@@ -143,9 +143,28 @@ def test_a_source_checkout_finds_its_scenarios_and_scene_beside_the_package(monk
             raise ModuleNotFoundError(f"No module named {package!r}")
         return real_files(package)
 
+    root = Path(__file__).resolve().parents[1]            # the checkout these tests are in
     monkeypatch.setattr(needlesim.bundled.resources, "files", source_tree)
-    root = Path(needlesim.bundled.__file__).resolve().parents[1]
+    monkeypatch.setattr(needlesim.bundled, "__file__", str(root / "needlesim" / "bundled.py"))
     assert needlesim.bundled.bundled_folder("scenarios") == root / "scenarios"
     assert scene_path() == root / "sim" / "testbed.xml" and scene_path().is_file()
     assert sorted(bundled_scenarios()) == installed
     assert load_scenario("ch6/scenario3").name == load_scenario(str(root / "scenarios" / "ch6" / "scenario3.toml")).name
+
+
+def test_needlesim_imported_from_the_checkout_lists_and_loads_its_scenarios():
+    """``python -m pytest`` or a Ray worker at the repository root imports the source tree."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    code = ("import needlesim, needlesim.scene as scene; from needlesim.scenario import bundled_scenarios; "
+            "print(needlesim.__file__); print(len(bundled_scenarios())); print(scene.scene_path().is_file()); "
+            "print(needlesim.load_scenario('ch6/scenario3').name)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, PYTHONPATH=str(root)))
+    assert out.returncode == 0, out.stderr
+    where, count, scene, name = out.stdout.split()
+    assert Path(where).resolve() == root / "needlesim" / "__init__.py"
+    assert int(count) == len(bundled_scenarios()) and scene == "True" and name == load_scenario("ch6/scenario3").name
