@@ -84,6 +84,10 @@ OUTSIDE_ENV = "needlesim/NeedleSteering-v0"
 _POLICY_NAME = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
 
 
+MAX_EPISODES = 10_000
+"""Most episodes of one evaluation (its rows are kept in memory, a row per episode)."""
+
+
 def _needlesim_env(env_id) -> str:
     """``env_id`` if it names a registered needlesim env, else ValueError listing them."""
     spec = gymnasium.registry.get(env_id) if isinstance(env_id, str) else None
@@ -198,8 +202,8 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
     ``executor``: ``"local"`` or ``"ray"`` (module docstring); ``workers``: local processes (default
     ``min(episodes, cpu count)``); ``ray_address``: for ``ray.init`` (executor ``"ray"`` only).
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= MAX_EPISODES:
+        raise ValueError(f"episodes must be an integer within [1, {MAX_EPISODES}], got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     validation.one_of("executor", executor, EXECUTORS)

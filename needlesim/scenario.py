@@ -33,11 +33,22 @@ class ScenarioError(ValueError):
     """A scenario file or override is invalid; the message names the key."""
 
 
+MAX_LIST_ITEMS = 1000
+"""Most items of any list key (``steering.lateral``, ``steering.rotations_mm``, layers, ...): each
+costs the run work at every step."""
+
+MAX_OBSTACLES = 100
+"""Most ``[[obstacles]]``: the needle's clearance to each is computed along its whole length."""
+
+MAX_FILE_BYTES = 1_000_000
+"""Largest scenario or sweep file read (the bundled ones are a few kB)."""
+
+
 def _key(unit: str, doc: str, **checks) -> dict:
     """Field metadata: the unit shown in docs and errors, a description, and value checks.
 
-    ``checks`` may hold ``minimum`` and ``maximum`` (inclusive), ``positive=True``, ``choices`` or
-    ``allow_inf=True``. A ``maximum`` (with a minimum) bounds a discretisation key, and so the cost
+    ``checks`` may hold ``minimum`` and ``maximum`` (inclusive), ``positive=True``, ``choices``,
+    ``allow_inf=True`` or, for a list, ``max_items`` (default :data:`MAX_LIST_ITEMS`). A ``maximum`` (with a minimum) bounds a discretisation key, and so the cost
     of a run; the schema table shows the range.
     """
     return {"unit": unit, "doc": doc, **checks}
@@ -47,7 +58,7 @@ def _key(unit: str, doc: str, **checks) -> dict:
 class Needle:
     """The needle; defaults are the thesis's 18G brachytherapy needle (Sections 3.2.2, 8.4.3)."""
 
-    length_mm: float = field(default=200.0, metadata=_key("mm", "needle length", positive=True))
+    length_mm: float = field(default=200.0, metadata=_key("mm", "needle length", minimum=10.0, maximum=1000.0))
     youngs_modulus_GPa: float = field(default=200.0, metadata=_key("GPa", "Young's modulus (steel)", positive=True))
     outer_diameter_mm: float = field(default=1.27, metadata=_key("mm", "outer diameter (18G)", minimum=0.05,
                                                                  maximum=20.0))
@@ -121,7 +132,7 @@ class Tissue:
 
 @dataclass(frozen=True)
 class Insertion:
-    depth_mm: float = field(default=140.0, metadata=_key("mm", "final insertion depth", positive=True))
+    depth_mm: float = field(default=140.0, metadata=_key("mm", "final insertion depth", minimum=0.1, maximum=1000.0))
     speed_mm_s: float = field(default=5.0, metadata=_key("mm/s", "insertion speed", minimum=0.5, maximum=100.0))
     step_mm: float = field(default=1.0, metadata=_key(
         "mm", "depth step of the experiments: the lockstep models' samples, control period "
@@ -214,7 +225,7 @@ class Sensors:
 
     force_noise_N: float = field(default=0.02, metadata=_key("N", "base F/T sensor force noise (std per sample)", minimum=0.0))
     moment_noise_Nm: float = field(default=0.0005, metadata=_key("N m", "base F/T sensor moment noise (std per sample)", minimum=0.0))
-    filter_cutoff_Hz: float = field(default=30.0, metadata=_key("Hz", "4th-order Butterworth low-pass of the F/T sensor (Sec. 2.1)", positive=True))
+    filter_cutoff_Hz: float = field(default=30.0, metadata=_key("Hz", "4th-order Butterworth low-pass of the F/T sensor (Sec. 2.1)", minimum=0.1, maximum=10000.0))
     guide_noise_N: float = field(default=0.02, metadata=_key("N", "guide force sensor noise (std per sample)", minimum=0.0))
     ultrasound_rate_Hz: float = field(default=20.0, metadata=_key("Hz", "ultrasound frame rate", minimum=1.0, maximum=100.0))
     ultrasound_pixel_mm: float = field(default=0.064, metadata=_key("mm", "ultrasound pixel size (Sec. 2.3.2)", minimum=0.02, maximum=1.0))
@@ -340,7 +351,8 @@ class Scenario:
     steering: Steering = field(default_factory=Steering)
     target: Target = field(default_factory=Target)
     obstacles: tuple[Obstacle, ...] = field(default=(), metadata=_key(
-        "", "[[obstacles]]: solids in template coordinates the needle must keep clear of (insertion, template bench)"))
+        "", "[[obstacles]]: solids in template coordinates the needle must keep clear of (insertion, template bench)",
+        max_items=MAX_OBSTACLES))
     sensors: Sensors = field(default_factory=Sensors)
     sim: Simulation = field(default_factory=Simulation)
     model: ModelEngine = field(default_factory=ModelEngine)
@@ -478,6 +490,9 @@ def _convert(cls, f: dataclasses.Field, value, key: str):
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ScenarioError(f"{key} must be a list, got {_shown(value)}")
+        limit = meta.get("max_items", MAX_LIST_ITEMS)
+        if len(value) > limit:
+            raise ScenarioError(f"{key} must hold at most {limit} items (a bound on a run's cost), got {len(value)}")
         item_type = typing.get_args(kind)[0]
         if dataclasses.is_dataclass(item_type):
             return tuple(_build(item_type, item, f"{key}[{i}].") for i, item in enumerate(value))
@@ -752,6 +767,13 @@ def read_scenario_data(path_or_name: str | Path) -> tuple[dict, str]:
             raise ScenarioError(f"scenario file {str(candidate)!r} does not exist"
                                 + (" (it is a directory)" if candidate.is_dir() else ""))
         source = str(candidate)
+        try:
+            size = candidate.stat().st_size
+        except OSError as error:
+            raise ScenarioError(f"scenario file {source!r} cannot be read: {error.strerror}") from None
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(f"scenario file {source!r} is {size} bytes, more than the {MAX_FILE_BYTES} a "
+                                "scenario or sweep file may have")
         try:
             text = candidate.read_text(encoding="utf-8-sig")   # a UTF-8 byte order mark is allowed
         except UnicodeDecodeError as error:

@@ -7,6 +7,7 @@ milliseconds; the few that need a real process (signals, a concurrent run) start
 import json
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -722,3 +723,28 @@ def test_evaluate_names_a_bad_env_or_a_failing_outside_policy_in_one_line(contro
     code, _, err = cli(capsys, "evaluate", controller, *args, "--episodes", "1", "--engine", "model",
                        "--workers", "1")
     one_line_error(code, err, fragment)
+
+
+def test_the_bounds_on_a_runs_cost_are_refused_by_name(tmp_path, capsys):
+    from needlesim.envs import NeedleSteeringEnv
+    from needlesim.evaluate import evaluate
+    from needlesim.scenario import MAX_FILE_BYTES, MAX_LIST_ITEMS, MAX_OBSTACLES
+
+    big = tmp_path / "big.toml"
+    big.write_text('name = "big"\n' + "#" * MAX_FILE_BYTES + "\n")
+    one_line_error(*cli(capsys, "run", str(big), "--out", str(tmp_path / "res"))[::2],
+                   f"more than the {MAX_FILE_BYTES} a scenario or sweep file may have")
+    for overrides, fragment in (
+            ({"steering.rotations_mm": [10.0] * (MAX_LIST_ITEMS + 1)}, "steering.rotations_mm must hold at most 1000 items"),
+            ({"obstacles": [{"name": f"o{i}", "kind": "box", "center_mm": [0.0, 30.0, 50.0],
+                             "half_size_mm": [1.0, 1.0, 1.0]} for i in range(MAX_OBSTACLES + 1)]},
+             "obstacles must hold at most 100 items"),
+            ({"needle.length_mm": 1e7}, "needle.length_mm must be within [10, 1000] mm"),
+            ({"insertion.depth_mm": 5e6}, "insertion.depth_mm must be within [0.1, 1000] mm"),
+            ({"sensors.filter_cutoff_Hz": 1e-300}, "sensors.filter_cutoff_Hz must be within [0.1, 10000] Hz")):
+        with pytest.raises(ScenarioError, match=re.escape(fragment)):
+            needlesim.load_scenario("ch6/scenario1", overrides)
+    with pytest.raises(ValueError, match=r"episodes must be an integer within \[1, 10000\]"):
+        evaluate("none", episodes=1_000_000_000, verbose=False)
+    with pytest.raises(ValueError, match=r"width must be an integer within \[1, 4096\] px"):
+        NeedleSteeringEnv(engine="model", render_mode="rgb_array", width=20000)

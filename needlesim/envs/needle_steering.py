@@ -222,9 +222,13 @@ def ultrasound_image_shape(scenario: Scenario) -> tuple[int, int, int]:
     return (*image_shape_px(scenario.sensors), 1)
 
 
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+MAX_RENDER_PX = 4096
+"""Largest ``width`` and ``height`` of a rendered image [px] (4096 x 4096 x 3 is 50 MB)."""
+
+
+def _render_size(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= MAX_RENDER_PX:
+        raise ValueError(f"{name} must be an integer within [1, {MAX_RENDER_PX}] px, got {value!r}")
     return int(value)
 
 
@@ -278,7 +282,7 @@ class NeedleSteeringEnv(gym.Env):
         self.control_period_s = self._backend.period_s
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.control_period_s}
 
-        self.width, self.height = _positive_int("width", width), _positive_int("height", height)
+        self.width, self.height = _render_size("width", width), _render_size("height", height)
         self.camera_name = self._camera(camera_name, camera_id)
 
         self.action_units = validation.one_of("action_units", action_units, UNITS)
