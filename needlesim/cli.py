@@ -7,12 +7,14 @@ status 2. Ctrl-C (SIGINT) exits with 130 and SIGTERM with 143, both after closin
 stays readable (a signal never cuts one of its writes: :mod:`needlesim.interrupts`), and neither
 leaves a result directory. Warnings about a run's validity (a model
 outside its domain, a MuJoCo warning) are printed on stderr, ``needlesim: warning: ...``, and kept in
-the result's ``warnings``.
+the result's ``warnings``. Output into a pipe whose reader has left (``needlesim list | head -1``)
+ends the command quietly with status 141, as a writer killed by SIGPIPE.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -262,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with handle_stop_signals():
             return args.handler(args)
+    except BrokenPipeError:   # the reader of our output left (`needlesim list | head -1`): stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())   # so that flushing stdout at exit raises nothing more
+        return 141                               # 128 + SIGPIPE, what the shell reports for a killed writer
     except _user_errors() as error:
         print(f"needlesim: error: {_one_line(error)}", file=sys.stderr)
         return 2

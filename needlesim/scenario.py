@@ -20,6 +20,7 @@ import numbers
 import re
 import tomllib
 import typing
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -478,6 +479,7 @@ def _convert(cls, f: dataclasses.Field, value, key: str):
     if kind is str:
         if not isinstance(value, str):
             raise ScenarioError(f"{key} must be a string, got {_shown(value)}")
+        check_text(key, value)
         if "choices" in meta and value not in meta["choices"]:
             raise ScenarioError(f"{key} must be one of {', '.join(repr(c) for c in meta['choices'])}, got {_shown(value)}")
         return value
@@ -498,6 +500,14 @@ def _convert(cls, f: dataclasses.Field, value, key: str):
             return tuple(_build(item_type, item, f"{key}[{i}].") for i, item in enumerate(value))
         return tuple(_convert_item(item_type, f"{key}[{i}]", item, meta) for i, item in enumerate(value))
     raise AssertionError(f"unsupported schema type for {key}: {kind}")  # pragma: no cover
+
+
+def check_text(key: str, value: str) -> None:
+    """ScenarioError naming ``key`` if ``value`` holds a control character other than a newline or a
+    tab: printed on a terminal, an escape sequence would act on it (clear it, move the cursor)."""
+    for character in value:
+        if character not in "\n\t" and unicodedata.category(character) == "Cc":
+            raise ScenarioError(f"{key} must be plain text, got a control character ({character!r}) in it")
 
 
 def check_published(table: dict, key: str = "published") -> None:

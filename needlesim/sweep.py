@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 
 from needlesim.parallel import check_executor, map_jobs, progress_bar
 from needlesim.results import build_comparison, write_result_dir
-from needlesim.scenario import Scenario, ScenarioError, check_published, read_scenario_data, scenario_from_dict
+from needlesim.scenario import (Scenario, ScenarioError, check_published, check_text, read_scenario_data,
+                                scenario_from_dict)
 
 _SWEEP_KEYS = {"name", "description", "reference", "base", "metric", "set", "grid", "baseline", "published"}
 _SWEEP_TYPES = {"name": (str, "a string"), "description": (str, "a string"), "reference": (str, "a string"),
@@ -83,6 +84,8 @@ def load_sweep(path_or_name, overrides: dict | None = None) -> Sweep:
         kind, expected = _SWEEP_TYPES[key]
         if not isinstance(value, kind):
             raise ScenarioError(f"{key} in sweep {source} must be {expected}, got {type(value).__name__} {value!r:.60}")
+        if isinstance(value, str):
+            check_text(f"{key} in sweep {source}", value)
     grid = data["grid"]
     if not grid or not all(isinstance(v, list) and v for v in grid.values()):
         raise ScenarioError(f"grid in sweep {source} must map dotted keys to non-empty lists of values")

@@ -748,3 +748,14 @@ def test_the_bounds_on_a_runs_cost_are_refused_by_name(tmp_path, capsys):
         evaluate("none", episodes=1_000_000_000, verbose=False)
     with pytest.raises(ValueError, match=r"width must be an integer within \[1, 4096\] px"):
         NeedleSteeringEnv(engine="model", render_mode="rgb_array", width=20000)
+
+
+def test_escape_codes_in_a_scenarios_text_are_refused_and_a_closed_pipe_ends_quietly(tmp_path, capsys):
+    scenario = tmp_path / "escape.toml"
+    scenario.write_text('name = "e"\nexperiment = "insertion"\nreference = "\\u001b[2J cleared"\n')
+    one_line_error(*cli(capsys, "run", str(scenario), *QUICK, "--out", str(tmp_path / "res"))[::2],
+                   "reference must be plain text, got a control character ('\\x1b') in it")
+    listing = subprocess.Popen([sys.executable, "-m", "needlesim", "list"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE)
+    listing.stdout.close()                               # the reader leaves before the first line
+    assert listing.wait(60) == 141 and listing.stderr.read() == b""
