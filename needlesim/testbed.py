@@ -296,6 +296,7 @@ class Testbed(Bench):
         self._guide_weight = (0.0, 0.0)
         self._guide_anchor = ((0.0, 0.0), (0.0, 0.0))
         self._warnings0 = self._warning_counts()
+        self._mujoco_texts: list[str] = []   # MuJoCo's warning texts since the reset (the first 10)
         self._bad_state0 = sum(int(self._warnings0[i]) for _, i in self._bad_state)
         mujoco.mj_forward(m, d)
         self._update_springs()
@@ -582,7 +583,8 @@ class Testbed(Bench):
         bad = sum(warning.number for warning, _ in self._bad_state) - self._bad_state0
         if bad:
             names = [mujoco.mjtWarning(i).name for w, i in self._bad_state if w.number > self._warnings0[i]]
-            reason = f"MuJoCo reported a bad state ({', '.join(names)})"
+            said = f": {self._mujoco_texts[-1]}" if self._mujoco_texts else ""
+            reason = f"MuJoCo reported a bad state ({', '.join(names)}{said})"
         elif not finite:
             reason = "non-finite positions, velocities, accelerations or forces"
         elif worst > DIVERGENCE_LIMIT_MM * MM:
@@ -599,17 +601,29 @@ class Testbed(Bench):
             raise ValueError(f"n must be an integer >= 1, got {n!r}")
         m, d = self.model, self.data
         chain = self._chain
-        for _ in range(int(n)):
-            self._controls()
-            self._update_springs()
-            mujoco.mj_step(m, d)
-            self._step_count += 1
-            self._check()
-            self._record_path()
-            self._measure_guide()
-            chain.sample(self)
-            if self.on_step is not None:
-                self.on_step(self)
+        previous = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(self._mujoco_warning)   # no MUJOCO_LOG.TXT, no stray stderr lines
+        try:
+            for _ in range(int(n)):
+                self._controls()
+                self._update_springs()
+                mujoco.mj_step(m, d)
+                self._step_count += 1
+                self._check()
+                self._record_path()
+                self._measure_guide()
+                chain.sample(self)
+                if self.on_step is not None:
+                    self.on_step(self)
+        finally:
+            mujoco.set_mju_user_warning(previous)
+
+    def _mujoco_warning(self, text: str) -> None:
+        """MuJoCo's warning text during a step: kept for the divergence message (the counts are
+        in ``mjData.warning``, :attr:`warnings`) instead of MuJoCo's default of a MUJOCO_LOG.TXT in
+        the working folder and a line on stderr."""
+        if len(self._mujoco_texts) < 10:
+            self._mujoco_texts.append(" ".join(text.split()))
 
     def run(self, until_depth_mm: float | None = None) -> RunRecord:
         """Insert at the scenario speed with the scenario's own steering (:meth:`apply_steering`

@@ -151,14 +151,23 @@ def test_every_bundled_scenario_compiles_and_steps_one_second(name):
         assert np.isfinite(own.tip_mm) and own.depth_mm > scenario.insertion.pre_insertion_mm
 
 
-def test_nan_injection_raises_naming_step_and_time(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # MuJoCo logs the bad accelerations to MUJOCO_LOG.TXT in the cwd
+def test_nan_injection_raises_naming_step_and_time(tmp_path, monkeypatch, capfd):
+    """A NaN force (MuJoCo 4.2 steps on with a finite state and no warning) and a NaN velocity
+    (MuJoCo warns and resets the state) both end the run naming the step; MuJoCo's own text goes
+    into the message, not into a MUJOCO_LOG.TXT in the working folder or onto stderr."""
+    monkeypatch.chdir(tmp_path)
     testbed = Bench(load_scenario("ch6/scenario1"), seed=0)
     testbed.step(3)
     testbed.data.qfrc_applied[5] = np.nan
     with pytest.raises(SimulationDivergedError, match=r"step \d+ \(t = [0-9.]+ s\)") as info:
         testbed.step(5)
     assert isinstance(info.value, RuntimeError)
+    testbed.reset(seed=0)
+    testbed.step(3)
+    testbed.data.qvel[20] = np.nan
+    with pytest.raises(SimulationDivergedError, match=r"step 4 .*mjWARN_BADQVEL: Nan, Inf or huge value in QVEL"):
+        testbed.step(5)
+    assert list(tmp_path.iterdir()) == [] and capfd.readouterr().err == ""
 
 
 def test_runaway_load_raises_instead_of_returning_garbage():
