@@ -3,11 +3,11 @@
 Each subcommand is a small function that parses nothing itself; argument parsing lives in
 :func:`build_parser`. Errors a user can fix (a bad value, an unknown name, a path that cannot be
 written, a simulation that diverges) print one line, ``needlesim: error: ...``, and exit with
-status 2. Ctrl-C (SIGINT) exits with 130 and SIGTERM with 143, both after closing a recording so it
-stays readable (a signal never cuts one of its writes: :mod:`needlesim.interrupts`), and neither
-leaves a result directory. Warnings about a run's validity (a model
-outside its domain, a MuJoCo warning) are printed on stderr, ``needlesim: warning: ...``, and kept in
-the result's ``warnings``. Output into a pipe whose reader has left (``needlesim list | head -1``)
+status 2. Ctrl-C (SIGINT) exits with 130, SIGTERM with 143 and SIGHUP with 129, each after closing a
+recording so it stays readable (a signal never cuts one of its writes: :mod:`needlesim.interrupts`)
+and stopping any worker processes, and none leaves a result directory. Warnings about a run's
+validity (a model outside its domain, a MuJoCo warning) are printed on stderr,
+``needlesim: warning: ...``, and kept in the result's ``warnings``. Output into a pipe whose reader has left (``needlesim list | head -1``)
 ends the command quietly with status 141, as a writer killed by SIGPIPE.
 """
 
@@ -19,7 +19,8 @@ import sys
 from pathlib import Path
 
 from needlesim import __version__
-from needlesim.interrupts import Terminated, handle_stop_signals
+from needlesim.interrupts import handle_stop_signals
+from needlesim.parallel import end_progress_line
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -269,10 +270,11 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())   # so that flushing stdout at exit raises nothing more
         return 141                               # 128 + SIGPIPE, what the shell reports for a killed writer
     except _user_errors() as error:
+        end_progress_line()
         print(f"needlesim: error: {_one_line(error)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as stop:
-        terminated = isinstance(stop, Terminated)
+    except KeyboardInterrupt as stop:   # a plain one (before the handlers were installed) is Ctrl-C's
         notes = "".join(f"; {note}" for note in getattr(stop, "__notes__", ()))
-        print(f"needlesim: {'terminated' if terminated else 'interrupted'}{notes}", file=sys.stderr)
-        return 143 if terminated else 130
+        end_progress_line()
+        print(f"needlesim: {getattr(stop, 'word', 'interrupted')}{notes}", file=sys.stderr)
+        return getattr(stop, "exit_status", 130)

@@ -1,5 +1,5 @@
-"""Stop signals that never cut a write in half: SIGINT (Ctrl-C) and SIGTERM (``timeout``, ``kill``,
-container stops, schedulers).
+"""Stop signals that never cut a write in half: SIGINT (Ctrl-C), SIGTERM (``timeout``, ``kill``,
+container stops, schedulers) and SIGHUP (the terminal or SSH session closed).
 
 Python runs a signal handler between two bytecodes of the main thread, wherever that is. Raising
 from the handler there (Python's default for SIGINT, this project's before for SIGTERM) can stop a
@@ -7,7 +7,7 @@ recorder halfway through buffering one row of columns, or inside Rerun's ``send_
 the file is then closed holding columns of different lengths (Rerun: "All columns must have the
 same length"), which its own reader rejects. So:
 
-* :func:`handle_stop_signals` (the CLI's ``main``) installs :func:`_on_stop_signal` for both
+* :func:`handle_stop_signals` (the CLI's ``main``) installs :func:`_on_stop_signal` for the three
   signals;
 * code that must not be cut, a recorder's writes (one time step's rows and frame, an ultrasound
   frame, a flush, closing the file), runs inside ``with atomic:`` (or in a function decorated
@@ -16,9 +16,10 @@ same length"), which its own reader rejects. So:
   Outside a section the handler raises at once (a simulation step, a solve, a wait on worker
   processes carries nothing a reader could find half written), so a run stops within one time step.
 
-The exception is :class:`Interrupted` (SIGINT) or :class:`Terminated` (SIGTERM), both
-``KeyboardInterrupt`` so every ``finally`` and ``with`` on the way out runs (a recording is closed,
-a result directory's staging is removed); the CLI turns them into exit status 130 and 143.
+The exception is :class:`Interrupted` (SIGINT), :class:`Terminated` (SIGTERM) or :class:`HungUp`
+(SIGHUP), all ``KeyboardInterrupt`` so every ``finally`` and ``with`` on the way out runs (a
+recording is closed, a result directory's staging is removed, worker processes are stopped); the
+CLI turns them into exit status 130, 143 and 129 (128 + the signal's number).
 Signals are delivered to the main thread only; sections in other threads are atomic as well
 (the count is per process), which only delays a stop to the end of their write.
 """
@@ -29,7 +30,7 @@ import functools
 import signal
 from contextlib import contextmanager
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """The signals that stop a command."""
 
 
@@ -37,12 +38,21 @@ class Interrupted(KeyboardInterrupt):
     """SIGINT (Ctrl-C): exit status 130."""
 
     exit_status = 130
+    word = "interrupted"
 
 
 class Terminated(Interrupted):
     """SIGTERM: exit status 143."""
 
     exit_status = 143
+    word = "terminated"
+
+
+class HungUp(Interrupted):
+    """SIGHUP: exit status 129."""
+
+    exit_status = 129
+    word = "hung up"
 
 
 class _Atomic:
@@ -77,7 +87,7 @@ atomic = _Atomic()
 
 
 def _exception(signum: int) -> Interrupted:
-    return Terminated() if signum == signal.SIGTERM else Interrupted()
+    return {signal.SIGTERM: Terminated, signal.SIGHUP: HungUp}.get(signum, Interrupted)()
 
 
 def _on_stop_signal(signum, frame) -> None:

@@ -3,7 +3,7 @@
 :func:`map_jobs` is what ``needlesim sweep``, ``needlesim evaluate`` and ``needlesim report`` use:
 ``function(job)`` for every job, results in job order. ``"local"`` runs a
 :class:`concurrent.futures.ProcessPoolExecutor` (one process per core by default; one worker runs
-in this process); ``"ray"`` submits one ``ray.remote`` task per job and lets Ray schedule them (an
+in this process; an error or a stop signal ends the worker processes at once); ``"ray"`` submits one ``ray.remote`` task per job and lets Ray schedule them (an
 optional extra, ``pip install "needlesim[ray]"``; ``ray_address`` None starts a local instance, or
 joins the cluster of the ``RAY_ADDRESS`` environment variable; an instance the caller already
 started is used and left running). No scheduling of our own.
@@ -14,7 +14,6 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 
 EXECUTORS = ("local", "ray")
 """Where jobs run."""
@@ -26,14 +25,26 @@ class ExtraMissing(RuntimeError):
     """An optional extra a job runner needs is not installed; the message says how to install it."""
 
 
+_BAR = {"open": False}  # whether a progress bar line is on stderr without its newline yet
+
+
 def progress_bar(done: int, total: int) -> None:
     """An ``on_done`` for :func:`map_jobs`: a one-line progress bar on stderr."""
     width = 30
     filled = int(width * done / total)
     sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
+    _BAR["open"] = done < total
     if done == total:
         sys.stderr.write("\n")
     sys.stderr.flush()
+
+
+def end_progress_line() -> None:
+    """End an unfinished progress bar's line, so that a message printed next starts a line of its own."""
+    if _BAR["open"]:
+        sys.stderr.write("\n")
+        sys.stderr.flush()
+        _BAR["open"] = False
 
 
 def check_executor(executor: str, workers: int | None) -> None:
@@ -61,32 +72,31 @@ def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", wor
             if on_done:
                 on_done(len(results), len(jobs))
         return results
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=workers)
+    try:
         for result in pool.map(function, jobs, chunksize=1):
             results.append(result)
             if on_done:
                 on_done(len(results), len(jobs))
+    except BaseException:   # an error or a stop signal: the running jobs' results are not wanted
+        _stop_workers(pool)
+        raise
+    pool.shutdown()
     return results
 
 
-def _map_on_ray(function, jobs, on_done, address):
-    try:
-        import ray
-    except ImportError:
-        raise ExtraMissing(RAY_MISSING) from None
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=address)
-    try:
-        task = ray.remote(function)
-        futures = [task.remote(job) for job in jobs]
-        pending, done = list(futures), 0
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            done += len(ready)
-            if on_done:
-                on_done(done, len(futures))
-        return ray.get(futures)
-    finally:
-        if started:
-            ray.shutdown()
+def _stop_workers(pool) -> None:
+    """Cancel what has not started and end the worker processes now (not after their running jobs:
+    a stopped sweep ends within a second, not when its points finish)."""
+    terminate = getattr(pool, "terminate_workers", None)   # Python 3.14
+    if terminate is not None:
+        terminate()
+        return
+    processes = list((getattr(pool, "_processes", None) or {}).values())   # before 3.14: no public API
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.kill()   # SIGKILL: a worker would run our stop handler and report back first
+    for process in processes:
+        process.join(5)

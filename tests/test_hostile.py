@@ -759,3 +759,38 @@ def test_escape_codes_in_a_scenarios_text_are_refused_and_a_closed_pipe_ends_qui
                                stderr=subprocess.PIPE)
     listing.stdout.close()                               # the reader leaves before the first line
     assert listing.wait(60) == 141 and listing.stderr.read() == b""
+
+
+def _children(pid: int) -> list[int]:
+    return [int(child) for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads the worker processes from /proc")
+def test_sigterm_to_the_main_process_ends_a_sweep_and_its_workers_at_once(tmp_path):
+    sweep = subprocess.Popen([sys.executable, "-m", "needlesim", "sweep", "ch6/sensitivity", "--engine", "sim",
+                              "--out", "res", "--workers", "2"], cwd=tmp_path, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 60
+    while len(_children(sweep.pid)) < 2 and time.monotonic() < end:
+        time.sleep(0.1)
+    workers = _children(sweep.pid)
+    assert len(workers) >= 2
+    time.sleep(1.0)                                        # the workers are inside their first points
+    sweep.send_signal(signal.SIGTERM)                      # the main process only, as `kill PID` does
+    start = time.monotonic()
+    _, err = sweep.communicate(timeout=30)
+    assert time.monotonic() - start < 5.0 and sweep.returncode == 143, err
+    assert err.splitlines()[-1] == "needlesim: terminated"  # on its own line, not after the progress bar
+    assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_sighup_closes_the_recording_and_leaves_no_lock(tmp_path):
+    process = _slow_recorded_run(tmp_path, "model")
+    _wait_for(tmp_path / "run.rrd", 0)
+    time.sleep(1.0)
+    process.send_signal(signal.SIGHUP)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 129 and err.strip() == "needlesim: hung up; run.rrd holds the run so far", err
+    _check_stopped_recording(tmp_path / "run.rrd", "SIGHUP")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]
