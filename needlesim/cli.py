@@ -80,7 +80,7 @@ def _print_warnings(warnings) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from needlesim.results import claim_out_dir
+    from needlesim.results import claim_file, claim_out_dir
     from needlesim.runner import run, write_run
     from needlesim.scenario import load_scenario, parse_overrides
     from needlesim.sweep import is_sweep_file
@@ -95,11 +95,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
             from needlesim.recording import check_record_path, run_recorded
 
             check_record_path(args.record, "--record", out_dir=out)
-            try:
-                result = run_recorded(scenario, args.engine, args.record, runs=args.runs)
-            except KeyboardInterrupt as stop:
-                stop.add_note(f"{args.record} holds the run so far")
-                raise
+            with claim_file(args.record, "--record"):
+                try:
+                    result = run_recorded(scenario, args.engine, args.record, runs=args.runs)
+                except KeyboardInterrupt as stop:
+                    stop.add_note(f"{args.record} holds the run so far")
+                    raise
+            if not Path(args.record).is_file():
+                raise ValueError(f"--record {args.record} was removed while the run wrote it")
         else:
             result = run(scenario, engine=args.engine, runs=args.runs)
         _print_warnings(result.warnings)

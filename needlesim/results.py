@@ -278,6 +278,27 @@ def _take_lock(lock: Path, key: str, out_dir) -> int:
 
 
 @contextlib.contextmanager
+def claim_file(path: str | Path, key: str = "path") -> Iterator[Path]:
+    """Hold the file ``path`` (a recording) for this process until the block ends, with a lock file
+    beside it as :func:`claim_out_dir`'s: two runs never write the same file (the second stops at
+    once with :class:`OutputError`)."""
+    target = Path(path).resolve()
+    if target in _HELD:
+        yield target
+        return
+    lock = sibling(target, "lock")
+    descriptor = _take_lock(lock, key, path)
+    _HELD[target] = descriptor
+    try:
+        yield target
+    finally:
+        del _HELD[target]
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(lock)
+        os.close(descriptor)
+
+
+@contextlib.contextmanager
 def claim_out_dir(out_dir: str | Path, key: str = "out_dir") -> Iterator[Path]:
     """Check ``out_dir`` (:func:`check_out_dir`) and hold it for this process until the block ends,
     so two runs never write the same result directory: while another process holds it,

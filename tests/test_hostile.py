@@ -794,3 +794,32 @@ def test_sighup_closes_the_recording_and_leaves_no_lock(tmp_path):
     assert process.returncode == 129 and err.strip() == "needlesim: hung up; run.rrd holds the run so far", err
     _check_stopped_recording(tmp_path / "run.rrd", "SIGHUP")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]
+
+
+def test_a_recording_another_run_writes_is_refused_and_a_vanished_one_is_not_reported_written(
+        tmp_path, monkeypatch, capsys):
+    import needlesim.recording
+
+    monkeypatch.chdir(tmp_path)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import time; from needlesim.results import claim_file\n"
+         f"with claim_file({str(tmp_path / 'shared.rrd')!r}):\n    print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res", "--record", "shared.rrd")
+        one_line_error(code, err, "--record shared.rrd is being written by another needlesim run")
+    finally:
+        holder.kill()
+        holder.wait()
+    recorded = needlesim.recording.run_recorded
+
+    def removed_meanwhile(scenario, engine, path, runs=1):
+        result = recorded(scenario, engine, path, runs=runs)
+        Path(path).unlink()                                  # someone deletes the file during the run
+        return result
+
+    monkeypatch.setattr(needlesim.recording, "run_recorded", removed_meanwhile)
+    code, out, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res", "--record", "shared.rrd")
+    one_line_error(code, err, "--record shared.rrd was removed while the run wrote it")
+    assert "wrote" not in out and sorted(p.name for p in tmp_path.iterdir()) == []
