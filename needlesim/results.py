@@ -281,13 +281,20 @@ def _take_lock(lock: Path, key: str, out_dir) -> int:
 def claim_file(path: str | Path, key: str = "path") -> Iterator[Path]:
     """Hold the file ``path`` (a recording) for this process until the block ends, with a lock file
     beside it as :func:`claim_out_dir`'s: two runs never write the same file (the second stops at
-    once with :class:`OutputError`)."""
+    once with :class:`OutputError`). Its missing parent folders are made (removed again if the file
+    is not there at the end)."""
     target = Path(path).resolve()
     if target in _HELD:
         yield target
         return
+    made = [folder for folder in (target.parent, *target.parent.parents) if not folder.exists()]
+    target.parent.mkdir(parents=True, exist_ok=True)
     lock = sibling(target, "lock")
-    descriptor = _take_lock(lock, key, path)
+    try:
+        descriptor = _take_lock(lock, key, path)
+    except BaseException:
+        _remove_empty(made)
+        raise
     _HELD[target] = descriptor
     try:
         yield target
@@ -296,6 +303,8 @@ def claim_file(path: str | Path, key: str = "path") -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(lock)
         os.close(descriptor)
+        if not target.exists():
+            _remove_empty(made)
 
 
 @contextlib.contextmanager
