@@ -48,9 +48,11 @@ Ctrl-C inside ``with NeedleRecorder(...)`` leaves a readable file of what was lo
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import re
+import threading
 from functools import partial
 from pathlib import Path
 from typing import Self
@@ -84,6 +86,8 @@ _FRAME_FLUSH_COUNT = 64
 FLUSH_PERIOD_S = 1.0
 """Simulated seconds between flushes of everything buffered to the file, so that a run killed
 outright (``kill -9``) leaves a file the Rerun tools read up to its last second."""
+FLUSH_TIMEOUT_S = 4.0
+"""Longest wait for the recording's writes to reach the file (:meth:`NeedleRecorder.flush`)."""
 _OBSTACLE_COLOUR = (237, 227, 199, 180)  # bone, as the scene's OBSTACLE_RGBA
 _TARGET_COLOUR = (255, 40, 200)
 _TARGET_RADIUS_MM = 1.0
@@ -231,6 +235,7 @@ class NeedleRecorder:
         self._queued_rows = 0
         self._flushed_s = 0.0
         self._closed = False
+        self._failed: OSError | None = None   # the error of a write that did not reach the file
 
     # ------------------------------------------------------------------ time and static scene
 
@@ -513,7 +518,7 @@ class NeedleRecorder:
         simulated time by :meth:`log_scalars`; ``time_s``: the time reached)."""
         self._flush_scalars()
         self._flush_frames()
-        self._rec.flush()
+        self._flush_file()
         if time_s is not None:
             self._flushed_s = time_s
 
@@ -679,8 +684,48 @@ class NeedleRecorder:
             try:
                 self._flush_frames()
             finally:
-                self._rec.flush()
-                self._rec.disconnect()
+                try:
+                    self._flush_file()
+                finally:
+                    self._disconnect()
+
+    def _disconnect(self) -> None:
+        """Close the file, waiting at most :data:`FLUSH_TIMEOUT_S` (Rerun's ``disconnect`` waits for
+        its writer, which on a full disk never finishes): an OSError naming the file instead."""
+        closing = threading.Thread(target=self._rec.disconnect, daemon=True, name="needlesim-recording-close")
+        closing.start()
+        closing.join(FLUSH_TIMEOUT_S)
+        if closing.is_alive():
+            raise OSError(errno.EIO, f"the recording could not be closed within {FLUSH_TIMEOUT_S:g} s "
+                          "(disk full or file size limit?)", str(self.path))
+
+    def _flush_file(self) -> None:
+        """Wait for what was sent to reach the file, at most :data:`FLUSH_TIMEOUT_S`: on a full disk,
+        a FIFO nobody reads or a file size limit (``ulimit -f``) Rerun's writer stops and would be
+        waited for forever; an OSError naming the file instead (at once once it has failed)."""
+        if self._failed is not None:
+            raise self._failed
+        try:
+            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except Exception as error:   # Rerun raises its own error types on a timeout
+            self._failed = OSError(errno.EIO, f"the recording could not be written within {FLUSH_TIMEOUT_S:g} s "
+                                   f"(disk full, file size limit, or a FIFO nobody reads?): "
+                                   f"{' '.join(str(error).split())}", str(self.path))
+            raise self._failed from None
+
+    def _disconnect(self) -> None:
+        """Close the file. Rerun's ``disconnect`` (and its exit handler) wait for its writer, which
+        after a failed write never finishes: then the wait is bounded and Rerun's exit handler
+        unregistered (``rerun.unregister_shutdown``), so the process still ends."""
+        closing = threading.Thread(target=self._rec.disconnect, daemon=True, name="needlesim-recording-close")
+        closing.start()
+        closing.join(FLUSH_TIMEOUT_S if self._failed is None else 1.0)
+        if closing.is_alive():
+            _rerun().unregister_shutdown()
+            if self._failed is None:
+                self._failed = OSError(errno.EIO, f"the recording could not be closed within {FLUSH_TIMEOUT_S:g} s "
+                                       "(disk full, file size limit, or a FIFO nobody reads?)", str(self.path))
+                raise self._failed
 
     def __enter__(self) -> Self:
         return self

@@ -823,3 +823,25 @@ def test_a_recording_another_run_writes_is_refused_and_a_vanished_one_is_not_rep
     code, out, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res", "--record", "shared.rrd")
     one_line_error(code, err, "--record shared.rrd was removed while the run wrote it")
     assert "wrote" not in out and sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_recording_that_cannot_be_written_ends_the_run_with_one_line(tmp_path):
+    """A file size limit (as ulimit -f; a full disk behaves alike): Rerun's writer stops, and the
+    run ends within seconds with one line naming the file, status 2, no lock or result left
+    (it waited forever in Rerun's flush, deaf to SIGTERM)."""
+    import resource
+
+    def limited():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)       # a write past the limit fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (2_000_000, 2_000_000))
+
+    start = time.monotonic()
+    run = subprocess.run([sys.executable, "-m", "needlesim", "run", "ch6/scenario3", "--engine", "model",
+                          "--set", "insertion.depth_mm=60", "--set", "steering.rotations_mm=[]", "--out", "res",
+                          "--record", "big.rrd"], cwd=tmp_path, preexec_fn=limited, capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode == 2 and time.monotonic() - start < 30, run.stderr
+    ours = [line for line in run.stderr.splitlines() if line.startswith("needlesim:")]
+    assert ours == [line for line in ours if "big.rrd" in line and "could not be written" in line] and len(ours) == 1
+    assert "Traceback" not in run.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.rrd"]      # no lock, no result
