@@ -124,6 +124,8 @@ def check_record_path(path: str | Path, key: str = "path", out_dir: str | Path |
         if path.resolve() == out or out in path.resolve().parents:
             raise ValueError(f"{where} is inside the result directory {out_dir}, which a run replaces; "
                              "record elsewhere")
+    if path.exists() and not path.is_file():   # a FIFO or a device: opening it to read would block
+        raise ValueError(f"{where} is not a regular file; give a file name ending in .rrd")
     if path.exists():
         from rerun.chunk import RrdReader
 

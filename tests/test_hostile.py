@@ -106,6 +106,7 @@ def test_claim_is_reentrant_but_exclusive_between_processes(tmp_path):
 
 @pytest.mark.parametrize("record, fragment", [
     ("adir.rrd", "is a directory"),
+    ("fifo.rrd", "is not a regular file"),
     ("res/run.rrd", "is inside the result directory"),
     ("theirs.rrd", "exists and is not a needlesim recording"),
     ("run.txt", "must end in .rrd"),
@@ -113,6 +114,7 @@ def test_claim_is_reentrant_but_exclusive_between_processes(tmp_path):
 def test_record_paths_that_cannot_be_used(record, fragment, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "adir.rrd").mkdir()
+    os.mkfifo(tmp_path / "fifo.rrd")                   # opening it to read would block
     (tmp_path / "theirs.rrd").write_bytes(b"someone else's data")
     code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res", "--record", record)
     one_line_error(code, err, fragment)
