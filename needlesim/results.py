@@ -278,12 +278,10 @@ def _take_lock(lock: Path, key: str, out_dir) -> int:
 
 
 @contextlib.contextmanager
-def claim_file(path: str | Path, key: str = "path") -> Iterator[Path]:
-    """Hold the file ``path`` (a recording) for this process until the block ends, with a lock file
-    beside it as :func:`claim_out_dir`'s: two runs never write the same file (the second stops at
-    once with :class:`OutputError`). Its missing parent folders are made (removed again if the file
-    is not there at the end)."""
-    target = Path(path).resolve()
+def _hold(target: Path, key: str, given) -> Iterator[Path]:
+    """Hold ``target`` (resolved) with its lock file (:func:`_take_lock`) until the block ends:
+    missing parent folders made first, and removed again at the end if ``target`` is not there;
+    re-entrant within a process."""
     if target in _HELD:
         yield target
         return
@@ -291,7 +289,7 @@ def claim_file(path: str | Path, key: str = "path") -> Iterator[Path]:
     target.parent.mkdir(parents=True, exist_ok=True)
     lock = sibling(target, "lock")
     try:
-        descriptor = _take_lock(lock, key, path)
+        descriptor = _take_lock(lock, key, given)
     except BaseException:
         _remove_empty(made)
         raise
@@ -307,8 +305,15 @@ def claim_file(path: str | Path, key: str = "path") -> Iterator[Path]:
             _remove_empty(made)
 
 
-@contextlib.contextmanager
-def claim_out_dir(out_dir: str | Path, key: str = "out_dir") -> Iterator[Path]:
+def claim_file(path: str | Path, key: str = "path"):
+    """Hold the file ``path`` (a recording) for this process until the block ends, with a lock file
+    beside it as :func:`claim_out_dir`'s: two runs never write the same file (the second stops at
+    once with :class:`OutputError`). Its missing parent folders are made (removed again if the file
+    is not there at the end)."""
+    return _hold(Path(path).resolve(), key, path)
+
+
+def claim_out_dir(out_dir: str | Path, key: str = "out_dir"):
     """Check ``out_dir`` (:func:`check_out_dir`) and hold it for this process until the block ends,
     so two runs never write the same result directory: while another process holds it,
     :class:`OutputError` at once. The lock is a file beside it, ``.<name>.needlesim-lock`` holding
@@ -316,28 +321,7 @@ def claim_out_dir(out_dir: str | Path, key: str = "out_dir") -> Iterator[Path]:
     lock is refused, never removed), removed at the end. Parent folders made for ``out_dir`` are
     removed again when the block ends without it (a refused or failed run). Re-entrant within a
     process."""
-    out = check_out_dir(out_dir, key)
-    if out in _HELD:
-        yield out
-        return
-    made = [folder for folder in (out.parent, *out.parent.parents) if not folder.exists()]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    lock = sibling(out, "lock")
-    try:
-        descriptor = _take_lock(lock, key, out_dir)
-    except BaseException:
-        _remove_empty(made)
-        raise
-    _HELD[out] = descriptor
-    try:
-        yield out
-    finally:
-        del _HELD[out]
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(lock)
-        os.close(descriptor)
-        if not out.exists():
-            _remove_empty(made)
+    return _hold(check_out_dir(out_dir, key), key, out_dir)
 
 
 def _remove_empty(folders: list[Path]) -> None:

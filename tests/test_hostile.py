@@ -4,6 +4,7 @@ Most cases call the CLI in-process (``needlesim.cli.main``) on the model engine,
 milliseconds; the few that need a real process (signals, a concurrent run) start one.
 """
 
+import contextlib
 import json
 import os
 import random
@@ -77,19 +78,27 @@ def test_out_replaces_only_its_own_result(tmp_path, monkeypatch, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]    # no staging, lock or trash left
 
 
-def test_a_second_run_on_the_same_out_is_refused_while_the_first_holds_it(tmp_path, capsys):
-    out = tmp_path / "res"
+@contextlib.contextmanager
+def _held_elsewhere(claim: str, path: Path):
+    """``path`` held by ``needlesim.results.<claim>`` in another process during the block (killed at
+    its end, leaving its lock behind as a killed run does)."""
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from needlesim.results import claim_out_dir\n"
-         f"with claim_out_dir({str(out)!r}):\n    print('held', flush=True); time.sleep(60)"],
+        [sys.executable, "-c", f"import time; from needlesim.results import {claim}\n"
+         f"with {claim}({str(path)!r}):\n    print('held', flush=True); time.sleep(60)"],
         stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", str(out))
-        one_line_error(code, err, "is being written by another needlesim run")
+        yield
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_a_second_run_on_the_same_out_is_refused_while_the_first_holds_it(tmp_path, capsys):
+    out = tmp_path / "res"
+    with _held_elsewhere("claim_out_dir", out):
+        code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", str(out))
+        one_line_error(code, err, "is being written by another needlesim run")
     # the killed holder's lock is stale now: it is taken over, and removed at the end
     assert cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", str(out))[0] == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
@@ -803,17 +812,9 @@ def test_a_recording_another_run_writes_is_refused_and_a_vanished_one_is_not_rep
     import needlesim.recording
 
     monkeypatch.chdir(tmp_path)
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import time; from needlesim.results import claim_file\n"
-         f"with claim_file({str(tmp_path / 'shared.rrd')!r}):\n    print('held', flush=True); time.sleep(60)"],
-        stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with _held_elsewhere("claim_file", tmp_path / "shared.rrd"):
         code, _, err = cli(capsys, "run", "ch6/scenario3", *QUICK, "--out", "res", "--record", "shared.rrd")
         one_line_error(code, err, "--record shared.rrd is being written by another needlesim run")
-    finally:
-        holder.kill()
-        holder.wait()
     recorded = needlesim.recording.run_recorded
 
     def removed_meanwhile(scenario, engine, path, runs=1):
