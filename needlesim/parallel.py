@@ -100,3 +100,26 @@ def _stop_workers(pool) -> None:
         process.kill()   # SIGKILL: a worker would run our stop handler and report back first
     for process in processes:
         process.join(5)
+
+
+def _map_on_ray(function, jobs, on_done, address):
+    try:
+        import ray
+    except ImportError:
+        raise ExtraMissing(RAY_MISSING) from None
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address)
+    try:
+        task = ray.remote(function)
+        futures = [task.remote(job) for job in jobs]
+        pending, done = list(futures), 0
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            done += len(ready)
+            if on_done:
+                on_done(done, len(futures))
+        return ray.get(futures)
+    finally:
+        if started:
+            ray.shutdown()
