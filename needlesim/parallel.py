@@ -90,9 +90,9 @@ def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", wor
 def _stop_workers(pool) -> None:
     """Cancel what has not started and end the worker processes now (not after their running jobs:
     a stopped sweep ends within a second, not when its points finish)."""
-    terminate = getattr(pool, "terminate_workers", None)   # Python 3.14
-    if terminate is not None:
-        terminate()
+    kill = getattr(pool, "kill_workers", None)   # Python 3.14
+    if kill is not None:
+        kill()
         return
     processes = list((getattr(pool, "_processes", None) or {}).values())   # before 3.14: no public API
     pool.shutdown(wait=False, cancel_futures=True)
