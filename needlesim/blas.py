@@ -12,9 +12,10 @@ counts through their own APIs), and restores them after it: outside the block, t
 NumPy work keeps its threads.
 
 Blocks nest, also across threads (the thread count is the process's): the first one open sets the
-limit (about 12 us with the last to close restoring it), another costs a lock and a counter. The runner holds one around a whole run (:func:`needlesim.run`), the model engine's
-bench one around each :meth:`~needlesim.model_bench.ModelBench.step`, so an env or a user's script
-stepping the bench directly is covered too.
+limit (about 12 us with the last to close restoring it), another costs a lock and a counter. The
+runner holds one around a whole run (:func:`needlesim.run`), the model engine's bench one around
+each :meth:`~needlesim.model_bench.ModelBench.step`, so an env or a user's script stepping the
+bench directly is covered too.
 """
 
 from __future__ import annotations

@@ -242,6 +242,7 @@ class Testbed(Bench):
         # live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout)
         xs, ys, zs = (_strided(f"vertex_qadr[:, {k}]", s.vertex_qadr[:, k]) for k in range(3))
         self._qpos, self._qpos_spring = d.qpos, m.qpos_spring
+        self._qvel, self._qacc, self._qfrc_smooth = d.qvel, d.qacc, d.qfrc_smooth  # for _check
         self._qx, self._qy, self._qz = d.qpos[xs], d.qpos[ys], d.qpos[zs]
         if xs.step != 3 or ys.start != xs.start + 1 or zs.start != xs.start + 2:
             raise RuntimeError("scene layout: each vertex's x, y, z joints must be consecutive")
@@ -576,10 +577,9 @@ class Testbed(Bench):
         lateral = self._abs
         np.abs(self._qxy, out=lateral)
         worst = float(lateral.max())
-        d = self.data
         # a sum is finite only if every term is (inf - inf is NaN): one pass per array
-        finite = math.isfinite(worst + float(d.qpos.sum()) + float(d.qvel.sum()) + float(d.qacc.sum())
-                               + float(d.qfrc_smooth.sum()))
+        finite = math.isfinite(worst + float(self._qpos.sum()) + float(self._qvel.sum()) + float(self._qacc.sum())
+                               + float(self._qfrc_smooth.sum()))
         bad = sum(warning.number for warning, _ in self._bad_state) - self._bad_state0
         if bad:
             names = [mujoco.mjtWarning(i).name for w, i in self._bad_state if w.number > self._warnings0[i]]
