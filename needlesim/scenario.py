@@ -118,10 +118,18 @@ class Tissue:
         default=0.0, metadata=_key("N", "bevel force the thesis's models assume (lockstep models, planner, MPC); "
                                         "0: tip_force_N. Set where the bench's physics needs another force than the thesis's", minimum=0.0))
     path_rule: str = field(
-        default="tip_heading",
-        metadata=_key("", '"tip_heading": the tissue is cut along the tip\'s heading (default, well-posed); "tip_position": '
-                          "springs tied to the tip's path, eq. 6.3 (thesis Ch. 6); see conventions",
-                      choices=("tip_heading", "tip_position")))
+        default="tip_relaxation",
+        metadata=_key("", '"tip_relaxation" (default): the cut path relaxes toward the tip (or the cutting point) over '
+                          'path_relaxation_mm; "tip_position": springs tied to the tip\'s path, eq. 6.3 (thesis Ch. 6); '
+                          '"tip_heading": cut along the tip\'s heading; see conventions',
+                      choices=("tip_relaxation", "tip_position", "tip_heading")))
+    path_relaxation_mm: float = field(
+        default=3.5, metadata=_key("mm", "tip_relaxation: insertion length over which the cut path relaxes toward the "
+                                         "cutting point, dp/dd = theta + (u_tip + delta - p) / l (conventions)",
+                                   minimum=0.1, maximum=1000.0))
+    cutting_offset_mm: float = field(
+        default=0.0, metadata=_key("mm", "tip_relaxation: the cutting point's offset delta from the tip toward the bevel "
+                                         "(conventions); 0: the tip itself", minimum=0.0, maximum=20.0))
 
 
     @property

@@ -229,7 +229,10 @@ class Testbed(Bench):
         self._tip_body = int(s.vertex_body[-1])
         self._clamp_k = np.zeros(n + 1)
         self._clamp_k[:2] = CLAMP_STIFFNESS_N_M
-        self._heading_rule = self.scenario.tissue.path_rule == "tip_heading"
+        tissue = self.scenario.tissue
+        self._rule = tissue.path_rule
+        self._relaxation = tissue.path_relaxation_mm * MM
+        self._cutting = tissue.cutting_offset_mm * MM
         self._pre_insertion_m = self.scenario.insertion.pre_insertion_mm * MM
         layer_lo = g.surface_z_m + g.layer_start_m
         layer_hi = np.append(layer_lo[1:], np.inf)
@@ -286,6 +289,7 @@ class Testbed(Bench):
         pre = self.scenario.insertion.pre_insertion_mm * MM
         self._path_s[1] = pre
         self._path_n = 2 if pre > 0 else 1
+        self._path_f = 0j  # tip_relaxation: f = theta + (cutting point) / l at the last recorded point
         self._depth_target = g.tip_z0_m - g.surface_z_m
         self._stage = 0.0
         self._rotation_target = 0.0
@@ -374,8 +378,7 @@ class Testbed(Bench):
         force = self._tip_force
         if self._tip_force_on and depth > 0 and g.tip_force_N > 0:
             dx, dy, dz = self._bevel_xyz(x, y, z)
-            bevel, cut = g.bevel_length_m, depth - self._pre_insertion_m
-            F = g.tip_force_N * (min(1.0, max(cut, 0.0) / bevel) if bevel > 0 else 1.0)
+            F = g.tip_force_N * self._bevel_ramp(depth)
             force[0], force[1], force[2] = F * dx, F * dy, F * dz
         else:
             force[:] = 0.0
@@ -408,8 +411,7 @@ class Testbed(Bench):
         s_last = float(s_buf[n - 1])
         if depth > s_last:  # the newest segment, in the free slot after the recorded points
             s_buf[n] = depth
-            c_buf[n] = (c_buf[n - 1] + (depth - s_last) * _heading(x, y, z) if self._heading_rule
-                        else complex(x[-1], y[-1]))
+            c_buf[n] = self._path_point(x, y, z, depth)[0]
             used = n + 1
         if depth <= 0:
             return
@@ -557,6 +559,45 @@ class Testbed(Bench):
         return (float(CLAMP_STIFFNESS_N_M * (x0 + x1)), float(CLAMP_STIFFNESS_N_M * (y0 + y1)),
                 float(half * (x1 - x0)), float(half * (y1 - y0)))
 
+    def _path_point(self, x, y, z, depth: float) -> tuple[complex, complex]:
+        """The cut path's point (``x + iy``) at ``depth`` beyond the deepest recorded one, by the
+        rule in use, for the rod state ``x, y, z``; and, under ``"tip_relaxation"``, that state's
+        ``f = theta + c / l`` (else 0).
+
+        ``"tip_heading"``: extended along the tip's heading; ``"tip_position"``: the tip itself;
+        ``"tip_relaxation"``: ``dp/ds = theta + (c - p) / l`` (conventions), with ``c`` the cutting
+        point (the tip, moved by ``cutting_offset_mm`` along the bevel's lateral direction, built up
+        with the bevel force) and ``f = theta + c / l`` taken linear over the advance, integrated
+        exactly: ``p = e^{-a} p_last + w_prev f_last + w_new f``, ``a = advance / l``. The energy
+        model integrates the same way (a discretisation shared on purpose, so the two converge
+        alike); this is this module's own code."""
+        n = self._path_n
+        advance = depth - float(self._path_s[n - 1])
+        last = complex(self._path_c[n - 1])
+        if self._rule == "tip_position":
+            return complex(x[-1], y[-1]), 0j
+        heading = _heading(x, y, z)
+        if self._rule == "tip_heading":
+            return last + advance * heading, 0j
+        tip = complex(x[-1], y[-1])
+        if self._cutting and self._tip_force_on:
+            dx, dy, _ = self._bevel_xyz(x, y, z)
+            tip += self._cutting * self._bevel_ramp(depth) * complex(dx, dy)
+        f = heading + tip / self._relaxation
+        a = advance / self._relaxation
+        decay = math.exp(-a)
+        w_new = advance * ((a - 1.0 + decay) / (a * a) if a > 1e-4 else 0.5 - a / 6.0 + a * a / 24.0)
+        w_last = -self._relaxation * math.expm1(-a) - w_new
+        return decay * last + w_last * self._path_f + w_new * f, f
+
+    def _bevel_ramp(self, depth: float) -> float:
+        """The part of the bevel's effect acting at ``depth``: ``min(1, max(0, d - d_pre) / b)``
+        (conventions; 1 for ``b = 0``), 0 outside the tissue."""
+        if depth <= 0:
+            return 0.0
+        bevel = self.scene.geometry.bevel_length_m
+        return min(1.0, max(depth - self._pre_insertion_m, 0.0) / bevel) if bevel > 0 else 1.0
+
     def _record_path(self) -> None:
         depth = self._z0_tip + self._qpos[self._ztq] - self._surface
         n = self._path_n
@@ -564,11 +605,7 @@ class Testbed(Bench):
             if n + 1 == self._path_s.size:  # keep a free slot for the newest segment's end
                 self._path_s = np.concatenate((self._path_s, np.zeros(n + 1)))
                 self._path_c = np.concatenate((self._path_c, np.zeros(n + 1, dtype=complex)))
-            x, y = self._qx, self._qy
-            if self._heading_rule:  # cut along the tip's heading from the deepest cut point
-                point = self._path_c[n - 1] + (depth - self._path_s[n - 1]) * _heading(x, y, self._z0 + self._qz)
-            else:  # the tip's own position
-                point = complex(x[-1], y[-1])
+            point, self._path_f = self._path_point(self._qx, self._qy, self._z0 + self._qz, depth)
             self._path_s[n], self._path_c[n] = depth, point
             self._path_n = n + 1
 

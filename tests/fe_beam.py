@@ -33,7 +33,15 @@ deepest recorded point ``s_max`` and the tip (only when ``d > s_max``) are ancho
   order in the step, and they can be compared at equal steps);
 * ``path_rule="tip_position"``: ``u_t(s) = u_t(s_max) + (s - s_max)/(d - s_max) (w(tip) -
   u_t(s_max))`` (the thesis's Chapter 6 rule: coupled to the tip-deflection dof); after the step
-  the point ``(d, w(tip))`` is appended.
+  the point ``(d, w(tip))`` is appended;
+* ``path_rule="tip_relaxation"`` with the length ``l`` (``relaxation_m``): the path obeys
+  ``dp/ds = theta + (w(tip) - p) / l`` (conventions), ``f = theta + w(tip) / l`` taken linear over
+  the step from the last committed configuration's ``f_prev`` to the solved one's, and the linear
+  equation integrated exactly (:func:`relaxation_weights`): ``p_new = alpha p(s_max) + w_prev
+  f_prev + w_new f``, ``alpha = exp(-a)``, ``a = (d - s_max) / l``; the newest springs are tied
+  to the chord from ``(s_max, p(s_max))`` to ``(d, p_new)`` (coupled to the tip's deflection and
+  slope dofs), and ``(d, p_new)`` is appended. ``l -> 0`` gives ``tip_position``, ``l -> inf``
+  ``tip_heading``.
 
 Bevel force: ``F_t(d) = F_t min(1, max(0, d - d_pre) / b)`` (``b = bevel_length_m``; 0: full
 force; ``d_pre = pre_insertion_m``, the straight unloaded pre-insertion, after which the force
@@ -53,7 +61,19 @@ _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(4)
 _GAUSS_X, _GAUSS_W = 0.5 * (_GAUSS_X + 1.0), 0.5 * _GAUSS_W
 _BENDING = np.array([[12, 6, -12, 6], [6, 4, -6, 2], [-12, -6, 12, -6], [6, 2, -6, 4]], float)
 _BENDING_POWER = np.array([[0, 1, 0, 1], [1, 2, 1, 2], [0, 1, 0, 1], [1, 2, 1, 2]])
-RULES = ("tip_heading", "tip_position")
+RULES = ("tip_relaxation", "tip_heading", "tip_position")
+
+
+def relaxation_weights(advance_m, relaxation_m):
+    """``(alpha, w_prev, w_new)`` of one step of the relaxation rule (module docstring): the exact
+    solution of ``dp/ds = f - p / l`` over ``advance_m`` with ``f`` linear from ``f_prev`` to
+    ``f_new`` is ``p_new = alpha p_prev + w_prev f_prev + w_new f_new``."""
+    a = advance_m / relaxation_m
+    alpha = math.exp(-a)
+    ramp = (a - 1.0 + alpha) / a**2 if a > 1e-4 else 0.5 - a / 6.0 + a * a / 24.0  # int_0^1 t e^{-a(1-t)} dt
+    w_new = advance_m * ramp
+    w_prev = -relaxation_m * math.expm1(-a) - w_new
+    return alpha, w_prev, w_new
 
 
 def hermite(xi, h):
@@ -68,7 +88,8 @@ class FEBeam:
     """Quasi-static needle insertion on the spring bed (module docstring); lengths in m, forces in N."""
 
     def __init__(self, *, kind="template", EI_Nm2, layers, path_rule="tip_heading", bevel_length_m=0.0,
-                 tissue_z_m=None, guide_z_m=None, free_length_m=None, pre_insertion_m=0.0, element_m=1e-3):
+                 tissue_z_m=None, guide_z_m=None, free_length_m=None, pre_insertion_m=0.0, element_m=1e-3,
+                 relaxation_m=None, cutting_offset_m=0.0):
         if kind == "template":
             if tissue_z_m is None or free_length_m is not None:
                 raise ValueError("template: give tissue_z_m (and guide_z_m), not free_length_m")
@@ -81,6 +102,14 @@ class FEBeam:
             raise ValueError(f"kind must be 'template' or 'base_clamped', got {kind!r}")
         if path_rule not in RULES:
             raise ValueError(f"path_rule must be one of {RULES}, got {path_rule!r}")
+        if (path_rule == "tip_relaxation") != (relaxation_m is not None):
+            raise ValueError("give relaxation_m (> 0) with path_rule='tip_relaxation' and only then")
+        if relaxation_m is not None and not relaxation_m > 0:
+            raise ValueError(f"relaxation_m must be > 0, got {relaxation_m}")
+        self.relaxation = relaxation_m
+        self.offset = float(cutting_offset_m)
+        if self.offset != 0.0 and path_rule != "tip_relaxation":
+            raise ValueError("cutting_offset_m needs path_rule='tip_relaxation'")
         self.kind, self.EI, self.rule = kind, float(EI_Nm2), path_rule
         self.bevel, self.h_max = float(bevel_length_m), float(element_m)
         self.c, self.c2, self.L = tissue_z_m, guide_z_m, free_length_m
@@ -95,6 +124,7 @@ class FEBeam:
             self._path_u.append(0.0)
         self._last = None  # (z nodes, w, w') of the last solved configuration
         self._heading = 0.0  # tip slope of the last committed configuration (tip_heading's theta_prev)
+        self._drive = 0.0    # f = theta + w(tip) / l of the last committed configuration (tip_relaxation)
 
     # geometry -----------------------------------------------------------------------------
     def entry(self, depth):
@@ -123,7 +153,12 @@ class FEBeam:
         return tip_force * min(1.0, max(0.0, depth - self.pre) / self.bevel)
 
     # assembly -----------------------------------------------------------------------------
-    def _system(self, depth, guide_force, tip_force):
+    def _cutting_offset(self, depth, bevel_sign):
+        """The cutting point's offset from the tip axis [m] at ``depth``: ``delta`` along the bevel
+        side, built up with the bevel force (``bevel_force`` per unit force)."""
+        return self.offset * bevel_sign * self.bevel_force(depth, 1.0)
+
+    def _system(self, depth, guide_force, tip_force, bevel_sign=1.0):
         """Sparse stiffness (free dofs), load, and the indices of the guide and tip dofs."""
         if guide_force != 0.0 and self.c2 is None:
             raise ValueError("this bench has no guide: guide_force_N must be 0")
@@ -141,20 +176,30 @@ class FEBeam:
         s_gauss = za[:, None] + h[:, None] * _GAUSS_X - entry
         s_max, u_max = self._path_s[-1], self._path_u[-1]
         newest = (s_mid > s_max) & inside
-        # newest springs: u_t = base + coupling * (tip dof); base and coupling of the rule in use
+        # newest springs: u_t = base + sum of coupling * (tip dof); base and couplings of the rule in use
         if self.rule == "tip_heading":   # u_max + (s - s_max) (theta_prev + w'(tip)) / 2
-            coupling, tip_dof = 0.5 * (s_gauss - s_max), ndof - 1
-            base = u_max + coupling * self._heading
-        else:                            # u_max + t (w(tip) - u_max), t = (s - s_max) / (d - s_max)
-            coupling, tip_dof = (s_gauss - s_max) / (depth - s_max), ndof - 2
-            base = u_max * (1.0 - coupling)
+            couplings = [(0.5 * (s_gauss - s_max), ndof - 1)]
+            base = u_max + couplings[0][0] * self._heading
+        elif self.rule == "tip_position":  # u_max + t (w(tip) - u_max), t = (s - s_max) / (d - s_max)
+            couplings = [((s_gauss - s_max) / (depth - s_max), ndof - 2)]
+            base = u_max * (1.0 - couplings[0][0])
+        else:                            # u_max + t (p_new - u_max), p_new = alpha u_max + w_prev f_prev + w_new f
+            t = (s_gauss - s_max) / (depth - s_max)
+            alpha, w_prev, w_new = relaxation_weights(depth - s_max, self.relaxation)
+            couplings = [(t * w_new, ndof - 1), (t * w_new / self.relaxation, ndof - 2)]
+            known = w_prev * self._drive + w_new * self._cutting_offset(depth, bevel_sign) / self.relaxation
+            base = u_max + t * ((alpha - 1.0) * u_max + known)
         anchored = np.where(newest[:, None], base, np.interp(s_gauss, self._path_s, self._path_u))
         load = np.zeros(ndof)
         np.add.at(load, dofs, np.einsum("eg,ega,eg->ea", weight, shape, anchored))
-        column = np.einsum("eg,ega,eg->ea", weight * newest[:, None], shape, coupling)
-        rows = [np.broadcast_to(dofs[:, :, None], element.shape).ravel(), dofs.ravel()]
-        cols = [np.broadcast_to(dofs[:, None, :], element.shape).ravel(), np.full(dofs.size, tip_dof)]
-        vals = [element.ravel(), -column.ravel()]
+        rows = [np.broadcast_to(dofs[:, :, None], element.shape).ravel()]
+        cols = [np.broadcast_to(dofs[:, None, :], element.shape).ravel()]
+        vals = [element.ravel()]
+        for coupling, tip_dof in couplings:
+            column = np.einsum("eg,ega,eg->ea", weight * newest[:, None], shape, coupling)
+            rows.append(dofs.ravel())
+            cols.append(np.full(dofs.size, tip_dof))
+            vals.append(-column.ravel())
         load[ndof - 2] += self.bevel_force(depth, tip_force)
         guide = None
         if self.c2 is not None:
@@ -165,23 +210,35 @@ class FEBeam:
         return z, matrix, load[2:], (None if guide is None else guide - 2), ndof - 4
 
     # solving ------------------------------------------------------------------------------
-    def solve(self, depth_m, guide_force_N, tip_force_N) -> float:
+    def solve(self, depth_m, guide_force_N, tip_force_N, bevel_sign=None) -> float:
         """Tip deflection [m] at ``depth_m`` with the guide force and the signed full tip force
-        ``F_t`` [N] (ramped inside), without committing a path point; keeps the configuration."""
-        z, matrix, load, _, tip = self._system(depth_m, guide_force_N, tip_force_N)
+        ``F_t`` [N] (ramped inside), without committing a path point; keeps the configuration.
+        ``bevel_sign`` (None: the sign of ``tip_force_N``, +1 for 0): the side of the cutting offset."""
+        bevel_sign = self._sign(tip_force_N, bevel_sign)
+        z, matrix, load, _, tip = self._system(depth_m, guide_force_N, tip_force_N, bevel_sign)
         free = scipy.sparse.linalg.spsolve(matrix, load)
         w = np.concatenate(([0.0, 0.0], free))
         self._last = (z, w[0::2], w[1::2], depth_m)
         return float(free[tip])
 
-    def step(self, depth_m, guide_force_N, tip_force_N) -> float:
+    @staticmethod
+    def _sign(tip_force, bevel_sign):
+        return (1.0 if tip_force >= 0 else -1.0) if bevel_sign is None else float(bevel_sign)
+
+    def step(self, depth_m, guide_force_N, tip_force_N, bevel_sign=None) -> float:
         """:meth:`solve`, then commit the path point of the rule (module docstring) if the tip went
         beyond the deepest recorded point; returns the tip deflection [m]."""
-        tip = self.solve(depth_m, guide_force_N, tip_force_N)
+        bevel_sign = self._sign(tip_force_N, bevel_sign)
+        tip = self.solve(depth_m, guide_force_N, tip_force_N, bevel_sign)
         s_max = self._path_s[-1]
         if depth_m > s_max:
             if self.rule == "tip_position":
                 cut = tip
+            elif self.rule == "tip_relaxation":
+                alpha, w_prev, w_new = relaxation_weights(depth_m - s_max, self.relaxation)
+                drive = self.tip_slope + (tip + self._cutting_offset(depth_m, bevel_sign)) / self.relaxation
+                cut = alpha * self._path_u[-1] + w_prev * self._drive + w_new * drive
+                self._drive = drive
             else:
                 cut = self._path_u[-1] + 0.5 * (depth_m - s_max) * (self._heading + self.tip_slope)
                 self._heading = self.tip_slope
@@ -192,7 +249,7 @@ class FEBeam:
     def lateral_force_for_tip(self, depth_m, tip_force_N, tip_m) -> float:
         """The guide force [N] that puts the tip at ``tip_m`` at ``depth_m`` (bordered system:
         the guide force unknown, the tip deflection given); nothing is committed or kept."""
-        _, matrix, load, guide, tip = self._system(depth_m, 0.0, tip_force_N)
+        _, matrix, load, guide, tip = self._system(depth_m, 0.0, tip_force_N, self._sign(tip_force_N, None))
         if guide is None:
             raise ValueError("this bench has no guide")
         n = load.size
@@ -236,10 +293,12 @@ class FEBeam:
         return np.array(self._path_s), np.array(self._path_u)
 
 
-def fe_insertion(depth_m_array, guide_force_N, tip_force_N, **beam) -> np.ndarray:
+def fe_insertion(depth_m_array, guide_force_N, tip_force_N, bevel_sign=None, **beam) -> np.ndarray:
     """Step an :class:`FEBeam` (keyword arguments ``beam``) through ``depth_m_array`` with the loads
-    (scalars or arrays like the depths); returns the tip deflection [m] per depth."""
+    and bevel signs (scalars or arrays like the depths; None: the tip force's sign); returns the
+    tip deflection [m] per depth."""
     depths = np.asarray(depth_m_array, float)
     fe = FEBeam(**beam)
     guide, tip = np.broadcast_to(guide_force_N, depths.shape), np.broadcast_to(tip_force_N, depths.shape)
-    return np.array([fe.step(d, f, t) for d, f, t in zip(depths, guide, tip)])
+    signs = [None] * depths.size if bevel_sign is None else np.broadcast_to(bevel_sign, depths.shape)
+    return np.array([fe.step(d, f, t, s) for d, f, t, s in zip(depths, guide, tip, signs)])

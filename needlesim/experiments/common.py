@@ -24,12 +24,17 @@ def layers_of(scenario: Scenario) -> list[tuple[float, float]]:
 def model_engine_options(scenario: Scenario) -> dict:
     """The energy-model keyword arguments of the model engine where it stands in for the bench: the
     scenario's tissue physics (conventions, "Tissue physics": ``path_rule`` from
-    ``tissue.path_rule``, ``bevel_length_mm`` from ``needle.bevel_length_mm``) and its resolution
+    ``tissue.path_rule``, under ``"tip_relaxation"`` with ``tissue.path_relaxation_mm`` and
+    ``tissue.cutting_offset_mm``, ``bevel_length_mm`` from ``needle.bevel_length_mm``) and its resolution
     (``max_step_mm`` from ``model.max_step_mm``: every experiment's insertion steps are solved in
     sub-steps of at most that, so the physics converges whatever ``insertion.step_mm`` the
     experiment samples at)."""
-    return {"path_rule": scenario.tissue.path_rule, "bevel_length_mm": scenario.needle.bevel_length_mm,
-            "max_step_mm": scenario.model.max_step_mm}
+    tissue = scenario.tissue
+    options = {"path_rule": tissue.path_rule, "bevel_length_mm": scenario.needle.bevel_length_mm,
+               "max_step_mm": scenario.model.max_step_mm}
+    if tissue.path_rule == "tip_relaxation":
+        options.update(path_relaxation_mm=tissue.path_relaxation_mm, cutting_offset_mm=tissue.cutting_offset_mm)
+    return options
 
 
 def energy_model(scenario: Scenario, stiffness_scale: float = 1.0) -> InsertionModel:

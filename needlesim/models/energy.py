@@ -158,15 +158,31 @@ insertions into 10 to 60 kPa within 0.034 mm with 24 modes (0.048 mm with 20).""
 MAX_N_MODES = 100
 """Largest accepted number of modes."""
 
-PATH_RULES = ("tip_position", "tip_heading")
+PATH_RULES = ("tip_position", "tip_heading", "tip_relaxation")
 """The cut-path rules of :mod:`needlesim.conventions` ("Tissue physics"); this module defaults to
 the thesis's ``"tip_position"``."""
 
 
+def relaxation_weights(advance_m: float, relaxation_m: float) -> tuple[float, float, float]:
+    """``(alpha, w_prev, w_new)`` of one step of the ``"tip_relaxation"`` rule (conventions): the
+    exact solution of ``dp/ds = f - p / l`` (``l = relaxation_m``) over the advance ``advance_m``
+    with ``f`` linear in ``s`` from ``f_prev`` to ``f_new`` is ``p_new = alpha p_prev + w_prev f_prev
+    + w_new f_new``, ``alpha = exp(-a)``, ``a = advance / l``, ``w_new = advance int_0^1 t
+    e^{-a (1 - t)} dt`` and ``w_prev = l (1 - e^{-a}) - w_new``. As ``l`` grows this is the
+    trapezoidal rule of ``"tip_heading"`` (``alpha -> 1``, ``w -> advance / 2``); as ``l -> 0``
+    the path point becomes ``l f_new``, the tip position."""
+    a = advance_m / relaxation_m
+    alpha = math.exp(-a)
+    ramp = (a - 1.0 + alpha) / (a * a) if a > 1e-4 else 0.5 - a / 6.0 + a * a / 24.0  # no cancellation
+    w_new = advance_m * ramp
+    return alpha, -relaxation_m * math.expm1(-a) - w_new, w_new
+
+
 def default_n_modes(path_rule: str = "tip_position", base_clamped: bool = False) -> int:
-    """The default number of modes for a path rule and bench (the ``DEFAULT_N_MODES*`` constants);
-    the models use it wherever ``n_modes`` is None."""
-    heading = validation.one_of("path_rule", path_rule, PATH_RULES) == "tip_heading"
+    """The default number of modes for a path rule and bench (the ``DEFAULT_N_MODES*`` constants;
+    ``"tip_relaxation"``, which couples the newest springs to the tip slope too, takes those of
+    ``"tip_heading"``); the models use it wherever ``n_modes`` is None."""
+    heading = validation.one_of("path_rule", path_rule, PATH_RULES) != "tip_position"
     if base_clamped:
         return DEFAULT_N_MODES_BASE_CLAMPED_HEADING if heading else DEFAULT_N_MODES_BASE_CLAMPED
     return DEFAULT_N_MODES_HEADING if heading else DEFAULT_N_MODES
@@ -311,11 +327,12 @@ class _Points(NamedTuple):
 class _Setup:
     """Geometry, tissue, needle and tissue physics of one model, in SI (immutable)."""
 
-    __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "heading",
-                 "bevel", "bending", "_layers", "_unit_anchor")
+    __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "rule", "heading",
+                 "relaxation", "cutting", "bevel", "bending", "_layers", "_unit_anchor")
 
     def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None,
-                 path_rule="tip_position", bevel_length_mm=0.0):
+                 path_rule="tip_position", bevel_length_mm=0.0, path_relaxation_mm=None,
+                 cutting_offset_mm=0.0):
         tissue = float(validation.nonnegative("tissue_mm", tissue_mm))
         guide = float(validation.nonnegative("guide_mm", guide_mm))
         validation.at_most("guide_mm", guide, tissue, "tissue_mm")
@@ -328,7 +345,15 @@ class _Setup:
         if n_modes is None:
             n_modes = default_n_modes(path_rule, base_clamped=free_length_mm is not None)
         self.modes = _modes(_validated_n_modes(n_modes))
-        self.heading = validation.one_of("path_rule", path_rule, PATH_RULES) == "tip_heading"
+        self.rule = validation.one_of("path_rule", path_rule, PATH_RULES)
+        self.heading = self.rule != "tip_position"  # the newest path point is not the tip: two functionals
+        if (self.rule == "tip_relaxation") != (path_relaxation_mm is not None):
+            raise ValueError("path_relaxation_mm must be given with path_rule='tip_relaxation' (and only then)")
+        self.relaxation = (None if path_relaxation_mm is None
+                           else float(validation.positive("path_relaxation_mm", path_relaxation_mm)) * MM)
+        self.cutting = float(validation.finite("cutting_offset_mm", cutting_offset_mm)) * MM
+        if self.cutting != 0.0 and self.rule != "tip_relaxation":
+            raise ValueError("cutting_offset_mm must be 0 unless path_rule='tip_relaxation'")
         self.bevel = float(validation.nonnegative("bevel_length_mm", bevel_length_mm)) * MM
         self.bending = self.EI * self.modes.strain  # EI int q''^2, the strain part of Phi times l^3
         self._layers = (self.layer_start.tolist(), self.layer_k.tolist())  # for segment_points
@@ -346,16 +371,26 @@ class _Setup:
             return np.ones_like(depth)
         return np.minimum(1.0, np.maximum(0.0, depth - pre_insertion) / self.bevel)
 
+    def relaxation_step(self, advance):
+        """:func:`relaxation_weights` ``(alpha, w_prev, w_new)`` of the advances ``advance`` [m]
+        (a float or an array ``(S,)``)."""
+        if np.ndim(advance) == 0:
+            return relaxation_weights(float(advance), self.relaxation)
+        return tuple(np.array(w) for w in zip(*(relaxation_weights(a, self.relaxation) for a in advance)))
+
     def anchor(self, length, advance):
         """``(alpha, e)`` of the newest path point ``u_new = alpha u_prev + o + e^T g`` for steps to
         beam lengths ``length`` [m] that advance the depth by ``advance`` [m] (arrays ``(S,)``;
         ``e`` is ``(S, n)``): ``(0, 1)`` for the tip position, ``(1, advance q'(1) / (2 l))`` for
-        the tip heading (module notes; the offset ``o = advance theta_prev / 2`` depends on the
-        previous configuration and is added by the caller)."""
+        the tip heading, ``(exp(-a), w_new (q'(1) / l + 1 / l_r))`` for the tip relaxation (module
+        notes; the offset ``o`` depends on the previous configuration and is added by the caller)."""
         length = np.asarray(length, dtype=float)
-        if not self.heading:
+        if self.rule == "tip_position":
             return 0.0, self._unit_anchor if length.ndim == 0 else np.ones(length.shape + self.modes.beta.shape)
-        return 1.0, (0.5 * np.asarray(advance, dtype=float) / length)[..., None] * self.modes.slope
+        if self.rule == "tip_heading":
+            return 1.0, (0.5 * np.asarray(advance, dtype=float) / length)[..., None] * self.modes.slope
+        alpha, _, w_new = self.relaxation_step(advance)
+        return alpha, np.asarray(w_new)[..., None] * (self.modes.slope / length[..., None] + 1.0 / self.relaxation)
 
     def entry(self, depth):
         """Clamp-to-tissue-surface distance [m] at insertion depth ``depth`` [m]: ``c`` for the
@@ -527,8 +562,9 @@ class _Step(NamedTuple):
     guide: np.ndarray     # q(c2)
     omega: np.ndarray     # Omega from the known path (newest segment at (1 - t) u_prev)
     newest: np.ndarray    # w: the full Omega is omega + w * u_new
-    alpha: float          # u_new = alpha * u_prev + offset + anchor @ g (the path rule, _Setup.anchor)
-    offset: float         # tip_heading: (d - s_prev) theta_prev / 2 [m]; tip_position: 0
+    alpha: float          # u_new = alpha * u_prev + offset + cut_gain * cut + anchor @ g (the path rule, _Setup.anchor)
+    offset: float         # tip_heading: (d - s_prev) theta_prev / 2 [m]; tip_relaxation: w_prev f_prev; tip_position: 0
+    cut_gain: float       # tip_relaxation: w_new / l_r, the weight of the cutting offset (cut [m]); else 0
     anchor: np.ndarray
     u_prev: float         # the deepest path point before the step [m]
     bevel: float          # part of the tip force acting, min(1, max(0, d - d_pre) / b)
@@ -542,37 +578,40 @@ class _Step(NamedTuple):
     def _matrix(self) -> np.ndarray:
         return self.phi - self.newest[:, None] * self.anchor
 
-    def _path(self) -> np.ndarray:
-        return self.omega + (self.alpha * self.u_prev + self.offset) * self.newest
+    def _path(self, cut: float = 0.0) -> np.ndarray:
+        return self.omega + (self.alpha * self.u_prev + self.offset + self.cut_gain * cut) * self.newest
 
     def forward(self) -> np.ndarray:
-        """Mode weights per load, ``g = G @ [F_l, F_t, 1]``: columns for F_l, the full signed F_t
-        and the path (the matrix's LU factors made once per geometry, LAPACK's getrf and getrs as
+        """Mode weights per load, ``g = G @ [F_l, F_t, 1, cut]``: columns for F_l, the full signed
+        F_t, the path and the cutting offset [m] (a fourth column only under ``tip_relaxation``;
+        the matrix's LU factors made once per geometry, LAPACK's getrf and getrs as
         ``np.linalg.solve`` uses them, without its batching layer: a per-step path)."""
         if self.factors[0] is None:
             lu, pivots, info = lapack.dgetrf(self._matrix())
             if info > 0:
                 raise np.linalg.LinAlgError("Singular matrix")
             self.factors[0] = (lu, pivots)
-        right = np.empty((self.guide.size, 3))
+        right = np.empty((self.guide.size, 4 if self.cut_gain else 3))
         right[:, 0], right[:, 1] = self.guide, self.bevel
         right[:, 2] = self._path()
+        if self.cut_gain:
+            right[:, 3] = self.cut_gain * self.newest
         return lapack.dgetrs(*self.factors[0], right)[0]
 
-    def bordered(self, unknown: str, known_force, tip):
+    def bordered(self, unknown: str, known_force, tip, cut: float = 0.0):
         """Mode weights and the unknown load (``"lateral"`` or ``"tip"``, the full signed F_t) for
-        the tip ``tip`` [m]."""
+        the tip ``tip`` [m] (``cut``: the cutting offset [m])."""
         known = np.asarray(known_force, dtype=float)[..., None]
         tip_force = np.full_like(self.guide, self.bevel)
         if unknown == "lateral":
             direction, rhs = self.guide, known * tip_force
         else:
             direction, rhs = tip_force, known * self.guide
-        return bordered_solve(self._matrix(), rhs + self._path(), direction, np.asarray(tip, dtype=float))
+        return bordered_solve(self._matrix(), rhs + self._path(cut), direction, np.asarray(tip, dtype=float))
 
-    def path_point(self, g: np.ndarray) -> float:
-        """The newest path point [m] for the mode weights ``g``."""
-        return float(self.alpha * self.u_prev + self.offset + self.anchor @ g)
+    def path_point(self, g: np.ndarray, cut: float = 0.0) -> float:
+        """The newest path point [m] for the mode weights ``g`` and the cutting offset ``cut`` [m]."""
+        return float(self.alpha * self.u_prev + self.offset + self.cut_gain * cut + self.anchor @ g)
 
 
 class InsertionModel:
@@ -606,9 +645,10 @@ class InsertionModel:
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                  n_modes: int | None = None, *, free_length_mm: float | None = None,
                  path_rule: str = "tip_position", bevel_length_mm: float = 0.0,
-                 max_step_mm: float | None = None, reuse_geometry: bool = False):
+                 max_step_mm: float | None = None, reuse_geometry: bool = False,
+                 path_relaxation_mm: float | None = None, cutting_offset_mm: float = 0.0):
         self._setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm,
-                             path_rule, bevel_length_mm)
+                             path_rule, bevel_length_mm, path_relaxation_mm, cutting_offset_mm)
         self._max_step_mm = _validated_max_step(max_step_mm)
         validation.one_of("reuse_geometry", reuse_geometry, {False, True})
         self._geometry = _Geometry() if reuse_geometry else None
@@ -617,7 +657,8 @@ class InsertionModel:
     @classmethod
     def base_clamped(cls, free_length_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                      n_modes: int | None = None, *, path_rule: str = "tip_position",
-                     bevel_length_mm: float = 0.0, max_step_mm: float | None = None) -> InsertionModel:
+                     bevel_length_mm: float = 0.0, max_step_mm: float | None = None,
+                     path_relaxation_mm: float | None = None, cutting_offset_mm: float = 0.0) -> InsertionModel:
         """The base-clamped bench (thesis Section 2.1, Chapters 3 and 4; see conventions).
 
         The clamp at the needle base moves with the insertion stage: the beam keeps the free length
@@ -628,7 +669,8 @@ class InsertionModel:
         converge as it shrinks; ``"tip_heading"`` converges (tests/test_energy.py).
         """
         return cls(0.0, 0.0, layers, EI_Nm2, n_modes, free_length_mm=free_length_mm,
-                   path_rule=path_rule, bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm)
+                   path_rule=path_rule, bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm,
+                   path_relaxation_mm=path_relaxation_mm, cutting_offset_mm=cutting_offset_mm)
 
     # state ---------------------------------------------------------------------------------
     def reset(self, pre_insertion_mm: float = 0.0, *, path_depth_mm=None, path_tip_mm=None) -> None:
@@ -665,6 +707,7 @@ class InsertionModel:
         self._tips = self._node_u
         self._loads = None
         self._pending = None
+        self._drive = None  # tip_relaxation's f of the last configuration (None: from the path, _drive_prev)
         if depths.size > 1:
             self._points = self._setup.points(self._node_s)
             self._path = _path_at(self._points, self._node_u)
@@ -689,6 +732,7 @@ class InsertionModel:
         new._path = np.zeros_like(self._path)
         new._g = None if self._g is None else np.zeros_like(self._g)
         new._loads = None if self._loads is None else (0.0, 0.0)
+        new._drive = None if self._drive is None else 0.0
         new._pending = None
         return new
 
@@ -721,7 +765,7 @@ class InsertionModel:
     @property
     def path_rule(self) -> str:
         """The cut-path rule in use (:data:`PATH_RULES`)."""
-        return PATH_RULES[self._setup.heading]
+        return self._setup.rule
 
     @property
     def n_modes(self) -> int:
@@ -772,9 +816,16 @@ class InsertionModel:
         qw = systems.qw
         advance = s_new - node_s[-2]
         alpha, anchor = setup.anchor(systems.length[0], advance)
-        offset = 0.5 * advance * self._heading() if setup.heading else 0.0
+        cut_gain = 0.0
+        if setup.rule == "tip_heading":
+            offset = 0.5 * advance * self._heading()
+        elif setup.rule == "tip_relaxation":
+            _, w_prev, w_new = setup.relaxation_step(advance)
+            offset, cut_gain = w_prev * self._drive_prev(), w_new / setup.relaxation
+        else:
+            offset = 0.0
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
-                     qw[self._path.size:].T @ new.t, alpha, offset, anchor, u_prev,
+                     qw[self._path.size:].T @ new.t, alpha, offset, cut_gain, anchor, u_prev,
                      float(setup.bevel_factor(s_new, self._pre)), new, node_s, points, factors)
 
     def _heading(self) -> float:
@@ -786,28 +837,70 @@ class InsertionModel:
             return 0.0
         return float((self._node_u[-1] - self._node_u[-2]) / (self._node_s[-1] - self._node_s[-2]))
 
-    def _commit(self, step: _Step, g: np.ndarray) -> float:
+    def _drive_prev(self) -> float:
+        """``f_prev = theta + (u(l) + cut) / l_r`` of the last configuration (``"tip_relaxation"``,
+        module notes): kept by the last step; 0 after a straight reset; after a reset from a recorded
+        path, the slope of its last segment (the tip taken on the path)."""
+        return self._heading() if self._drive is None else self._drive
+
+    def _sign(self, tip_force, bevel_sign) -> float:
+        """The side of the cutting offset: ``bevel_sign``, or (None) the sign of the signed tip
+        force(s) ``tip_force`` (+ for 0; tip forces of both signs need an explicit ``bevel_sign``
+        when there is a cutting offset)."""
+        if bevel_sign is not None:
+            return float(validation.finite("bevel_sign", bevel_sign))
+        if self._setup.cutting == 0.0 or np.all(np.asarray(tip_force) >= 0):
+            return 1.0
+        if np.all(np.asarray(tip_force) <= 0):
+            return -1.0
+        raise ValueError("tip_force_N of both signs with a cutting_offset_mm: give bevel_sign")
+
+    def _cut(self, depth_mm: float, sign: float) -> float:
+        """The cutting offset [m] at ``depth_mm`` on the side ``sign``: ``delta sign`` times the
+        bevel ramp (conventions)."""
+        setup = self._setup
+        if setup.cutting == 0.0:
+            return 0.0
+        return setup.cutting * sign * float(setup.bevel_factor(float(depth_mm) * MM, self._pre))
+
+    def _with_cut(self, per_load: np.ndarray, depth_mm, sign: float) -> np.ndarray:
+        """``per_load`` (columns F_l, F_t, the path[, the cut] on the last axis) with the cut of
+        ``sign`` at ``depth_mm`` folded into the path's column."""
+        if per_load.shape[-1] == 3:
+            return per_load
+        cut = per_load[..., 2:3] + per_load[..., 3:] * self._cut(depth_mm, sign)
+        return np.concatenate((per_load[..., :2], cut), axis=-1)
+
+    def _commit(self, step: _Step, g: np.ndarray, cut: float = 0.0) -> float:
         self._pending = None
-        tip, cut = float(g.sum()), step.path_point(g)
+        tip, point = float(g.sum()), step.path_point(g, cut)
+        if self._setup.rule == "tip_relaxation":
+            length = float(self._setup.length(step.depth))
+            self._drive = float(self._setup.modes.slope @ g) / length + (tip + cut) / self._setup.relaxation
         new = step.points
-        self._path = np.concatenate((self._path, (1.0 - new.t) * step.u_prev + new.t * cut))
+        self._path = np.concatenate((self._path, (1.0 - new.t) * step.u_prev + new.t * point))
         self._points = step.path_points
         self._node_s = step.node_s
-        self._node_u = np.concatenate((self._node_u, (cut,)))
+        self._node_u = np.concatenate((self._node_u, (point,)))
         self._tips = np.concatenate((self._tips, (tip,)))
         self._g = g
         return tip / MM
 
-    def step(self, depth_mm: float, lateral_force_N: float, tip_force_N: float) -> float:
+    def step(self, depth_mm: float, lateral_force_N: float, tip_force_N: float, bevel_sign: float | None = None) -> float:
         """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l`` and the signed full
         tip force ``F_t`` [N] (see conventions; the bevel ramp is applied here), append the new path
-        point of the rule in use (one per sub-step, module notes); return the tip [mm]."""
+        point of the rule in use (one per sub-step, module notes); return the tip [mm].
+        ``bevel_sign``: the side of the cutting offset (``cutting_offset_mm``; None: the sign of
+        ``tip_force_N``, + for 0; in 3D a component of the bevel direction)."""
         lateral = float(validation.finite("lateral_force_N", lateral_force_N))
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
         loads = np.array([lateral, tip_force, 1.0])
+        sign = self._sign(tip_force, bevel_sign)
         for depth in self._sub_depths(depth_mm):
             step, weights = self._forward(depth)
-            tip = self._commit(step, weights @ loads)
+            cut = self._cut(depth, sign)
+            g = weights @ loads if weights.shape[1] == 3 else weights @ np.append(loads, cut)
+            tip = self._commit(step, g, cut)
         self._loads = (lateral, tip_force * step.bevel)
         return tip
 
@@ -820,13 +913,14 @@ class InsertionModel:
             return np.array([depth])
         return _sub_step_depths(np.array([depth]), current, self._max_step_mm)[0]
 
-    def _superposed(self, depth_mm: float, z_mm: float) -> np.ndarray:
+    def _superposed(self, depth_mm: float, z_mm: float, bevel_sign: float = 1.0) -> np.ndarray:
         """``[[tip, u(z)] per unit F_l, per unit signed full F_t, unloaded]`` [mm] after the
-        sub-stepped advance to ``depth_mm`` (the state is affine in the held loads)."""
+        sub-stepped advance to ``depth_mm`` (the state is affine in the held loads; the cutting
+        offset, on ``bevel_sign``'s side, is in the unloaded part)."""
         responses = []
         for loads in ((1.0, 0.0), (0.0, 1.0), (0.0, 0.0)):
             model = self.copy()
-            tip = model.step(depth_mm, *loads)
+            tip = model.step(depth_mm, *loads, bevel_sign=bevel_sign)
             responses.append((tip, model.deflection_mm(z_mm)))
         unit_lateral, unit_tip, unloaded = np.array(responses)
         return np.array([unit_lateral - unloaded, unit_tip - unloaded, unloaded])
@@ -850,64 +944,69 @@ class InsertionModel:
         moment = float(spring @ z) + tip_force * length + lateral * setup.guide
         return force, moment
 
-    def guide_response(self, depth_mm: float, tip_force_N: float) -> tuple[float, float]:
+    def guide_response(self, depth_mm: float, tip_force_N: float,
+                       bevel_sign: float | None = None) -> tuple[float, float]:
         """The needle's deflection at the guide (``z = c2``) after the next step to ``depth_mm``,
         affine in the guide force ``F_l``: ``(offset_mm, compliance_mm_per_N)`` with
-        ``u(c2) = offset + compliance F_l`` (the signed full tip force ``tip_force_N`` given; nothing
-        committed). What a guide stage pressing on the needle through a contact spring works
-        against (:mod:`needlesim.model_bench`)."""
+        ``u(c2) = offset + compliance F_l`` (the signed full tip force ``tip_force_N`` and the
+        ``bevel_sign`` of :meth:`step` given; nothing committed). What a guide stage pressing on the
+        needle through a contact spring works against (:mod:`needlesim.model_bench`)."""
         tip_force = float(validation.finite("tip_force_N", tip_force_N))
+        sign = self._sign(tip_force, bevel_sign)
         if self._is_sub_stepped(depth_mm):
-            per_load = self._superposed(depth_mm, self._setup.guide / MM)[:, 1]
+            per_load = self._superposed(depth_mm, self._setup.guide / MM, sign)[:, 1]
             return float(per_load[1] * tip_force + per_load[2]), float(per_load[0])
         step, weights = self._forward(depth_mm)
-        per_load = step.guide @ weights
+        per_load = self._with_cut(step.guide @ weights, depth_mm, sign)
         return float(per_load[1] * tip_force + per_load[2]) / MM, float(per_load[0]) / MM
 
-    def predict(self, depth_mm: float, lateral_force_N, tip_force_N) -> np.ndarray:
+    def predict(self, depth_mm: float, lateral_force_N, tip_force_N, bevel_sign: float | None = None) -> np.ndarray:
         """Tip deflection [mm] the next step to ``depth_mm`` would give, without committing it.
 
         ``lateral_force_N`` and ``tip_force_N`` broadcast, so one call scores many candidate loads
-        (the tip is affine in both).
+        (the tip is affine in both); ``bevel_sign`` as for :meth:`step`.
         """
         lateral = validation.finite("lateral_force_N", lateral_force_N)
         tip_force = validation.finite("tip_force_N", tip_force_N)
         validation.same_shape(lateral_force_N=lateral, tip_force_N=tip_force)
+        sign = self._sign(tip_force, bevel_sign)
         if self._is_sub_stepped(depth_mm):
-            per_load = self._superposed(depth_mm, 0.0)[:, 0]
+            per_load = self._superposed(depth_mm, 0.0, sign)[:, 0]
             return per_load[0] * lateral + per_load[1] * tip_force + per_load[2]
-        per_load = self._forward(depth_mm)[1].sum(axis=0)
+        per_load = self._with_cut(self._forward(depth_mm)[1].sum(axis=0), depth_mm, sign)
         return (per_load[0] * lateral + per_load[1] * tip_force + per_load[2]) / MM
 
-    def lateral_force_for_tip(self, depth_mm: float, desired_tip_mm, tip_force_N) -> np.ndarray:
+    def lateral_force_for_tip(self, depth_mm: float, desired_tip_mm, tip_force_N,
+                              bevel_sign: float | None = None) -> np.ndarray:
         """Inverse model (7.3)-(7.5): the guide force [N] that puts the tip at ``desired_tip_mm``
         when the next step reaches ``depth_mm`` with the signed tip force ``tip_force_N``.
 
         Nothing is committed; the arguments broadcast. The newest springs follow the rule of
         :meth:`step` (under ``"tip_position"`` the line from the current tip to the desired tip;
         under ``"tip_heading"`` the heading of the solved configuration), so stepping with the
-        returned force reproduces the desired tip.
+        returned force reproduces the desired tip (``bevel_sign`` as for :meth:`step`).
         """
+        sign = self._sign(tip_force_N, bevel_sign)
         return self._load_for_tip("lateral", depth_mm, "desired_tip_mm", desired_tip_mm,
-                                  "tip_force_N", tip_force_N)
+                                  "tip_force_N", tip_force_N, sign)
 
-    def tip_force_for_tip(self, depth_mm: float, tip_mm, lateral_force_N) -> np.ndarray:
+    def tip_force_for_tip(self, depth_mm: float, tip_mm, lateral_force_N, bevel_sign: float = 1.0) -> np.ndarray:
         """Tip force identification (6.16)-(6.18) for the next step: the signed full tip force [N]
         (before the bevel ramp) that puts the tip at ``tip_mm`` when the step reaches ``depth_mm``
-        with the guide force given."""
+        with the guide force given (and the cutting offset, if any, on the side ``bevel_sign``)."""
         return self._load_for_tip("tip", depth_mm, "tip_mm", tip_mm, "lateral_force_N",
-                                  lateral_force_N)
+                                  lateral_force_N, float(validation.finite("bevel_sign", bevel_sign)))
 
-    def _load_for_tip(self, unknown, depth_mm, tip_name, tip_mm, known_name, known_force_N):
+    def _load_for_tip(self, unknown, depth_mm, tip_name, tip_mm, known_name, known_force_N, sign):
         tip = validation.finite(tip_name, tip_mm)
         known = validation.finite(known_name, known_force_N)
         validation.same_shape(**{tip_name: tip, known_name: known})
         if self._is_sub_stepped(depth_mm):
-            unit_lateral, unit_tip, unloaded = self._superposed(depth_mm, 0.0)[:, 0]
+            unit_lateral, unit_tip, unloaded = self._superposed(depth_mm, 0.0, sign)[:, 0]
             if unknown == "lateral":
                 return (tip - unloaded - unit_tip * known) / unit_lateral
             return (tip - unloaded - unit_lateral * known) / unit_tip
-        _, load = self._next(depth_mm).bordered(unknown, known, tip * MM)
+        _, load = self._next(depth_mm).bordered(unknown, known, tip * MM, self._cut(depth_mm, sign))
         return load
 
     # shape ---------------------------------------------------------------------------------
@@ -1045,13 +1144,14 @@ class InsertionResponse:
     def __init__(self, depth_mm, *, tissue_mm: float, guide_mm: float, layers,
                  EI_Nm2: float = EI_18G_NM2, n_modes: int | None = None,
                  pre_insertion_mm: float = 0.0, path_rule: str = "tip_position",
-                 bevel_length_mm: float = 0.0, max_step_mm: float | None = None):
+                 bevel_length_mm: float = 0.0, max_step_mm: float | None = None,
+                 path_relaxation_mm: float | None = None):
         depth = _step_depths(depth_mm)
         pre = float(validation.nonnegative("pre_insertion_mm", pre_insertion_mm))
         if not depth[0] > pre:
             raise ValueError(f"depth_mm must be > pre_insertion_mm {pre}, got {depth[0]}")
-        self._setup = setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes,
-                                     path_rule=path_rule, bevel_length_mm=bevel_length_mm)
+        self._setup = setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
+                                     bevel_length_mm=bevel_length_mm, path_relaxation_mm=path_relaxation_mm)
         self.depth_mm = depth
         self.pre_insertion_mm = pre
         # the solved depths: the step depths, each divided into its sub-steps (module notes)
@@ -1079,9 +1179,9 @@ class InsertionResponse:
                 self._drive[f, 0, part] = np.einsum("sn,sn->s", r, systems.guide)
                 self._drive[f, 1, part] = r.sum(axis=1) * self._bevel[part]
                 histories = _histories(systems, points, r)
-                if f == 0 and alpha:
-                    for history in histories:
-                        history[-2] += alpha  # u_new = alpha u_prev + ...
+                if f == 0 and np.any(alpha):
+                    for history, a in zip(histories, np.broadcast_to(alpha, len(histories))):
+                        history[-2] += a  # u_new = alpha u_prev + ...
                 self._history[f].extend(histories)
             last = systems
         self._last = _last_step(last)
@@ -1103,19 +1203,26 @@ class InsertionResponse:
         first = int(self._node[0])
         held = [np.repeat(load, self._sub_step_counts, axis=-1) for load in (lateral, tip_force)]
         drive = [c[0] * held[0] + c[1] * held[1] for c in self._drive]
-        heading = np.zeros(lateral.shape[:-1])  # theta_prev; its recurrence is the trapezoidal rule
+        # theta_prev (tip_heading) or f_prev (tip_relaxation), recovered from the path by the rule's
+        # own recurrence: u_k = alpha u_{k-1} + w_prev f_{k-1} + w_new f_k
+        heading = np.zeros(lateral.shape[:-1])
+        rule = self._setup.rule
         for j, history in enumerate(self._history[0]):
             k = first + j
             known = drive[0][..., j] + node_u[..., :k] @ history[:k]
-            if self._setup.heading:
-                advance = self._node_s[k] - self._node_s[k - 1]
-                node_u[..., k] = (known + 0.5 * advance * heading) / (1.0 - history[k])
-                heading = 2.0 * (node_u[..., k] - node_u[..., k - 1]) / advance - heading
-            else:
+            if rule == "tip_position":
                 node_u[..., k] = known / (1.0 - history[k])
+                continue
+            advance = self._node_s[k] - self._node_s[k - 1]
+            if rule == "tip_heading":
+                alpha, w_prev, w_new = 1.0, 0.5 * advance, 0.5 * advance
+            else:
+                alpha, w_prev, w_new = self._setup.relaxation_step(advance)
+            node_u[..., k] = (known + w_prev * heading) / (1.0 - history[k])
+            heading = (node_u[..., k] - alpha * node_u[..., k - 1] - w_prev * heading) / w_new
         if len(self._history) == 1:
             tips = node_u[..., first:]
-        else:  # tip_heading: the tip from the path up to and including its newest point
+        else:  # tip_heading, tip_relaxation: the tip from the path up to and including its newest point
             tips = np.stack([drive[1][..., j] + node_u[..., :first + j + 1] @ history
                              for j, history in enumerate(self._history[1])], axis=-1)
         tips = tips[..., self._step_ends]
@@ -1151,10 +1258,10 @@ def _last_step(systems: _Systems) -> _Systems:
 
 @functools.lru_cache(maxsize=16)
 def _cached_response(key) -> InsertionResponse:
-    depth, tissue, guide, layers, EI, n_modes, pre, rule, bevel, max_step = key
+    depth, tissue, guide, layers, EI, n_modes, pre, rule, bevel, max_step, relaxation = key
     return InsertionResponse(np.frombuffer(depth), tissue_mm=tissue, guide_mm=guide, layers=layers,
                              EI_Nm2=EI, n_modes=n_modes, pre_insertion_mm=pre, path_rule=rule,
-                             bevel_length_mm=bevel, max_step_mm=max_step)
+                             bevel_length_mm=bevel, max_step_mm=max_step, path_relaxation_mm=relaxation)
 
 
 def _hashable_layers(layers):
@@ -1167,7 +1274,7 @@ def simulate_insertion(depth_mm, lateral_force_N, tip_force_N, *, tissue_mm: flo
                        layers, EI_Nm2: float = EI_18G_NM2, n_modes: int | None = None,
                        pre_insertion_mm: float = 0.0, path_rule: str = "tip_position",
                        bevel_length_mm: float = 0.0, max_step_mm: float | None = None,
-                       shape_spacing_mm: float = 1.0) -> InsertionResult:
+                       shape_spacing_mm: float = 1.0, path_relaxation_mm: float | None = None) -> InsertionResult:
     """Simulate a whole insertion (same model and result as stepping :class:`InsertionModel`).
 
     ``depth_mm``: the step depths (strictly increasing, all > ``pre_insertion_mm``; see
@@ -1185,14 +1292,15 @@ def simulate_insertion(depth_mm, lateral_force_N, tip_force_N, *, tissue_mm: flo
                float(EI_Nm2), None if n_modes is None else _validated_n_modes(n_modes),
                float(pre_insertion_mm),
                validation.one_of("path_rule", path_rule, PATH_RULES), float(bevel_length_mm),
-               _validated_max_step(max_step_mm))
+               _validated_max_step(max_step_mm),
+               None if path_relaxation_mm is None else float(path_relaxation_mm))
     except (TypeError, ValueError):  # let the constructor name the bad argument
         key = None
     if key is None:
         response = InsertionResponse(depth, tissue_mm=tissue_mm, guide_mm=guide_mm, layers=layers,
                                      EI_Nm2=EI_Nm2, n_modes=n_modes, pre_insertion_mm=pre_insertion_mm,
                                      path_rule=path_rule, bevel_length_mm=bevel_length_mm,
-                                     max_step_mm=max_step_mm)
+                                     max_step_mm=max_step_mm, path_relaxation_mm=path_relaxation_mm)
     else:
         response = _cached_response(key)
     return response.simulate(lateral_force_N, tip_force_N, shape_spacing_mm)
@@ -1222,7 +1330,8 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
                        lateral_force_N=None, bevel_sign=None, from_depth_mm: float = 30.0,
                        to_depth_mm: float | None = None, *, EI_Nm2: float = EI_18G_NM2,
                        n_modes: int | None = None, path_rule: str = "tip_position",
-                       bevel_length_mm: float = 0.0, pre_insertion_mm: float = 0.0) -> TipForceEstimate:
+                       bevel_length_mm: float = 0.0, pre_insertion_mm: float = 0.0,
+                       path_relaxation_mm: float | None = None) -> TipForceEstimate:
     """Identify the tip force from a measured tip trajectory (Sections 6.2.3, 6.3.1; eq. 6.16-6.18).
 
     At each sample (6.14), bordered with the measured tip, gives the signed full tip force there
@@ -1255,14 +1364,14 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     if pre > 0 and not depth[0] > pre:
         raise ValueError(f"depth_mm must be > pre_insertion_mm {pre}, got {depth[0]}")
     setup = _Setup(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
-                   bevel_length_mm=bevel_length_mm)
+                   bevel_length_mm=bevel_length_mm, path_relaxation_mm=path_relaxation_mm)
 
     surface = depth[0] > 0
     samples = np.arange(depth.size) if surface else np.arange(1, depth.size)
     signed = np.full(depth.shape, np.nan)
     if setup.heading:
         model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
-                               bevel_length_mm=bevel_length_mm)
+                               bevel_length_mm=bevel_length_mm, path_relaxation_mm=path_relaxation_mm)
         model.reset(pre)
         for i in samples:
             step = model._next(depth[i])

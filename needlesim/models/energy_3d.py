@@ -111,6 +111,15 @@ def _tip_forces(tip_force_N, roll_deg) -> tuple[float, float]:
     return _tip_force_components(tip_force_N, roll_deg)
 
 
+def _bevel_sides(tip_forces: tuple[float, float], roll_deg) -> tuple[float, float]:
+    """The bevel direction ``n(phi)`` ``(x, y)``, the side of each axis's cutting offset: from the
+    roll angle, or (``roll_deg`` None) the direction of the lateral bevel force (``(0, 1)`` for 0)."""
+    if roll_deg is not None:
+        return bevel_direction(float(roll_deg))
+    norm = math.hypot(*tip_forces)
+    return (tip_forces[0] / norm, tip_forces[1] / norm) if norm > 0 else (0.0, 1.0)
+
+
 class InsertionModel3D:
     """Quasi-static insertion with the Chapter 6 model in both lateral axes (module docstring).
 
@@ -125,11 +134,14 @@ class InsertionModel3D:
     def __init__(self, tissue_mm: float, guide_mm: float, layers, EI_Nm2: float = EI_18G_NM2,
                  n_modes: int | None = None, *, free_length_mm: float | None = None,
                  path_rule: str = "tip_position", bevel_length_mm: float = 0.0,
-                 max_step_mm: float | None = None, reuse_geometry: bool = False):
+                 max_step_mm: float | None = None, reuse_geometry: bool = False,
+                 path_relaxation_mm: float | None = None, cutting_offset_mm: float = 0.0):
         self._y = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes,
                                  free_length_mm=free_length_mm, path_rule=path_rule,
                                  bevel_length_mm=bevel_length_mm, max_step_mm=max_step_mm,
-                                 reuse_geometry=reuse_geometry)
+                                 reuse_geometry=reuse_geometry, path_relaxation_mm=path_relaxation_mm,
+                                 cutting_offset_mm=cutting_offset_mm)
+        self._cutting = float(cutting_offset_mm) != 0.0
         self._x: InsertionModel | None = None  # None: idle (module docstring)
 
     # state ---------------------------------------------------------------------------------
@@ -232,10 +244,11 @@ class InsertionModel3D:
         tip ``(x, y)`` [mm]."""
         fx, fy = _pair("lateral_force_N", lateral_force_N)
         tx, ty = _tip_forces(tip_force_N, roll_deg)
-        if self._x is None and fx == 0.0 and tx == 0.0:
-            return np.array([0.0, self._y.step(depth_mm, fy, ty)])
+        bx, by = _bevel_sides((tx, ty), roll_deg)
+        if self._x is None and fx == 0.0 and tx == 0.0 and not (self._cutting and bx != 0.0):
+            return np.array([0.0, self._y.step(depth_mm, fy, ty, by)])
         # a bad depth stops the x step before it commits, so the axes never part
-        return np.array([self._pushed_x().step(depth_mm, fx, tx), self._y.step(depth_mm, fy, ty)])
+        return np.array([self._pushed_x().step(depth_mm, fx, tx, bx), self._y.step(depth_mm, fy, ty, by)])
 
     def guide_response(self, depth_mm: float, tip_force_N,
                        roll_deg: float | None = 0.0) -> tuple[np.ndarray, float]:
@@ -246,10 +259,11 @@ class InsertionModel3D:
         ``(x, y)`` [N], as for :meth:`step`); nothing committed (as the planar
         :meth:`~needlesim.models.energy.InsertionModel.guide_response`)."""
         tx, ty = _tip_forces(tip_force_N, roll_deg)
-        offset_y, compliance = self._y.guide_response(depth_mm, ty)
-        if self._x is None and tx == 0.0:
+        bx, by = _bevel_sides((tx, ty), roll_deg)
+        offset_y, compliance = self._y.guide_response(depth_mm, ty, by)
+        if self._x is None and tx == 0.0 and not (self._cutting and bx != 0.0):
             return np.array([0.0, offset_y]), compliance   # the idle axis: no offset
-        offset_x, _ = self._pushed_x().guide_response(depth_mm, tx)
+        offset_x, _ = self._pushed_x().guide_response(depth_mm, tx, bx)
         return np.array([offset_x, offset_y]), compliance
 
     def base_resultants(self) -> tuple[np.ndarray, np.ndarray]:
