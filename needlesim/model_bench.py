@@ -283,22 +283,22 @@ class ModelBench(Bench):
                 end = bisect.bisect_left(depths, self._next_solve_mm)
             end_depth = depths[end]
             if self.planar:
-                bevel_force = (0.0, tip_force * math.cos(math.radians(angles[end])))
+                bevel = (0.0, math.cos(math.radians(angles[end])))
             else:
-                bx, by = bevel_direction(angles[end])
-                bevel_force = (tip_force * bx, tip_force * by)
+                bevel = bevel_direction(angles[end])
+            bevel_force = (tip_force * bevel[0], tip_force * bevel[1])
             advancing = end_depth > self._model.depth_mm
             # held: the last advancing solve again from its start, with the loads of now (module docstring)
             start = self._model if advancing else self._held_from
             if start is not None and self.has_guide:
-                self._set_guide_line(*start.guide_response(end_depth, bevel_force, None))
+                self._set_guide_line(*start.guide_response(end_depth, bevel_force, None, bevel))
             start_time = self.time_s if i == 0 else times[i - 1]
             # the interval's end is solved with its last guide force: after its samples while the guide
             # acts, before them (the force being 0 throughout) while it does not, so that the F/T sensor
             # reads the chuck's load interpolated over the interval (module docstring)
             solve_first = not self._guide.active
             if solve_first:
-                self._solve(start, advancing, end_depth, bevel_force, (start_time, times[end]))
+                self._solve(start, advancing, end_depth, bevel_force, bevel, (start_time, times[end]))
             # the guide and the force sensors over the interval, against the needle's response at its end
             forces, readings = [], []
             for k in range(i, end + 1):
@@ -308,7 +308,7 @@ class ModelBench(Bench):
                 chain.sample_forces(self)
                 readings.append((chain.ft_force, chain.ft_moment, chain.guide_reading))
             if not solve_first:
-                self._solve(start, advancing, end_depth, bevel_force, (start_time, times[end]))
+                self._solve(start, advancing, end_depth, bevel_force, bevel, (start_time, times[end]))
             # the interval's samples again, now that its end is solved: the state at each sample where
             # something reads it (an ultrasound frame, the on_step hook), and at the interval's end
             for k in range(i, end + 1):
@@ -323,21 +323,22 @@ class ModelBench(Bench):
             i = end + 1
 
     def _solve(self, start, advancing: bool, depth_mm: float, bevel_force: tuple[float, float],
-               interval: tuple[float, float]) -> None:
+               bevel: tuple[float, float], interval: tuple[float, float]) -> None:
         """The solution at the end of a solve interval (``interval``: its start and end time [s]):
         the model stepped from ``start`` to ``depth_mm`` with the guide's force now and
-        ``bevel_force`` (x, y) [N]. ``advancing`` (a new depth): ``start`` is the model now; held
+        ``bevel_force`` (x, y) [N] along the bevel's lateral direction ``bevel`` (x, y) (the side of
+        the cutting offset). ``advancing`` (a new depth): ``start`` is the model now; held
         (module docstring): ``start`` is the model before the last advancing solve, stepped again
         to the same depth with the loads of now, or None (no advance yet): the state frozen."""
         lateral = (0.0 if self.planar else self._fx, self._fy)
         if advancing:
             self._previous = self._held_from = self._model.copy()
-            self._model.step(depth_mm, lateral, bevel_force, None)
+            self._model.step(depth_mm, lateral, bevel_force, None, bevel)
             while self._next_solve_mm <= depth_mm + 1e-9:
                 self._next_solve_mm += self._solve_mm
         elif start is not None:
             self._previous, self._model = self._model, start.copy()
-            self._model.step(depth_mm, lateral, bevel_force, None)
+            self._model.step(depth_mm, lateral, bevel_force, None, bevel)
         else:
             self._previous = self._model
             self._interval = (interval[0], interval[0])

@@ -111,9 +111,12 @@ def _tip_forces(tip_force_N, roll_deg) -> tuple[float, float]:
     return _tip_force_components(tip_force_N, roll_deg)
 
 
-def _bevel_sides(tip_forces: tuple[float, float], roll_deg) -> tuple[float, float]:
-    """The bevel direction ``n(phi)`` ``(x, y)``, the side of each axis's cutting offset: from the
-    roll angle, or (``roll_deg`` None) the direction of the lateral bevel force (``(0, 1)`` for 0)."""
+def _bevel_sides(tip_forces: tuple[float, float], roll_deg, bevel_xy) -> tuple[float, float]:
+    """The bevel direction ``n(phi)`` ``(x, y)``, the side (and share) of each axis's cutting offset:
+    ``bevel_xy`` if given, else from the roll angle, or (``roll_deg`` None) the direction of the
+    lateral bevel force (``(0, 1)`` for 0)."""
+    if bevel_xy is not None:
+        return _pair("bevel_xy", bevel_xy)
     if roll_deg is not None:
         return bevel_direction(float(roll_deg))
     norm = math.hypot(*tip_forces)
@@ -235,31 +238,34 @@ class InsertionModel3D:
         return TipPath3D(y.depth_mm, x.tip_mm, y.tip_mm)
 
     # one step ---------------------------------------------------------------------------------
-    def step(self, depth_mm: float, lateral_force_N, tip_force_N, roll_deg: float | None = 0.0) -> np.ndarray:
+    def step(self, depth_mm: float, lateral_force_N, tip_force_N, roll_deg: float | None = 0.0,
+             bevel_xy=None) -> np.ndarray:
         """Advance to ``depth_mm`` (> current depth) with the guide force ``F_l = (F_lx, F_ly)`` [N],
         the full bevel force magnitude ``F_t >= 0`` [N] (the bevel ramp is applied per axis) and the
         roll angle ``phi = roll_deg`` [deg]: each axis steps its planar model with its component of
         the guide force and of ``F_t n(phi)`` (module docstring). ``roll_deg=None``: ``tip_force_N``
-        is that lateral bevel force ``(x, y)`` [N] itself, the signed full components. Returns the
-        tip ``(x, y)`` [mm]."""
+        is that lateral bevel force ``(x, y)`` [N] itself, the signed full components. ``bevel_xy``:
+        the bevel's lateral direction ``(x, y)``, where each axis's share of the cutting offset
+        (``cutting_offset_mm``) points (None: ``n(phi)``, or with ``roll_deg=None`` the bevel
+        force's direction). Returns the tip ``(x, y)`` [mm]."""
         fx, fy = _pair("lateral_force_N", lateral_force_N)
         tx, ty = _tip_forces(tip_force_N, roll_deg)
-        bx, by = _bevel_sides((tx, ty), roll_deg)
+        bx, by = _bevel_sides((tx, ty), roll_deg, bevel_xy)
         if self._x is None and fx == 0.0 and tx == 0.0 and not (self._cutting and bx != 0.0):
             return np.array([0.0, self._y.step(depth_mm, fy, ty, by)])
         # a bad depth stops the x step before it commits, so the axes never part
         return np.array([self._pushed_x().step(depth_mm, fx, tx, bx), self._y.step(depth_mm, fy, ty, by)])
 
     def guide_response(self, depth_mm: float, tip_force_N,
-                       roll_deg: float | None = 0.0) -> tuple[np.ndarray, float]:
+                       roll_deg: float | None = 0.0, bevel_xy=None) -> tuple[np.ndarray, float]:
         """The needle's deflection at the guide after the next step to ``depth_mm``, affine in the
         guide force: ``(offset_mm, compliance_mm_per_N)`` with ``u(c2) = offset + compliance F_l``
         (``offset`` an ``(x, y)`` array; one compliance, the axes' systems being the same), for the
         bevel force ``tip_force_N`` at ``roll_deg`` (or, ``roll_deg=None``, the lateral bevel force
-        ``(x, y)`` [N], as for :meth:`step`); nothing committed (as the planar
+        ``(x, y)`` [N], and ``bevel_xy``, as for :meth:`step`); nothing committed (as the planar
         :meth:`~needlesim.models.energy.InsertionModel.guide_response`)."""
         tx, ty = _tip_forces(tip_force_N, roll_deg)
-        bx, by = _bevel_sides((tx, ty), roll_deg)
+        bx, by = _bevel_sides((tx, ty), roll_deg, bevel_xy)
         offset_y, compliance = self._y.guide_response(depth_mm, ty, by)
         if self._x is None and tx == 0.0 and not (self._cutting and bx != 0.0):
             return np.array([0.0, offset_y]), compliance   # the idle axis: no offset

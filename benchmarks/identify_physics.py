@@ -1,0 +1,153 @@
+"""Identify the default tissue physics' free parameters of every bundled scenario from what the thesis
+publishes (conventions, "Tissue physics": the ``tip_relaxation`` rule), and print them with the fit.
+
+Usage: ``python benchmarks/identify_physics.py [template|base_clamped]``. Runs the energy model with
+the bench physics (the model engine's twin of the testbed; 0.25 mm sub-steps) and changes nothing:
+the printed values are what the scenario files carry, each with this script named as its source.
+
+* Template benches (Chapters 5 to 8). The thesis identifies the bevel force ``F_t`` on the unsteered
+  insertions (Section 6.3.1: scenario 1 for the single-layer plastisol, scenario 5 for the two-layer
+  one; averages beyond 30 mm), and its model with that force follows the measured tip within Table
+  6.2's errors (0.19-0.83 mm for scenario 1). The measurement itself is not published, so the
+  thesis's model trajectory (its rule ``tip_position``, its ``F_t``, full force from entry) stands in
+  for it: the bench's ``tissue.tip_force_N`` is the least-squares fit of the bench's unsteered tip to
+  that trajectory from 30 mm to the final depth (the tip is linear in ``F_t``). Only the unsteered
+  insertion is used; every steered scenario is validation.
+* Base-clamped benches (Chapters 3, 4; agar, no published stiffness or force for Section 3.2.2 and
+  4.2). The bevel acts through the cutting offset ``tissue.cutting_offset_mm`` (``delta``) with no
+  tip force (a tip force on the 190 mm free needle throws the tip millimetres off the axis in the
+  first 20 mm; the offset does not), identified on the published unsteered deflections: Table 3.1's
+  mean tip at 60 and 120 mm gives ``K`` (the ratio, within a plausible range, with the tip kept
+  within 2 mm of the axis over the first 20 mm) and ``delta`` (the scale) for Section 3.2.2;
+  where ``K`` is published (Section 3.3.3 indentation) or assumed (Section 4.2) ``delta`` alone is
+  fitted to the one published deflection.
+
+The relaxation length ``tissue.path_relaxation_mm = 3.5`` is not identifiable from the published
+data (scenario 1 fits any length with its own ``F_t``); it is set to the bevel's axial length, and
+:func:`sensitivity` prints what it changes (``python benchmarks/identify_physics.py sensitivity``).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from needlesim.experiments.common import layers_of, model_engine_options
+from needlesim.models.energy import InsertionModel
+from needlesim.scenario import load_scenario
+
+SUB_STEP_MM = 0.25
+TEMPLATE = {"ch5/scenario1": None, "ch6/scenario1": None, "ch6/scenario5": None, "ch7/steering": None,
+            "ch8/identification-20mm": 0.29, "ch8/prediction-50mm": 0.25}
+"""One scenario per template tissue (the others share its tissue and take its value), with the
+thesis's force where the file does not carry it (Chapter 8: the Chapter 6 value for sample 1; 0.25 N,
+which puts the unsteered tip at the measured 10.56 mm at 140 mm, for sample 2), over 0-140 mm."""
+BASE_CLAMPED_TABLE_3_1 = {"ch3/sec322-tissue1-20mm_s": ((11.05, 29.6), np.arange(20.0, 60.01, 1.0)),
+                          "ch3/sec322-tissue2-20mm_s": ((5.12, 12.15), np.arange(10.0, 60.01, 1.0))}
+"""Table 3.1's mean tip [mm] at 60 and 120 mm (both speeds, three model rows) per tissue, and the
+stiffness searched [kPa]: at least that of the softer agar (10 kPa, the Section 4.2 assumption for
+8.3 g/l) for 22.5 g/l, at least 20 kPa for 45 g/l."""
+EARLY_LIMIT_MM = 1.9
+"""The largest tip excursion over the first 20 mm a fit may have (2 mm with a margin for the sim; a bevel-tip needle entering
+perpendicularly stays near the axis: Chapter 2's pre-insertion guarantees the perpendicular entry)."""
+BASE_CLAMPED_ONE_POINT = {"ch3/sec333-tissue1": (140.0, 14.0), "ch3/sec333-tissue2": (140.0, 14.0),
+                          "ch3/sec333-tissue3": (140.0, 14.0), "ch4/sec42-tissue1": (107.0, 9.4),
+                          "ch4/sec42-tissue2": (107.0, 15.0)}
+"""(depth, tip) [mm] published per bench where ``K`` is given (Sections 3.3.3, 4.2)."""
+
+
+def bench_tip(scenario, depths_mm, tip_force_N, cutting_offset_mm, layers=None, relaxation_mm=None):
+    """The bench physics' unsteered tip [mm] at ``depths_mm`` (energy model, the scenario's rule)."""
+    options = dict(model_engine_options(scenario), max_step_mm=SUB_STEP_MM, cutting_offset_mm=cutting_offset_mm)
+    if relaxation_mm is not None:
+        options["path_relaxation_mm"] = relaxation_mm
+    layers = layers_of(scenario) if layers is None else layers
+    setup = scenario.setup
+    if setup.kind == "template":
+        model = InsertionModel(setup.template_to_tissue_mm, setup.guide_mm, layers, scenario.needle.EI_Nm2, **options)
+    else:
+        model = InsertionModel.base_clamped(setup.free_length_mm, layers, scenario.needle.EI_Nm2, **options)
+    model.reset(scenario.insertion.pre_insertion_mm)
+    return np.array([model.step(d, 0.0, tip_force_N, 1.0) for d in depths_mm])
+
+
+def thesis_tip(scenario, depths_mm, tip_force_N):
+    """The thesis's model (``tip_position``, full force from entry) unsteered."""
+    setup = scenario.setup
+    model = InsertionModel(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario), scenario.needle.EI_Nm2)
+    model.reset(scenario.insertion.pre_insertion_mm)
+    return np.array([model.step(d, 0.0, tip_force_N) for d in depths_mm])
+
+
+def template_force(name, thesis_force_N=None, relaxation_mm=None):
+    """``(F_t, rms [mm], thesis tip at the end, bench tip at the end)`` for one template scenario
+    (``thesis_force_N`` None: the file's ``models_tip_force_N``), over its depth or 140 mm."""
+    scenario = load_scenario(name)
+    final = max(scenario.insertion.depth_mm, 140.0)
+    depths = np.arange(scenario.insertion.pre_insertion_mm + 1.0, final + 1e-9, 1.0)
+    reference = thesis_tip(scenario, depths, scenario.tissue.models_tip_force_N if thesis_force_N is None
+                           else thesis_force_N)
+    unit = bench_tip(scenario, depths, 1.0, 0.0, relaxation_mm=relaxation_mm)
+    window = depths >= 30.0
+    force = float(reference[window] @ unit[window] / (unit[window] @ unit[window]))
+    rms = float(np.sqrt(np.mean((force * unit[window] - reference[window]) ** 2)))
+    return force, rms, reference[-1], force * unit[-1]
+
+
+def base_clamped_fit(name, targets, stiffness_grid_kPa):
+    """``(K [kPa], delta [mm], tips at 60 / 120 mm, tip max over the first 20 mm)`` minimising the
+    largest relative error at 60 and 120 mm (the tip is linear in ``delta``) over the stiffness
+    grid, among the fits that keep the tip within :data:`EARLY_LIMIT_MM` over the first 20 mm."""
+    scenario = load_scenario(name)
+    depths = np.arange(scenario.insertion.pre_insertion_mm + 1.0, 120.0 + 1e-9, 1.0)
+    target = np.array(targets)
+    best = None
+    for K in stiffness_grid_kPa:
+        unit = bench_tip(scenario, depths, 0.0, 1.0, layers=[(0.0, float(K))])
+        ratio = np.array([unit[np.argmin(abs(depths - 60.0))], unit[-1]]) / target
+        delta = 2.0 / ratio.sum() if ratio.min() > 0 else 0.0  # equal and opposite relative errors
+        early = delta * float(np.abs(unit[depths <= 20.0]).max())
+        error = float(np.max(np.abs(delta * ratio - 1.0)))
+        if early <= EARLY_LIMIT_MM and (best is None or error < best[0]):
+            best = (error, float(K), delta, delta * ratio * target, early)
+    return best[1:]
+
+
+def base_clamped_offset(name, depth_mm, tip_mm):
+    """``(delta [mm], tip max over the first 20 mm)`` for the published tip at one depth."""
+    scenario = load_scenario(name)
+    depths = np.arange(scenario.insertion.pre_insertion_mm + 1.0, depth_mm + 1e-9, 1.0)
+    unit = bench_tip(scenario, depths, 0.0, 1.0)
+    delta = tip_mm / float(unit[-1])
+    return delta, delta * float(np.abs(unit[depths <= 20.0]).max())
+
+
+def sensitivity():
+    """The template fits and the final tip for relaxation lengths around the default."""
+    for relaxation in (2.0, 3.5, 5.0, 10.0):
+        force, rms, _, _ = template_force("ch6/scenario1", relaxation_mm=relaxation)
+        print(f"path_relaxation_mm = {relaxation:4.1f}: ch6/scenario1 F_t = {force:.3f} N (rms {rms:.3f} mm)")
+
+
+def main(argv):
+    what = argv[1] if len(argv) > 1 else "all"
+    if what in ("all", "template"):
+        for name, thesis_force in TEMPLATE.items():
+            force, rms, thesis, bench = template_force(name, thesis_force)
+            print(f"{name}: tissue.tip_force_N = {force:.3f} N (rms {rms:.3f} mm from 30 mm; final tip thesis "
+                  f"{thesis:.2f}, bench {bench:.2f} mm)")
+    if what in ("all", "base_clamped"):
+        for name, (targets, grid) in BASE_CLAMPED_TABLE_3_1.items():
+            K, delta, at, early = base_clamped_fit(name, targets, grid)
+            print(f"{name}: stiffness_kPa = {K:.0f}, cutting_offset_mm = {delta:.3f} (tip at 60 / 120 mm "
+                  f"{at[0]:.2f} / {at[1]:.2f}, Table 3.1 {targets[0]} / {targets[1]}; max over the first 20 mm {early:.2f})")
+        for name, (depth, tip) in BASE_CLAMPED_ONE_POINT.items():
+            delta, early = base_clamped_offset(name, depth, tip)
+            print(f"{name}: cutting_offset_mm = {delta:.3f} (tip {tip} mm at {depth} mm; max over the first 20 mm {early:.2f})")
+    if what in ("all", "sensitivity"):
+        sensitivity()
+
+
+if __name__ == "__main__":
+    main(sys.argv)
