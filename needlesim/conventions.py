@@ -86,20 +86,51 @@ the testbed's physics and the finite-element beams of the tests are a third impl
 * The cut path starts at the entry point on the axis, ``u_t(0) = 0``; a pre-insertion is cut
   straight (``u_t = 0``). It grows only while the tip advances into uncut tissue (``d > s_max``,
   the deepest depth reached); a retracting needle leaves it as it is.
-* ``tissue.path_rule = "tip_heading"`` (default): the tissue is cut along the tip's heading,
+* ``tissue.path_rule = "tip_relaxation"`` (default): the newest cut starts along the tip's heading
+  and relaxes toward the *cutting point* ``c`` over the insertion length ``l``
+  (``tissue.path_relaxation_mm``, default 3.5 mm, the bevel's axial length), first order in the
+  depth at the tip::
+
+      dp/ds = theta + (c - p) / l,     c = u_tip + delta n,
+
+  where ``p`` is the path at the tip's depth, ``theta`` the tip's lateral slope, ``u_tip`` the
+  tip's lateral position, and ``delta n`` the cutting offset: ``delta`` (``tissue.cutting_offset_mm``,
+  default 0) along the bevel's lateral direction ``n`` (:func:`bevel_direction`; the planar models'
+  bevel sign), built up with the bevel force's ramp below. ``l -> 0`` is the thesis's
+  ``tip_position``; ``l -> infinity`` (and ``delta = 0``) is ``tip_heading``. Mechanics: the bevel
+  cuts where its edge is, so a lateral move of the tip is carried into the new cut, but the
+  tissue's cutting zone at the tip is compliant over about a bevel length, so the cut follows the
+  tip with a lag, not at once: the tip-position/heading mix of the needle models of lagadic/ustk
+  (its path update "WithTipMix") and of the lateral tip compliance of cutting models of bevel tips
+  (Misra et al., IJRR 29(13), 2010; Khadem, Rossa et al., RA-L 2016), the way p-y curves give a
+  laterally loaded pile a soil reaction that builds up over a length (Matlock 1970). The cutting
+  offset makes the bevel's lateral effect a displacement the tissue imposes instead of a dead
+  load, so it cannot throw a long compliant needle off the axis; the base-clamped benches use it
+  (their 190 mm free needle), the template benches the tip force. The springs between the deepest
+  cut point and the tip are anchored on the chord to the newest path point. Each implementation
+  takes ``f = theta + c / l`` linear over an advance ``a`` and integrates the linear equation
+  exactly, ``p_new = e^{-a/l} p_last + w_last f_last + w_new f_new``
+  (:func:`needlesim.models.energy.relaxation_weights`; the testbed and the finite-element beam of
+  the tests have their own code for it, a discretisation shared on purpose so that they converge
+  alike). The rule converges in step and discretisation on every bench (tests/test_energy.py,
+  tests/test_testbed_physics.py).
+* ``tissue.path_rule = "tip_heading"``: the tissue is cut along the tip's heading,
   ``du_t/ds (s) = theta(s)``, the tip's lateral slope ``du/dz`` when it reached ``s``; the newest
   springs, between the deepest cut point and the tip, are anchored on that extension,
   ``u_t(s) = u_t(s_max) + (s - s_max) theta``. The tip may therefore sit off the cut path, held by
   the springs, and the bevel force steers the needle by turning its heading: the tip moves along
   its direction, as in the nonholonomic model of Webster et al. (IJRR 25(5), 2006), while the
   tissue resists any lateral motion of the tip, as in the spring-based needle-tissue models of
-  Roesthuis et al. (IEEE BioRob 2012) and Chevrie, Krupa and Babel (IEEE IROS 2016). A long free
-  needle is restrained at its tip, and results converge in insertion step and discretisation.
+  Roesthuis et al. (IEEE BioRob 2012) and Chevrie, Krupa and Babel (IEEE IROS 2016). Well-posed,
+  but the path has no memory of a lateral tip displacement, so a guide's push springs back when
+  it releases: on the template bench the guide moves the tip several times less than on the
+  thesis's phantoms (Section 6.5: -3.5 N from 10 mm removes 26 % of the tip, not 90 %).
 * ``tissue.path_rule = "tip_position"``: the thesis's Chapter 6 rule (eq. 6.3 with the tip path):
   ``u_t(s)`` is the tip's lateral position when it reached ``s``, and the newest springs are tied
   to the straight line from the deepest cut point to the current tip, so they are unstretched
   wherever the tip goes. Nothing but the springs behind the tip restrains it; on the base-clamped
-  bench this is ill-posed (the result depends on the insertion step and does not converge).
+  bench this is ill-posed (the result depends on the insertion step and does not converge); on
+  the template bench it converges.
 * Bevel force: magnitude ``F_t(d) = F_t min(1, max(0, d - d_pre) / b)`` (``b =
   needle.bevel_length_mm``; 0 gives the full force from entry, the thesis's assumption; ``d_pre =
   insertion.pre_insertion_mm``), zero for ``d <= 0``; it acts at the tip, normal to the needle,

@@ -12,8 +12,10 @@ springs are implicit and stable however stiff):
   per unit length per unit lateral displacement ties the needle inside the tissue to the cut path,
   in both lateral axes, distributed along the rod (:meth:`Testbed._tissue_springs`). The path is
   recorded every :data:`PATH_RESOLUTION_MM` of new depth, by the scenario's ``tissue.path_rule``:
-  ``"tip_heading"`` (default) extends it along the tip's heading (the last edge's direction),
-  ``"tip_position"`` (the thesis's rule) records the tip's position; beyond the last recorded point
+  ``"tip_relaxation"`` (default) relaxes it toward the cutting point (the tip, offset along the
+  bevel's material director by ``tissue.cutting_offset_mm``) over ``tissue.path_relaxation_mm``
+  (:meth:`Testbed._path_point`), ``"tip_heading"`` extends it along the tip's heading (the last
+  edge's direction), ``"tip_position"`` (the thesis's rule) records the tip's position; beyond the last recorded point
   the newest springs are anchored on that rule's newest segment. Any number of layers, each from
   its ``start_mm``. This implements the rule of the conventions in code of its own (the energy
   model and the tests' finite-element beams implement the same rule independently).

@@ -34,17 +34,28 @@ ROLL_AT_MM, ROLL_DEG = 40.0, 90.0
 GUIDE_FROM_MM, GUIDE_TO_MM = 20.0, 60.0
 GUIDE_N = np.full(2, -2.5 / math.sqrt(2.0))  # 2.5 N at 45 degrees between -x and -y
 CASES = ("roll 90", "guide at 45")
-RULES = ("tip_heading", "tip_position")
+RULES = ("tip_relaxation", "tip_heading", "tip_position")
 MODEL_STEP_MM = 0.25  # model steps when fed the testbed's loads (as tests/test_testbed_physics.py)
 
 
 def bench_scenario(rule: str):
     """The scenario of every case: the thesis's bevel force under its own rule, tip_position (as in
-    tests/test_testbed_physics.py), the calibrated one under the default tip_heading."""
+    tests/test_testbed_physics.py), the identified one under the default tip_relaxation, and under
+    tip_heading the one its calibration gave (0.615 N: that rule bends the needle about half as much)."""
     overrides = {"insertion.depth_mm": FINAL_MM, "tissue.path_rule": rule}
     if rule == "tip_position":
         overrides["tissue.tip_force_N"] = load_scenario(SCENARIO).tissue.models_tip_force_N
+    elif rule == "tip_heading":
+        overrides["tissue.tip_force_N"] = 0.615
     return load_scenario(SCENARIO, overrides)
+
+
+def relaxation(scenario) -> dict:
+    """The relaxation length (and cutting offset) keyword arguments of the energy model, under tip_relaxation."""
+    tissue = scenario.tissue
+    if tissue.path_rule != "tip_relaxation":
+        return {}
+    return {"path_relaxation_mm": tissue.path_relaxation_mm, "cutting_offset_mm": tissue.cutting_offset_mm}
 
 
 def model_of(scenario, planar: type = InsertionModel3D):
@@ -52,7 +63,7 @@ def model_of(scenario, planar: type = InsertionModel3D):
     setup, needle = scenario.setup, scenario.needle
     model = planar(setup.template_to_tissue_mm, setup.guide_mm,
                    [(layer.start_mm, layer.stiffness_kPa) for layer in scenario.tissue.layers],
-                   EI_Nm2=needle.EI_Nm2, path_rule=scenario.tissue.path_rule,
+                   EI_Nm2=needle.EI_Nm2, **relaxation(scenario), path_rule=scenario.tissue.path_rule,
                    bevel_length_mm=needle.bevel_length_mm)
     model.reset(scenario.insertion.pre_insertion_mm)
     return model
@@ -93,6 +104,8 @@ def test_matches_the_fe_beam_run_per_axis(case, rule):
                 tissue_z_m=scenario.setup.template_to_tissue_mm * 1e-3, guide_z_m=scenario.setup.guide_mm * 1e-3,
                 pre_insertion_m=scenario.insertion.pre_insertion_mm * 1e-3, path_rule=rule,
                 bevel_length_m=needle.bevel_length_mm * 1e-3)
+    if rule == "tip_relaxation":
+        beam["relaxation_m"] = scenario.tissue.path_relaxation_mm * 1e-3
     fe = np.stack([fe_beam.fe_insertion(depth * 1e-3, guide[:, axis], tip_force[:, axis], **beam) * 1e3
                    for axis in range(2)], axis=1)
     assert np.max(np.linalg.norm(tips - fe, axis=1)) <= 0.05

@@ -47,14 +47,18 @@ def simulate(name: str, overrides: dict | None = None, **knobs) -> dict:
     rest = float(np.linalg.norm(np.diff(bench.polyline_m(), axis=0), axis=1).sum())
     bevel, strain = [], [0.0]
 
+    sides = []
+
     def hook(b):
         bevel.append(b.loads["tip_N"][1])
+        sides.append(b.bevel_direction[1])
         length = float(np.linalg.norm(np.diff(b.polyline_m(), axis=0), axis=1).sum())
         strain[0] = max(strain[0], abs(length / rest - 1.0))
 
     bench.on_step = hook
     record = bench.run().arrays()
     record["bevel_y_N"] = np.array(bevel)
+    record["bevel_side_y"] = np.array(sides)
     record["strain"] = strain[0]
     record["warnings"] = bench.warnings()
     record["scenario"] = scenario
@@ -71,15 +75,18 @@ def fe_reference(record: dict) -> tuple[np.ndarray, np.ndarray]:
     bevel_mm = needle.bevel_length_mm
     ramp = np.minimum(1.0, (depth - pre) / bevel_mm) if bevel_mm > 0 else np.ones_like(depth)  # conventions
     tip_force = np.interp(depth, record["depth_mm"], record["bevel_y_N"]) / ramp
+    side = np.interp(depth, record["depth_mm"], record["bevel_side_y"])  # n_y: the cutting offset's share
     beam = dict(EI_Nm2=needle.EI_Nm2, layers=[(layer.start_mm * 1e-3, layer.stiffness_kPa * 1e3) for layer in tissue.layers],
                 path_rule=tissue.path_rule, bevel_length_m=bevel_mm * 1e-3, pre_insertion_m=pre * 1e-3)
+    if tissue.path_rule == "tip_relaxation":
+        beam.update(relaxation_m=tissue.path_relaxation_mm * 1e-3, cutting_offset_m=tissue.cutting_offset_mm * 1e-3)
     if setup.kind == "template":
         guide = np.interp(depth, record["depth_mm"], record["guide_force_N"])
         beam.update(kind="template", tissue_z_m=setup.template_to_tissue_mm * 1e-3, guide_z_m=setup.guide_mm * 1e-3)
     else:
         guide = 0.0
         beam.update(kind="base_clamped", free_length_m=setup.free_length_mm * 1e-3)
-    return depth, fe_insertion(depth * 1e-3, guide, tip_force, **beam) * 1e3
+    return depth, fe_insertion(depth * 1e-3, guide, tip_force, side, **beam) * 1e3
 
 
 def switch_depths(scenario) -> list[float]:
@@ -121,7 +128,7 @@ TWO_LAYERS = {"tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": 21.59}, {"sta
                "tissue.tip_force_N": 0.33}
 
 
-@pytest.mark.parametrize("rule", ["tip_position", "tip_heading"])
+@pytest.mark.parametrize("rule", ["tip_relaxation", "tip_position", "tip_heading"])
 @pytest.mark.parametrize("name", TEMPLATE + ["ch6/scenario4+two-layer"])
 def test_template_bench_matches_the_fe_beam_fed_the_applied_loads(name, rule):
     base, _, variant = name.partition("+")
@@ -147,13 +154,18 @@ def test_large_deflection_difference_is_geometric():
     assert relative[1] < relative[0] / 30
 
 
+@pytest.mark.parametrize("loads", ["cutting offset", "tip force"])
 @pytest.mark.parametrize("name", ["ch3/sec322-tissue1-20mm_s", "ch4/sec42-tissue1"])
-def test_base_clamped_bench_matches_the_fe_beam_within_one_percent(name):
-    """With a tenth of the calibrated bevel force, so that the tip stays within small-deflection
-    theory (at the full force the 190 mm needle reaches 30 mm, where the linear beam is 12 % off
-    the geometrically exact rod)."""
-    tip_force = load_scenario(name).tissue.tip_force_N
-    record = simulate(name, {"tissue.tip_force_N": tip_force / 10})
+def test_base_clamped_bench_matches_the_fe_beam_within_one_percent(name, loads):
+    """With a tenth of the identified cutting offset (or a tip force instead), so that the tip
+    stays within small-deflection theory (at the full offset the 190 mm needle reaches 30 mm, where
+    the linear beam is 12 % off the geometrically exact rod)."""
+    tissue = load_scenario(name).tissue
+    if loads == "cutting offset":
+        overrides = {"tissue.cutting_offset_mm": tissue.cutting_offset_mm / 10}
+    else:
+        overrides = {"tissue.cutting_offset_mm": 0.0, "tissue.tip_force_N": 0.05}
+    record = simulate(name, overrides)
     fe_depth, fe_tip = fe_reference(record)
     depth = np.arange(20.0, math.floor(fe_depth[-1]) + 1e-9, 1.0)
     sim = np.interp(depth, record["depth_mm"], record["tip_y_mm"])
@@ -284,7 +296,8 @@ def test_no_mujoco_warning_in_any_bundled_scenario(bundled_runs):
 
 def test_chapter_3_benches_reach_the_table_3_1_mean_deflections(bundled_runs):
     """The calibrated Section 3.2.2 tissues (scenario [tissue] comments) on the testbed: the
-    unsteered tip at 60 and 120 mm within 25 % of the Table 3.1 mean deflections (published)."""
+    unsteered tip at 60 and 120 mm within 20 % of the Table 3.1 mean deflections (published; the
+    identification fits them within 8 %)."""
     checked = 0
     for name, record in bundled_runs.items():
         published = record["scenario"].published.get("tip_mm_at")
@@ -292,6 +305,6 @@ def test_chapter_3_benches_reach_the_table_3_1_mean_deflections(bundled_runs):
             continue
         for depth, value in published.items():
             tip = np.interp(float(depth), record["depth_mm"], record["tip_y_mm"])
-            assert tip == pytest.approx(value, rel=0.25), (name, depth, tip, value)
+            assert tip == pytest.approx(value, rel=0.20), (name, depth, tip, value)
         checked += 1
     assert checked == 4

@@ -20,7 +20,12 @@ both cut-path rules included, is that of :mod:`needlesim.conventions` ("Tissue p
   configuration being solved), and the path is integrated by the trapezoidal rule: the newest
   springs are tied to the chord ``u_t(s_prev) + (s - s_prev) (theta_prev + theta) / 2`` and the new
   path point is ``u_t(d) = u_t(s_prev) + (d - s_prev) (theta_prev + theta) / 2``; the tip may sit
-  off the path.
+  off the path;
+* ``path_rule="tip_relaxation"`` (the scenarios' default, with ``path_relaxation_mm`` ``l_r`` and
+  ``cutting_offset_mm`` ``delta``): the path relaxes toward the cutting point,
+  ``dp/ds = theta + (u(l) + cut - p) / l_r`` (``cut = delta x bevel sign x bevel ramp``), with
+  ``f = theta + (u(l) + cut) / l_r`` linear over the step and the equation integrated exactly
+  (:func:`relaxation_weights`): ``u_t(d) = e^{-a} u_t(s_prev) + w_prev f_prev + w_new f``.
 
 The engines pass the scenario's ``tissue.path_rule`` and ``needle.bevel_length_mm`` where the
 model stands in for the bench; controllers, estimators and the lockstep models keep the thesis's
@@ -71,7 +76,10 @@ Implementation notes and deviations from the printed thesis:
   ``u_new = alpha u_prev + o + e^T g``: ``tip_position``: ``alpha = 0``, ``o = 0``, ``e = 1`` (the
   tip, ``u(l) = 1^T g``); ``tip_heading``: ``alpha = 1``, ``o = (d - s_prev) theta_prev / 2``,
   ``e = (d - s_prev) q'(1) / (2 l)`` (``u'(l) = sum g_i q_i'(1) / l``; the trapezoidal rule above,
-  ``theta_prev = 0`` after a straight pre-insertion). The system stays linear and implicit: the
+  ``theta_prev = 0`` after a straight pre-insertion); ``tip_relaxation``: ``alpha = e^{-a}``,
+  ``o = w_prev f_prev + w_new cut / l_r`` (the cut a fourth load column), ``e = w_new (q'(1) / l +
+  1 / l_r)``; in the whole-insertion replay ``f_k`` follows from the path as ``theta_k`` does
+  under ``tip_heading``: ``f_k = (u_k - alpha u_{k-1} - w_prev f_{k-1}) / w_new``. The system stays linear and implicit: the
   unknown part of ``Omega`` moves to the left,
   ``(Phi - w e^T) g = F_l q(c2) + F_t(d) 1 + Omega_known + (alpha u_prev + o) w`` with
   ``w_j = int K t q_j`` over the segment. The spring force acts on the needle only (the path is

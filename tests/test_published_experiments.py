@@ -1,0 +1,62 @@
+"""The default physics against the published experiments it was not identified on (validation).
+
+Identification (benchmarks/identify_physics.py, written in each scenario file): the bevel force of
+each template tissue on its unsteered insertion (Table 6.1 scenarios 1 and 5, as Section 6.3.1
+does), the agar benches' stiffness and cutting offset on Table 3.1's unsteered deflections and the
+Section 3.3.3 / 4.2 ones. Everything below is validation: steered insertions, never fitted.
+"""
+
+import numpy as np
+import pytest
+
+import needlesim
+
+TABLE_6_2 = {  # |e| and sigma / sqrt(n) at 30 / 60 / 90 / 120 / 140 mm (model against experiment, six trials)
+    1: [(0.19, 0.10), (0.33, 0.21), (0.51, 0.27), (0.70, 0.37), (0.83, 0.44)],
+    2: [(0.87, 0.22), (1.00, 0.21), (0.92, 0.25), (1.26, 0.39), (1.29, 0.39)],
+    3: [(0.25, 0.15), (0.55, 0.24), (0.65, 0.30), (0.86, 0.38), (1.22, 0.50)],
+    4: [(0.38, 0.20), (0.41, 0.18), (0.89, 0.10), (1.24, 0.12), (1.48, 0.18)],
+    5: [(0.11, 0.05), (0.11, 0.05), (0.35, 0.14), (0.29, 0.22), (0.46, 0.21)],
+    6: [(0.15, 0.09), (0.36, 0.19), (0.43, 0.23), (1.11, 0.37), (1.98, 0.41)],
+}
+DEPTHS = ("30", "60", "90", "120", "140")
+
+
+@pytest.mark.parametrize("scenario", sorted(TABLE_6_2))
+def test_thesis_model_is_as_far_from_the_sim_as_from_the_phantom(scenario):
+    """Table 6.2 envelope: the lockstep thesis model (its rule, its F_t) differs from the sim bench by
+    at most |e| + 2 sigma / sqrt(n) of the thesis's model-against-experiment error at each depth."""
+    errors = needlesim.run(f"ch6/scenario{scenario}", "sim").metrics["model_error_mm_at"]
+    for depth, (mean, standard_error) in zip(DEPTHS, TABLE_6_2[scenario]):
+        assert errors[depth] <= mean + 2 * standard_error, (depth, errors[depth])
+
+
+def test_chapter_7_plan_removes_most_of_the_deflection_on_the_sim():
+    """Section 7.2 measured about 80 % less final tip deflection, tracking within about 2 mm."""
+    metrics = needlesim.run("ch7/steering", "sim").metrics
+    assert metrics["reduction_pct"] >= 70.0
+    assert metrics["max_tracking_error_mm"] <= 3.0
+
+
+def test_section_6_5_strong_early_force_removes_most_of_the_tip():
+    """Section 6.5 (Fig. 6.7b): -3.5 N held from 10 mm to the final depth removes about 90 % of
+    the tip on the thesis's model; on the default physics at least 75 %."""
+    steered = needlesim.run("ch6/scenario1", "model",
+                            {"steering.lateral": [{"start_mm": 10.0, "end_mm": 140.0, "force_N": -3.5}]})
+    unsteered = needlesim.run("ch6/scenario1", "model")
+    reduction = 1.0 - steered.metrics["tip_final_mm"] / unsteered.metrics["tip_final_mm"]
+    assert reduction >= 0.75
+
+
+BASE_CLAMPED = ["ch3/sec322-tissue1-20mm_s", "ch3/sec322-tissue1-60mm_s", "ch3/sec322-tissue2-20mm_s",
+                "ch3/sec322-tissue2-60mm_s", "ch3/sec333-tissue1", "ch3/sec333-tissue2", "ch3/sec333-tissue3",
+                "ch4/sec42-tissue1", "ch4/sec42-tissue2"]
+
+
+@pytest.mark.parametrize("name", BASE_CLAMPED)
+def test_base_clamped_tip_stays_near_the_axis_over_the_first_20_mm(name):
+    """A bevel-tip needle entering perpendicularly (Chapter 2) stays within 2 mm of the axis over the
+    first 20 mm (the old tip-force physics threw it 7.5-9.5 mm off)."""
+    series = needlesim.run(name, "model").series
+    depth, tip = np.asarray(series["depth_mm"]), np.asarray(series["tip_mm"])
+    assert np.abs(tip[depth <= 20.0]).max() <= 2.0
