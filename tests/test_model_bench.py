@@ -303,7 +303,7 @@ def test_base_clamped_insertion_is_the_energy_model_and_the_sensor_reads_its_bas
     np.testing.assert_allclose(loads[:, 1], F_b, rtol=0, atol=1e-12)
     np.testing.assert_allclose(loads[:, 3] + loads[:, 1] * offset_m, M_R, rtol=0, atol=1e-12)
     assert not np.any(loads[:, [0, 2]])                  # the x axis idle
-    assert F_b[-1] < -0.3 and M_R[-1] < -0.03            # the tissue pushes the needle back toward -y
+    assert F_b[-1] < -0.15 and M_R[-1] < -0.01           # the tissue pushes the needle back toward -y
     bench.step(400)                                      # held: the Butterworth (30 Hz) settles
     reading = bench.measurements
     assert bench.depth_mm == 60.0 and bench.tip_mm == tips[-1]
@@ -314,7 +314,7 @@ def test_base_clamped_insertion_is_the_energy_model_and_the_sensor_reads_its_bas
     np.testing.assert_array_equal(true["base_force_N"], [0.0, F_b[-1], 0.0])
     np.testing.assert_allclose(true["base_Mb_Nm"], [0.0, loads[-1, 3]], rtol=0, atol=0)
     np.testing.assert_allclose(true["base_moment_Nm"], [-loads[-1, 3], 0.0, 0.0], rtol=0, atol=0)
-    assert true["carriage_mm"] == 60.0 and set(true) == set(SimBench(scenario, ultrasound=False, seed=0).sensors)
+    assert true["carriage_mm"] == 60.0 - scenario.insertion.pre_insertion_mm and set(true) == set(SimBench(scenario, ultrasound=False, seed=0).sensors)
 
 
 def test_base_clamped_world_frame_is_the_testbeds():
@@ -390,7 +390,7 @@ def test_base_clamped_same_commands_on_both_engines_give_the_same_readings():
     assert np.max(np.abs(model[:, 4] - sim[:, 4])) < 0.002      # moment about the sensor [N m]
     assert np.max(np.abs(model[:, 5] - sim[:, 5])) < 0.001      # clamp moment M_b [N m]
     assert np.max(np.abs(model[:, 6] - sim[:, 6])) < 0.2        # depth: the testbed's rod foreshortens
-    assert model[-1, 3] < -0.15 and model[-1, 4] < -0.015       # the same signs, well away from 0
+    assert model[-1, 3] < -0.06 and model[-1, 4] < -0.006       # the same signs, well away from 0
     assert model[-1, 6] == 60.0 and sim[-1, 6] == pytest.approx(60.0, abs=1e-3)
 
 

@@ -76,13 +76,24 @@ def test_area_metric_matches_trapezoid_of_final_shape():
 
 def test_sensitivity_sweep_reproduces_fig_6_7b():
     """Section 6.5: about 90 % reduction for -3.5 N from 10 mm, about 40 % for -1.5 N, none from 60 mm
-    (the thesis's physics; with the default tip_heading physics -3.5 N from 10 mm removes 36 %)."""
-    result = run_sweep(load_sweep("ch6/sensitivity", THESIS_PHYSICS), workers=1)
-    reduction = {row["label"]: row["reduction_pct"] for row in result.rows}
-    assert reduction["force_N=-3.5, start_mm=10"] == pytest.approx(90.0, abs=5.0)
-    assert reduction["force_N=-1.5, start_mm=10"] == pytest.approx(40.0, abs=5.0)
+    on the thesis's physics; on the default physics (tip_relaxation) at least 75 % for -3.5 N from
+    10 mm (measured 80.8 %), 25-45 % for -1.5 N (29.4 %), little from 60 mm."""
+    thesis = {**THESIS_PHYSICS, "tissue.tip_force_N": 0.29}
+
+    def reduction_pct(force_N, start_mm, physics):
+        lateral = [{"start_mm": start_mm, "end_mm": 140.0, "force_N": force_N}]
+        steered = needlesim.run("ch6/scenario1", "model", {**physics, "steering.lateral": lateral})
+        unsteered = needlesim.run("ch6/scenario1", "model", physics)
+        return 100.0 * (1.0 - steered.metrics["tip_final_mm"] / unsteered.metrics["tip_final_mm"])
+
+    assert reduction_pct(-3.5, 10.0, thesis) == pytest.approx(90.0, abs=5.0)
+    assert reduction_pct(-1.5, 10.0, thesis) == pytest.approx(40.0, abs=5.0)
+    default = {row["label"]: row["reduction_pct"] for row in run_sweep(load_sweep("ch6/sensitivity"), workers=1).rows}
+    assert default["force_N=-3.5, start_mm=10"] >= 75.0
+    assert 25.0 <= default["force_N=-1.5, start_mm=10"] <= 45.0
     for force in (-1.5, -2.5, -3.5):
-        assert abs(reduction[f"force_N={force:g}, start_mm=60"]) < 5.0
+        assert abs(default[f"force_N={force:g}, start_mm=60"]) < 10.0
+        assert abs(reduction_pct(force, 60.0, thesis)) < 5.0
 
 
 def test_control_scenarios_reproduce_section_6_4_rotation_counts():

@@ -162,17 +162,17 @@ def test_testbed_spins_the_duty_cycle_and_a_180_event_equals_the_shorthand():
 # ----------------------------------------------------------------------------------- both engines
 
 def test_planar_scenarios_are_unchanged():
-    """Reference values from before the 3D steering (commit f5c2bda), on this machine: the testbed's
-    own run of ch6/scenario3 (its tip at 140 mm, both axes); they were bit-identical after the
-    change. The testbed's run ends when the tip reaches 140 mm, and its last sub-micron approach
+    """Reference values of the testbed's own run of ch6/scenario3 (its tip at 140 mm, both axes),
+    recorded on the tip_relaxation default physics (before it, from commit f5c2bda on, 5.8055 /
+    -0.0478 mm on the tip_heading one; bit-identical across the 3D steering change). The testbed's run ends when the tip reaches 140 mm, and its last sub-micron approach
     differs between CPUs by a few steps (the tip by ~4e-5 mm), hence 1e-3 mm there. A planar
     scenario made 3D by a target runs as the planar one on the model engine (the same bench, its
     x axis idle)."""
     testbed = Bench(load_scenario("ch6/scenario3"), ultrasound=False, seed=0)
     testbed.reset(0)
     record = testbed.run().arrays()
-    assert record["tip_y_mm"][-1] == pytest.approx(5.805486866648922, abs=1e-3)
-    assert record["tip_x_mm"][-1] == pytest.approx(-0.047813588460019894, abs=1e-3)
+    assert record["tip_y_mm"][-1] == pytest.approx(1.5272493334040917, abs=1e-3)
+    assert record["tip_x_mm"][-1] == pytest.approx(-0.05385538695157348, abs=1e-3)
     planar = needlesim.run("ch6/scenario2")
     as_3d = needlesim.run(load_scenario("ch6/scenario2", {"target": {"depth_mm": 140.0}}))
     np.testing.assert_allclose(as_3d.series["tip_mm"], planar.series["tip_mm"], rtol=0, atol=1e-9)
