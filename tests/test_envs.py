@@ -115,7 +115,8 @@ def test_unsteered_episode_follows_the_vectorised_model_and_ends_exactly_at_the_
     reference = simulate_insertion(depths, 0.0, scenario.tissue.tip_force_N, tissue_mm=36.0,
                                    guide_mm=27.0, layers=16.24, EI_Nm2=scenario.needle.EI_Nm2,
                                    pre_insertion_mm=5.0, path_rule=scenario.tissue.path_rule,
-                                   path_relaxation_mm=scenario.tissue.path_relaxation_mm,
+                                   path_relaxation_mm=(scenario.tissue.path_relaxation_mm
+                                                       if scenario.tissue.path_rule == "tip_relaxation" else None),
                                    bevel_length_mm=scenario.needle.bevel_length_mm, shape_spacing_mm=1.0)
     assert np.max(np.abs(forces)) < 0.2
     np.testing.assert_allclose(tips, reference.tip_mm, atol=0.2)
@@ -409,7 +410,8 @@ def test_sim_applies_the_episode_tissue_and_bench(options):
                                    layers=[tuple(layer) for layer in tissue["layers"]],
                                    EI_Nm2=env.scenario.needle.EI_Nm2, pre_insertion_mm=5.0,
                                    path_rule=env.scenario.tissue.path_rule,
-                                   path_relaxation_mm=env.scenario.tissue.path_relaxation_mm,
+                                   path_relaxation_mm=(env.scenario.tissue.path_relaxation_mm
+                                                       if env.scenario.tissue.path_rule == "tip_relaxation" else None),
                                    bevel_length_mm=env.scenario.needle.bevel_length_mm)
     # 20 segments: the testbed's discretisation (tests/test_testbed.py) leaves about 0.08 mm here
     assert step_info["final"]["tip_final_mm"] == pytest.approx(reference.tip_mm[-1], abs=0.12)
