@@ -33,7 +33,7 @@ import sys
 
 import numpy as np
 
-from needlesim.experiments.common import layers_of, model_engine_options
+from needlesim.experiments.common import bench_model_3d, layers_of
 from needlesim.models.energy import InsertionModel
 from needlesim.scenario import load_scenario
 
@@ -57,19 +57,18 @@ BASE_CLAMPED_ONE_POINT = {"ch3/sec333-tissue1": (140.0, 14.0), "ch3/sec333-tissu
 """(depth, tip) [mm] published per bench where ``K`` is given (Sections 3.3.3, 4.2)."""
 
 
-def bench_tip(scenario, depths_mm, tip_force_N, cutting_offset_mm, layers=None, relaxation_mm=None):
-    """The bench physics' unsteered tip [mm] at ``depths_mm`` (energy model, the scenario's rule)."""
-    options = dict(model_engine_options(scenario), max_step_mm=SUB_STEP_MM, cutting_offset_mm=cutting_offset_mm)
+def bench_tip(name, depths_mm, tip_force_N, cutting_offset_mm, stiffness_kPa=None, relaxation_mm=None):
+    """The bench physics' unsteered tip [mm] at ``depths_mm`` (the model engine's needle,
+    ``bench_model_3d``, in 0.25 mm sub-steps) with the scenario's tissue but the bevel force,
+    cutting offset and, where given, a single layer's stiffness and the relaxation length."""
+    overrides = {"tissue.tip_force_N": tip_force_N, "tissue.cutting_offset_mm": cutting_offset_mm}
+    if stiffness_kPa is not None:
+        overrides["tissue.layers"] = [{"start_mm": 0.0, "stiffness_kPa": float(stiffness_kPa)}]
     if relaxation_mm is not None:
-        options["path_relaxation_mm"] = relaxation_mm
-    layers = layers_of(scenario) if layers is None else layers
-    setup = scenario.setup
-    if setup.kind == "template":
-        model = InsertionModel(setup.template_to_tissue_mm, setup.guide_mm, layers, scenario.needle.EI_Nm2, **options)
-    else:
-        model = InsertionModel.base_clamped(setup.free_length_mm, layers, scenario.needle.EI_Nm2, **options)
-    model.reset(scenario.insertion.pre_insertion_mm)
-    return np.array([model.step(d, 0.0, tip_force_N, 1.0) for d in depths_mm])
+        overrides["tissue.path_relaxation_mm"] = relaxation_mm
+    scenario = load_scenario(name, overrides)
+    model = bench_model_3d(scenario, max_step_mm=SUB_STEP_MM)
+    return np.array([model.step(d, (0.0, 0.0), tip_force_N)[1] for d in depths_mm])
 
 
 def thesis_tip(scenario, depths_mm, tip_force_N):
@@ -88,7 +87,7 @@ def template_force(name, thesis_force_N=None, relaxation_mm=None):
     depths = np.arange(scenario.insertion.pre_insertion_mm + 1.0, final + 1e-9, 1.0)
     reference = thesis_tip(scenario, depths, scenario.tissue.models_tip_force_N if thesis_force_N is None
                            else thesis_force_N)
-    unit = bench_tip(scenario, depths, 1.0, 0.0, relaxation_mm=relaxation_mm)
+    unit = bench_tip(name, depths, 1.0, 0.0, relaxation_mm=relaxation_mm)
     window = depths >= 30.0
     force = float(reference[window] @ unit[window] / (unit[window] @ unit[window]))
     rms = float(np.sqrt(np.mean((force * unit[window] - reference[window]) ** 2)))
@@ -104,7 +103,7 @@ def base_clamped_fit(name, targets, stiffness_grid_kPa):
     target = np.array(targets)
     best = None
     for K in stiffness_grid_kPa:
-        unit = bench_tip(scenario, depths, 0.0, 1.0, layers=[(0.0, float(K))])
+        unit = bench_tip(name, depths, 0.0, 1.0, stiffness_kPa=K)
         ratio = np.array([unit[np.argmin(abs(depths - 60.0))], unit[-1]]) / target
         delta = 2.0 / ratio.sum() if ratio.min() > 0 else 0.0  # equal and opposite relative errors
         early = delta * float(np.abs(unit[depths <= 20.0]).max())
@@ -118,7 +117,7 @@ def base_clamped_offset(name, depth_mm, tip_mm):
     """``(delta [mm], tip max over the first 20 mm)`` for the published tip at one depth."""
     scenario = load_scenario(name)
     depths = np.arange(scenario.insertion.pre_insertion_mm + 1.0, depth_mm + 1e-9, 1.0)
-    unit = bench_tip(scenario, depths, 0.0, 1.0)
+    unit = bench_tip(name, depths, 0.0, 1.0)
     delta = tip_mm / float(unit[-1])
     return delta, delta * float(np.abs(unit[depths <= 20.0]).max())
 

@@ -113,7 +113,7 @@ from needlesim import validation
 from needlesim.bench import Bench
 from needlesim.blas import one_blas_thread
 from needlesim.conventions import MM, bevel_direction
-from needlesim.experiments.common import layers_of, model_engine_options
+from needlesim.experiments.common import bench_model_3d
 from needlesim.guide import DEFAULT_GUIDE_GAINS
 from needlesim.models.energy import deflections_mm
 from needlesim.models.energy_3d import InsertionModel3D
@@ -157,10 +157,8 @@ class ModelBench(Bench):
         # surface's world z, whether the clamp travels with the stage, has a guide, carries a load
         base_clamped = setup.kind == "base_clamped"
         if base_clamped:
-            geometry = {"tissue_mm": 0.0, "guide_mm": 0.0, "free_length_mm": setup.free_length_mm}
             self._surface_mm = setup.free_length_mm - self._pre_mm
         else:
-            geometry = {"tissue_mm": setup.template_to_tissue_mm, "guide_mm": setup.guide_mm}
             self._surface_mm = setup.template_to_tissue_mm
         self._clamp_travels = self._chuck_loaded = base_clamped
         self.geometry = scene_geometry(scenario)
@@ -168,8 +166,7 @@ class ModelBench(Bench):
         same whatever the engine; its needle-discretisation fields are the testbed's default)."""
         self._solve_mm = min(scenario.insertion.step_mm, scenario.model.max_step_mm)
         # one model for every episode: they step through the same depths, whose assembly it reuses
-        self._model = InsertionModel3D(**geometry, layers=layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
-                                       n_modes=n_modes, reuse_geometry=True, **model_engine_options(scenario))
+        self._model = bench_model_3d(scenario, n_modes=n_modes, reuse_geometry=True)
         self._chain = SensorChain(scenario.sensors, setup.sensor_offset_mm, self.timestep_s,
                                   has_guide=not base_clamped, ultrasound=bool(ultrasound))
         self.reset(seed)

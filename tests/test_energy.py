@@ -117,6 +117,45 @@ def test_table_6_1_scenarios_match_fe_under_both_rules(scenario, rule, bevel_mm,
     assert np.max(np.abs(result.tip_mm - fe)) < tolerance_mm
 
 
+@pytest.mark.parametrize("advance", [1e-6, 1e-3, 0.25, 1.0, 3.5, 20.0])
+def test_relaxation_weights_solve_the_path_equation_exactly(advance):
+    """p_new = alpha p_prev + w_prev f_prev + w_new f_new against scipy's solve_ivp of
+    dp/ds = f(s) - p / l with f linear over the advance (l = 3.5), for the energy model's weights and
+    the finite-element beam's own (the series branch below a = 1e-4 included); and the limits: the
+    trapezoidal rule as l grows, the end value l f_new as l -> 0."""
+    from scipy.integrate import solve_ivp
+
+    relaxation, p_prev, f_prev, f_new = 3.5, 0.7, -0.2, 0.9
+    exact = solve_ivp(lambda s, p: f_prev + (f_new - f_prev) * s / advance - p / relaxation, (0.0, advance),
+                      [p_prev], rtol=1e-12, atol=1e-14).y[0, -1]
+    for weights in (energy.relaxation_weights, fe_beam.relaxation_weights):
+        alpha, w_prev, w_new = weights(advance, relaxation)
+        assert alpha * p_prev + w_prev * f_prev + w_new * f_new == pytest.approx(exact, rel=1e-9, abs=1e-15)
+    alpha, w_prev, w_new = energy.relaxation_weights(advance, 1e9)
+    assert (alpha, w_prev, w_new) == pytest.approx((1.0, advance / 2, advance / 2), rel=1e-6)
+    alpha, w_prev, w_new = energy.relaxation_weights(advance, advance * 1e-6)
+    assert alpha == pytest.approx(0.0, abs=1e-12) and w_new == pytest.approx(advance * 1e-6, rel=1e-5)
+
+
+def test_relaxation_rule_after_a_path_reset_integrates_its_equation_from_the_tip_on_the_path():
+    """After a reset from a recorded path the tip stands on the path's last point at its last
+    segment's slope (InsertionModel.reset), so the first new path point is the exact solution of
+    dp/ds = theta + (u_tip - p) / l over the step (conventions) with f = theta + u_tip / l linear
+    from that start to the solved configuration: alpha p_last + w_prev f_last + w_new f_new
+    (energy.relaxation_weights, checked against solve_ivp above), with theta and u_tip of the
+    solved needle read from its shape."""
+    relaxation_mm, slope = 3.5, 0.08
+    model = InsertionModel(36.0, 27.0, 16.24, path_rule="tip_relaxation", path_relaxation_mm=relaxation_mm)
+    model.reset(path_depth_mm=[0.0, 10.0, 20.0], path_tip_mm=[0.0, 10.0 * slope, 20.0 * slope])
+    model.step(21.0, 0.0, 0.3)
+    length, h = model.length_mm, 1e-4
+    tip, theta = model.shape(length), (model.shape(length) - model.shape(length - h)) / h
+    alpha, w_prev, w_new = energy.relaxation_weights(1.0, relaxation_mm)  # lengths in mm throughout
+    start = 20.0 * slope
+    expected = alpha * start + w_prev * (slope + start / relaxation_mm) + w_new * (theta + tip / relaxation_mm)
+    assert model.tip_path.tip_mm[-1] == pytest.approx(expected, abs=1e-5)
+
+
 def test_heading_rule_stepping_equals_the_replay_and_cuts_along_the_heading():
     lateral, tip_force = scenario_3_loads(DEPTH)
     physics = dict(path_rule="tip_heading", bevel_length_mm=3.5)

@@ -47,13 +47,19 @@ def energy_model(scenario: Scenario, stiffness_scale: float = 1.0) -> InsertionM
                           EI_Nm2=scenario.needle.EI_Nm2)
 
 
-def bench_model_3d(scenario: Scenario) -> InsertionModel3D:
-    """The 3D energy model of the scenario's template bench with the model engine's tissue physics
-    (:func:`model_engine_options`), reset to the pre-insertion: the model engine's needle without
-    its bench, as the 3D planner and MPC predict with it."""
+def bench_model_3d(scenario: Scenario, **options) -> InsertionModel3D:
+    """The 3D energy model of the scenario's bench (template or base-clamped, conventions "Axes")
+    with the model engine's tissue physics (:func:`model_engine_options`; ``options``: other
+    :class:`~needlesim.models.energy_3d.InsertionModel3D` keyword arguments, or overrides), reset
+    to the pre-insertion: the model engine's needle without its bench, as the model bench steps it
+    and the 3D planner and MPC predict with it."""
     setup = scenario.setup
-    model = InsertionModel3D(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario),
-                             EI_Nm2=scenario.needle.EI_Nm2, **model_engine_options(scenario))
+    if setup.kind == "base_clamped":
+        geometry = {"tissue_mm": 0.0, "guide_mm": 0.0, "free_length_mm": setup.free_length_mm}
+    else:
+        geometry = {"tissue_mm": setup.template_to_tissue_mm, "guide_mm": setup.guide_mm}
+    model = InsertionModel3D(**geometry, layers=layers_of(scenario), EI_Nm2=scenario.needle.EI_Nm2,
+                             **{**model_engine_options(scenario), **options})
     model.reset(scenario.insertion.pre_insertion_mm)
     return model
 

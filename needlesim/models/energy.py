@@ -335,8 +335,8 @@ class _Points(NamedTuple):
 class _Setup:
     """Geometry, tissue, needle and tissue physics of one model, in SI (immutable)."""
 
-    __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "rule", "heading",
-                 "relaxation", "cutting", "bevel", "bending", "_layers", "_unit_anchor")
+    __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "rule", "tip_off_path",
+                 "relaxation", "cutting", "slope_share", "tip_share", "bevel", "bending", "_layers", "_unit_anchor")
 
     def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None,
                  path_rule="tip_position", bevel_length_mm=0.0, path_relaxation_mm=None,
@@ -354,7 +354,7 @@ class _Setup:
             n_modes = default_n_modes(path_rule, base_clamped=free_length_mm is not None)
         self.modes = _modes(_validated_n_modes(n_modes))
         self.rule = validation.one_of("path_rule", path_rule, PATH_RULES)
-        self.heading = self.rule != "tip_position"  # the newest path point is not the tip: two functionals
+        self.tip_off_path = self.rule != "tip_position"  # the newest path point is not the tip: two functionals
         if (self.rule == "tip_relaxation") != (path_relaxation_mm is not None):
             raise ValueError("path_relaxation_mm must be given with path_rule='tip_relaxation' (and only then)")
         self.relaxation = (None if path_relaxation_mm is None
@@ -362,6 +362,14 @@ class _Setup:
         self.cutting = float(validation.finite("cutting_offset_mm", cutting_offset_mm)) * MM
         if self.cutting != 0.0 and self.rule != "tip_relaxation":
             raise ValueError("cutting_offset_mm must be 0 unless path_rule='tip_relaxation'")
+        # every rule is p_new = alpha p_prev + w_prev f_prev + w_new f_new (path_weights) with the
+        # drive f = slope_share theta + tip_share (u(l) + cut) of the configuration (drive)
+        if self.rule == "tip_position":
+            self.slope_share, self.tip_share = 0.0, 1.0
+        elif self.rule == "tip_heading":
+            self.slope_share, self.tip_share = 1.0, 0.0
+        else:
+            self.slope_share, self.tip_share = 1.0, 1.0 / self.relaxation
         self.bevel = float(validation.nonnegative("bevel_length_mm", bevel_length_mm)) * MM
         self.bending = self.EI * self.modes.strain  # EI int q''^2, the strain part of Phi times l^3
         self._layers = (self.layer_start.tolist(), self.layer_k.tolist())  # for segment_points
@@ -379,26 +387,48 @@ class _Setup:
             return np.ones_like(depth)
         return np.minimum(1.0, np.maximum(0.0, depth - pre_insertion) / self.bevel)
 
-    def relaxation_step(self, advance):
-        """:func:`relaxation_weights` ``(alpha, w_prev, w_new)`` of the advances ``advance`` [m]
-        (a float or an array ``(S,)``)."""
+    def path_weights(self, advance):
+        """``(alpha, w_prev, w_new)`` of the rule for the advances ``advance`` [m] (a float, or an
+        array ``(S,)`` giving arrays): ``(0, 0, 1)`` for the tip position (``f`` is the tip),
+        ``(1, advance / 2, advance / 2)`` for the tip heading (the trapezoidal rule, ``f`` the
+        slope), :func:`relaxation_weights` for the tip relaxation (module notes)."""
         if np.ndim(advance) == 0:
-            return relaxation_weights(float(advance), self.relaxation)
-        return tuple(np.array(w) for w in zip(*(relaxation_weights(a, self.relaxation) for a in advance)))
+            advance = float(advance)
+            if self.rule == "tip_position":
+                return 0.0, 0.0, 1.0
+            if self.rule == "tip_heading":
+                return 1.0, 0.5 * advance, 0.5 * advance
+            return relaxation_weights(advance, self.relaxation)
+        advance = np.asarray(advance, dtype=float)
+        if self.rule == "tip_position":
+            return np.zeros_like(advance), np.zeros_like(advance), np.ones_like(advance)
+        if self.rule == "tip_heading":
+            return np.ones_like(advance), 0.5 * advance, 0.5 * advance
+        return tuple(np.array(w) for w in zip(*(relaxation_weights(a, self.relaxation) for a in advance.tolist())))
 
     def anchor(self, length, advance):
-        """``(alpha, e)`` of the newest path point ``u_new = alpha u_prev + o + e^T g`` for steps to
-        beam lengths ``length`` [m] that advance the depth by ``advance`` [m] (arrays ``(S,)``;
-        ``e`` is ``(S, n)``): ``(0, 1)`` for the tip position, ``(1, advance q'(1) / (2 l))`` for
-        the tip heading, ``(exp(-a), w_new (q'(1) / l + 1 / l_r))`` for the tip relaxation (module
-        notes; the offset ``o`` depends on the previous configuration and is added by the caller)."""
+        """``(alpha, w_prev, w_new, e)`` of the newest path point ``u_new = alpha u_prev + o + e^T g``
+        for steps to beam lengths ``length`` [m] that advance the depth by ``advance`` [m] (floats,
+        or arrays ``(S,)`` with ``e`` ``(S, n)``): :meth:`path_weights` and ``e = w_new
+        (slope_share q'(1) / l + tip_share 1)``, the drive's weights on ``g`` (module notes; the
+        offset ``o = w_prev f_prev`` depends on the previous configuration and is added by the
+        caller)."""
+        alpha, w_prev, w_new = self.path_weights(advance)
         length = np.asarray(length, dtype=float)
-        if self.rule == "tip_position":
-            return 0.0, self._unit_anchor if length.ndim == 0 else np.ones(length.shape + self.modes.beta.shape)
-        if self.rule == "tip_heading":
-            return 1.0, (0.5 * np.asarray(advance, dtype=float) / length)[..., None] * self.modes.slope
-        alpha, _, w_new = self.relaxation_step(advance)
-        return alpha, np.asarray(w_new)[..., None] * (self.modes.slope / length[..., None] + 1.0 / self.relaxation)
+        if self.rule == "tip_position":  # e = 1 (kept, read-only, for the one-step path)
+            return alpha, w_prev, w_new, (self._unit_anchor if length.ndim == 0
+                                          else np.ones(length.shape + self.modes.beta.shape))
+        per_slope = (np.asarray(w_new, dtype=float) / length)[..., None] * (self.slope_share * self.modes.slope)
+        return alpha, w_prev, w_new, per_slope + (np.asarray(w_new, dtype=float) * self.tip_share)[..., None]
+
+    def drive(self, g: np.ndarray, length: float, cut: float) -> float:
+        """The drive ``f = slope_share theta + tip_share (u(l) + cut)`` [m or rad] of the
+        configuration with mode weights ``g`` at the beam length ``length`` [m] and the cutting
+        offset ``cut`` [m] (``theta = q'(1) . g / l``, ``u(l) = 1 . g``)."""
+        f = self.tip_share * (float(g.sum()) + cut)
+        if self.slope_share:
+            f += self.slope_share * float(self.modes.slope @ g) / length
+        return f
 
     def entry(self, depth):
         """Clamp-to-tissue-surface distance [m] at insertion depth ``depth`` [m]: ``c`` for the
@@ -715,7 +745,7 @@ class InsertionModel:
         self._tips = self._node_u
         self._loads = None
         self._pending = None
-        self._drive = None  # tip_relaxation's f of the last configuration (None: from the path, _drive_prev)
+        self._last_drive = None  # the drive f of the last configuration (None: none stepped yet, see _drive_prev)
         if depths.size > 1:
             self._points = self._setup.points(self._node_s)
             self._path = _path_at(self._points, self._node_u)
@@ -740,7 +770,7 @@ class InsertionModel:
         new._path = np.zeros_like(self._path)
         new._g = None if self._g is None else np.zeros_like(self._g)
         new._loads = None if self._loads is None else (0.0, 0.0)
-        new._drive = None if self._drive is None else 0.0
+        new._last_drive = None if self._last_drive is None else 0.0
         new._pending = None
         return new
 
@@ -823,33 +853,22 @@ class InsertionModel:
         path = np.concatenate((self._path, (1.0 - new.t) * u_prev))
         qw = systems.qw
         advance = s_new - node_s[-2]
-        alpha, anchor = setup.anchor(systems.length[0], advance)
-        cut_gain = 0.0
-        if setup.rule == "tip_heading":
-            offset = 0.5 * advance * self._heading()
-        elif setup.rule == "tip_relaxation":
-            _, w_prev, w_new = setup.relaxation_step(advance)
-            offset, cut_gain = w_prev * self._drive_prev(), w_new / setup.relaxation
-        else:
-            offset = 0.0
+        alpha, w_prev, w_new, anchor = setup.anchor(float(systems.length[0]), advance)
+        offset = w_prev * self._drive_prev()
+        cut_gain = w_new * setup.tip_share if setup.cutting else 0.0
         return _Step(s_new, systems.phi[0], systems.guide[0], qw.T @ path,
                      qw[self._path.size:].T @ new.t, alpha, offset, cut_gain, anchor, u_prev,
                      float(setup.bevel_factor(s_new, self._pre)), new, node_s, points, factors)
 
-    def _heading(self) -> float:
-        """The tip slope ``theta_prev`` of the last configuration (module notes): from its mode
-        weights, or, after a reset from a recorded path, the slope of the path's last segment."""
-        if self._g is not None:
-            return float(self._setup.modes.slope @ self._g) / float(self._setup.length(self._node_s[-1]))
-        if self._node_s.size < 2:
-            return 0.0
-        return float((self._node_u[-1] - self._node_u[-2]) / (self._node_s[-1] - self._node_s[-2]))
-
     def _drive_prev(self) -> float:
-        """``f_prev = theta + (u(l) + cut) / l_r`` of the last configuration (``"tip_relaxation"``,
-        module notes): kept by the last step; 0 after a straight reset; after a reset from a recorded
-        path, the slope of its last segment (the tip taken on the path)."""
-        return self._heading() if self._drive is None else self._drive
+        """The drive ``f_prev`` of the last configuration (:meth:`_Setup.drive`, module notes): kept
+        by the last step; before any step, that of the tip on the path (0 after a straight reset;
+        after a reset from a recorded path, its last point at the slope of its last segment)."""
+        if self._last_drive is not None:
+            return self._last_drive
+        setup, s, u = self._setup, self._node_s, self._node_u
+        slope = 0.0 if s.size < 2 else float((u[-1] - u[-2]) / (s[-1] - s[-2]))
+        return setup.slope_share * slope + setup.tip_share * float(u[-1])
 
     def _sign(self, tip_force, bevel_sign) -> float:
         """The side of the cutting offset: ``bevel_sign``, or (None) the sign of the signed tip
@@ -882,9 +901,7 @@ class InsertionModel:
     def _commit(self, step: _Step, g: np.ndarray, cut: float = 0.0) -> float:
         self._pending = None
         tip, point = float(g.sum()), step.path_point(g, cut)
-        if self._setup.rule == "tip_relaxation":
-            length = float(self._setup.length(step.depth))
-            self._drive = float(self._setup.modes.slope @ g) / length + (tip + cut) / self._setup.relaxation
+        self._last_drive = self._setup.drive(g, float(self._setup.length(step.depth)), cut)
         new = step.points
         self._path = np.concatenate((self._path, (1.0 - new.t) * step.u_prev + new.t * point))
         self._points = step.path_points
@@ -906,9 +923,7 @@ class InsertionModel:
         sign = self._sign(tip_force, bevel_sign)
         for depth in self._sub_depths(depth_mm):
             step, weights = self._forward(depth)
-            cut = self._cut(depth, sign)
-            g = weights @ loads if weights.shape[1] == 3 else weights @ np.append(loads, cut)
-            tip = self._commit(step, g, cut)
+            tip = self._commit(step, self._with_cut(weights, depth, sign) @ loads, self._cut(depth, sign))
         self._loads = (lateral, tip_force * step.bevel)
         return tip
 
@@ -1175,11 +1190,13 @@ class InsertionResponse:
         self._bevel = setup.bevel_factor(solved * MM, pre * MM)
         # per functional (the newest path point; under tip_heading also the tip): coefficients of
         # F_l and F_t, and per step h_k over the path nodes 0..node[k] (module notes)
-        functionals = 2 if setup.heading else 1
+        functionals = 2 if setup.tip_off_path else 1
         self._drive = np.empty((functionals, 2, node.size))
         self._history = [[] for _ in range(functionals)]
+        self._path_weights = np.empty((3, node.size))  # alpha, w_prev, w_new per solved step
         for part, systems in _assemble_all(setup, points, node_s, node):
-            alpha, anchor = setup.anchor(systems.length, node_s[systems.node] - node_s[systems.node - 1])
+            alpha, w_prev, w_new, anchor = setup.anchor(systems.length, node_s[systems.node] - node_s[systems.node - 1])
+            self._path_weights[:, part] = alpha, w_prev, w_new
             targets = np.stack((anchor, np.ones_like(anchor))[:functionals], axis=-1)
             solved = np.linalg.solve(systems.phi.transpose(0, 2, 1), targets)
             for f in range(functionals):
@@ -1188,7 +1205,7 @@ class InsertionResponse:
                 self._drive[f, 1, part] = r.sum(axis=1) * self._bevel[part]
                 histories = _histories(systems, points, r)
                 if f == 0 and np.any(alpha):
-                    for history, a in zip(histories, np.broadcast_to(alpha, len(histories))):
+                    for history, a in zip(histories, alpha):
                         history[-2] += a  # u_new = alpha u_prev + ...
                 self._history[f].extend(histories)
             last = systems
@@ -1211,23 +1228,19 @@ class InsertionResponse:
         first = int(self._node[0])
         held = [np.repeat(load, self._sub_step_counts, axis=-1) for load in (lateral, tip_force)]
         drive = [c[0] * held[0] + c[1] * held[1] for c in self._drive]
-        # theta_prev (tip_heading) or f_prev (tip_relaxation), recovered from the path by the rule's
-        # own recurrence: u_k = alpha u_{k-1} + w_prev f_{k-1} + w_new f_k
-        heading = np.zeros(lateral.shape[:-1])
-        rule = self._setup.rule
+        # the drive f_prev (module notes), recovered from the path by the rule's own recurrence,
+        # u_k = alpha u_{k-1} + w_prev f_{k-1} + w_new f_k (tip_position: u_k is the tip, no drive)
+        f_prev = np.zeros(lateral.shape[:-1])
+        tip_on_path = not self._setup.tip_off_path
+        alpha, w_prev, w_new = self._path_weights.tolist()
         for j, history in enumerate(self._history[0]):
             k = first + j
             known = drive[0][..., j] + node_u[..., :k] @ history[:k]
-            if rule == "tip_position":
+            if tip_on_path:
                 node_u[..., k] = known / (1.0 - history[k])
                 continue
-            advance = self._node_s[k] - self._node_s[k - 1]
-            if rule == "tip_heading":
-                alpha, w_prev, w_new = 1.0, 0.5 * advance, 0.5 * advance
-            else:
-                alpha, w_prev, w_new = self._setup.relaxation_step(advance)
-            node_u[..., k] = (known + w_prev * heading) / (1.0 - history[k])
-            heading = (node_u[..., k] - alpha * node_u[..., k - 1] - w_prev * heading) / w_new
+            node_u[..., k] = (known + w_prev[j] * f_prev) / (1.0 - history[k])
+            f_prev = (node_u[..., k] - alpha[j] * node_u[..., k - 1] - w_prev[j] * f_prev) / w_new[j]
         if len(self._history) == 1:
             tips = node_u[..., first:]
         else:  # tip_heading, tip_relaxation: the tip from the path up to and including its newest point
@@ -1377,7 +1390,7 @@ def identify_tip_force(depth_mm, tip_mm, tissue_mm: float, guide_mm: float, laye
     surface = depth[0] > 0
     samples = np.arange(depth.size) if surface else np.arange(1, depth.size)
     signed = np.full(depth.shape, np.nan)
-    if setup.heading:
+    if setup.tip_off_path:
         model = InsertionModel(tissue_mm, guide_mm, layers, EI_Nm2, n_modes, path_rule=path_rule,
                                bevel_length_mm=bevel_length_mm, path_relaxation_mm=path_relaxation_mm)
         model.reset(pre)
