@@ -6,8 +6,9 @@ Target (task brief): a full 140 mm insertion at 1 mm steps in under 20 ms, cold 
 step's system). Also timed: a replay with new loads on a held InsertionResponse (what sweeps and
 planners use, and what simulate_insertion does on a cache hit), one InsertionModel.step late in
 an insertion, predict / lateral_force_for_tip there, and identify_tip_force on 140 samples.
-Every case runs under both cut-path rules (conventions), each with its default modes (8 and 10)
-and the 3.5 mm bevel ramp under tip_heading; the last table gives tip_heading / tip_position.
+Every case runs under each cut-path rule (conventions), each with its default modes (8, 10 and 10)
+and the 3.5 mm bevel ramp under tip_heading and tip_relaxation (3.5 mm relaxation length); the
+last table gives each rule's time over tip_position's.
 """
 
 
@@ -20,7 +21,8 @@ from timing import median_seconds
 
 GEOMETRY = dict(tissue_mm=36.0, guide_mm=27.0, layers=16.24)  # Table 6.1, scenarios 1-4
 PHYSICS = {"tip_position": dict(path_rule="tip_position"),
-           "tip_heading": dict(path_rule="tip_heading", bevel_length_mm=3.5)}
+           "tip_heading": dict(path_rule="tip_heading", bevel_length_mm=3.5),
+           "tip_relaxation": dict(path_rule="tip_relaxation", path_relaxation_mm=3.5, bevel_length_mm=3.5)}
 TARGET_S = 20e-3
 
 
@@ -82,9 +84,10 @@ def timings(rule: str) -> dict[str, float]:
 
 def main():
     results = {rule: timings(rule) for rule in PATH_RULES}
-    print("tip_heading / tip_position")
+    others = [rule for rule in PATH_RULES if rule != "tip_position"]
+    print(" / ".join(others) + " over tip_position")
     for name, position in results["tip_position"].items():
-        print(f"  {name:68s} {results['tip_heading'][name] / position:6.2f}")
+        print(f"  {name:68s} " + " ".join(f"{results[rule][name] / position:6.2f}" for rule in others))
 
 
 if __name__ == "__main__":

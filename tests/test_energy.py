@@ -45,14 +45,15 @@ def scenario_3_loads(depth):
 
 
 def fe_kwargs(tissue_mm, guide_mm, layers, pre_insertion_mm=0.0, path_rule="tip_position",
-              bevel_length_mm=0.0, element_mm=1.0):
+              bevel_length_mm=0.0, element_mm=1.0, path_relaxation_mm=None):
     """:class:`fe_beam.FEBeam` keyword arguments (SI) of the template setup given as the energy
     model takes it (mm, kPa; the energy module's default rule, the thesis's)."""
     layers = [(0.0, layers)] if np.ndim(layers) == 0 else layers
+    relaxation = {} if path_relaxation_mm is None else {"relaxation_m": path_relaxation_mm * 1e-3}
     return dict(EI_Nm2=EI, layers=[(start * 1e-3, k * 1e3) for start, k in layers],
                 tissue_z_m=tissue_mm * 1e-3, guide_z_m=guide_mm * 1e-3,
                 pre_insertion_m=pre_insertion_mm * 1e-3, path_rule=path_rule,
-                bevel_length_m=bevel_length_mm * 1e-3, element_m=element_mm * 1e-3)
+                bevel_length_m=bevel_length_mm * 1e-3, element_m=element_mm * 1e-3, **relaxation)
 
 
 def fe_insertion(depth_mm, lateral, tip_force, tissue_mm, guide_mm, layers, **options):
@@ -62,12 +63,15 @@ def fe_insertion(depth_mm, lateral, tip_force, tissue_mm, guide_mm, layers, **op
 
 
 def fe_base_clamped(free_mm, stiffness_kPa, tip_force, depths, pre_mm, path_rule="tip_position",
-                    bevel_length_mm=0.0):
-    """The FE reference's tip [mm] on the base-clamped bench (clamp moving with the needle base)."""
-    return fe_beam.fe_insertion(np.asarray(depths) * 1e-3, 0.0, tip_force, kind="base_clamped", EI_Nm2=EI,
+                    bevel_length_mm=0.0, path_relaxation_mm=None, cutting_offset_mm=0.0):
+    """The FE reference's tip [mm] on the base-clamped bench (clamp moving with the needle base;
+    the cutting offset, if any, on the +y side)."""
+    relaxation = ({} if path_relaxation_mm is None else
+                  {"relaxation_m": path_relaxation_mm * 1e-3, "cutting_offset_m": cutting_offset_mm * 1e-3})
+    return fe_beam.fe_insertion(np.asarray(depths) * 1e-3, 0.0, tip_force, 1.0, kind="base_clamped", EI_Nm2=EI,
                                 layers=[(0.0, stiffness_kPa * 1e3)], free_length_m=free_mm * 1e-3,
                                 pre_insertion_m=pre_mm * 1e-3, path_rule=path_rule,
-                                bevel_length_m=bevel_length_mm * 1e-3) * 1e3
+                                bevel_length_m=bevel_length_mm * 1e-3, **relaxation) * 1e3
 
 
 @pytest.fixture(scope="module")
@@ -106,12 +110,16 @@ def table_6_1(name):
 
 
 @pytest.mark.parametrize("scenario", [1, 3, 5, 6])
-@pytest.mark.parametrize("rule, bevel_mm, tolerance_mm", [("tip_position", 0.0, 0.1), ("tip_heading", 3.5, 0.05)])
-def test_table_6_1_scenarios_match_fe_under_both_rules(scenario, rule, bevel_mm, tolerance_mm):
+@pytest.mark.parametrize("rule, bevel_mm, tolerance_mm", [("tip_position", 0.0, 0.1), ("tip_heading", 3.5, 0.05),
+                                                        ("tip_relaxation", 3.5, 0.05)])
+def test_table_6_1_scenarios_match_fe_under_every_rule(scenario, rule, bevel_mm, tolerance_mm):
     """Default modes. Measured max |error| [mm], scenarios 1, 3, 5, 6: tip_position 0.012, 0.007,
-    0.015, 0.007; tip_heading (10 modes) 0.030, 0.011, 0.037, 0.013."""
+    0.015, 0.007; tip_heading (10 modes) 0.030, 0.011, 0.037, 0.013; tip_relaxation (3.5 mm, 10 modes)
+    0.010, 0.004, 0.013, 0.004."""
     setup, lateral, tip_force = table_6_1(scenario)
     physics = dict(path_rule=rule, bevel_length_mm=bevel_mm)
+    if rule == "tip_relaxation":
+        physics["path_relaxation_mm"] = 3.5
     fe = fe_insertion(DEPTH, lateral, tip_force, **setup, **physics)
     result = simulate_insertion(DEPTH, lateral, tip_force, **setup, **physics)
     assert np.max(np.abs(result.tip_mm - fe)) < tolerance_mm
@@ -690,6 +698,24 @@ def test_base_clamped_insertion_matches_fe(stiffness, tip_force, rule):
     tips = np.array([model.step(d, 0.0, tip_force) for d in depths])
     reference = fe_base_clamped(190.0, stiffness, tip_force, depths, 10.0, rule, 3.5)
     assert np.max(np.abs(tips - reference)) < 0.05
+
+
+@pytest.mark.parametrize("stiffness, tip_force, offset_mm", [(32.0, 0.0, 0.25), (10.0, 0.05, 0.15)])
+def test_base_clamped_relaxation_rule_matches_fe_and_converges_in_the_step(stiffness, tip_force, offset_mm):
+    """The default physics of the base-clamped benches (tip_relaxation, 3.5 mm, the bevel acting
+    through the cutting offset; a tenth of the identified offsets, small deflections): against the
+    FE beam within 1 % of the tip, and halving the insertion step moves the tip at 120 mm by less
+    than 1 % (the issue's target for this bench)."""
+    physics = dict(path_rule="tip_relaxation", bevel_length_mm=3.5, path_relaxation_mm=3.5, cutting_offset_mm=offset_mm)
+    tips = {}
+    for step in (1.0, 0.5):
+        depths = insertion_depths(120.0, step, 5.0)
+        model = InsertionModel.base_clamped(190.0, stiffness, **physics)
+        model.reset(5.0)
+        tips[step] = np.array([model.step(d, 0.0, tip_force) for d in depths])
+    reference = fe_base_clamped(190.0, stiffness, tip_force, insertion_depths(120.0, 1.0, 5.0), 5.0, **physics)
+    assert np.max(np.abs(tips[1.0] - reference)) <= 0.01 * np.max(np.abs(reference))
+    assert abs(tips[0.5][-1] - tips[1.0][-1]) <= 0.01 * abs(tips[1.0][-1])
 
 
 def base_clamped_from_entry(step_mm, rule, bevel_length_mm):
