@@ -583,6 +583,10 @@ def _check_consistency(s: Scenario) -> None:
             f"insertion.pre_insertion_mm must be < insertion.depth_mm={insertion.depth_mm}, "
             f"got {insertion.pre_insertion_mm}"
         )
+    if s.tissue.cutting_offset_mm > 0 and s.tissue.path_rule != "tip_relaxation":
+        raise ScenarioError(f"tissue.cutting_offset_mm must be 0 mm unless tissue.path_rule = 'tip_relaxation' "
+                            f"(only that rule cuts at an offset point), got {s.tissue.cutting_offset_mm} "
+                            f"with {s.tissue.path_rule!r}")
     layers = s.tissue.layers
     if not layers:
         raise ScenarioError("tissue.layers must hold at least one layer")

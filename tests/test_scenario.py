@@ -71,6 +71,10 @@ def test_overrides_including_indexed_list_entries():
         ({"steering": {"lateral": [{"start_mm": 50.0, "end_mm": 20.0}]}}, "steering.lateral[0].end_mm must be >"),
         ({"tissue": {"layers": [{"start_mm": 5.0}]}}, "tissue.layers[0].start_mm must be 0"),
         ({"insertion": {"speed_mm_s": math.nan}}, "insertion.speed_mm_s must be a finite number"),
+        ({"tissue": {"path_rule": "tip_heading", "cutting_offset_mm": 1.0}},
+         "tissue.cutting_offset_mm must be 0 mm unless tissue.path_rule = 'tip_relaxation'"),
+        ({"tissue": {"cutting_offset_mm": 25.0}}, "tissue.cutting_offset_mm must be within [0, 20] mm"),
+        ({"tissue": {"path_relaxation_mm": 0.0}}, "tissue.path_relaxation_mm must be within [0.1, 1000] mm"),
     ],
 )
 def test_bad_values_name_the_key(data, fragment):
