@@ -33,8 +33,7 @@ import sys
 
 import numpy as np
 
-from needlesim.experiments.common import bench_model_3d, layers_of
-from needlesim.models.energy import InsertionModel
+from needlesim.experiments.common import bench_model_3d, energy_model
 from needlesim.scenario import load_scenario
 
 SUB_STEP_MM = 0.25
@@ -72,9 +71,8 @@ def bench_tip(name, depths_mm, tip_force_N, cutting_offset_mm, stiffness_kPa=Non
 
 
 def thesis_tip(scenario, depths_mm, tip_force_N):
-    """The thesis's model (``tip_position``, full force from entry) unsteered."""
-    setup = scenario.setup
-    model = InsertionModel(setup.template_to_tissue_mm, setup.guide_mm, layers_of(scenario), scenario.needle.EI_Nm2)
+    """The thesis's model (``energy_model``: ``tip_position``, full force from entry) unsteered."""
+    model = energy_model(scenario)
     model.reset(scenario.insertion.pre_insertion_mm)
     return np.array([model.step(d, 0.0, tip_force_N) for d in depths_mm])
 
