@@ -60,3 +60,12 @@ def test_base_clamped_tip_stays_near_the_axis_over_the_first_20_mm(name):
     series = needlesim.run(name, "model").series
     depth, tip = np.asarray(series["depth_mm"]), np.asarray(series["tip_mm"])
     assert np.abs(tip[depth <= 20.0]).max() <= 2.0
+
+
+@pytest.mark.parametrize("name", ["ch3/sec333-tissue1", "ch3/sec333-tissue2", "ch3/sec333-tissue3"])
+def test_table_3_4_ranking_of_the_estimators_holds(name):
+    """Table 3.4: on every Section 3.3.3 tissue Model 5 (tip load and a distributed load) estimates the
+    tip best, then Model 4, then Model 3 (model engine; measured 0.43 / 0.93 / 1.77 mm on Tissue 1,
+    the thesis 0.40 / 0.68 / 1.90)."""
+    mae = needlesim.run(name, "model").metrics["estimate_mae_mm"]
+    assert mae["model5"] < mae["model4"] < mae["model3"]
