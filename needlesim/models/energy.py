@@ -336,7 +336,8 @@ class _Setup:
     """Geometry, tissue, needle and tissue physics of one model, in SI (immutable)."""
 
     __slots__ = ("tissue", "guide", "free_length", "layer_start", "layer_k", "EI", "modes", "rule", "tip_off_path",
-                 "relaxation", "cutting", "slope_share", "tip_share", "bevel", "bending", "_layers", "_unit_anchor")
+                 "relaxation", "cutting", "slope_share", "tip_share", "bevel", "bending", "_layers", "_unit_anchor",
+                 "_slope_anchor")
 
     def __init__(self, tissue_mm, guide_mm, layers, EI_Nm2, n_modes, free_length_mm=None,
                  path_rule="tip_position", bevel_length_mm=0.0, path_relaxation_mm=None,
@@ -375,6 +376,7 @@ class _Setup:
         self._layers = (self.layer_start.tolist(), self.layer_k.tolist())  # for segment_points
         self._unit_anchor = np.ones(self.modes.beta.shape)  # anchor's e of one tip-position step (read-only)
         self._unit_anchor.setflags(write=False)
+        self._slope_anchor = self.slope_share * self.modes.slope  # the drive's slope part per unit w_new / l
 
     def bevel_factor(self, depth, pre_insertion=0.0):
         """``min(1, max(0, d - d_pre) / b)`` at depths ``depth`` [m] (> 0) after a pre-insertion
@@ -418,8 +420,11 @@ class _Setup:
         if self.rule == "tip_position":  # e = 1 (kept, read-only, for the one-step path)
             return alpha, w_prev, w_new, (self._unit_anchor if length.ndim == 0
                                           else np.ones(length.shape + self.modes.beta.shape))
-        per_slope = (np.asarray(w_new, dtype=float) / length)[..., None] * (self.slope_share * self.modes.slope)
-        return alpha, w_prev, w_new, per_slope + (np.asarray(w_new, dtype=float) * self.tip_share)[..., None]
+        w = np.asarray(w_new, dtype=float)
+        e = (w / length)[..., None] * self._slope_anchor
+        if self.tip_share:
+            e += (w * self.tip_share)[..., None]
+        return alpha, w_prev, w_new, e
 
     def drive(self, g: np.ndarray, length: float, cut: float) -> float:
         """The drive ``f = slope_share theta + tip_share (u(l) + cut)`` [m or rad] of the
