@@ -77,7 +77,7 @@ def test_area_metric_matches_trapezoid_of_final_shape():
 def test_sensitivity_sweep_reproduces_fig_6_7b():
     """Section 6.5: about 90 % reduction for -3.5 N from 10 mm, about 40 % for -1.5 N, none from 60 mm
     on the thesis's physics; on the default physics (tip_relaxation) at least 75 % for -3.5 N from
-    10 mm (measured 80.8 %), 25-45 % for -1.5 N (29.4 %), little from 60 mm."""
+    10 mm (measured 79.0 %), 25-45 % for -1.5 N (33.9 %), little from 60 mm (-2.2 to -5.1 %)."""
     thesis = {**THESIS_PHYSICS, "tissue.tip_force_N": 0.29}
 
     def reduction_pct(force_N, start_mm, physics):
