@@ -3,10 +3,10 @@
 Identification (benchmarks/identify_physics.py, written in each scenario file): the bevel force of
 each template tissue on its unsteered insertion (Table 6.1 scenarios 1 and 5, as Section 6.3.1
 does), the agar benches' stiffness and cutting offset on Table 3.1's unsteered deflections and the
-Section 3.3.3 / 4.2 ones. Everything below is validation: steered insertions, never fitted.
+Section 3.3.3 / 4.2 ones. Everything below is validation: steered insertions, never fitted. Section 6.5's sensitivity study on
+the default physics is checked through its own sweep file in tests/test_runner.py.
 """
 
-import numpy as np
 import pytest
 
 import needlesim
@@ -36,30 +36,6 @@ def test_chapter_7_plan_removes_most_of_the_deflection_on_the_sim():
     metrics = needlesim.run("ch7/steering", "sim").metrics
     assert metrics["reduction_pct"] >= 70.0
     assert metrics["max_tracking_error_mm"] <= 3.0
-
-
-def test_section_6_5_strong_early_force_removes_most_of_the_tip():
-    """Section 6.5 (Fig. 6.7b): -3.5 N held from 10 mm to the final depth removes about 90 % of
-    the tip on the thesis's model; on the default physics at least 75 %."""
-    steered = needlesim.run("ch6/scenario1", "model",
-                            {"steering.lateral": [{"start_mm": 10.0, "end_mm": 140.0, "force_N": -3.5}]})
-    unsteered = needlesim.run("ch6/scenario1", "model")
-    reduction = 1.0 - steered.metrics["tip_final_mm"] / unsteered.metrics["tip_final_mm"]
-    assert reduction >= 0.75
-
-
-BASE_CLAMPED = ["ch3/sec322-tissue1-20mm_s", "ch3/sec322-tissue1-60mm_s", "ch3/sec322-tissue2-20mm_s",
-                "ch3/sec322-tissue2-60mm_s", "ch3/sec333-tissue1", "ch3/sec333-tissue2", "ch3/sec333-tissue3",
-                "ch4/sec42-tissue1", "ch4/sec42-tissue2"]
-
-
-@pytest.mark.parametrize("name", BASE_CLAMPED)
-def test_base_clamped_tip_stays_near_the_axis_over_the_first_20_mm(name):
-    """A bevel-tip needle entering perpendicularly (Chapter 2) stays within 2 mm of the axis over the
-    first 20 mm (the old tip-force physics threw it 7.5-9.5 mm off)."""
-    series = needlesim.run(name, "model").series
-    depth, tip = np.asarray(series["depth_mm"]), np.asarray(series["tip_mm"])
-    assert np.abs(tip[depth <= 20.0]).max() <= 2.0
 
 
 @pytest.mark.parametrize("name", ["ch3/sec333-tissue1", "ch3/sec333-tissue2", "ch3/sec333-tissue3"])

@@ -308,3 +308,18 @@ def test_chapter_3_benches_reach_the_table_3_1_mean_deflections(bundled_runs):
             assert tip == pytest.approx(value, rel=0.20), (name, depth, tip, value)
         checked += 1
     assert checked == 4
+
+
+def test_base_clamped_tip_stays_near_the_axis_over_the_first_20_mm(bundled_runs):
+    """A bevel-tip needle entering perpendicularly (Chapter 2) stays within 2 mm of the axis over the
+    first 20 mm on every bundled base-clamped scenario (the tip-force physics before threw it 7.5 to
+    9.5 mm off). benchmarks/identify_physics.py imposes 1.9 mm on its energy-model fits; this checks
+    the testbed, the independent implementation."""
+    checked = 0
+    for name, record in bundled_runs.items():
+        if record["scenario"].setup.kind != "base_clamped":
+            continue
+        early = record["depth_mm"] <= 20.0
+        assert np.abs(record["tip_y_mm"][early]).max() <= 2.0, name
+        checked += 1
+    assert checked == 9
