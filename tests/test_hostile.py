@@ -556,7 +556,7 @@ def test_sim_envs_made_and_closed_do_not_accumulate_memory():
 def test_the_ill_posed_thesis_rule_on_the_base_clamped_bench_warns():
     """conventions: tip_position leaves a base-clamped needle's tip unrestrained (the result depends
     on the step; tests/test_energy.py shows the non-convergence); the run says so."""
-    warned = needlesim.run("ch3/sec333-tissue1", overrides={"tissue.path_rule": "tip_position"})
+    warned = needlesim.run("ch3/sec333-tissue1", overrides={"tissue.path_rule": "tip_position", "tissue.cutting_offset_mm": 0.0})
     assert any("ill-posed" in w and "insertion.step_mm" in w for w in warned.warnings)
     assert not any("ill-posed" in w for w in needlesim.run("ch3/sec333-tissue1").warnings)
     assert not any("ill-posed" in w for w in needlesim.run("ch6/control4").warnings)  # template: well-posed
