@@ -90,23 +90,26 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise ValueError("--record: records one scenario run, not a sweep file")
         return _cmd_sweep(args)
     scenario = load_scenario(args.scenario, parse_overrides(args.set))
-    with claim_out_dir(args.out or _default_out(args.scenario), "--out") as out:
-        if args.record:
-            from needlesim.recording import check_record_path, run_recorded
+    recording = False  # a stop from the recorded run's start on names the recording (it holds the run so far)
+    try:
+        with claim_out_dir(args.out or _default_out(args.scenario), "--out") as out:
+            if args.record:
+                from needlesim.recording import check_record_path, run_recorded
 
-            check_record_path(args.record, "--record", out_dir=out)
-            with claim_file(args.record, "--record"):
-                try:
+                check_record_path(args.record, "--record", out_dir=out)
+                with claim_file(args.record, "--record"):
+                    recording = True
                     result = run_recorded(scenario, args.engine, args.record, runs=args.runs)
-                except KeyboardInterrupt as stop:
-                    stop.add_note(f"{args.record} holds the run so far")
-                    raise
-            if not Path(args.record).is_file():
-                raise ValueError(f"--record {args.record} was removed while the run wrote it")
-        else:
-            result = run(scenario, engine=args.engine, runs=args.runs)
-        _print_warnings(result.warnings)
-        written = write_run(result, out, scenario.published, key="--out")
+                if not Path(args.record).is_file():
+                    raise ValueError(f"--record {args.record} was removed while the run wrote it")
+            else:
+                result = run(scenario, engine=args.engine, runs=args.runs)
+            _print_warnings(result.warnings)
+            written = write_run(result, out, scenario.published, key="--out")
+    except KeyboardInterrupt as stop:
+        if recording:
+            stop.add_note(f"{args.record} holds the run so far")
+        raise
     print_result_table(result)
     print(f"wrote {written / 'result.json'} and {written / 'figure.png'}")
     if args.record:
