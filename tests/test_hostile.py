@@ -187,11 +187,13 @@ def test_stop_signals_at_random_moments_leave_complete_recordings(tmp_path):
                 folder = tmp_path / f"case{k}"
                 folder.mkdir()
                 running.append((k, folder, _slow_recorded_run(folder, cases[k][1])))
+            due = []
             for k, folder, process in running:
-                signum, _, delay_s = cases[k]
                 _wait_for(folder / "run.rrd", 0)      # the recording is open: the run is under way
-                time.sleep(delay_s)
-                process.send_signal(signum)
+                due.append((time.monotonic() + cases[k][2], k, process))
+            for moment, k, process in sorted(due, key=lambda item: item[0]):  # each its own delay from its start
+                time.sleep(max(0.0, moment - time.monotonic()))
+                process.send_signal(cases[k][0])
             for k, folder, process in running:
                 signum, engine, delay_s = cases[k]
                 where = f"case {k}: {signal.Signals(signum).name} {delay_s:.2f} s into a {engine} run"
