@@ -51,9 +51,15 @@ EARLY_LIMIT_MM = 1.9
 """The largest tip excursion over the first 20 mm a fit may have (2 mm with a margin for the sim; a bevel-tip needle entering
 perpendicularly stays near the axis: Chapter 2's pre-insertion guarantees the perpendicular entry)."""
 BASE_CLAMPED_ONE_POINT = {"ch3/sec333-tissue1": (140.0, 14.0), "ch3/sec333-tissue2": (140.0, 14.0),
-                          "ch3/sec333-tissue3": (140.0, 14.0), "ch4/sec42-tissue1": (107.0, 9.4),
-                          "ch4/sec42-tissue2": (107.0, 15.0)}
-"""(depth, tip) [mm] published per bench where ``K`` is given (Sections 3.3.3, 4.2)."""
+                          "ch3/sec333-tissue3": (140.0, 14.0)}
+"""(depth, tip) [mm] published per bench where ``K`` is given (Section 3.3.3)."""
+TABLE_4_1 = {"ch4/sec42-tissue1": dict(l_mm=(33.33, 11.94), phi_rad=(0.03, 0.003), theta0_rad=(0.04, 0.02)),
+             "ch4/sec42-tissue2": dict(l_mm=(27.36, 7.37), phi_rad=(0.03, 0.009), theta0_rad=(0.09, 0.02))}
+"""Table 4.1: the bicycle parameters (mean, standard deviation over six trials) the thesis fitted to its
+estimated unrotated tip trajectories, per agar tissue (8.3 and 13.33 g/l)."""
+BICYCLE_STIFFNESS_GRID_KPA = (1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 7.0, 10.0)
+"""Spring-bed stiffness searched for the Section 4.2 agars [kPa]: softer than the 22.5 g/l agar of Section 3.2.2
+(10 kPa there) down to a tenth of it."""
 
 
 def bench_tip(name, depths_mm, tip_force_N, cutting_offset_mm, stiffness_kPa=None, relaxation_mm=None):
@@ -120,6 +126,42 @@ def base_clamped_offset(name, depth_mm, tip_mm):
     return delta, delta * float(np.abs(unit[depths <= 20.0]).max())
 
 
+def bicycle_fit(name, stiffness_grid_kPa=BICYCLE_STIFFNESS_GRID_KPA):
+    """``(K [kPa], delta [mm], fit, chi2, tip max over the first 20 mm)`` whose Chapter 4 procedure (the
+    scenario's own estimator, noise and bicycle fit on the model engine, seed 0) fits the bicycle
+    parameters closest to Table 4.1: ``kappa = tan(phi) / l`` and ``theta_0`` weighted by their standard
+    deviations (``kappa``'s from those of ``l`` and ``phi``), among the fits within :data:`EARLY_LIMIT_MM`
+    over the first 20 mm. Only the unrotated insertion is identification data; the rotation depth follows
+    from the fitted parameters as Table 4.1's does from its own, and the rotated insertion (Table 4.2's
+    targeting error) is validation."""
+    import needlesim
+
+    published = TABLE_4_1[name]
+    (l, l_sd), (phi, phi_sd), (theta0, theta0_sd) = (published[k] for k in ("l_mm", "phi_rad", "theta0_rad"))
+    kappa = np.tan(phi) / l
+    target = np.array([kappa, theta0])
+    sd = np.array([kappa * np.hypot(l_sd / l, phi_sd / phi), theta0_sd])
+
+    def fitted(K, delta):
+        overrides = {"tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": float(K)}],
+                     "tissue.cutting_offset_mm": float(delta)}
+        bicycle = needlesim.run(name, engine="model", overrides=overrides).metrics["bicycle"]
+        return np.array([bicycle["kappa_per_mm"], bicycle["theta0_rad"]])
+
+    scenario = load_scenario(name)
+    depths = np.arange(scenario.insertion.pre_insertion_mm + 1.0, 20.0 + 1e-9, 1.0)
+    best = None
+    for K in stiffness_grid_kPa:
+        unit = fitted(K, 1.0) / sd  # the fit is linear in delta up to the sensor noise: one refinement
+        delta = float(unit @ (target / sd) / (unit @ unit))
+        got = fitted(K, delta)
+        chi2 = float(np.sum(((got - target) / sd) ** 2))
+        early = delta * float(np.abs(bench_tip(name, depths, 0.0, 1.0, stiffness_kPa=K)).max())
+        if early <= EARLY_LIMIT_MM and (best is None or chi2 < best[3]):
+            best = (float(K), delta, got, chi2, early)
+    return best
+
+
 def sensitivity():
     """The template fits and the final tip for relaxation lengths around the default."""
     for relaxation in (2.0, 3.5, 5.0, 10.0):
@@ -142,6 +184,10 @@ def main(argv):
         for name, (depth, tip) in BASE_CLAMPED_ONE_POINT.items():
             delta, early = base_clamped_offset(name, depth, tip)
             print(f"{name}: cutting_offset_mm = {delta:.3f} (tip {tip} mm at {depth} mm; max over the first 20 mm {early:.2f})")
+        for name in TABLE_4_1:
+            K, delta, (kappa, theta0), chi2, early = bicycle_fit(name)
+            print(f"{name}: stiffness_kPa = {K:.1f}, cutting_offset_mm = {delta:.3f} (bicycle kappa = {kappa:.2e} /mm, "
+                  f"theta_0 = {theta0:.3f} rad, chi2 {chi2:.2f} against Table 4.1; max over the first 20 mm {early:.2f})")
     if what in ("all", "sensitivity"):
         sensitivity()
 

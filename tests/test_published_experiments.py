@@ -2,8 +2,8 @@
 
 Identification (benchmarks/identify_physics.py, written in each scenario file): the bevel force of
 each template tissue on its unsteered insertion (Table 6.1 scenarios 1 and 5, as Section 6.3.1
-does), the agar benches' stiffness and cutting offset on Table 3.1's unsteered deflections and the
-Section 3.3.3 / 4.2 ones. Everything below is validation: steered insertions, never fitted. Section 6.5's sensitivity study on
+does), the agar benches' stiffness and cutting offset on Table 3.1's unsteered deflections, Section
+3.3.3's and Table 4.1's bicycle fits of the unrotated insertions. Everything below is validation: steered insertions, never fitted. Section 6.5's sensitivity study on
 the default physics is checked through its own sweep file in tests/test_runner.py.
 """
 
@@ -45,3 +45,15 @@ def test_table_3_4_ranking_of_the_estimators_holds(name):
     the thesis 0.40 / 0.68 / 1.90)."""
     mae = needlesim.run(name, "model").metrics["estimate_mae_mm"]
     assert mae["model5"] < mae["model4"] < mae["model3"]
+
+
+@pytest.mark.parametrize("name, published_mm", [("ch4/sec42-tissue1", 63.0), ("ch4/sec42-tissue2", 55.0)])
+def test_chapter_4_rotation_reaches_the_target_on_the_sim(name, published_mm):
+    """Section 4.2 on the sim: the bicycle fitted to the bench's own estimated unrotated tip (the stiffness and
+    cutting offset were identified so that it matches Table 4.1) rotates within 8 mm of Table 4.1's depth, and
+    the rotated insertion (validation, Table 4.2) ends within 2.5 mm of the target (measured 64 / 56 mm and
+    2.46 / 1.43 mm; the thesis -1.54 / 0.83 mm: Tissue 1 falls 0.5 mm short of the 2 mm aimed at)."""
+    metrics = needlesim.run(name, "sim").metrics
+    assert abs(metrics["rotation_depth_mm"] - published_mm) <= 8.0
+    assert abs(metrics["targeting_error_mm"]) <= 2.5
+    assert metrics["prediction_mae_mm"]["after_rotation"] <= 1.13  # Table 4.2's largest

@@ -130,10 +130,11 @@ def test_chapter_4_bicycle_fit_and_rotation():
     physics the fit's rms is 0.75 mm)."""
     from needlesim.models.bicycle import tip_trajectory
 
-    # the thesis's physics with the tip force chosen for it (9.4 mm at 107 mm; the scenario's 0.625 N
-    # is calibrated for the default physics)
+    # the thesis's physics with a 10 kPa bed and the tip force chosen for it (9.4 mm at 107 mm; the scenario's
+    # stiffness and cutting offset are identified for the default physics)
     # noise off: the fit is judged, not the base sensor's noise (with it the rms is 0.51 mm)
     result = needlesim.run("ch4/sec42-tissue1", overrides={**THESIS_PHYSICS, "tissue.tip_force_N": 0.154,
+                                                           "tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": 10.0}],
                                                            "sensors.force_noise_N": 0.0, "sensors.moment_noise_Nm": 0.0})
     metrics = result.metrics
     assert metrics["bicycle"]["fit_rms_mm"] < 0.2

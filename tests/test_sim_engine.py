@@ -49,8 +49,10 @@ COARSE = {"n_segments": 20}
 THESIS_TISSUE_1 = {**THESIS_PHYSICS, "tissue.tip_force_N": 0.42}
 """Section 3.3.3 Tissue 1 on the thesis's physics, with the tip force chosen there for its ~14 mm."""
 
-THESIS_TISSUE_4 = {**THESIS_PHYSICS, "tissue.tip_force_N": 0.154}
-"""Section 4.2 Tissue 1 on the thesis's physics, with the tip force chosen there for its ~9.4 mm at 107 mm."""
+THESIS_TISSUE_4 = {**THESIS_PHYSICS, "tissue.tip_force_N": 0.154,
+                   "tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": 10.0}]}
+"""Section 4.2 Tissue 1 on the thesis's physics, with the stiffness assumed and the tip force chosen there for its
+~9.4 mm at 107 mm (the file's stiffness is identified for the default physics)."""
 
 
 @pytest.mark.parametrize("name", ["ch6/scenario1", "ch6/scenario3"])
@@ -308,7 +310,7 @@ ENGINE_AGREEMENT = {
     "ch7/steering": {"reduction_pct": 2.0, "unsteered_tip_final_mm": 0.2},   # 19.73 / 19.73 %; 10.34 / 10.42 mm
     "ch8/identification-30mm": {"stiffness_kPa": 1.5},                       # 16.22 / 15.18 kPa
     "ch8/prediction-50mm": {"tip_force_N": 0.01, "prediction_mae_mm": 0.1},  # 0.263 / 0.262 N; 0.91 / 0.94 mm
-    "ch4/sec42-tissue1": {"rotation_depth_mm": 4.0},                         # 96 / 98 mm
+    "ch4/sec42-tissue1": {"rotation_depth_mm": 4.0},                         # 64 / 64 mm
 }
 """Per scenario, each metric's largest model-minus-sim difference (its unit; measured in the comments,
 model / sim)."""
