@@ -16,11 +16,13 @@ the printed values are what the scenario files carry, each with this script name
 * Base-clamped benches (Chapters 3, 4; agar, no published stiffness or force for Section 3.2.2 and
   4.2). The bevel acts through the cutting offset ``tissue.cutting_offset_mm`` (``delta``) with no
   tip force (a tip force on the 190 mm free needle throws the tip millimetres off the axis in the
-  first 20 mm; the offset does not), identified on the published unsteered deflections: Table 3.1's
-  mean tip at 60 and 120 mm gives ``K`` (the ratio, within a plausible range, with the tip kept
-  within 2 mm of the axis over the first 20 mm) and ``delta`` (the scale) for Section 3.2.2;
-  where ``K`` is published (Section 3.3.3 indentation) or assumed (Section 4.2) ``delta`` alone is
-  fitted to the one published deflection.
+  first 20 mm; the offset does not), identified on the published unsteered insertions, the tip
+  kept within :data:`EARLY_LIMIT_MM` of the axis over the first 20 mm: Table 3.1's mean tip at 60
+  and 120 mm gives ``K`` (the ratio, within a plausible range) and ``delta`` (the scale) for
+  Section 3.2.2; where ``K`` is published (Section 3.3.3 indentation) ``delta`` alone is fitted to
+  the one published deflection; for Section 4.2, ``K`` and ``delta`` whose Chapter 4 procedure fits
+  the bicycle parameters of Table 4.1 to the unrotated insertion (:func:`bicycle_fit`; the rotated
+  insertions of Table 4.2 are validation).
 
 The relaxation length ``tissue.path_relaxation_mm = 3.5`` is not identifiable from the published
 data (scenario 1 fits any length with its own ``F_t``); it is set to the bevel's axial length, and
@@ -45,8 +47,8 @@ which puts the unsteered tip at the measured 10.56 mm at 140 mm, for sample 2), 
 BASE_CLAMPED_TABLE_3_1 = {"ch3/sec322-tissue1-20mm_s": ((11.05, 29.6), np.arange(20.0, 60.01, 1.0)),
                           "ch3/sec322-tissue2-20mm_s": ((5.12, 12.15), np.arange(10.0, 60.01, 1.0))}
 """Table 3.1's mean tip [mm] at 60 and 120 mm (both speeds, three model rows) per tissue, and the
-stiffness searched [kPa]: at least that of the softer agar (10 kPa, the Section 4.2 assumption for
-8.3 g/l) for 22.5 g/l, at least 20 kPa for 45 g/l."""
+stiffness searched [kPa]: at least 10 kPa for 22.5 g/l (the softer Section 4.2 agars, 8.3 and 13.33 g/l,
+come out at 2-3 kPa in :func:`bicycle_fit`), at least 20 kPa for 45 g/l."""
 EARLY_LIMIT_MM = 1.9
 """The largest tip excursion over the first 20 mm a fit may have (2 mm with a margin for the sim; a bevel-tip needle entering
 perpendicularly stays near the axis: Chapter 2's pre-insertion guarantees the perpendicular entry)."""
