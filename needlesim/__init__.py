@@ -11,7 +11,16 @@ try:
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0+unknown"
 
-from needlesim.runner import run
-from needlesim.scenario import load_scenario
-
 __all__ = ["load_scenario", "run", "__version__"]
+
+
+def __getattr__(name):
+    """``needlesim.run`` and ``needlesim.load_scenario``, imported on first use (PEP 562), so that
+    ``import needlesim`` (and the CLI's ``list`` and ``--help``) stays cheap."""
+    if name == "run":
+        from needlesim.runner import run
+        return run
+    if name == "load_scenario":
+        from needlesim.scenario import load_scenario
+        return load_scenario
+    raise AttributeError(f"module 'needlesim' has no attribute {name!r}")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 
 def bundled_folder(name: str):
@@ -24,3 +25,19 @@ def bundled_folder(name: str):
         if not folder.is_dir():
             raise
         return folder
+
+
+def bundled_scenarios() -> dict[str, Any]:
+    """Bundled scenario names (``ch6/scenario3``) mapped to their resource files, sorted by name
+    (folders whose names start with ``_`` or ``.`` are not scenarios)."""
+    found = {}
+
+    def walk(folder, prefix):
+        for entry in folder.iterdir():
+            if entry.is_dir() and not entry.name.startswith(("_", ".")):
+                walk(entry, f"{prefix}{entry.name}/")
+            elif entry.name.endswith(".toml"):
+                found[f"{prefix}{entry.name[:-5]}"] = entry
+
+    walk(bundled_folder("scenarios"), "")
+    return dict(sorted(found.items()))

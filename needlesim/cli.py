@@ -31,14 +31,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from needlesim.scenario import bundled_scenarios, load_scenario
-    from needlesim.sweep import is_sweep_file, load_sweep
+    import tomllib
+
+    from needlesim.bundled import bundled_scenarios
 
     rows = []
-    for name in bundled_scenarios():
-        item = load_sweep(name) if is_sweep_file(name) else load_scenario(name)
-        kind = "sweep" if is_sweep_file(name) else item.experiment
-        rows.append((name, kind, item.reference))
+    for name, resource in bundled_scenarios().items():  # as written: the suite validates every file
+        data = tomllib.loads(resource.read_text(encoding="utf-8"))
+        kind = "sweep" if "grid" in data else data.get("experiment", "insertion")
+        rows.append((name, kind, data.get("reference", "")))
     width = max(len(r[0]) for r in rows)
     kind_width = max(len(r[1]) for r in rows)
     for name, kind, reference in rows:

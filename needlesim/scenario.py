@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import numbers
 import re
@@ -25,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from needlesim.bundled import bundled_folder
+from needlesim.bundled import bundled_folder, bundled_scenarios
 from needlesim.conventions import MM
 from needlesim.steering import MAX_ROTATION_SPEED_DEG_S, spin_rate_deg_s
 
@@ -401,8 +402,15 @@ def _to_plain(value):
     return value
 
 
+@functools.cache
+def _type_hints(cls) -> dict:
+    """The resolved annotations of a schema class (resolving them compiles each string annotation,
+    which cost ``needlesim list`` most of its second when done per field and per scenario)."""
+    return typing.get_type_hints(cls)
+
+
 def _field_type(cls, f: dataclasses.Field):
-    return typing.get_type_hints(cls)[f.name]
+    return _type_hints(cls)[f.name]
 
 
 def _range_text(meta: dict) -> str:
@@ -683,23 +691,16 @@ def parse_obstacles(items, key: str = "obstacles") -> tuple[Obstacle, ...]:
     return tuple(obstacles)
 
 
-def _bundled_root():
-    return bundled_folder("scenarios")
-
-
-def bundled_scenarios() -> dict[str, Any]:
-    """Bundled scenario names (``ch6/scenario3``) mapped to their resource files, sorted by name."""
-    found = {}
-
-    def walk(folder, prefix):
-        for entry in folder.iterdir():
-            if entry.is_dir() and not entry.name.startswith(("_", ".")):
-                walk(entry, f"{prefix}{entry.name}/")
-            elif entry.name.endswith(".toml"):
-                found[f"{prefix}{entry.name[:-5]}"] = entry
-
-    walk(_bundled_root(), "")
-    return dict(sorted(found.items()))
+def _bundled_file(name: str):
+    """The resource file of the bundled scenario ``name`` (as :func:`bundled_scenarios` names it), or
+    None; looked up directly, not by listing the whole tree for every name."""
+    *folders, stem = name.split("/")
+    if not stem or any(not part or part.startswith(("_", ".")) or part in ("..",) for part in folders) or stem in (".", ".."):
+        return None
+    resource = bundled_folder("scenarios")
+    for part in (*folders, f"{stem}.toml"):
+        resource = resource.joinpath(part)
+    return resource if resource.is_file() else None
 
 
 def _parse_override_value(key: str, text: str):
@@ -803,13 +804,14 @@ def read_scenario_data(path_or_name: str | Path) -> tuple[dict, str]:
         except OSError as error:
             raise ScenarioError(f"scenario file {source!r} cannot be read: {error.strerror}") from None
     else:
-        bundled = bundled_scenarios()
         name = str(path_or_name)
-        if name not in bundled:
+        resource = _bundled_file(name)
+        if resource is None:
+            bundled = bundled_scenarios()
             hint = difflib.get_close_matches(name, list(bundled), n=1)
             suggestion = f"; did you mean {hint[0]!r}?" if hint else ""
             raise ScenarioError(f"unknown scenario {name!r}{suggestion} (`needlesim list` shows the bundled ones)")
-        text, source = bundled[name].read_text(encoding="utf-8"), name
+        text, source = resource.read_text(encoding="utf-8"), name
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:

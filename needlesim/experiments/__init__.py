@@ -8,19 +8,34 @@ thesis's models in lockstep. :func:`needlesim.runner.run` adds the published com
 scenario settings.
 """
 
-from needlesim.experiments.bicycle import run_bicycle
-from needlesim.experiments.control import run_control
-from needlesim.experiments.estimation import run_estimation
-from needlesim.experiments.identification import run_identification, run_prediction
-from needlesim.experiments.insertion import run_insertion
-from needlesim.experiments.planned import run_planned_steering
+from collections.abc import Iterator, Mapping
+from importlib import import_module
 
-EXPERIMENTS = {
-    "insertion": run_insertion,
-    "identification": run_identification,
-    "prediction": run_prediction,
-    "control": run_control,
-    "planned_steering": run_planned_steering,
-    "estimation": run_estimation,
-    "bicycle": run_bicycle,
+_WHERE = {
+    "insertion": "insertion:run_insertion",
+    "identification": "identification:run_identification",
+    "prediction": "identification:run_prediction",
+    "control": "control:run_control",
+    "planned_steering": "planned:run_planned_steering",
+    "estimation": "estimation:run_estimation",
+    "bicycle": "bicycle:run_bicycle",
 }
+
+
+class _Experiments(Mapping):
+    """``scenario.experiment`` -> its function, each module imported when its function is first looked
+    up (the experiments import scipy's optimisers and filters and the models; ``import needlesim`` and
+    ``needlesim list`` need none of them)."""
+
+    def __getitem__(self, kind: str):
+        module, function = _WHERE[kind].split(":")
+        return getattr(import_module(f"needlesim.experiments.{module}"), function)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(_WHERE)
+
+    def __len__(self) -> int:
+        return len(_WHERE)
+
+
+EXPERIMENTS = _Experiments()
