@@ -1,6 +1,6 @@
 """Learning baselines: SAC and PPO (stable-baselines3) trained on the model engine, evaluated on both.
 
-Needs the optional extra: ``pip install "needlesim[rl]"`` (stable-baselines3 and torch; README).
+Needs the optional extra: ``pip install ".[rl]"`` in the clone (stable-baselines3 and torch; README).
 
 Train, save and evaluate (10 seeds from 0 on the model and the sim engine, as the baselines)::
 

@@ -182,7 +182,7 @@ def _add_parallel(command: argparse.ArgumentParser) -> None:
     """``--workers`` and ``--executor``, the same on sweep, report and evaluate (and run, for sweep files)."""
     command.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
     command.add_argument("--executor", default="local",
-                         help="where jobs run: local processes (default) or ray (a Ray cluster; needs needlesim[ray])")
+                         help="where jobs run: local processes (default) or ray (a Ray cluster; needs the ray extra, pip install .[ray])")
 
 
 def _add_common(command: argparse.ArgumentParser) -> None:

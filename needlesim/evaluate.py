@@ -25,7 +25,7 @@ or an action of the wrong shape or not finite (naming the episode's seed and ste
 Where the episodes run (``executor``, as for sweeps and the report): ``"local"``, local processes (:mod:`concurrent.futures`;
 ``workers=1`` runs in this process), or ``"ray"``, one Ray task per episode
 (``ray.remote(run_episode)``, Ray schedules them on the cluster's CPUs; ``workers`` is then
-ignored). Ray is an optional extra (``pip install needlesim[ray]``); ``ray_address`` (None: a
+ignored). Ray is an optional extra (``pip install ".[ray]"`` in the clone); ``ray_address`` (None: a
 local instance, or the ``RAY_ADDRESS`` environment variable's cluster) is passed to ``ray.init``
 when Ray is not initialised yet, and that instance is shut down at the end; an instance the caller
 started is used as it is. On a cluster every node needs needlesim installed. Both engines give the

@@ -10,7 +10,9 @@ same length"), which its own reader rejects. So:
 * :func:`handle_stop_signals` (the CLI's ``main``) installs :func:`_on_stop_signal` for the three
   signals;
 * code that must not be cut, a recorder's writes (one time step's rows and frame, an ultrasound
-  frame, a flush, closing the file), runs inside ``with atomic:`` (or in a function decorated
+  frame, a flush, closing the file) and the run's first imports of its experiment and bench (a
+  stop inside an import leaves a half-initialised module: MuJoCo's "initialization failed"), runs
+  inside ``with atomic:`` (or in a function decorated
   ``@atomic``). There the handler only records
   the signal; the section raises it when it ends, i.e. at the next time-step boundary of the run.
   Outside a section the handler raises at once (a simulation step, a solve, a wait on worker

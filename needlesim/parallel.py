@@ -4,7 +4,7 @@
 ``function(job)`` for every job, results in job order. ``"local"`` runs a
 :class:`concurrent.futures.ProcessPoolExecutor` (one process per core by default; one worker runs
 in this process; an error or a stop signal ends the worker processes at once); ``"ray"`` submits one ``ray.remote`` task per job and lets Ray schedule them (an
-optional extra, ``pip install "needlesim[ray]"``; ``ray_address`` None starts a local instance, or
+optional extra, ``pip install ".[ray]"`` in the clone; ``ray_address`` None starts a local instance, or
 joins the cluster of the ``RAY_ADDRESS`` environment variable; an instance the caller already
 started is used and left running). No scheduling of our own.
 """
@@ -18,7 +18,7 @@ from collections.abc import Callable, Sequence
 EXECUTORS = ("local", "ray")
 """Where jobs run."""
 
-RAY_MISSING = "executor 'ray' needs `pip install needlesim[ray]`"
+RAY_MISSING = "executor 'ray' needs the ray extra (`pip install \".[ray]\"` in a needlesim clone)"
 
 
 class ExtraMissing(RuntimeError):

@@ -17,7 +17,8 @@ from needlesim.blas import one_blas_thread
 from needlesim.results import RunResult, build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, load_scenario
 
-from needlesim.experiments.bench_run import ENGINES  # the engines, defined with their benches
+from needlesim.experiments.bench_run import ENGINES, bench_class  # the engines, defined with their benches
+from needlesim.interrupts import atomic
 
 MAX_RUNS = 100
 """Most repeated trials of one run (``--runs``): each is a full simulation."""
@@ -79,7 +80,10 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
         raise ScenarioError(f"experiment {scenario.experiment!r} has no runner in this version "
                             f"(available: {', '.join(sorted(EXPERIMENTS))})")
     with one_blas_thread():   # the models' small solves: no BLAS thread pool (needlesim.blas)
-        result, bench_warnings = _run_on_bench(EXPERIMENTS[scenario.experiment], scenario, engine, runs, seed,
+        with atomic:  # imported here, where a stop signal inside an import would leave a half-initialised module
+            experiment = EXPERIMENTS[scenario.experiment]
+            bench_class(engine)
+        result, bench_warnings = _run_on_bench(experiment, scenario, engine, runs, seed,
                                                bench_options, recorder)
     result.warnings = physics_warnings(scenario) + model_domain_warnings(result) + bench_warnings
     result.engine = engine
@@ -95,13 +99,16 @@ def _run_on_bench(runner, scenario: Scenario, engine: str, runs: int, seed: int,
     benches raised (the testbed's MuJoCo warnings), and, on the testbed, a physics step that advances
     the tip more than the tissue path resolution. A divergence becomes :class:`SimulationDiverged`."""
     from needlesim.experiments.bench_run import watch_benches
-    from needlesim.testbed import PATH_RESOLUTION_MM, SimulationDivergedError
 
+    diverged = ()  # catches nothing: only the testbed diverges
+    if engine == "sim":
+        from needlesim.testbed import PATH_RESOLUTION_MM, SimulationDivergedError
+        diverged = SimulationDivergedError
     with watch_benches() as benches:
         try:
             result = runner(scenario, engine=engine, runs=runs, seed=seed, bench_options=bench_options,
                             recorder=recorder)
-        except SimulationDivergedError as error:
+        except diverged as error:
             raise SimulationDiverged(f"{error}; the scenario keys most likely at fault: "
                                      f"{', '.join(divergence_suspects(scenario, bench_options))}") from error
         except ValueError as error:

@@ -10,6 +10,7 @@ the bang-bang baseline.
 
 from __future__ import annotations
 
+import re
 
 import gymnasium
 import numpy as np
@@ -20,6 +21,7 @@ from needlesim import load_scenario
 from needlesim.controllers import DEFAULT_ENV, BangBangPI, ModelPredictive, make_controller
 from needlesim.envs.needle_steering import DEFAULT_SCENARIO
 from needlesim.evaluate import METRICS, evaluate, run_episode
+from needlesim.parallel import RAY_MISSING
 from needlesim.experiments.common import layers_of
 from needlesim.models.control import SCENARIOS, simulate_control
 from outside_policy import pythonpath_with, write_policy_module  # see tests/outside_policy.py
@@ -145,8 +147,7 @@ def test_baselines_run_on_the_sim_engine_from_its_observations():
 
 
 def test_evaluate_on_ray_gives_the_local_rows():
-    ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install needlesim[ray]); "
-                                            "CI installs only .[test]")
+    ray = pytest.importorskip("ray", reason='ray is an optional extra (pip install ".[ray]"; CI installs it)')
     local = evaluate("bangbang", episodes=2, seed=3, workers=1, verbose=False, env_engine="sim",
                      **SHORT_SIM)
     ray.init(num_cpus=2, include_dashboard=False)
@@ -160,7 +161,7 @@ def test_evaluate_on_ray_gives_the_local_rows():
 
 
 def test_outside_policy_on_ray_is_imported_in_the_workers_by_name(tmp_path, monkeypatch):
-    ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install needlesim[ray])")
+    ray = pytest.importorskip("ray", reason='ray is an optional extra (pip install ".[ray]"; CI installs it)')
     module = write_policy_module(tmp_path)
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", pythonpath_with(tmp_path))   # the workers'
@@ -177,7 +178,7 @@ def test_outside_policy_on_ray_is_imported_in_the_workers_by_name(tmp_path, monk
 def test_evaluate_on_ray_without_ray_says_how_to_install_it(monkeypatch):
     import sys
     monkeypatch.setitem(sys.modules, "ray", None)       # import ray now raises ImportError
-    with pytest.raises(RuntimeError, match=r"executor 'ray' needs `pip install needlesim\[ray\]`"):
+    with pytest.raises(RuntimeError, match=re.escape(RAY_MISSING)):
         evaluate("none", episodes=1, executor="ray", verbose=False, env_engine="sim", **SHORT_SIM)
 
 

@@ -274,6 +274,25 @@ def test_sim_episode_ends_at_the_goal_depth_with_the_rewards_of_compute_reward()
     assert "final" in transitions[-1][4] and info0["depth_tolerance_mm"] == 0.25
 
 
+def test_the_made_env_itself_has_compute_reward():
+    """Gymnasium 1.x wrappers do not forward attributes; the goal id's spec adds GoalMethods outermost,
+    so what gymnasium.make returns (and a remake from its spec) computes the step's reward, per
+    transition and on a batch, as checkers and HER call it on the env they are given."""
+    made = gymnasium.make(GOAL_ENV_ID, engine="model", **EFFORT)
+    assert isinstance(made.unwrapped, NeedleSteeringGoalEnv) and made is not made.unwrapped
+    made.action_space.seed(0)
+    obs, _ = made.reset(seed=0)
+    rewards, achieved, desired, infos = [], [], [], []
+    for _ in range(5):
+        obs, reward, _, _, info = made.step(made.action_space.sample())
+        assert made.compute_reward(obs["achieved_goal"], obs["desired_goal"], info) == reward
+        rewards.append(reward), achieved.append(obs["achieved_goal"]), desired.append(obs["desired_goal"])
+        infos.append(info)
+    np.testing.assert_array_equal(made.compute_reward(np.array(achieved), np.array(desired), np.array(infos)), rewards)
+    remade = gymnasium.make(made.spec)
+    assert type(remade) is type(made) and hasattr(remade, "compute_reward")
+
+
 def test_stable_baselines3_her_learns_a_few_steps_on_it():
     sb3 = pytest.importorskip("stable_baselines3", reason="stable-baselines3 is not installed")
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -282,7 +301,7 @@ def test_stable_baselines3_her_learns_a_few_steps_on_it():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         with unseeded_noise_allowed():   # the checker resets envs it makes itself without a seed
-            sb3_check_env(env.unwrapped)
+            sb3_check_env(env)           # the made env, wrappers and all (goal_methods)
     model = sb3.SAC("MultiInputPolicy", env, replay_buffer_class=sb3.HerReplayBuffer,
                     replay_buffer_kwargs={"n_sampled_goal": 4, "goal_selection_strategy": "future"},
                     learning_starts=40, batch_size=32, policy_kwargs={"net_arch": [16, 16]}, seed=0)

@@ -457,7 +457,7 @@ def _minor_series(requirement) -> tuple[int, int] | None:
 
 
 def test_license_and_pinned_dependencies():
-    """Runtime and test dependencies are each bounded to the minor series the suite passed on, the
+    """Runtime, test and Ray dependencies are each bounded to the minor series the suite passed on, the
     constraints file lies inside those bounds, and this environment holds exactly its versions
     (README: "Moving a pin")."""
     import tomllib
@@ -476,7 +476,8 @@ def test_license_and_pinned_dependencies():
             name, _, exact = line.partition("==")
             assert exact and "," not in exact, f"constraints.txt: {line!r} is not name==version"
             pinned[canonicalize_name(name)] = exact.strip()
-    for line in project["dependencies"] + project["optional-dependencies"]["test"]:
+    extras = project["optional-dependencies"]
+    for line in project["dependencies"] + extras["test"] + extras["ray"]:   # CI installs .[test,ray]
         requirement = Requirement(line)
         assert _minor_series(requirement), f"{line} is not bounded to one minor series (>=X.Y,<X.Y+1)"
         exact = pinned.get(canonicalize_name(requirement.name))
@@ -491,7 +492,7 @@ def test_license_and_pinned_dependencies():
         if installed != exact:
             drifted[name] = (exact, installed)
     assert not drifted, (f"this environment is not the tested one, {{name: (constraints.txt, installed)}}: {drifted}; "
-                         'install with pip install -c constraints.txt ".[test]"')
+                         'install with pip install -c constraints.txt ".[test,ray]"')
 
 
 def test_sim_readme_says_what_assets_holds():

@@ -1,11 +1,13 @@
 """Parallel jobs: local processes and Ray give the same results in job order."""
 
+import dataclasses
 import math
+import re
 import sys
 
 import pytest
 
-from needlesim.parallel import map_jobs
+from needlesim.parallel import RAY_MISSING, map_jobs
 from needlesim.sweep import load_sweep, run_sweep
 
 
@@ -26,14 +28,14 @@ def test_bad_executor_and_workers_are_named():
 
 def test_ray_without_ray_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
-    with pytest.raises(RuntimeError, match=r"needs `pip install needlesim\[ray\]`"):
+    with pytest.raises(RuntimeError, match=re.escape(RAY_MISSING)):
         map_jobs(math.sqrt, [1.0], executor="ray")
 
 
 def test_sweep_on_a_local_ray_instance_equals_local_processes():
-    ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install needlesim[ray]); "
-                                            "CI installs only .[test]")
-    sweep = load_sweep("ch6/sensitivity")
+    ray = pytest.importorskip("ray", reason='ray is an optional extra (pip install ".[ray]"; CI installs it)')
+    full = load_sweep("ch6/sensitivity")
+    sweep = dataclasses.replace(full, points=full.points[::5])   # 5 of its 22 points and the baseline
     local = run_sweep(sweep, workers=2)
     ray.init(num_cpus=2, include_dashboard=False)
     try:

@@ -6,7 +6,8 @@
     gymnasium.make("needlesim/NeedleSteeringLateral-v0")     # lateral force only
     gymnasium.make("needlesim/NeedleSteeringRotation-v0")    # rotation only
     gymnasium.make("needlesim/NeedleSteeringGoal-v0")        # goal-conditioned (Dict observations,
-                                                             # compute_reward; needle_steering_goal)
+                                                             # compute_reward, also on the made env:
+                                                             # goal_methods; needle_steering_goal)
     gymnasium.make("needlesim/NeedleSteering3D-v0")          # both lateral axes: 2-axis guide force and
                                                              # roll rate, a target (x*, y*) at the final
                                                              # depth, optional obstacles (needle_steering_3d)
@@ -61,7 +62,9 @@ for _env_id, _inputs in ENV_IDS.items():
                            max_episode_steps=MAX_EPISODE_STEPS, kwargs={"inputs": _inputs})
 if GOAL_ENV_ID not in gymnasium.registry:
     gymnasium.register(GOAL_ENV_ID, entry_point="needlesim.envs.needle_steering_goal:NeedleSteeringGoalEnv",
-                       max_episode_steps=MAX_EPISODE_STEPS)
+                       max_episode_steps=MAX_EPISODE_STEPS,
+                       additional_wrappers=(gymnasium.envs.registration.WrapperSpec(
+                           "GoalMethods", "needlesim.envs.goal_methods:GoalMethods", {}),))
 if ENV_3D_ID not in gymnasium.registry:
     gymnasium.register(ENV_3D_ID, entry_point="needlesim.envs.needle_steering_3d:NeedleSteering3DEnv",
                        max_episode_steps=MAX_EPISODE_STEPS)
