@@ -1,4 +1,4 @@
-"""Convergence tables of both engines on every bench kind (the README's "Convergence" section).
+"""Convergence tables of both engines on every bench kind (docs/testbed.md, "Convergence").
 
 For each bench kind (template without and with guide force, with a rotation, with two layers;
 base-clamped) prints the tip deflection [mm] at the thesis depths for the default resolution and

@@ -3,7 +3,7 @@
 A scenario is loaded with :func:`load_scenario` from a path or a bundled name (``ch6/scenario3``,
 see :func:`bundled_scenarios`), with optional overrides of dotted keys (the CLI's ``--set``). The
 schema is the set of dataclasses below: every field is one key, its metadata holds the unit and a
-one-line description, and its default is the thesis's standard value. The README's schema table is
+one-line description, and its default is the thesis's standard value. The schema table of docs/schema.md is
 generated from these classes (:func:`schema_rows`), so the two cannot drift apart.
 
 Keys are in the thesis's units with the unit in the name (conventions in
@@ -350,7 +350,7 @@ class Scenario:
     notes: str = field(default="", metadata=_key("", "where and why the reproduction differs from the thesis (shown in the report)"))
     experiment: str = field(
         default="insertion",
-        metadata=_key("", "what the runner does; see README", choices=(
+        metadata=_key("", "what the runner does; see docs/schema.md", choices=(
             "insertion", "estimation", "bicycle", "control", "sensitivity", "planned_steering",
             "identification", "prediction")),
     )
@@ -366,7 +366,7 @@ class Scenario:
     sensors: Sensors = field(default_factory=Sensors)
     sim: Simulation = field(default_factory=Simulation)
     model: ModelEngine = field(default_factory=ModelEngine)
-    options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see README)"))
+    options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see docs/schema.md)"))
     published: dict = field(default_factory=dict, metadata=_key("", "[published]: the thesis's numbers for comparison"))
     source: str = field(default="", metadata=_key("", "where the scenario was loaded from (set by the loader)"))
 
@@ -847,7 +847,7 @@ def load_scenario(path_or_name: str | Path, overrides: dict[str, Any] | None = N
 
 
 def schema_rows() -> list[tuple[str, str, str, str]]:
-    """(key, default, unit, description) for every key, in file order, for the README table.
+    """(key, default, unit, description) for every key, in file order, for the schema table of docs/schema.md.
 
     List-of-table keys appear once with their default and then their item keys as ``key[].item``;
     ``[options]`` keys are listed per experiment.

@@ -133,7 +133,7 @@ sensor-fed guide); tests/test_testbed_physics.py bounds it on every template ben
 needle (7.6 g) is still 4 % of the insertion carriage.
 
 The base-clamped bench is not quasi-static at entry: the long free needle's tip jumps as the bevel
-force builds up in the first millimetres (the entry excursion, README), a transient whose size
+force builds up in the first millimetres (the entry excursion, docs/testbed.md), a transient whose size
 depends on the needle's inertia (3.6 mm apart at 1 mm depth at 60 mm/s between the scaled and the
 real mass, 0.12 mm at 20 mm/s; within 0.02 mm beyond 10 mm). It therefore keeps the real mass."""
 

@@ -40,7 +40,7 @@ base-clamped), as in the sim engine's gate (tests/test_testbed_physics.py)."""
 def test_the_model_engine_converges_in_its_step(name):
     """Half of ``model.max_step_mm`` moves the tip at the thesis depths by at most 0.05 mm on the
     template benches and 1 % on the base-clamped bench (the ground-truth issue's targets;
-    measured 0.013 mm at most, scenario 2; the README's convergence tables)."""
+    measured 0.013 mm at most, scenario 2; the convergence tables of docs/testbed.md)."""
     scenario = load_scenario(name)
     depths = [d for d in (30.0, 60.0, 90.0, 120.0, 140.0) if d <= scenario.insertion.depth_mm]
 

@@ -126,10 +126,10 @@ def test_fuzzed_input_either_loads_or_raises_scenario_error(section, key, value)
 
 
 def test_readme_documents_every_schema_key():
-    """The README's schema table has a row per key, as schema_rows() gives it (default, unit, range)."""
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8").splitlines()
+    """The schema table (docs/schema.md) has a row per key, as schema_rows() gives it (default, unit, range)."""
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "schema.md").read_text(encoding="utf-8").splitlines()
     missing = [row[0] for row in schema_rows() if f"| `{row[0]}` | `{row[1]}` | {row[2]} | {row[3]} |" not in readme]
-    assert not missing, f"README schema table lacks or misstates {missing}"
+    assert not missing, f"docs/schema.md lacks or misstates {missing}"
 
 
 def test_a_source_checkout_finds_its_scenarios_and_scene_beside_the_package(monkeypatch):
