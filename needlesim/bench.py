@@ -20,6 +20,7 @@ Each engine implements, over its own physics:
   axis), ``rotation_deg`` (the base's roll, the stage encoder), ``tip_position_mm`` (``(x, y, z)``,
   ``z`` from the template face), ``shape_mm()`` (``(z_mm, y_mm)`` from the template face),
   ``polyline_m()`` (the centreline's world points ``(x, y, z)`` [m], both lateral axes),
+  ``tip_path_mm()`` (the cut path: depth, ``x``, ``y`` [mm] of its points),
   ``bevel_direction`` (unit vector at the tip), ``sensors`` (true values before noise:
   ``guide_force_N``, ``carriage_mm``, ``rotation_deg``, ...);
 * what the shared sensor chain reads, the :class:`needlesim.sensor_chain.BenchSource` protocol.

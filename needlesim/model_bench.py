@@ -457,6 +457,13 @@ class ModelBench(Bench):
             x = self._between(lambda models: [model.x.shape(np.minimum(z, model.length_mm)) for model in models])
         return np.stack((x, y, z + self._clamp_z_mm()), axis=1) * MM
 
+    def tip_path_mm(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The cut path (conventions): depth, x and y [mm] of its points up to the last model step,
+        as :meth:`Testbed.tip_path_mm <needlesim.testbed.Testbed.tip_path_mm>`."""
+        path = self._model.tip_path
+        return (np.asarray(path.depth_mm, dtype=float), np.asarray(path.x_mm, dtype=float),
+                np.asarray(path.y_mm, dtype=float))
+
     @property
     def bevel_direction(self) -> np.ndarray:
         """Unit bevel direction at the tip (x, y, z): the base angle's (no torsion lag)."""

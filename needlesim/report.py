@@ -1,7 +1,9 @@
 """``needlesim report``: run every bundled scenario and write one Markdown page with figures.
 
-For every thesis table and figure a bundled scenario reproduces, the page lists the published
-numbers beside ours, with the difference, one column per engine, and links each run's figure.
+For every thesis table and figure a bundled scenario or sweep reproduces, the page lists the
+published numbers beside ours on both engines, with the difference, each number's role
+(calibration or validation) and whether ours lies within its stated interval
+(:mod:`needlesim.agreement`), and links each run's figure; the summary counts agreements.
 Scenarios run in parallel processes with a progress bar; the page is written atomically (into a
 temporary folder renamed into place), so an interrupted report never looks complete.
 """
@@ -16,17 +18,12 @@ from needlesim.scenario import bundled_scenarios, load_scenario
 from needlesim.sweep import is_sweep_file, load_sweep, run_sweep
 
 REPORT_ENGINES = ("model", "sim")
-"""Engines the report runs: every scenario on both (sweeps on the model engine only)."""
+"""Engines the report runs: every scenario and every sweep on both."""
 
 
 def _jobs(names: list[str], engines, figure_dir: str, record: bool) -> list[tuple[str, str, str, bool]]:
-    """(name, engine, figure folder, record?) for every scenario and every engine that can run it."""
-    jobs = []
-    for name in names:
-        sweep = is_sweep_file(name)
-        for engine in engines:
-            if engine == "model" or not sweep:
-                jobs.append((name, engine, figure_dir, record))
+    """(name, engine, figure folder, record?) for every scenario or sweep and every engine."""
+    jobs = [(name, engine, figure_dir, record) for name in names for engine in engines]
     # the slow simulations first, so the pool is not left waiting on one at the end
     return sorted(jobs, key=lambda job: job[1] != "sim")
 
@@ -58,6 +55,20 @@ def _number(value) -> str:
     return "-" if value is None else f"{value:.3g}"
 
 
+def _verdict(agrees) -> str:
+    return {True: "yes", False: "**no**"}.get(agrees, "-")
+
+
+def _interval(row: dict) -> str:
+    """``[low, high]`` of a comparison row with its source, ``-`` where no interval is stated."""
+    low, high = row.get("low"), row.get("high")
+    if low is None and high is None:
+        return "-"
+    text = (f"[{_number(low)}, {_number(high)}]" if low is not None and high is not None
+            else f"<= {_number(high)}" if low is None else f">= {_number(low)}")
+    return f"{text} ({row['source']})" if row.get("source") else text
+
+
 def build_page(entries: list[tuple], record: bool = False) -> str:
     """The Markdown page from ``(name, engine, kind, reference, comparison, figure, notes)`` entries."""
     by_name: dict[str, dict] = {}
@@ -68,8 +79,8 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
     lines = [
         "# needlesim reproduction report",
         "",
-        "Every bundled scenario, run on " + " and ".join(f"the {e} engine" for e in engines) + " (sweeps on the",
-        "model engine): each experiment is one procedure on the bench interface, the engine's bench (the",
+        "Every bundled scenario and sweep, run on " + " and ".join(f"the {e} engine" for e in engines) + ":",
+        "each experiment is one procedure on the bench interface, the engine's bench (the",
         "energy-model bench or the MuJoCo testbed) read through the same simulated sensors with the thesis's",
         "methods in lockstep. For each, the numbers the thesis publishes (the scenario's `[published]` table)",
         "beside ours and the difference (ours - thesis). Errors the thesis gives between its model and its",
@@ -82,30 +93,57 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
         "study runs on the thesis's physics, as the thesis ran it; each section's notes say where and why.",
         "`-`: not produced by that engine.",
         "",
-        "| scenario | experiment | thesis reference | published numbers | "
-        + " | ".join(f"reproduced ({e})" for e in engines) + " |",
-        "|---|---|---|---|" + "---|" * len(engines),
+        "Each published number is tagged (the scenario's `[agreement]` table, needlesim.agreement): *calibration*",
+        "where a parameter of the scenario was identified on it, *validation* where nothing was fitted to it; and",
+        "where the thesis gives an uncertainty (Table 6.2's standard errors) or the file states a tolerance, the",
+        "interval ours must fall in, and whether it does. The summary counts agreements, not numbers produced.",
+        "",
+    ]
+    totals = {engine: [0, 0] for engine in engines}
+    for item in by_name.values():
+        for engine in engines:
+            rows = item["engines"].get(engine, ([], None))[0]
+            judged = [row for row in rows if row.get("role") == "validation" and row.get("agrees") is not None]
+            totals[engine][0] += sum(row["agrees"] for row in judged)
+            totals[engine][1] += len(judged)
+    lines.append("Validation numbers within their interval: " + "; ".join(
+        f"{done} of {judged} on the {engine} engine" for engine, (done, judged) in totals.items()) + ".")
+    lines += [
+        "",
+        "| scenario | experiment | thesis reference | published numbers | calibration | "
+        + " | ".join(f"validation agreeing ({e})" for e in engines) + " |",
+        "|---|---|---|---|---|" + "---|" * len(engines),
     ]
     for name, item in sorted(by_name.items()):
         rows = next(iter(item["engines"].values()))[0]
-        done = [str(sum(row["ours"] is not None for row in item["engines"][e][0])) if e in item["engines"] else "-"
-                for e in engines]
+        calibration = sum(row.get("role") == "calibration" for row in rows)
+        cells = []
+        for engine in engines:
+            if engine not in item["engines"]:
+                cells.append("-")
+                continue
+            judged = [row for row in item["engines"][engine][0]
+                      if row.get("role") == "validation" and row.get("agrees") is not None]
+            cells.append(f"{sum(row['agrees'] for row in judged)} of {len(judged)}" if judged else "not judged")
         lines.append(f"| [{name}](#{name.replace('/', '')}) | {item['kind']} | "
-                     f"{item['reference']} | {len(rows)} | " + " | ".join(done) + " |")
+                     f"{item['reference']} | {len(rows)} | {calibration} | " + " | ".join(cells) + " |")
     for name, item in sorted(by_name.items()):
         lines += ["", f"## {name}", "", f"{item['reference']} ({item['kind']})", ""]
-        header = "| quantity | thesis | " + " | ".join(f"{e} engine | difference" for e in engines) + " |"
-        lines += [header, "|---|---|" + "---|---|" * len(engines)]
+        header = "| quantity | role | thesis | agrees within | " + " | ".join(
+            f"{e} engine | difference | agrees" for e in engines) + " |"
+        lines += [header, "|---|---|---|---|" + "---|---|---|" * len(engines)]
         rows = {}
         for engine in engines:
             for row in item["engines"].get(engine, ([], None))[0]:
-                rows.setdefault(row["quantity"], {"published": row["published"]})[engine] = row
+                rows.setdefault(row["quantity"], {"published": row["published"], "first": row})[engine] = row
         for quantity, values in rows.items():
+            first = values["first"]
             cells = []
             for engine in engines:
                 row = values.get(engine, {})
-                cells += [_number(row.get("ours")), _number(row.get("difference"))]
-            lines.append(f"| `{quantity}` | {_number(values['published'])} | " + " | ".join(cells) + " |")
+                cells += [_number(row.get("ours")), _number(row.get("difference")), _verdict(row.get("agrees"))]
+            lines.append(f"| `{quantity}` | {first.get('role', 'validation')} | {_number(values['published'])} | "
+                         f"{_interval(first)} | " + " | ".join(cells) + " |")
         if item["notes"]:
             lines += ["", f"Where and why we differ: {item['notes']}"]
         for engine in engines:

@@ -9,7 +9,8 @@
 * ``final_shape``: ``z_mm`` (from the clamp, see :mod:`needlesim.conventions`) and ``u_mm`` (``y``;
   3D insertions on the model engine add ``x_mm``);
 * ``metrics``: ``tip_final_mm``, ``max_abs_shape_mm``, ``area_mm2`` and experiment metrics;
-* ``comparison``: rows ``{quantity, published, ours, difference}``, one per number in the
+* ``comparison``: rows ``{quantity, published, ours, difference, role, low, high, source, agrees}``
+  (:mod:`needlesim.agreement`), one per number in the
   scenario's ``[published]`` table, matched to ``metrics`` by key (:func:`build_comparison`);
 * ``warnings``: one line per reason to doubt the numbers (a model outside its domain of validity,
   a MuJoCo warning during the run; :func:`needlesim.runner.run`), empty when there is none.
@@ -102,12 +103,17 @@ def flatten(table: dict, prefix: str = "") -> dict[str, object]:
     return flat
 
 
-def build_comparison(published: dict, metrics: dict) -> list[dict]:
-    """One row per published number: ``{quantity, published, ours, difference}``.
+def build_comparison(published: dict, metrics: dict, agreement: dict | None = None) -> list[dict]:
+    """One row per published number: ``{quantity, published, ours, difference}`` and the
+    ``[agreement]`` fields of :func:`needlesim.agreement.judge` (``role``, ``low``, ``high``,
+    ``source``, ``agrees``).
 
     Published values are matched to metrics by their (flattened, dotted) key; a published number
     the run does not reproduce keeps ``ours = None`` so the report still shows it.
     """
+    from needlesim.agreement import entries, judge
+
+    judged = entries(agreement or {})
     ours = flatten(metrics)
     rows = []
     for key, value in flatten(published).items():
@@ -116,7 +122,7 @@ def build_comparison(published: dict, metrics: dict) -> list[dict]:
         mine = ours.get(key)
         mine = float(mine) if isinstance(mine, (int, float)) and not isinstance(mine, bool) else None
         rows.append({"quantity": key, "published": float(value), "ours": mine,
-                     "difference": None if mine is None else mine - float(value)})
+                     "difference": None if mine is None else mine - float(value), **judge(judged.get(key), mine)})
     return rows
 
 

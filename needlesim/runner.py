@@ -89,7 +89,7 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
     result.engine = engine
     result.reference = scenario.reference
     result.settings = scenario.to_dict()
-    result.comparison = build_comparison(scenario.published, result.metrics)
+    result.comparison = build_comparison(scenario.published, result.metrics, scenario.agreement)
     return result
 
 

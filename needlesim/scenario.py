@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from needlesim.agreement import AgreementError, check_agreement
 from needlesim.bundled import bundled_folder, bundled_scenarios
 from needlesim.conventions import MM
 from needlesim.steering import MAX_ROTATION_SPEED_DEG_S, spin_rate_deg_s
@@ -368,6 +369,8 @@ class Scenario:
     model: ModelEngine = field(default_factory=ModelEngine)
     options: Any = field(default_factory=NoOptions, metadata=_key("", "experiment-specific settings (see docs/schema.md)"))
     published: dict = field(default_factory=dict, metadata=_key("", "[published]: the thesis's numbers for comparison"))
+    agreement: dict = field(default_factory=dict, metadata=_key(
+        "", "[agreement]: per published number its role (calibration or validation) and the interval ours agrees within (needlesim.agreement)"))
     source: str = field(default="", metadata=_key("", "where the scenario was loaded from (set by the loader)"))
 
     @property
@@ -557,7 +560,12 @@ def _convert_item(kind, key: str, value, meta: dict):
 
 
 def _check_consistency(s: Scenario) -> None:
-    """Cross-key checks: geometry inside the bench, layers ordered, depths reachable."""
+    """Cross-key checks: geometry inside the bench, layers ordered, depths reachable, each
+    ``[agreement]`` entry on a published number."""
+    try:
+        check_agreement(s.agreement, s.published)
+    except AgreementError as error:
+        raise ScenarioError(str(error)) from None
     setup, needle, insertion = s.setup, s.needle, s.insertion
     if needle.inner_diameter_mm >= needle.outer_diameter_mm:
         raise ScenarioError(

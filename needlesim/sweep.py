@@ -28,16 +28,18 @@ import itertools
 import math
 from dataclasses import dataclass, field
 
+from needlesim.agreement import AgreementError, check_agreement
 from needlesim.parallel import check_executor, map_jobs, progress_bar
 from needlesim.results import build_comparison, write_result_dir
 from needlesim.scenario import (Scenario, ScenarioError, check_published, check_text, read_scenario_data,
                                 scenario_from_dict)
 
-_SWEEP_KEYS = {"name", "description", "reference", "base", "metric", "set", "grid", "baseline", "published"}
+_SWEEP_KEYS = {"name", "description", "reference", "base", "metric", "set", "grid", "baseline", "published", "agreement"}
 _SWEEP_TYPES = {"name": (str, "a string"), "description": (str, "a string"), "reference": (str, "a string"),
                 "base": (str, "a scenario name or path (a string)"), "metric": (str, "a metric name (a string)"),
                 "set": (dict, "a table of dotted keys"), "grid": (dict, "a table of dotted keys"),
-                "baseline": (dict, "a table of dotted keys"), "published": (dict, "a table of tables")}
+                "baseline": (dict, "a table of dotted keys"), "published": (dict, "a table of tables"),
+                "agreement": (dict, "a table of tables")}
 
 MAX_POINTS = 1000
 """Most grid points of one sweep (each is a full run)."""
@@ -53,6 +55,8 @@ class Sweep:
     """(grid values, validated scenario) per point, in grid order."""
     baseline: Scenario | None
     published: dict = field(default_factory=dict)
+    agreement: dict = field(default_factory=dict)
+    """Role and agreement interval per published number (:mod:`needlesim.agreement`)."""
 
     def label(self, values: tuple) -> str:
         return ", ".join(f"{key.rsplit('.', 1)[-1]}={_short(v)}" for key, v in zip(self.keys, values))
@@ -102,12 +106,17 @@ def load_sweep(path_or_name, overrides: dict | None = None) -> Sweep:
         point_overrides = {**common, **dict(zip(keys, values))}
         points.append((values, scenario_from_dict(base, point_overrides, base_source)))
     check_published(data.get("published", {}))
+    try:
+        check_agreement(_normalise_labels(data.get("agreement", {})), _normalise_labels(data.get("published", {})))
+    except AgreementError as error:
+        raise ScenarioError(f"{error} in sweep {source}") from None
     baseline = None
     if "baseline" in data:
         baseline = scenario_from_dict(base, {**common, **data["baseline"]}, base_source)
     return Sweep(
         name=data.get("name", source), reference=data.get("reference", ""), metric=data.get("metric", "tip_final_mm"),
         keys=keys, points=tuple(points), baseline=baseline, published=data.get("published", {}),
+        agreement=data.get("agreement", {}),
     )
 
 
@@ -168,7 +177,7 @@ def run_sweep(sweep: Sweep, workers: int | None = None, engine: str = "model", p
             row["reduction_pct"] = 100.0 * (1.0 - abs(metrics[sweep.metric]) / abs(baseline[sweep.metric]))
         rows.append(row)
     ours = {key: {row["label"]: row[key] for row in rows if key in row} for key in (sweep.metric, "reduction_pct")}
-    comparison = build_comparison(_normalise_labels(sweep.published), ours)
+    comparison = build_comparison(_normalise_labels(sweep.published), ours, _normalise_labels(sweep.agreement))
     return SweepResult(sweep=sweep, rows=rows, baseline_metrics=baseline, comparison=comparison, warnings=warnings)
 
 

@@ -26,9 +26,14 @@ DEPTHS = ("30", "60", "90", "120", "140")
 def test_thesis_model_is_as_far_from_the_sim_as_from_the_phantom(scenario):
     """Table 6.2 envelope: the lockstep thesis model (its rule, its F_t) differs from the sim bench by
     at most |e| + 2 sigma / sqrt(n) of the thesis's model-against-experiment error at each depth."""
-    errors = needlesim.run(f"ch6/scenario{scenario}", "sim").metrics["model_error_mm_at"]
+    result = needlesim.run(f"ch6/scenario{scenario}", "sim")
+    errors = result.metrics["model_error_mm_at"]
+    rows = {row["quantity"]: row for row in result.comparison}
     for depth, (mean, standard_error) in zip(DEPTHS, TABLE_6_2[scenario]):
         assert errors[depth] <= mean + 2 * standard_error, (depth, errors[depth])
+        row = rows[f"model_error_mm_at.{depth}"]          # the file's [agreement] states the same envelope
+        assert row["high"] == pytest.approx(mean + 2 * standard_error) and row["agrees"] is True
+        assert row["role"] == ("calibration" if scenario in (1, 5) else "validation")
 
 
 def test_chapter_7_plan_removes_most_of_the_deflection_on_the_sim():

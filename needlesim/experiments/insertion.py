@@ -33,7 +33,8 @@ every time step, the peak true guide force. The lockstep model stays the planar 
 of the steering plane (``y``), fed the ``y`` guide force and the cosine of the stage's angle.
 
 Metrics: the final-shape metrics of Table 5.2 of the bench's needle and the tip at the report depths
-(Tables 6.2, 8.2), plus the lockstep model against the ground truth: ``model_mae_mm``, ``model_max_error_mm`` and ``model_error_mm_at``,
+(Tables 6.2, 8.2), the cut path's mean curvature in the steering plane
+(:func:`cut_path_curvature_per_mm`, what a duty-cycle law scales), plus the lockstep model against the ground truth: ``model_mae_mm``, ``model_max_error_mm`` and ``model_error_mm_at``,
 the absolute error at the Table 6.2 depths, the key under which the bundled scenarios publish the
 thesis's model-against-experiment errors.
 
@@ -87,6 +88,7 @@ def _one_insertion(nominal: Scenario, engine: str, trial: Scenario, seed: int, b
     track_identified = tracking_metrics(depth, with_identified, sampled.tip_mm, TABLE_6_2_DEPTHS_MM)
     metrics.update({
         "tip_mm_at": values_at(depth, sampled.tip_mm),
+        "cut_path_curvature_per_mm": cut_path_curvature_per_mm(*bench.tip_path_mm()[::2], float(depth[-1])),
         "rotations": len(nominal.steering.rotations_mm),
         "model_mae_mm": track["mae_mm"],
         "model_max_error_mm": track["max_error_mm"],
@@ -119,6 +121,29 @@ def _one_insertion(nominal: Scenario, engine: str, trial: Scenario, seed: int, b
                      **({"x_mm": sampled.shape_x_mm} if nominal.is_3d else {})}, metrics=metrics,
         extra_series=extra,
     )
+
+
+CUT_PATH_WINDOW_MM = (25.0, 10.0)
+"""Where :func:`cut_path_curvature_per_mm` fits the cut path: from this far below the surface to
+this far short of the final depth (past the entry transient; the last millimetres' cut is still
+forming), the window of ``benchmarks/duty_cycle.py``."""
+
+
+def cut_path_curvature_per_mm(depth_mm, lateral_mm, final_depth_mm: float) -> float:
+    """Mean curvature of the cut path [1/mm] (conventions, "Tissue coordinates"): ``2 c`` of the
+    least-squares parabola ``u = a + b s + c s^2`` through its points ``(s, u)`` within
+    :data:`CUT_PATH_WINDOW_MM` (all of them where fewer than three lie there). The bevel steers the
+    cut path, not the template-clamped tip's trajectory (which the clamp's moment and the springs
+    bend as much), so this is what a duty-cycle law (Minhas et al., 2007: ``1 - DC`` times the
+    bevel's curvature) scales."""
+    s, u = np.asarray(depth_mm, dtype=float), np.asarray(lateral_mm, dtype=float)
+    start, short = CUT_PATH_WINDOW_MM
+    keep = (s >= start) & (s <= final_depth_mm - short)
+    if np.count_nonzero(keep) < 3:
+        keep = np.ones_like(s, dtype=bool)
+    if np.count_nonzero(keep) < 3:
+        return 0.0
+    return float(2.0 * np.polyfit(s[keep], u[keep], 2)[0])
 
 
 def run_insertion(scenario: Scenario, engine: str = "model", runs: int = 1, seed: int = 0,
