@@ -455,6 +455,18 @@ def _check_number(key: str, value, meta: dict) -> float:
     return number
 
 
+def checked_setting(key: str, value, where: str):
+    """``value`` for the schema key ``key`` (dotted, e.g. ``"sim.n_segments"``) converted and
+    checked as a scenario file's would be (type, range), the ScenarioError naming ``where``
+    instead (e.g. ``"bench_options.n_segments"``): for settings that reach a bench by another
+    road than the file."""
+    cls, *parents, name = (Scenario, *key.split("."))
+    for part in parents:
+        cls = _field_type(cls, {f.name: f for f in dataclasses.fields(cls)}[part])
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return _convert(cls, f, value, where)
+
+
 def _build(cls, data: Any, prefix: str):
     """Instantiate dataclass ``cls`` from a TOML table, checking every key and value."""
     if not isinstance(data, dict):

@@ -104,7 +104,7 @@ from needlesim import validation
 from needlesim.bench import Bench
 from needlesim.conventions import MM
 from needlesim.guide import DEFAULT_GUIDE_GAINS
-from needlesim.scenario import Scenario
+from needlesim.scenario import Scenario, checked_setting
 from needlesim.scene import (
     GUIDE_CONTACT_N_M,
     INSERTION_SERVO_KP_N_M,
@@ -204,8 +204,11 @@ class Testbed(Bench):
                  rotation_speed_deg_s: float | None = None, guide_feedback: str = "measured",
                  ultrasound: bool = True, seed: int | None = None):
         self.scenario = scenario
-        n_segments = scenario.sim.n_segments if n_segments is None else n_segments
-        timestep_s = scenario.sim.timestep_s if timestep_s is None else timestep_s
+        # the scenario file's ranges hold for these keyword arguments (bench_options) too
+        n_segments = scenario.sim.n_segments if n_segments is None else checked_setting(
+            "sim.n_segments", n_segments, "bench_options.n_segments")
+        timestep_s = scenario.sim.timestep_s if timestep_s is None else checked_setting(
+            "sim.timestep_s", timestep_s, "bench_options.timestep_s")
         self.scene: Scene = build_scene(scenario, n_segments, timestep_s, mass_scale)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)

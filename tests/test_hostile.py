@@ -851,3 +851,15 @@ def test_a_recording_that_cannot_be_written_ends_the_run_with_one_line(tmp_path)
     assert ours == [line for line in ours if "big.rrd" in line and "could not be written" in line] and len(ours) == 1
     assert "Traceback" not in run.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["big.rrd"]      # no lock, no result
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"n_segments": 2000}, "bench_options.n_segments must be within [4, 200], got 2000"),
+    ({"timestep_s": 1e-9}, "bench_options.timestep_s must be within [0.0005, 0.02] s, got 1e-09"),
+])
+def test_bench_options_keep_the_scenario_files_ranges(options, message):
+    """bench_options reach the testbed by another road than the file, under the same ranges (a
+    2000-segment rod or a nanosecond step would run for hours)."""
+    with pytest.raises(needlesim.scenario.ScenarioError) as error:
+        needlesim.run("ch6/scenario1", engine="sim", bench_options=options)
+    assert str(error.value) == message
