@@ -50,6 +50,12 @@ GUIDE_FEEDBACK = ("true", "measured")
 """What the guide's force PID uses: the true contact force or the guide sensor's reading."""
 
 
+def _guide_reading(bench: "Bench"):
+    """The guide sensor's latest reading: the PID's feedback for ``guide_feedback="measured"`` (a
+    module-level function, so that a bench, and an env holding one, pickles)."""
+    return bench._chain.guide_reading
+
+
 class Bench:
     """Base class of the bench engines (module docstring)."""
 
@@ -83,7 +89,7 @@ class Bench:
         self._guide = GuideStage(guide_gains)
         validation.one_of("guide_feedback", guide_feedback, GUIDE_FEEDBACK)
         self.guide_force_feedback: Callable[[Bench], np.ndarray] | None = \
-            (lambda bench: bench._chain.guide_reading) if guide_feedback == "measured" else None
+            _guide_reading if guide_feedback == "measured" else None
         """Optional hook: returns the (x, y) guide force [N] the PID uses (e.g. a filtered, noisy
         reading); None: the true guide force."""
 

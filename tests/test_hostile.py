@@ -863,3 +863,23 @@ def test_bench_options_keep_the_scenario_files_ranges(options, message):
     with pytest.raises(needlesim.scenario.ScenarioError) as error:
         needlesim.run("ch6/scenario1", engine="sim", bench_options=options)
     assert str(error.value) == message
+
+
+def test_a_model_engine_env_pickles_and_copies_into_the_same_episode():
+    """pickle and copy.deepcopy of a model-engine env mid-episode give an env whose next steps are
+    the original's (the guide's measured-feedback hook was a local lambda, which pickle refused)."""
+    import copy
+    import pickle
+
+    import gymnasium
+
+    import needlesim.envs  # noqa: F401
+
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model").unwrapped
+    env.reset(seed=3)
+    env.step([0.2, 0.0])
+    twins = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
+    for action in ([0.3, 0.0], [-0.1, 1.0], [0.0, 0.0]):
+        expected = env.step(action)[0]
+        for twin in twins:
+            np.testing.assert_array_equal(twin.step(action)[0], expected)
