@@ -85,7 +85,8 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
             bench_class(engine)
         result, bench_warnings = _run_on_bench(experiment, scenario, engine, runs, seed,
                                                bench_options, recorder)
-    result.warnings = physics_warnings(scenario) + model_domain_warnings(result) + bench_warnings
+    result.warnings = (physics_warnings(scenario) + model_domain_warnings(result) + bench_warnings
+                       + plausibility_warnings(scenario, result))
     result.engine = engine
     result.reference = scenario.reference
     result.settings = scenario.to_dict()
@@ -176,8 +177,36 @@ def physics_warnings(scenario: Scenario) -> list[str]:
     if scenario.setup.kind == "base_clamped" and scenario.tissue.path_rule == "tip_position":
         return ["tissue.path_rule = 'tip_position' on the base_clamped bench is ill-posed: nothing restrains the tip, "
                 "so the result depends on insertion.step_mm and sim.n_segments without converging (conventions); "
-                "use 'tip_heading'"]
+                "use the default 'tip_relaxation'"]
     return []
+
+
+def plausibility_warnings(scenario: Scenario, result: RunResult) -> list[str]:
+    """Results or inputs no bench could produce or honour, each named (the run still writes them):
+    a tip further off the axis than the needle is long; a ``[target]`` further off the axis than
+    its depth (beyond 45 degrees from the entry: no bevel-tip needle turns that far); a guide force
+    command beyond the guide's limit (:data:`needlesim.scene.GUIDE_MAX_FORCE_N`: the guide saturates
+    there, so the run did not apply it)."""
+    from needlesim.scene import GUIDE_MAX_FORCE_N
+
+    warnings = []
+    length = scenario.needle.length_mm
+    with np.errstate(all="ignore"):
+        for key in ("tip_mm", "tip_x_mm"):
+            values = np.abs(np.asarray(result.series.get(key, []), dtype=float))
+            finite = values[np.isfinite(values)]
+            if finite.size and finite.max() > length:
+                warnings.append(f"implausible result: the tip reaches {finite.max():.4g} mm off the axis ({key}), more "
+                                f"than the needle's length needle.length_mm = {length:g} mm; check the needle and tissue keys")
+    target = scenario.target
+    if target.defined and math.hypot(target.x_mm, target.y_mm) > target.depth_mm:
+        warnings.append(f"unreachable target: [target] lies {math.hypot(target.x_mm, target.y_mm):.4g} mm off the axis at "
+                        f"{target.depth_mm:g} mm depth, beyond 45 degrees from the entry")
+    for i, segment in enumerate(scenario.steering.lateral):
+        if abs(segment.force_N) > GUIDE_MAX_FORCE_N:
+            warnings.append(f"saturated command: steering.lateral[{i}].force_N = {segment.force_N:.4g} N is beyond the "
+                            f"guide's {GUIDE_MAX_FORCE_N:g} N limit; the guide applied at most {GUIDE_MAX_FORCE_N:g} N")
+    return warnings
 
 
 def model_domain_warnings(result: RunResult) -> list[str]:

@@ -883,3 +883,24 @@ def test_a_model_engine_env_pickles_and_copies_into_the_same_episode():
         expected = env.step(action)[0]
         for twin in twins:
             np.testing.assert_array_equal(twin.step(action)[0], expected)
+
+
+@pytest.mark.parametrize("name, overrides, warning", [
+    ("ch6/scenario1", {"needle.youngs_modulus_GPa": 1e-300, "insertion.depth_mm": 60.0},
+     "implausible result: the tip reaches"),
+    ("beyond/target-3d", {"target.y_mm": 1e6, "insertion.depth_mm": 40.0, "target.depth_mm": 40.0,
+                          "steering.rotations": []},
+     "unreachable target: [target] lies 1e+06 mm off the axis at 40 mm depth"),
+    ("ch6/scenario1", {"steering.lateral": [{"start_mm": 20.0, "end_mm": 40.0, "force_N": 1e300}],
+                       "insertion.depth_mm": 40.0},
+     "saturated command: steering.lateral[0].force_N = 1e+300 N is beyond the guide's 10 N limit"),
+])
+def test_implausible_results_and_commands_carry_a_warning(name, overrides, warning):
+    """A tip beyond the needle's length, a target no needle reaches, a force the guide cannot give:
+    the run finishes and says so in its warnings (result.json and stderr)."""
+    result = needlesim.run(name, engine="model", overrides=overrides)
+    assert any(line.startswith(warning) for line in result.warnings), result.warnings
+    plain = {key: value for key, value in overrides.items() if key in ("insertion.depth_mm", "target.depth_mm",
+                                                                        "steering.rotations")}
+    assert not any(line.startswith(warning.split(":")[0])
+                   for line in needlesim.run(name, engine="model", overrides=plain).warnings)
