@@ -175,7 +175,8 @@ def test_stiffness_identified_on_the_bench_within_10_percent(engine):
     assert metrics["scan_samples"] >= 25  # one detected frame per mm of the 30 mm in tissue
     # the guide pushes along -x (perpendicular to the bevel plane): force and displacement agree
     assert metrics["guide_force_N"] < 0 and -1.2 < metrics["measured_guide_displacement_mm"] < -0.8
-    assert {row["quantity"] for row in result.comparison} == {"stiffness_kPa"}
+    # Table 8.1 is compared with ours from the thesis's own shape fit, like for like
+    assert {row["quantity"] for row in result.comparison} == {"stiffness_kPa_by_shape_model.thesis"}
 
 
 @pytest.mark.parametrize("engine", ["sim", "model"])
