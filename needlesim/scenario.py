@@ -665,6 +665,13 @@ def _check_3d(s: Scenario) -> None:
             f"duty_cycle x steering.spin_period_mm = {steering.duty_cycle * steering.spin_period_mm:g} mm at "
             f"insertion.speed_mm_s = {insertion.speed_mm_s:g}), more than its {MAX_ROTATION_SPEED_DEG_S:g} deg/s: "
             "raise steering.duty_cycle or steering.spin_period_mm, or insert slower")
+    ramp = steering.rotation_ramp_mm
+    if ramp > 0 and 180.0 * insertion.speed_mm_s > MAX_ROTATION_SPEED_DEG_S * ramp * (1 + 1e-9):
+        shortest = 180.0 * insertion.speed_mm_s / MAX_ROTATION_SPEED_DEG_S
+        raise ScenarioError(
+            f"steering.rotation_ramp_mm must be 0 (the servo's default speed) or at least {shortest:g} mm (a half turn "
+            f"at the rotation servo's {MAX_ROTATION_SPEED_DEG_S:g} deg/s at insertion.speed_mm_s = "
+            f"{insertion.speed_mm_s:g}), got {_shown(ramp)}")
     if s.target.depth_mm > insertion.depth_mm:
         raise ScenarioError(f"target.depth_mm must be <= insertion.depth_mm={insertion.depth_mm}, got {s.target.depth_mm}")
     names = set()

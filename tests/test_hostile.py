@@ -314,6 +314,8 @@ def test_unreadable_and_non_utf8_scenario_files_are_named(tmp_path, capsys):
     ("insertion.speed_mm_s=1e-3", "insertion.speed_mm_s must be within [0.5, 100] mm/s"),
     ("sensors.ultrasound_pixel_mm=1e-6", "sensors.ultrasound_pixel_mm must be within [0.02, 1] mm"),
     ("sim.timestep_s=1e-9", "sim.timestep_s must be within [0.0005, 0.02] s"),
+    ("steering.rotation_ramp_mm=1e-320", "steering.rotation_ramp_mm must be 0 (the servo's default speed) or at least 0.5 mm"),
+    ("sensors.filter_cutoff_Hz=1e-300", "sensors.filter_cutoff_Hz must be within [0.1, 10000] Hz"),
 ])
 def test_bad_values_get_one_line_naming_the_key(assignment, fragment, tmp_path, capsys):
     code, _, err = cli(capsys, "run", "ch6/scenario3", "--engine", "model", "--set", assignment,
