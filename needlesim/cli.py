@@ -135,10 +135,15 @@ def _cmd_view(args: argparse.Namespace) -> int:
     path = args.file
     if not path.is_file():
         raise ValueError(f"FILE: no such recording: {path}")
+    import warnings
+
     try:
-        RrdReader(path).recordings()
+        with warnings.catch_warnings():   # a file without footer is read by a whole-file scan: we read it anyway
+            warnings.simplefilter("ignore")
+            for _ in RrdReader(path).stream():   # every chunk decodes: a damaged middle is found here
+                pass
     except Exception as error:  # the reader raises its own error types for a damaged file
-        raise ValueError(f"FILE: {path} is not a readable Rerun recording ({error})") from error
+        raise ValueError(f"FILE: {path} is not a readable Rerun recording ({' '.join(str(error).split())[:300]})") from error
     if not _has_display():
         print(f"needlesim: no display here; open the recording where there is one: rerun {path} "
               "(rerun-sdk's viewer), or drop the file on the web viewer at https://rerun.io/viewer",

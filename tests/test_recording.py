@@ -181,6 +181,13 @@ def test_cli_record_then_view_without_a_display(tmp_path):
     assert len(lines) == 1 and "no display" in lines[0] and "rerun rec/run.rrd" in lines[0]
     missing = needlesim_cmd("view", "nothing.rrd", cwd=tmp_path)
     assert missing.returncode == 2 and missing.stderr.startswith("needlesim: error: FILE")
+    damaged = bytearray((tmp_path / "rec" / "run.rrd").read_bytes())   # a damaged middle, footer intact
+    middle = len(damaged) // 3
+    damaged[middle:middle + 2000] = bytes(b ^ 0x5A for b in damaged[middle:middle + 2000])
+    (tmp_path / "damaged.rrd").write_bytes(bytes(damaged))
+    refused = needlesim_cmd("view", "damaged.rrd", cwd=tmp_path)
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
+    assert refused.stderr.startswith("needlesim: error: FILE: damaged.rrd is not a readable Rerun recording")
     sweep = needlesim_cmd("run", "ch6/sensitivity", "--record", "x.rrd", cwd=tmp_path)
     assert sweep.returncode == 2 and "--record" in sweep.stderr
 
