@@ -102,6 +102,14 @@ def _check_time(method: str, time_s, depth_mm) -> None:
         raise ValueError(f"{method}: time_s and depth_mm must be finite numbers, got {time_s!r} and {depth_mm!r}")
 
 
+RERUN_LOG_LEVEL = "off"
+"""Rerun's own log level (its ``RUST_LOG``) unless the environment sets one: a recorder's failures
+(a full disk, a file size limit) reach the user as needlesim's one-line errors, so Rerun's native
+ERROR and WARN lines about the same failure would only repeat them, in colour, on stderr. Set
+here, before this module imports Rerun (its native side reads it when it starts logging)."""
+os.environ.setdefault("RUST_LOG", RERUN_LOG_LEVEL)
+
+
 def _rerun():
     import rerun
 

@@ -361,6 +361,11 @@ def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "resul
             (staging / MARKER).write_text(json.dumps(marker, indent=1), encoding="utf-8")
             check_out_dir(out_dir, key)
             _swap_in(staging, out)
+        except OSError as error:
+            shutil.rmtree(staging, ignore_errors=True)
+            if error.filename is None:   # a write's error (a full disk) names no file: name the result
+                raise OSError(error.errno, error.strerror, str(out)) from error
+            raise
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise

@@ -851,8 +851,25 @@ def test_a_recording_that_cannot_be_written_ends_the_run_with_one_line(tmp_path)
     assert run.returncode == 2 and time.monotonic() - start < 30, run.stderr
     ours = [line for line in run.stderr.splitlines() if line.startswith("needlesim:")]
     assert ours == [line for line in ours if "big.rrd" in line and "could not be written" in line] and len(ours) == 1
-    assert "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines() == ours     # Rerun's own ERROR / WARN lines about it silenced
     assert sorted(p.name for p in tmp_path.iterdir()) == ["big.rrd"]      # no lock, no result
+
+
+def test_a_result_that_cannot_be_written_is_named(tmp_path):
+    """A write that fails for want of space (here a file size limit) names the result directory it
+    was for (an OS write error carries no file name: the line said only "cannot use: ...")."""
+    import resource
+
+    def limited():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    run = subprocess.run([sys.executable, "-m", "needlesim", "run", "ch6/scenario3", "--engine", "model",
+                          "--set", "insertion.depth_mm=20", "--set", "steering.rotations_mm=[]", "--out", "res"],
+                         cwd=tmp_path, preexec_fn=limited, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip() == f"needlesim: error: cannot use {tmp_path / 'res'}: File too large"
+    assert sorted(p.name for p in tmp_path.iterdir()) == []      # no staging, no lock, no result
 
 
 @pytest.mark.parametrize("options, message", [
