@@ -40,10 +40,12 @@ The result holds the rows and their mean and standard deviation (population, ``d
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+import contextlib
 import importlib
 import re
+import signal
+import threading
+from dataclasses import dataclass
 
 import gymnasium
 import numpy as np
@@ -149,10 +151,43 @@ class _FunctionPolicy:
         self.act = act
 
 
+ACT_TIMEOUT_S = 60.0
+"""Longest one call of a policy's ``act`` (or ``reset``) may take [s] before its episode fails with
+one line naming the step (a policy that sleeps or waits on something that never comes would hold
+the evaluation forever); enforced with a real-time timer where the episode runs in a process's
+main thread (local workers, Ray tasks, the CLI), else not."""
+
+
+class _TookTooLong(BaseException):
+    """The time limit of :func:`_time_limit` (a BaseException, so a policy's own ``except Exception``
+    does not swallow it)."""
+
+
+@contextlib.contextmanager
+def _time_limit(seconds: float):
+    """Raise :class:`_TookTooLong` in the block after ``seconds`` of wall time (main thread only)."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "setitimer"):
+        yield
+        return
+
+    def expired(signum, frame):
+        raise _TookTooLong
+
+    previous = signal.signal(signal.SIGALRM, expired)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 def run_episode(controller: str, seed: int, env_id: str, env_kwargs: dict,
-                controller_kwargs: dict) -> dict:
+                controller_kwargs: dict, act_timeout_s: float | None = None) -> dict:
     """One episode of ``controller`` (a built-in name or ``module:attribute``) on ``env_id`` with
-    ``seed``, run to the final depth (no time limit); the metrics of :data:`METRICS`."""
+    ``seed``, run to the final depth (no episode time limit; each ``act`` call at most
+    ``act_timeout_s``, default :data:`ACT_TIMEOUT_S`); the metrics of :data:`METRICS`."""
+    act_timeout_s = ACT_TIMEOUT_S if act_timeout_s is None else act_timeout_s
     agent = make_policy(controller, **controller_kwargs)
     env = gymnasium.make(env_id, max_episode_steps=-1, **env_kwargs)
     try:
@@ -160,13 +195,20 @@ def run_episode(controller: str, seed: int, env_id: str, env_kwargs: dict,
         where = f"{controller} on {env_id}, episode seed {seed}"
         if callable(getattr(agent, "reset", None)):
             try:
-                agent.reset(observation, info)
+                with _time_limit(act_timeout_s):
+                    agent.reset(observation, info)
+            except _TookTooLong:
+                raise ValueError(f"{where}: its reset() did not return within {act_timeout_s:g} s") from None
             except (Exception, SystemExit) as error:
                 raise ValueError(f"{where}: its reset() raised {_raised(error)}") from None
         total, done, step = 0.0, False, 0
         while not done:
             try:
-                action = agent.act(observation)
+                with _time_limit(act_timeout_s):
+                    action = agent.act(observation)
+            except _TookTooLong:
+                raise ValueError(f"{where}, step {step + 1}: its act() did not return within {act_timeout_s:g} s "
+                                 "(needlesim.evaluate.ACT_TIMEOUT_S)") from None
             except (Exception, SystemExit) as error:
                 raise ValueError(f"{where}, step {step + 1}: its act() raised {_raised(error)}") from None
             step += 1

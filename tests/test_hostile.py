@@ -721,6 +721,19 @@ class _ResetRaises(_ActRaises):
 
 def reset_raises():
     return _ResetRaises()
+
+
+class _ActSleeps:
+    def act(self, observation):
+        import time
+        try:
+            time.sleep(3600)
+        except Exception:   # a policy that swallows everything still cannot hold the evaluation
+            pass
+
+
+def act_sleeps():
+    return _ActSleeps()
 '''
 
 
@@ -739,6 +752,19 @@ def test_evaluate_names_a_bad_env_or_a_failing_outside_policy_in_one_line(contro
     code, _, err = cli(capsys, "evaluate", controller, *args, "--episodes", "1", "--engine", "model",
                        "--workers", "1")
     one_line_error(code, err, fragment)
+
+
+def test_a_policy_whose_act_never_returns_fails_its_episode_in_one_line(tmp_path, monkeypatch, capsys):
+    import needlesim.evaluate
+
+    (tmp_path / "raising_policies.py").write_text(RAISING_POLICIES)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(needlesim.evaluate, "ACT_TIMEOUT_S", 0.5)
+    start = time.monotonic()
+    code, _, err = cli(capsys, "evaluate", "raising_policies:act_sleeps", "--episodes", "1", "--engine", "model",
+                       "--workers", "1")
+    one_line_error(code, err, "episode seed 0, step 1: its act() did not return within 0.5 s")
+    assert time.monotonic() - start < 30
 
 
 def test_the_bounds_on_a_runs_cost_are_refused_by_name(tmp_path, capsys):
