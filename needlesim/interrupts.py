@@ -10,13 +10,15 @@ same length"), which its own reader rejects. So:
 * :func:`handle_stop_signals` (the CLI's ``main``) installs :func:`_on_stop_signal` for the three
   signals;
 * code that must not be cut, a recorder's writes (one time step's rows and frame, an ultrasound
-  frame, a flush, closing the file) and the run's first imports of its experiment and bench (a
-  stop inside an import leaves a half-initialised module: MuJoCo's "initialization failed"), runs
-  inside ``with atomic:`` (or in a function decorated
+  frame, a flush, closing the file), runs inside ``with atomic:`` (or in a function decorated
   ``@atomic``). There the handler only records
   the signal; the section raises it when it ends, i.e. at the next time-step boundary of the run.
   Outside a section the handler raises at once (a simulation step, a solve, a wait on worker
-  processes carries nothing a reader could find half written), so a run stops within one time step.
+  processes carries nothing a reader could find half written), so a run stops within one time step;
+  but not inside an import (a module's first use, e.g. NumPy's lazily loaded ``numpy.random``):
+  there C code that calls back into Python may clear the exception and the stop would be lost (or
+  an extension be left half initialised: MuJoCo's "initialization failed"), so the signal is
+  delivered again :data:`IMPORT_RETRY_S` later, until the import is done.
 
 The exception is :class:`Interrupted` (SIGINT), :class:`Terminated` (SIGTERM) or :class:`HungUp`
 (SIGHUP), all ``KeyboardInterrupt`` so every ``finally`` and ``with`` on the way out runs (a
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import signal
+import threading
 from contextlib import contextmanager
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -92,10 +95,31 @@ def _exception(signum: int) -> Interrupted:
     return {signal.SIGTERM: Terminated, signal.SIGHUP: HungUp}.get(signum, Interrupted)()
 
 
+IMPORT_RETRY_S = 0.01
+"""How soon a stop signal that arrived inside an import is delivered again [s] (module docstring)."""
+
+
+def _inside_import(frame) -> bool:
+    """Whether ``frame`` runs inside Python's import machinery (a module being executed)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
 def _on_stop_signal(signum, frame) -> None:
     if atomic.depth:
         if atomic.pending is None:   # the first signal decides the exit status
             atomic.pending = signum
+        return
+    if _inside_import(frame):
+        # Raising here can be lost: a module's top-level code runs C that calls back into Python and
+        # clears any error (NumPy's ctypes checks, abc registration), and the run goes on as if no
+        # signal came. Deliver it again once the import is done.
+        retry = threading.Timer(IMPORT_RETRY_S, signal.raise_signal, (signum,))
+        retry.daemon = True
+        retry.start()
         return
     raise _exception(signum)
 

@@ -17,8 +17,7 @@ from needlesim.blas import one_blas_thread
 from needlesim.results import RunResult, build_comparison, write_result_dir
 from needlesim.scenario import Scenario, ScenarioError, load_scenario
 
-from needlesim.experiments.bench_run import ENGINES, bench_class  # the engines, defined with their benches
-from needlesim.interrupts import atomic
+from needlesim.experiments.bench_run import ENGINES  # the engines, defined with their benches
 
 MAX_RUNS = 100
 """Most repeated trials of one run (``--runs``): each is a full simulation."""
@@ -80,10 +79,7 @@ def run(scenario: Scenario | str, engine: str = "model", overrides: dict | None 
         raise ScenarioError(f"experiment {scenario.experiment!r} has no runner in this version "
                             f"(available: {', '.join(sorted(EXPERIMENTS))})")
     with one_blas_thread():   # the models' small solves: no BLAS thread pool (needlesim.blas)
-        with atomic:  # imported here, where a stop signal inside an import would leave a half-initialised module
-            experiment = EXPERIMENTS[scenario.experiment]
-            bench_class(engine)
-        result, bench_warnings = _run_on_bench(experiment, scenario, engine, runs, seed,
+        result, bench_warnings = _run_on_bench(EXPERIMENTS[scenario.experiment], scenario, engine, runs, seed,
                                                bench_options, recorder)
     result.warnings = (physics_warnings(scenario) + model_domain_warnings(result) + bench_warnings
                        + plausibility_warnings(scenario, result))

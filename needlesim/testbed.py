@@ -204,11 +204,12 @@ class Testbed(Bench):
                  rotation_speed_deg_s: float | None = None, guide_feedback: str = "measured",
                  ultrasound: bool = True, seed: int | None = None):
         self.scenario = scenario
-        # the scenario file's ranges hold for these keyword arguments (bench_options) too
+        # the scenario file's ranges of sim.n_segments and sim.timestep_s hold for these keyword
+        # arguments (bench_options) too
         n_segments = scenario.sim.n_segments if n_segments is None else checked_setting(
-            "sim.n_segments", n_segments, "bench_options.n_segments")
+            "sim.n_segments", n_segments, "n_segments")
         timestep_s = scenario.sim.timestep_s if timestep_s is None else checked_setting(
-            "sim.timestep_s", timestep_s, "bench_options.timestep_s")
+            "sim.timestep_s", timestep_s, "timestep_s")
         self.scene: Scene = build_scene(scenario, n_segments, timestep_s, mass_scale)
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)

@@ -187,12 +187,11 @@ def test_stop_signals_at_random_moments_leave_complete_recordings(tmp_path):
                 folder = tmp_path / f"case{k}"
                 folder.mkdir()
                 running.append((k, folder, _slow_recorded_run(folder, cases[k][1])))
-            due = []
-            for k, folder, process in running:
-                _wait_for(folder / "run.rrd", 0)      # the recording is open: the run is under way
-                due.append((time.monotonic() + cases[k][2], k, process))
+            opened = _opening_times(running)          # the recordings are open: the runs are under way
+            due = [(opened[k] + cases[k][2], k, process) for k, _, process in running]
             for moment, k, process in sorted(due, key=lambda item: item[0]):  # each its own delay from its start
                 time.sleep(max(0.0, moment - time.monotonic()))
+                assert process.poll() is None, f"case {k}: the run ended before its signal ({cases[k][2]:.2f} s in)"
                 process.send_signal(cases[k][0])
             for k, folder, process in running:
                 signum, engine, delay_s = cases[k]
@@ -207,6 +206,22 @@ def test_stop_signals_at_random_moments_leave_complete_recordings(tmp_path):
         for process in busy:
             process.kill()
             process.wait()
+
+
+def _opening_times(running, timeout_s: float = 60.0) -> dict:
+    """When each run's ``run.rrd`` first held data (time.monotonic), all watched at once: waiting for
+    them one after the other would count a later run's delay from when the earlier ones opened, so a
+    fast run could finish before its signal."""
+    opened, end = {}, time.monotonic() + timeout_s
+    while len(opened) < len(running):
+        for k, folder, _ in running:
+            path = folder / "run.rrd"
+            if k not in opened and path.exists() and path.stat().st_size > 0:
+                opened[k] = time.monotonic()
+        if time.monotonic() > end:
+            raise AssertionError(f"recordings not opened within {timeout_s} s: {sorted(set(r[0] for r in running) - set(opened))}")
+        time.sleep(0.005)
+    return opened
 
 
 def _check_stopped_recording(path: Path, where: str) -> None:
@@ -396,7 +411,8 @@ def test_a_model_outside_small_deflection_theory_warns(tmp_path, capsys):
     assert err.startswith("needlesim: warning: outside small-deflection beam theory"), err
     result = json.loads((tmp_path / "o" / "result.json").read_text())
     assert abs(result["metrics"]["tip_final_mm"]) > 200                # further off than the needle is long
-    assert len(result["warnings"]) == 1 and "slope" in result["warnings"][0]
+    assert len(result["warnings"]) == 2 and "slope" in result["warnings"][0]
+    assert result["warnings"][1].startswith("implausible result: the tip reaches")   # beyond the needle's length
     plain = needlesim.run("ch6/scenario3")
     assert plain.warnings == []                                        # the thesis's own case is inside
 
@@ -899,8 +915,8 @@ def test_a_result_that_cannot_be_written_is_named(tmp_path):
 
 
 @pytest.mark.parametrize("options, message", [
-    ({"n_segments": 2000}, "bench_options.n_segments must be within [4, 200], got 2000"),
-    ({"timestep_s": 1e-9}, "bench_options.timestep_s must be within [0.0005, 0.02] s, got 1e-09"),
+    ({"n_segments": 2000}, "n_segments must be within [4, 200], got 2000"),
+    ({"timestep_s": 1e-9}, "timestep_s must be within [0.0005, 0.02] s, got 1e-09"),
 ])
 def test_bench_options_keep_the_scenario_files_ranges(options, message):
     """bench_options reach the testbed by another road than the file, under the same ranges (a
@@ -949,3 +965,27 @@ def test_implausible_results_and_commands_carry_a_warning(name, overrides, warni
                                                                         "steering.rotations")}
     assert not any(line.startswith(warning.split(":")[0])
                    for line in needlesim.run(name, engine="model", overrides=plain).warnings)
+
+
+def test_a_stop_signal_inside_an_import_is_delivered_once_the_import_is_done(tmp_path, monkeypatch):
+    """A stop raised inside a module's top-level code can be cleared by C code calling back into
+    Python (NumPy's lazily imported submodules; a SIGINT 0.1 s into a recorded run was lost that way
+    and the run finished with status 0): the handler delivers it again after the import."""
+    from needlesim.interrupts import Terminated, handle_stop_signals
+
+    (tmp_path / "swallowing_module.py").write_text(
+        "import signal\n"
+        "try:\n"
+        "    signal.raise_signal(signal.SIGTERM)\n"
+        "except BaseException:   # as C code that clears the error would\n"
+        "    pass\n"
+        "IMPORTED = True\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "swallowing_module", raising=False)
+    with pytest.raises(Terminated):
+        with handle_stop_signals():
+            import swallowing_module
+            assert swallowing_module.IMPORTED        # the import itself was not cut
+            time.sleep(2.0)                          # the stop comes during this, not after it
+            raise AssertionError("the stop signal was lost")
+    sys.modules.pop("swallowing_module", None)
