@@ -28,7 +28,8 @@ def reference_offsets(depth_mm, l_mm, phi_rad, theta0_rad, rotations_mm=(), rese
     state = np.array([0.0, 0.0, theta0_rad])
     phi = phi_rad
     t0 = 0.0
-    pieces = []  # (z_start, z_end, dense solution)
+    pieces = []  # (z_start, z_end, t_start, t_end, dense solution)
+    z_start = 0.0  # nominal: the event's z lands within rounding of z_end, on either side of it
     for z_end in [*rotations_mm, depth_mm.max() + 1.0]:
         if z_end == state[0]:  # rotation at the entry: nothing to integrate
             pieces.append((z_end, z_end, t0, t0, None))
@@ -47,7 +48,8 @@ def reference_offsets(depth_mm, l_mm, phi_rad, theta0_rad, rotations_mm=(), rese
                         dense_output=True, rtol=1e-11, atol=1e-12, method="DOP853")
         assert sol.status == 1, "reference integration did not reach the next depth"
         t_event = sol.t_events[0][0]
-        pieces.append((state[0], z_end, t0, t_event, sol.sol))
+        pieces.append((z_start, z_end, t0, t_event, sol.sol))
+        z_start = z_end
         state = sol.y_events[0][0].copy()
         if reset_heading:
             state[2] = 0.0
