@@ -2,9 +2,11 @@
 
 Run: python benchmarks/ab_commands.py OTHER [CASE ...] [--pairs N]
 
-``OTHER`` is another checkout (a ``git worktree`` of an older commit: its ``needlesim`` is imported
-through ``PYTHONPATH``, its scenarios and scene found beside the package) or the Python interpreter
-of another install (a venv with an older needlesim installed: ``.../bin/python``). Each case is one
+``OTHER`` is the Python interpreter of another install (a venv with an older needlesim installed:
+``.../bin/python``) or another checkout (a ``git worktree`` of an older commit: its ``needlesim``
+imported through ``PYTHONPATH``, its scenarios and scene found beside the package; only where this
+interpreter's needlesim is not an editable install, whose import finder maps ``needlesim.scenarios``
+to this checkout whatever ``PYTHONPATH`` says). Each case is one
 whole command in a fresh process, run from an empty scratch folder, as a user runs it; the two
 sides alternate, and which goes first alternates too, so that each pair of wall times is taken at
 the same moment (on a shared host the absolute times move by tens of percent within an hour).
@@ -45,6 +47,11 @@ def side(other: str) -> tuple[str, dict]:
     this interpreter, or another interpreter as it is installed."""
     path = Path(other)
     if (path / "needlesim" / "__init__.py").is_file():
+        if path.resolve() != THIS and any(getattr(finder, "__module__", "").startswith("__editable__")
+                                          for finder in sys.meta_path):
+            raise SystemExit(f"OTHER: {other} is a checkout, but this interpreter's needlesim is an editable "
+                             "install, whose finder would serve the other side this checkout's scenarios and "
+                             "scene; pass the python of a venv with the other commit installed instead")
         return sys.executable, dict(os.environ, PYTHONPATH=str(path.resolve()))
     if path.is_file() and os.access(path, os.X_OK):
         environment = dict(os.environ)

@@ -699,16 +699,6 @@ class NeedleRecorder:
                 finally:
                     self._disconnect()
 
-    def _disconnect(self) -> None:
-        """Close the file, waiting at most :data:`FLUSH_TIMEOUT_S` (Rerun's ``disconnect`` waits for
-        its writer, which on a full disk never finishes): an OSError naming the file instead."""
-        closing = threading.Thread(target=self._rec.disconnect, daemon=True, name="needlesim-recording-close")
-        closing.start()
-        closing.join(FLUSH_TIMEOUT_S)
-        if closing.is_alive():
-            raise OSError(errno.EIO, f"the recording could not be closed within {FLUSH_TIMEOUT_S:g} s "
-                          "(disk full or file size limit?)", str(self.path))
-
     def _flush_file(self) -> None:
         """Wait for what was sent to reach the file, at most :data:`FLUSH_TIMEOUT_S`: on a full disk,
         a FIFO nobody reads or a file size limit (``ulimit -f``) Rerun's writer stops and would be
