@@ -116,6 +116,53 @@ def _rerun():
     return rerun
 
 
+_stream_wedged = False
+"""Whether a recording of this process could not be closed (its writer stuck on a full disk or a
+FIFO): then finished streams are no longer swept (:func:`_sweep_finished_streams`), whose flush
+would wait for that writer."""
+
+_blueprint_stream = None
+"""The one blueprint stream of this process (:func:`_blueprint_storage`)."""
+
+
+def _sweep_finished_streams() -> None:
+    """Release the Rerun streams of recorders closed and dropped before this one.
+
+    rerun-sdk 0.41 keeps every ``RecordingStream`` alive after it is closed and no longer referenced
+    (two native threads and its batched data each) until ``flush_and_cleanup_orphaned_recordings``
+    runs, which ``rr.init`` calls for the same reason and a stream made with ``RecordingStream(...)``
+    never does (its ``__del__`` calls only ``disconnect_orphaned_recordings``, which leaves them).
+    Each new recorder sweeps them, so at most one closed stream lingers (tests/test_recording.py)."""
+    if not _stream_wedged:
+        from rerun_bindings import rerun_bindings
+
+        rerun_bindings.flush_and_cleanup_orphaned_recordings()
+
+
+def _save_with_blueprint(stream, path: Path, three_d: bool) -> None:
+    """``stream.save(path, default_blueprint=default_blueprint(three_d))``, through one blueprint
+    stream per process.
+
+    Rerun's ``save(default_blueprint=...)`` (and ``send_blueprint``) log the blueprint to a new
+    in-memory blueprint stream each time, which is never released (its memory sink holds it: two
+    native threads and about 1 MB per file, so an env with ``render_mode="rerun"`` grew by 1.2 MB an
+    episode even with :func:`_sweep_finished_streams`). Here the same blueprint stream is given a
+    fresh memory sink for each file and the blueprint logged to it again, then saved with the file
+    as ``save`` does (``rerun.sinks.save``: Rerun's internal bindings, tied to the pinned 0.41 series;
+    tests/test_recording.py checks every file's blueprint and the thread count)."""
+    global _blueprint_stream
+    import rerun
+    from rerun_bindings import rerun_bindings
+
+    if _blueprint_stream is None:
+        _blueprint_stream = rerun.RecordingStream._from_native(rerun_bindings.new_blueprint(
+            application_id="needlesim", make_default=False, make_thread_default=False, default_enabled=True))
+    _blueprint_stream.set_time("blueprint", sequence=0)
+    storage = _blueprint_stream.memory_recording().storage
+    default_blueprint(three_d).to_blueprint()._log_to_stream(_blueprint_stream)
+    rerun_bindings.save(path=str(path), default_blueprint=storage, recording=stream.to_native(), write_footer=True)
+
+
 def check_record_path(path: str | Path, key: str = "path", out_dir: str | Path | None = None) -> Path:
     """``path`` if a recording may be written there, else ValueError starting with ``key``: it must end
     in ``.rrd``, not be a directory, lie outside the result directory ``out_dir`` (which a run
@@ -225,10 +272,11 @@ class NeedleRecorder:
         self.probe_half_size_mm = float(validation.positive("probe_half_size_mm", probe_half_size_mm))
         self.three_d = bool(three_d)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        _sweep_finished_streams()
         self._rec = rr.RecordingStream("needlesim", send_properties=True)
         self._rec.set_log_time_enabled(False)
         self._rec.set_log_tick_enabled(False)
-        self._rec.save(self.path, default_blueprint=default_blueprint(self.three_d))
+        _save_with_blueprint(self._rec, self.path, self.three_d)
         self._rec.send_recording_name(name)
         self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
         self._rec.log("world/axes", rr.Arrows3D(
@@ -721,6 +769,8 @@ class NeedleRecorder:
         closing.start()
         closing.join(FLUSH_TIMEOUT_S if self._failed is None else 1.0)
         if closing.is_alive():
+            global _stream_wedged
+            _stream_wedged = True
             _rerun().unregister_shutdown()
             if self._failed is None:
                 self._failed = OSError(errno.EIO, f"the recording could not be closed within {FLUSH_TIMEOUT_S:g} s "

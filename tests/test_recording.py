@@ -239,6 +239,27 @@ def test_recording_carries_a_blueprint_with_the_3d_image_and_plot_views(sim_inse
             "/plots/base_force_N", "/plots/bevel_sign"} <= plot_origins(sim_insertion[-1])
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts native threads through /proc")
+def test_recorders_one_after_another_release_their_streams_and_each_file_has_its_blueprint(tmp_path):
+    """rerun-sdk keeps a closed RecordingStream (two native threads and its data) and every in-memory
+    blueprint stream alive: an env with render_mode="rerun" grew by 2.2 MB and 4 threads an episode.
+    Twelve recorders in a row leave at most the streams of one, and every file keeps its blueprint."""
+    def threads():
+        return len(os.listdir("/proc/self/task"))
+
+    paths = [tmp_path / f"episode-{i}.rrd" for i in range(12)]
+    counts = []
+    for path in paths:
+        with NeedleRecorder(path, three_d=path.stem.endswith("1")) as recorder:
+            recorder.log_scalars(0.0, 0.0, {"tip_mm/true": 0.1})
+        counts.append(threads())
+    assert counts[-1] <= counts[2], counts
+    for path in paths:
+        origins = plot_origins(path)
+        assert {"/world", "/ultrasound", "/plots/tip_mm"} <= origins, path.name
+        assert ("/plots/tip_x_mm" in origins) == path.stem.endswith("1"), path.name
+
+
 def test_planar_recording_has_no_3d_plot_view(sim_insertion):
     assert "/plots/tip_x_mm" not in plot_origins(sim_insertion[-1])
     assert not any(e.startswith(("world/obstacles", "world/target", "plots/tip_x_mm")) for e in sim_insertion[4])
