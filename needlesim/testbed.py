@@ -243,27 +243,11 @@ class Testbed(Bench):
         layer_lo = g.surface_z_m + g.layer_start_m
         layer_hi = np.append(layer_lo[1:], np.inf)
         self._layers = [(float(a), float(b), float(K)) for a, b, K in zip(layer_lo, layer_hi, g.layer_K_Pa)]
-        plastic_tip = int(m.flex_plasticadr[0]) + 6 * (n - 1)
         self._twist_tip = int(s.twist_qadr[-1])
         self._rot_qadr = int(s.twist_qadr[0])
         self._rot_dof = int(m.jnt_dofadr[s.rotation_jnt])
-        self._bad_state = [(d.warning[int(w)], int(w)) for w in DIVERGENCE_WARNINGS]
-        # live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout)
-        xs, ys, zs = (_strided(f"vertex_qadr[:, {k}]", s.vertex_qadr[:, k]) for k in range(3))
-        self._qpos, self._qpos_spring = d.qpos, m.qpos_spring
-        self._qvel, self._qacc, self._qfrc_smooth = d.qvel, d.qacc, d.qfrc_smooth  # for _check
-        self._qx, self._qy, self._qz = d.qpos[xs], d.qpos[ys], d.qpos[zs]
-        if xs.step != 3 or ys.start != xs.start + 1 or zs.start != xs.start + 2:
-            raise RuntimeError("scene layout: each vertex's x, y, z joints must be consecutive")
-        self._qxy = d.qpos[xs.start:xs.start + 3 * (n + 1)].reshape(n + 1, 3)[:, :2]  # (N+1, 2) view
-        self._vz = d.qvel[_strided("z dofs", m.jnt_dofadr[s.vertex_jnt[:, 2]])]
-        self._kx = m.jnt_stiffness[_strided("x joints", s.vertex_jnt[:, 0])]
-        self._ky = m.jnt_stiffness[_strided("y joints", s.vertex_jnt[:, 1])]
-        self._spring_x, self._spring_y = m.qpos_spring[xs], m.qpos_spring[ys]
-        self._plastic_tip = d.plastic[plastic_tip:plastic_tip + 6]
-        self._xfrc_tip = d.xfrc_applied[self._tip_body]
-        self._guide_mocap_pos = d.mocap_pos[s.guide_mocap] if self.has_guide else None
-        self._probe_mocap_pos = d.mocap_pos[s.probe_mocap]
+        self._plastic_tip_adr = int(m.flex_plasticadr[0]) + 6 * (n - 1)
+        self._bind_views()
         self._x0q, self._x1q = int(self._xq[0]), int(self._xq[1])
         self._y0q, self._y1q = int(self._yq[0]), int(self._yq[1])
         self._z0q, self._z1q, self._ztq = int(self._zq[0]), int(self._zq[1]), int(self._zq[-1])
@@ -277,6 +261,47 @@ class Testbed(Bench):
         self._abs = np.zeros((n + 1, 2))
         m.jnt_stiffness[s.vertex_jnt[0, 2]] = INSERTION_SERVO_KP_N_M
         m.jnt_stiffness[s.rotation_jnt] = ROTATION_SERVO_KP_NM_RAD
+
+    _VIEWS = ("_bad_state", "_qpos", "_qpos_spring", "_qvel", "_qacc", "_qfrc_smooth", "_qx", "_qy", "_qz",
+              "_qxy", "_vz", "_kx", "_ky", "_spring_x", "_spring_y", "_plastic_tip", "_xfrc_tip",
+              "_guide_mocap_pos", "_probe_mocap_pos")
+    """The attributes that are live views of ``model``'s and ``data``'s arrays (:meth:`_bind_views`)."""
+
+    def _bind_views(self) -> None:
+        """Live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout),
+        :data:`_VIEWS`. A copy or an unpickled testbed binds them again to its own model and data
+        (a copied NumPy view is an array of its own: the copy's steps would write beside its MuJoCo
+        state, and the warning records do not pickle)."""
+        s, m, d, n = self.scene, self.model, self.data, self._n
+        self._bad_state = [(d.warning[int(w)], int(w)) for w in DIVERGENCE_WARNINGS]
+        xs, ys, zs = (_strided(f"vertex_qadr[:, {k}]", s.vertex_qadr[:, k]) for k in range(3))
+        self._qpos, self._qpos_spring = d.qpos, m.qpos_spring
+        self._qvel, self._qacc, self._qfrc_smooth = d.qvel, d.qacc, d.qfrc_smooth  # for _check
+        self._qx, self._qy, self._qz = d.qpos[xs], d.qpos[ys], d.qpos[zs]
+        if xs.step != 3 or ys.start != xs.start + 1 or zs.start != xs.start + 2:
+            raise RuntimeError("scene layout: each vertex's x, y, z joints must be consecutive")
+        self._qxy = d.qpos[xs.start:xs.start + 3 * (n + 1)].reshape(n + 1, 3)[:, :2]  # (N+1, 2) view
+        self._vz = d.qvel[_strided("z dofs", m.jnt_dofadr[s.vertex_jnt[:, 2]])]
+        self._kx = m.jnt_stiffness[_strided("x joints", s.vertex_jnt[:, 0])]
+        self._ky = m.jnt_stiffness[_strided("y joints", s.vertex_jnt[:, 1])]
+        self._spring_x, self._spring_y = m.qpos_spring[xs], m.qpos_spring[ys]
+        self._plastic_tip = d.plastic[self._plastic_tip_adr:self._plastic_tip_adr + 6]
+        self._xfrc_tip = d.xfrc_applied[self._tip_body]
+        self._guide_mocap_pos = d.mocap_pos[s.guide_mocap] if self.has_guide else None
+        self._probe_mocap_pos = d.mocap_pos[s.probe_mocap]
+
+    def __getstate__(self) -> dict:
+        """For pickle and copy: everything but the views (bound again by :meth:`__setstate__`) and
+        the offscreen renderers (made again on the next render)."""
+        state = {key: value for key, value in self.__dict__.items() if key not in self._VIEWS}
+        state["_renderers"] = {}
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self.scene.model is not self.model:   # pickle keeps one model object; be sure of it
+            raise RuntimeError("testbed state: the scene's model is not the testbed's")
+        self._bind_views()
 
     def reset(self, seed: int | None = None) -> None:
         """Back to the start: straight needle at the pre-insertion depth, guide centred (force mode,

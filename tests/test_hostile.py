@@ -926,9 +926,12 @@ def test_bench_options_keep_the_scenario_files_ranges(options, message):
     assert str(error.value) == message
 
 
-def test_a_model_engine_env_pickles_and_copies_into_the_same_episode():
-    """pickle and copy.deepcopy of a model-engine env mid-episode give an env whose next steps are
-    the original's (the guide's measured-feedback hook was a local lambda, which pickle refused)."""
+@pytest.mark.parametrize("engine", ["model", "sim"])
+def test_an_env_pickles_and_copies_into_the_same_episode(engine):
+    """pickle and copy.deepcopy of an env mid-episode give an env whose next steps are the
+    original's, bit for bit (model engine: the guide's measured-feedback hook was a local lambda,
+    which pickle refused; sim engine: MuJoCo's warning records did not pickle, and a copy's NumPy
+    views of MuJoCo's arrays were arrays of their own, so its next observation differed by 0.05)."""
     import copy
     import pickle
 
@@ -936,7 +939,7 @@ def test_a_model_engine_env_pickles_and_copies_into_the_same_episode():
 
     import needlesim.envs  # noqa: F401
 
-    env = gymnasium.make("needlesim/NeedleSteering-v0", engine="model").unwrapped
+    env = gymnasium.make("needlesim/NeedleSteering-v0", engine=engine).unwrapped
     env.reset(seed=3)
     env.step([0.2, 0.0])
     twins = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
