@@ -6,10 +6,18 @@ published numbers beside ours on both engines, with the difference, each number'
 (:mod:`needlesim.agreement`), and links each run's figure; the summary counts agreements.
 Scenarios run in parallel processes with a progress bar; the page is written atomically (into a
 temporary folder renamed into place), so an interrupted report never looks complete.
+
+A scenario's ``notes`` ("where and why we differ") quote its results through placeholders that the
+page fills from the runs it shows, so a note cannot go stale: ``{ENGINE:METRIC}`` or
+``{ENGINE:METRIC:FORMAT}``, ``ENGINE`` ``model`` or ``sim``, ``METRIC`` a flattened metric key of
+that engine's run (``model_error_mm_at.140``), ``FORMAT`` a Python format spec (default ``.3g``);
+an engine the report did not run shows ``-``, a metric its run does not produce fails the report
+(:func:`render_notes`).
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from needlesim.parallel import map_jobs, progress_bar
@@ -19,6 +27,26 @@ from needlesim.sweep import is_sweep_file, load_sweep, run_sweep
 
 REPORT_ENGINES = ("model", "sim")
 """Engines the report runs: every scenario and every sweep on both."""
+
+_PLACEHOLDER = re.compile(r"\{(model|sim):([^{}:]+)(?::([^{}]*))?\}")
+
+
+def render_notes(name: str, notes: str, metrics: dict[str, dict]) -> str:
+    """``notes`` with each ``{ENGINE:METRIC[:FORMAT]}`` replaced by that engine's value (module
+    docstring); ``metrics``: ``{engine: flattened metrics}`` of the engines run. ValueError naming
+    the scenario and the placeholder where a run lacks the metric or the format does not apply."""
+    def value(match: re.Match) -> str:
+        engine, key, spec = match.group(1), match.group(2), match.group(3)
+        if engine not in metrics:
+            return "-"
+        if key not in metrics[engine]:
+            raise ValueError(f"{name}: notes quote {match.group(0)}, but its {engine} run has no metric {key!r}")
+        try:
+            return format(metrics[engine][key], spec or ".3g")
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{name}: notes quote {match.group(0)}: {error}") from None
+
+    return _PLACEHOLDER.sub(value, notes)
 
 
 def _jobs(names: list[str], engines, figure_dir: str, record: bool) -> list[tuple[str, str, str, bool]]:
@@ -30,12 +58,13 @@ def _jobs(names: list[str], engines, figure_dir: str, record: bool) -> list[tupl
 
 def _run_scenario(job):
     from needlesim.figures import save_run_figure
+    from needlesim.results import flatten
     from needlesim.runner import run
 
     name, engine, figure_dir, record = job
     if is_sweep_file(name):
         result = run_sweep(load_sweep(name), workers=1, engine=engine)
-        return name, engine, "sweep", result.sweep.reference, result.comparison, None, ""
+        return name, engine, "sweep", result.sweep.reference, result.comparison, None, "", {}
     scenario = load_scenario(name)
     stem = f"{name.replace('/', '-')}-{engine}"
     if record:
@@ -48,7 +77,8 @@ def _run_scenario(job):
         result = run(scenario, engine=engine)
     figure = Path(figure_dir) / f"{stem}.png"
     save_run_figure(result, figure, scenario.published)
-    return name, engine, scenario.experiment, scenario.reference, result.comparison, figure.name, scenario.notes
+    return (name, engine, scenario.experiment, scenario.reference, result.comparison, figure.name, scenario.notes,
+            flatten(result.metrics))
 
 
 def _number(value) -> str:
@@ -70,11 +100,14 @@ def _interval(row: dict) -> str:
 
 
 def build_page(entries: list[tuple], record: bool = False) -> str:
-    """The Markdown page from ``(name, engine, kind, reference, comparison, figure, notes)`` entries."""
+    """The Markdown page from ``(name, engine, kind, reference, comparison, figure, notes, metrics)``
+    entries (``metrics`` flattened; the notes' placeholders are filled from them, :func:`render_notes`)."""
     by_name: dict[str, dict] = {}
-    for name, engine, kind, reference, comparison, figure, notes in entries:
-        item = by_name.setdefault(name, {"kind": kind, "reference": reference, "notes": notes, "engines": {}})
+    for name, engine, kind, reference, comparison, figure, notes, metrics in entries:
+        item = by_name.setdefault(name, {"kind": kind, "reference": reference, "notes": notes, "engines": {},
+                                         "metrics": {}})
         item["engines"][engine] = (comparison, figure)
+        item["metrics"][engine] = metrics
     engines = [e for e in REPORT_ENGINES if any(e in item["engines"] for item in by_name.values())]
     lines = [
         "# needlesim reproduction report",
@@ -145,7 +178,7 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
             lines.append(f"| `{quantity}` | {first.get('role', 'validation')} | {_number(values['published'])} | "
                          f"{_interval(first)} | " + " | ".join(cells) + " |")
         if item["notes"]:
-            lines += ["", f"Where and why we differ: {item['notes']}"]
+            lines += ["", f"Where and why we differ: {render_notes(name, item['notes'], item['metrics'])}"]
         for engine in engines:
             figure = item["engines"].get(engine, (None, None))[1]
             if figure:

@@ -1,6 +1,10 @@
 """The reproduction report: one Markdown page, published numbers beside ours, figures linked."""
 
-from needlesim.report import build_page, write_report
+import re
+
+import pytest
+
+from needlesim.report import build_page, render_notes, write_report
 
 
 def test_page_lists_published_beside_ours_with_difference_role_and_agreement():
@@ -11,7 +15,8 @@ def test_page_lists_published_beside_ours_with_difference_role_and_agreement():
                   "low": -1.0, "high": 1.0, "source": "", "agrees": True},
                  {"quantity": "model_error_mm_at.30", "published": 0.19, "ours": None, "difference": None,
                   "role": "calibration", "low": None, "high": 0.39, "source": "Table 6.2", "agrees": None}],
-                "ch6-control2-model.png", "The counts match.")]
+                "ch6-control2-model.png", "The counts match: {model:rotations:.0f} on the model engine, {sim:rotations} "
+                "on the sim.", {"rotations": 5.0})]
     page = build_page(entries)
     assert "| `rotations` | validation | 4 | [4, 4] (Section 6.4) | 5 | 1 | **no** |" in page
     assert "| `tip_final_mm` | validation | 1 | [-1, 1] | 0.2 | -0.8 | yes |" in page
@@ -20,7 +25,44 @@ def test_page_lists_published_beside_ours_with_difference_role_and_agreement():
     # the summary counts validation numbers within their interval, not numbers produced
     assert "| [ch6/control2](#ch6control2) | control | Section 6.4 | 3 | 1 | 1 of 2 |" in page
     assert "Validation numbers within their interval: 1 of 2 on the model engine." in page
-    assert "Where and why we differ: The counts match." in page
+    # the note's numbers come from the runs shown, '-' for an engine not run
+    assert "Where and why we differ: The counts match: 5 on the model engine, - on the sim." in page
+
+
+def test_notes_quote_the_runs_and_a_stale_one_fails():
+    metrics = {"model": {"tip_mm_at.140": -3.714, "area_mm2": 93.9}, "sim": {"tip_mm_at.140": -3.71}}
+    assert render_notes("x", "tip {model:tip_mm_at.140:.1f} / {sim:tip_mm_at.140} mm, {model:area_mm2:.0f} mm^2",
+                        metrics) == "tip -3.7 / -3.71 mm, 94 mm^2"
+    with pytest.raises(ValueError, match=r"^ch5/scenario1: notes quote \{sim:area_mm2\}, but its sim run has no "
+                                         r"metric 'area_mm2'$"):
+        render_notes("ch5/scenario1", "area {sim:area_mm2}", metrics)
+    with pytest.raises(ValueError, match=r"^x: notes quote \{model:area_mm2:d\}: "):
+        render_notes("x", "{model:area_mm2:d}", metrics)
+
+
+def test_every_bundled_note_renders_from_its_own_run():
+    """Each placeholder of every bundled scenario's notes names a metric its run produces (the model
+    engine's runs here; both engines run one procedure and produce the same metrics), and no brace
+    in a note is anything but a placeholder (a mistyped one would be printed as it stands)."""
+    import needlesim
+    from needlesim.results import flatten
+    from needlesim.scenario import bundled_scenarios, load_scenario
+    from needlesim.sweep import is_sweep_file
+
+    placeholder = re.compile(r"\{(model|sim):[^{}:]+(:[^{}]*)?\}")
+    quoting = 0
+    for name in bundled_scenarios():
+        if is_sweep_file(name):
+            continue
+        notes = load_scenario(name).notes
+        assert "{" not in placeholder.sub("", notes) and "}" not in placeholder.sub("", notes), name
+        if not placeholder.search(notes):
+            continue
+        quoting += 1
+        metrics = flatten(needlesim.run(name, engine="model").metrics)
+        rendered = render_notes(name, notes, {"model": metrics, "sim": metrics})
+        assert "{" not in rendered, name
+    assert quoting >= 15
 
 
 def test_report_runs_scenarios_and_sweeps_on_both_engines_into_one_page(tmp_path):
