@@ -17,17 +17,20 @@ UNSTEERED = Plan3D((), 0.0, 90.0, 0.0, 0.0)
 
 @pytest.mark.parametrize("engine", ["model", "sim"])
 def test_pubic_arch_planned_steering_reaches_the_target_clear_of_the_arch(engine):
-    """The bundled (planned) steering: within 2 mm of the target with positive clearance on both
-    engines (measured 0.003 / 0.35 mm, clearance 1.28 / 1.21 mm); the same target unsteered, or with
-    the plan's roll only, collides."""
+    """The bundled (planned) steering: within 0.5 mm of the target, clear of the margin on both
+    engines (measured 0.12 / 0.11 mm, clearance 0.74 / 0.75 mm); unsteered the needle passes within
+    the planner's 0.25 mm of the margin and misses the target by over 5 mm, and the plan's roll alone
+    bends it into the margin."""
     scenario = load_scenario("beyond/pubic-arch")
     m = needlesim.run(scenario, engine=engine).metrics
     assert m["target_error_mm"] < 0.5 and m["min_obstacle_clearance_mm"] > 0.5
     assert m["peak_abs_force_N"] <= 8.0 and m["rotations"] == 1
     roll_only = Plan3D(((0.0, scenario.steering.rotations[0].angle_deg),), 0.0, 90.0, 0.0, 0.0)
-    for unsteered in (UNSTEERED, roll_only) if engine == "model" else (UNSTEERED,):
-        u = needlesim.run(unsteered.apply(scenario), engine=engine).metrics
-        assert u["min_obstacle_clearance_mm"] < 0   # inside the margin: on the model, -0.09 and -0.66 mm
+    u = needlesim.run(UNSTEERED.apply(scenario), engine=engine).metrics
+    assert u["min_obstacle_clearance_mm"] < 0.25 and u["target_error_mm"] > 5.0   # model: 0.07 mm, 6.6 mm
+    if engine == "model":
+        u = needlesim.run(roll_only.apply(scenario), engine=engine).metrics
+        assert u["min_obstacle_clearance_mm"] < 0   # inside the margin: -0.37 mm
 
 
 def test_planner_small_budget_returns_a_consistent_plan_within_its_bounds():

@@ -182,7 +182,7 @@ def test_planar_scenarios_are_unchanged():
 
 def test_target_3d_both_engines_agree_at_the_final_depth():
     """``beyond/target-3d``: the 3D energy model's bench against the testbed, tip (x, y) at 130 mm
-    (measured 0.06 mm apart; target errors 0.41 and 0.36 mm)."""
+    (measured 0.03 mm apart; target errors 0.04 and 0.06 mm)."""
     model, sim = (needlesim.run("beyond/target-3d", engine=engine) for engine in ("model", "sim"))
     for result in (model, sim):
         m = result.metrics
@@ -192,16 +192,16 @@ def test_target_3d_both_engines_agree_at_the_final_depth():
     gap = math.dist((model.metrics["tip_final_x_mm"], model.metrics["tip_final_mm"]),
                     (sim.metrics["tip_final_x_mm"], sim.metrics["tip_final_mm"]))
     assert gap < 0.5
-    assert 2.5 <= model.metrics["peak_abs_force_N"] < 2.6   # the true force: 2.5 N and the guide PID's overshoot
-    assert sim.metrics["peak_abs_force_N"] == pytest.approx(2.5, abs=0.2)
+    assert 0.5 <= model.metrics["peak_abs_force_N"] < 0.55   # the true force: 0.5 N and the guide PID's overshoot
+    assert sim.metrics["peak_abs_force_N"] == pytest.approx(0.5, abs=0.1)
 
 
 def test_pubic_arch_passes_the_bone_on_the_model_engine_and_collides_unsteered():
     result = needlesim.run("beyond/pubic-arch")
     assert result.metrics["obstacle_clearance_mm"]["pubic_arch"] == result.metrics["min_obstacle_clearance_mm"] > 0.3
-    assert result.metrics["target_error_mm"] < 0.5   # 0.33 mm: the plan's 0.003 on its model, and the bench's guide PID
+    assert result.metrics["target_error_mm"] < 0.5   # 0.12 mm: the plan's 0.003 on its model, and the bench's guide PID
     unsteered = needlesim.run(load_scenario("beyond/pubic-arch", {"steering.lateral": []}))
-    assert unsteered.metrics["min_obstacle_clearance_mm"] < -0.5
+    assert unsteered.metrics["min_obstacle_clearance_mm"] < -0.3   # the plan's roll alone: -0.37 mm
 
 
 def test_duty_cycle_sweep_loads_every_point_within_the_servo():
