@@ -6,10 +6,10 @@ guide force and (pubic arch) the minimum obstacle clearance of the default contr
 
 Measured (shared CPU; the obstacle cost sees the transient shapes, the force line search):
 
-    beyond/target-3d model: target error 0.025 mm, 1 rotations, peak force 2.92 N, 6.6 s
-    beyond/target-3d sim: target error 0.041 mm, 1 rotations, peak force 2.81 N, 7.0 s
-    beyond/pubic-arch model: target error 0.025 mm, 1 rotations, peak force 5.54 N, min clearance 0.18 mm, 7.4 s
-    beyond/pubic-arch sim: target error 0.029 mm, 1 rotations, peak force 5.35 N, min clearance 0.19 mm, 8.3 s
+    beyond/target-3d model: target error 0.034 mm, 0 rotations, peak force 2.12 N, 5.1 s
+    beyond/target-3d sim: target error 0.032 mm, 0 rotations, peak force 2.09 N, 5.5 s
+    beyond/pubic-arch model: target error 0.040 mm, 0 rotations, peak force 2.49 N, min clearance 0.52 mm, 6.4 s
+    beyond/pubic-arch sim: target error 0.036 mm, 0 rotations, peak force 2.45 N, min clearance 0.53 mm, 8.7 s
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from needlesim.scenario import load_scenario
 
 def test_mpc_3d_beats_unsteered_and_bang_bang_on_the_model_engine():
     """``beyond/target-3d``'s target without its steering, a 5 mm control sample (cheap): within
-    0.2 mm (measured 0.025 mm at the default 2 mm), against 5.86 mm unsteered and 1.47 mm for the
+    0.2 mm (measured 0.009 mm; 0.034 mm at the default 2 mm), against 6.01 mm unsteered and 0.67 mm for the
     bang-bang, with few rotations and the force within its limit."""
     scenario = load_scenario("beyond/target-3d")
     controller = MPC3D(_unsteered(scenario), sample_mm=5.0, max_force_N=4.0)
@@ -28,9 +28,9 @@ def test_mpc_3d_beats_unsteered_and_bang_bang_on_the_model_engine():
 def test_mpc_3d_keeps_clear_of_the_pubic_arch_on_the_model_engine():
     """``beyond/pubic-arch``'s target without its steering, a 5 mm control sample (cheap): the
     obstacle cost sees the transient shapes while the tip passes the bone, so the needle stays
-    outside the 1 mm margin all the way (measured +0.36 mm; +0.25 mm at the default 2 mm, where
-    the final-shape-only cost gave -0.32 mm) and still meets the target within 0.05 mm (measured
-    0.006 mm)."""
+    outside the 1 mm margin all the way (measured +0.58 mm; +0.52 mm at the default 2 mm; on the
+    previous tip_heading physics a final-shape-only cost gave -0.32 mm) and still meets the target
+    within 0.05 mm (measured 0.008 mm)."""
     scenario = load_scenario("beyond/pubic-arch")
     result = run_mpc_3d(scenario, MPC3D(_unsteered(scenario), sample_mm=5.0))
     assert result["min_obstacle_clearance_mm"] > 0.0
