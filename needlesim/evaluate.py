@@ -234,7 +234,7 @@ def _run_job(args) -> dict:
 def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id: str | None = None,
              workers: int | None = None, controller_kwargs: dict | None = None, verbose: bool = True,
              executor: str = "local", ray_address: str | None = None, env_engine: str | None = None,
-             **env_kwargs) -> Evaluation:
+             act_timeout_s: float | None = None, **env_kwargs) -> Evaluation:
     """Run ``controller_name`` (a name of :data:`needlesim.controllers.CONTROLLERS` or an outside
     policy's ``"module:attribute"``, module docstring) for ``episodes`` seeds from ``seed``; print
     the table when ``verbose``; return the :class:`Evaluation`.
@@ -243,12 +243,15 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
     defaults to True here); ``env_engine``: the env's ``engine`` (None: its default).
     ``executor``: ``"local"`` or ``"ray"`` (module docstring); ``workers``: local processes (default
     ``min(episodes, cpu count)``); ``ray_address``: for ``ray.init`` (executor ``"ray"`` only).
+    ``act_timeout_s``: the longest one ``act`` or ``reset`` call may take (None:
+    :data:`ACT_TIMEOUT_S` as this process reads it), carried with each episode to its worker.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= MAX_EPISODES:
         raise ValueError(f"episodes must be an integer within [1, {MAX_EPISODES}], got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     validation.one_of("executor", executor, EXECUTORS)
+    act_timeout_s = ACT_TIMEOUT_S if act_timeout_s is None else float(validation.positive("act_timeout_s", act_timeout_s))
     controller_kwargs = dict(controller_kwargs or {})
     make_policy(controller_name, **controller_kwargs)          # a bad name fails here, before any job
     env_id = _needlesim_env(env_id or DEFAULT_ENV.get(controller_name, OUTSIDE_ENV))
@@ -256,7 +259,7 @@ def evaluate(controller_name: str, episodes: int = 10, seed: int = 0, *, env_id:
     if env_engine is not None:
         env_kwargs["engine"] = env_engine
     seeds = tuple(range(seed, seed + episodes))
-    jobs = [(controller_name, s, env_id, env_kwargs, controller_kwargs) for s in seeds]
+    jobs = [(controller_name, s, env_id, env_kwargs, controller_kwargs, act_timeout_s) for s in seeds]
     rows = map_jobs(_run_job, jobs, executor=executor, workers=workers, ray_address=ray_address)
     rows.sort(key=lambda row: row["seed"])
     values = {name: np.array([row[name] for row in rows]) for name in METRICS}

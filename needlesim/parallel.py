@@ -119,7 +119,15 @@ def _map_on_ray(function, jobs, on_done, address):
             done += len(ready)
             if on_done:
                 on_done(done, len(futures))
-        return ray.get(futures)
+        try:
+            return ray.get(futures)
+        except ray.exceptions.RayTaskError as error:
+            # a job's own error, as a local worker raises it (Ray's wrapper carries the worker's
+            # traceback and host in its text: a one-line message became a dozen lines)
+            cause = getattr(error, "cause", None)
+            if isinstance(cause, Exception):
+                raise cause from None
+            raise
     finally:
         if started:
             ray.shutdown()

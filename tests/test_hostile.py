@@ -783,6 +783,27 @@ def test_a_policy_whose_act_never_returns_fails_its_episode_in_one_line(tmp_path
     assert time.monotonic() - start < 30
 
 
+def test_a_policy_whose_act_never_returns_fails_its_episode_on_ray_too(tmp_path, monkeypatch):
+    """On Ray the episode runs in a worker process (a task's main thread, where the timer works); the
+    time limit travels with the job, and the sleeping policy's episode fails in one line."""
+    ray = pytest.importorskip("ray", reason='ray is an optional extra (pip install ".[ray]"; CI installs it)')
+    from needlesim.evaluate import evaluate
+
+    (tmp_path / "raising_policies.py").write_text(RAISING_POLICIES)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    ray.init(num_cpus=1, include_dashboard=False)
+    start = time.monotonic()
+    try:
+        with pytest.raises(ValueError) as error:
+            evaluate("raising_policies:act_sleeps", episodes=1, executor="ray", verbose=False,
+                     env_engine="model", act_timeout_s=0.5)
+    finally:
+        ray.shutdown()
+    assert "episode seed 0, step 1: its act() did not return within 0.5 s" in str(error.value)
+    assert "\n" not in str(error.value) and time.monotonic() - start < 60
+
+
 def test_the_bounds_on_a_runs_cost_are_refused_by_name(tmp_path, capsys):
     from needlesim.envs import NeedleSteeringEnv
     from needlesim.evaluate import evaluate
