@@ -24,9 +24,11 @@ the printed values are what the scenario files carry, each with this script name
   the bicycle parameters of Table 4.1 to the unrotated insertion (:func:`bicycle_fit`; the rotated
   insertions of Table 4.2 are validation).
 
-The relaxation length ``tissue.path_relaxation_mm = 3.5`` is not identifiable from the published
-data (scenario 1 fits any length with its own ``F_t``); it is set to the bevel's axial length, and
-:func:`sensitivity` prints what it changes (``python benchmarks/identify_physics.py sensitivity``).
+The relaxation length ``tissue.path_relaxation_mm = 3.5`` is not identified: scenario 1 fits any
+length with its own ``F_t``, and the only published data it moves, the rotated insertions of Table
+4.2, are kept as validation; it is set to the bevel's axial length, and :func:`sensitivity` prints
+what it changes (``python benchmarks/identify_physics.py sensitivity``: 2 mm would put both Table
+4.2 targeting errors within 2 mm).
 """
 
 from __future__ import annotations
@@ -165,10 +167,22 @@ def bicycle_fit(name, stiffness_grid_kPa=BICYCLE_STIFFNESS_GRID_KPA):
 
 
 def sensitivity():
-    """The template fits and the final tip for relaxation lengths around the default."""
+    """What the relaxation length changes: the template fit (scenario 1 fits any length with its
+    own ``F_t``), and the Chapter 4 rotated insertions (Table 4.2, validation) with the files' agar
+    stiffness and offset, on the model engine: after the rotation the path follows the turned
+    cutting point over that length, so a shorter one corrects more."""
+    from needlesim.runner import run
+
     for relaxation in (2.0, 3.5, 5.0, 10.0):
         force, rms, _, _ = template_force("ch6/scenario1", relaxation_mm=relaxation)
         print(f"path_relaxation_mm = {relaxation:4.1f}: ch6/scenario1 F_t = {force:.3f} N (rms {rms:.3f} mm)")
+    for relaxation in (1.0, 2.0, 3.5, 5.0):
+        cells = []
+        for name in TABLE_4_1:
+            metrics = run(name, engine="model", overrides={"tissue.path_relaxation_mm": relaxation}).metrics
+            cells.append(f"{name} rotation at {metrics['rotation_depth_mm']:.0f} mm, targeting error "
+                         f"{metrics['targeting_error_mm']:+.2f} mm")
+        print(f"path_relaxation_mm = {relaxation:4.1f}: " + "; ".join(cells))
 
 
 def main(argv):
