@@ -7,12 +7,15 @@ published numbers beside ours on both engines, with the difference, each number'
 Scenarios run in parallel processes with a progress bar; the page is written atomically (into a
 temporary folder renamed into place), so an interrupted report never looks complete.
 
-A scenario's ``notes`` ("where and why we differ") quote its results through placeholders that the
-page fills from the runs it shows, so a note cannot go stale: ``{ENGINE:METRIC}`` or
-``{ENGINE:METRIC:FORMAT}``, ``ENGINE`` ``model`` or ``sim``, ``METRIC`` a flattened metric key of
-that engine's run (``model_error_mm_at.140``), ``FORMAT`` a Python format spec (default ``.3g``);
-an engine the report did not run shows ``-``, a metric its run does not produce fails the report
-(:func:`render_notes`).
+A scenario's ``notes`` ("where and why we differ") and the page's :data:`HIGHLIGHTS` quote results
+through placeholders that the page fills from the runs it shows, so neither can go stale:
+``{ENGINE:METRIC}``, ``{ENGINE:METRIC:FORMAT}`` or ``{ENGINE@SCENARIO:METRIC:FORMAT}``, ``ENGINE``
+``model`` or ``sim``, ``SCENARIO`` another scenario or sweep of the report (default: the note's
+own), ``METRIC`` a flattened metric key of that run (``model_error_mm_at.140``; a sweep's: its
+comparison quantities, ``reduction_pct.force_N=-3.5, start_mm=10``), ``FORMAT`` a Python format
+spec (default ``.3g``); an engine the report did not run shows ``-``, a metric its run does not
+produce fails the report (:func:`render_notes`). The README quotes the highlights table as the
+report last wrote it (tests/test_report.py checks the two copies agree).
 """
 
 from __future__ import annotations
@@ -28,25 +31,55 @@ from needlesim.sweep import is_sweep_file, load_sweep, run_sweep
 REPORT_ENGINES = ("model", "sim")
 """Engines the report runs: every scenario and every sweep on both."""
 
-_PLACEHOLDER = re.compile(r"\{(model|sim):([^{}:]+)(?::([^{}]*))?\}")
+_PLACEHOLDER = re.compile(r"\{(model|sim)(?:@([^{}:@]+))?:([^{}:]+)(?::([^{}]*))?\}")
+
+HIGHLIGHTS = """\
+| thesis figure | published | needlesim: model engine; sim engine |
+|---|---|---|
+| Table 6.2: thesis model against the bench, scenario 3 at 30 / 140 mm | 0.25 / 1.22 mm (against the phantom) | {model@ch6/scenario3:model_error_mm_at.30:.2f} / {model@ch6/scenario3:model_error_mm_at.140:.2f} mm; {sim@ch6/scenario3:model_error_mm_at.30:.2f} / {sim@ch6/scenario3:model_error_mm_at.140:.2f} mm |
+| Section 7.2: final deflection removed by the planned guide force | about 80 % | {model@ch7/steering:reduction_pct:.1f}; {sim@ch7/steering:reduction_pct:.1f} % |
+| Section 7.2: tracking error of that plan | about 2 mm | {model@ch7/steering:max_tracking_error_mm:.2f}; {sim@ch7/steering:max_tracking_error_mm:.2f} mm |
+| Fig. 6.7b: tip reduction, -3.5 N held from 10 mm | about 90 % | {model@ch6/sensitivity:reduction_pct.force_N=-3.5, start_mm=10:.1f}; {sim@ch6/sensitivity:reduction_pct.force_N=-3.5, start_mm=10:.1f} % |
+| Table 3.1: mean tip at 60 / 120 mm, Tissue 1, 20 mm/s (calibration) | 10.9 / 28.4 mm | {model@ch3/sec322-tissue1-20mm_s:tip_mm_at.60:.1f} / {model@ch3/sec322-tissue1-20mm_s:tip_mm_at.120:.1f}; {sim@ch3/sec322-tissue1-20mm_s:tip_mm_at.60:.1f} / {sim@ch3/sec322-tissue1-20mm_s:tip_mm_at.120:.1f} mm |
+| Table 3.4: tip MAE of Models 3 / 4 / 5, Tissue 1 | 1.90 / 0.68 / 0.40 mm | {model@ch3/sec333-tissue1:estimate_mae_mm.model3:.2f} / {model@ch3/sec333-tissue1:estimate_mae_mm.model4:.2f} / {model@ch3/sec333-tissue1:estimate_mae_mm.model5:.2f}; {sim@ch3/sec333-tissue1:estimate_mae_mm.model3:.2f} / {sim@ch3/sec333-tissue1:estimate_mae_mm.model4:.2f} / {sim@ch3/sec333-tissue1:estimate_mae_mm.model5:.2f} mm |
+| Table 4.1: rotation depth from the fitted bicycle, tissue 1 / 2 (calibration) | 63 / 55 mm | {model@ch4/sec42-tissue1:rotation_depth_mm:.0f} / {model@ch4/sec42-tissue2:rotation_depth_mm:.0f}; {sim@ch4/sec42-tissue1:rotation_depth_mm:.0f} / {sim@ch4/sec42-tissue2:rotation_depth_mm:.0f} mm |
+| Table 4.2: targeting error after that rotation, tissue 1 / 2 | -1.54 / 0.83 mm (absolute mean 1.19) | {model@ch4/sec42-tissue1:targeting_error_mm:.2f} / {model@ch4/sec42-tissue2:targeting_error_mm:.2f}; {sim@ch4/sec42-tissue1:targeting_error_mm:.2f} / {sim@ch4/sec42-tissue2:targeting_error_mm:.2f} mm |
+| Table 8.1: K identified at 20 / 30 / 40 mm, the thesis's shape fit | 16.5 / 14.0 / 13.9 kPa | {model@ch8/identification-20mm:stiffness_kPa_by_shape_model.thesis:.1f} / {model@ch8/identification-30mm:stiffness_kPa_by_shape_model.thesis:.1f} / {model@ch8/identification-40mm:stiffness_kPa_by_shape_model.thesis:.1f}; {sim@ch8/identification-20mm:stiffness_kPa_by_shape_model.thesis:.1f} / {sim@ch8/identification-30mm:stiffness_kPa_by_shape_model.thesis:.1f} / {sim@ch8/identification-40mm:stiffness_kPa_by_shape_model.thesis:.1f} kPa |
+| Table 8.2: predicted tip at 140 mm, d_s = 50 / 70 mm (measured 10.56) | 9.73 / 10.36 mm | {model@ch8/prediction-50mm:predicted_tip_mm_at.140:.2f} / {model@ch8/prediction-70mm:predicted_tip_mm_at.140:.2f}; {sim@ch8/prediction-50mm:predicted_tip_mm_at.140:.2f} / {sim@ch8/prediction-70mm:predicted_tip_mm_at.140:.2f} mm |
+"""
+"""The page's highlights (validation unless said), each number a placeholder of the runs
+(module docstring); shown when the report ran every scenario they quote."""
 
 
-def render_notes(name: str, notes: str, metrics: dict[str, dict]) -> str:
-    """``notes`` with each ``{ENGINE:METRIC[:FORMAT]}`` replaced by that engine's value (module
-    docstring); ``metrics``: ``{engine: flattened metrics}`` of the engines run. ValueError naming
-    the scenario and the placeholder where a run lacks the metric or the format does not apply."""
+def render_notes(name: str, notes: str, metrics: dict[str, dict[str, dict]]) -> str:
+    """``notes`` with each placeholder (module docstring) replaced by its run's value; ``metrics``:
+    ``{scenario: {engine: flattened metrics}}`` of the runs shown, ``name`` the scenario a
+    placeholder without ``@SCENARIO`` means. ValueError naming ``name`` and the placeholder where a
+    run lacks the metric, the scenario is not in the report, or the format does not apply."""
     def value(match: re.Match) -> str:
-        engine, key, spec = match.group(1), match.group(2), match.group(3)
-        if engine not in metrics:
+        engine, scenario, key, spec = match.group(1), match.group(2) or name, match.group(3), match.group(4)
+        if scenario not in metrics:
+            raise ValueError(f"{name}: notes quote {match.group(0)}, but the report has no run of {scenario}")
+        runs = metrics[scenario]
+        if engine not in runs:
             return "-"
-        if key not in metrics[engine]:
+        if key not in runs[engine]:
             raise ValueError(f"{name}: notes quote {match.group(0)}, but its {engine} run has no metric {key!r}")
         try:
-            return format(metrics[engine][key], spec or ".3g")
+            return format(runs[engine][key], spec or ".3g")
         except (TypeError, ValueError) as error:
             raise ValueError(f"{name}: notes quote {match.group(0)}: {error}") from None
 
     return _PLACEHOLDER.sub(value, notes)
+
+
+def highlights_table(metrics: dict[str, dict[str, dict]]) -> str | None:
+    """:data:`HIGHLIGHTS` filled from ``metrics`` (as :func:`render_notes`'s), None when the report
+    lacks a scenario it quotes."""
+    quoted = {match.group(2) for match in _PLACEHOLDER.finditer(HIGHLIGHTS)}
+    if not quoted <= set(metrics):
+        return None
+    return render_notes("highlights", HIGHLIGHTS, metrics)
 
 
 def _jobs(names: list[str], engines, figure_dir: str, record: bool) -> list[tuple[str, str, str, bool]]:
@@ -64,7 +97,8 @@ def _run_scenario(job):
     name, engine, figure_dir, record = job
     if is_sweep_file(name):
         result = run_sweep(load_sweep(name), workers=1, engine=engine)
-        return name, engine, "sweep", result.sweep.reference, result.comparison, None, "", {}
+        ours = {row["quantity"]: row["ours"] for row in result.comparison if row.get("ours") is not None}
+        return name, engine, "sweep", result.sweep.reference, result.comparison, None, "", ours
     scenario = load_scenario(name)
     stem = f"{name.replace('/', '-')}-{engine}"
     if record:
@@ -108,6 +142,7 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
                                          "metrics": {}})
         item["engines"][engine] = (comparison, figure)
         item["metrics"][engine] = metrics
+    metrics = {name: item["metrics"] for name, item in by_name.items()}
     engines = [e for e in REPORT_ENGINES if any(e in item["engines"] for item in by_name.values())]
     lines = [
         "# needlesim reproduction report",
@@ -160,6 +195,10 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
             cells.append(f"{sum(row['agrees'] for row in judged)} of {len(judged)}" if judged else "not judged")
         lines.append(f"| [{name}](#{name.replace('/', '')}) | {item['kind']} | "
                      f"{item['reference']} | {len(rows)} | {calibration} | " + " | ".join(cells) + " |")
+    highlights = highlights_table(metrics)
+    if highlights is not None:
+        lines += ["", "## Highlights", "", "Validation unless said; every number is the runs' below.", "",
+                  highlights.rstrip("\n")]
     for name, item in sorted(by_name.items()):
         lines += ["", f"## {name}", "", f"{item['reference']} ({item['kind']})", ""]
         header = "| quantity | role | thesis | agrees within | " + " | ".join(
@@ -178,7 +217,7 @@ def build_page(entries: list[tuple], record: bool = False) -> str:
             lines.append(f"| `{quantity}` | {first.get('role', 'validation')} | {_number(values['published'])} | "
                          f"{_interval(first)} | " + " | ".join(cells) + " |")
         if item["notes"]:
-            lines += ["", f"Where and why we differ: {render_notes(name, item['notes'], item['metrics'])}"]
+            lines += ["", f"Where and why we differ: {render_notes(name, item['notes'], metrics)}"]
         for engine in engines:
             figure = item["engines"].get(engine, (None, None))[1]
             if figure:

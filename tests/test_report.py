@@ -30,9 +30,18 @@ def test_page_lists_published_beside_ours_with_difference_role_and_agreement():
 
 
 def test_notes_quote_the_runs_and_a_stale_one_fails():
-    metrics = {"model": {"tip_mm_at.140": -3.714, "area_mm2": 93.9}, "sim": {"tip_mm_at.140": -3.71}}
+    metrics = {"x": {"model": {"tip_mm_at.140": -3.714, "area_mm2": 93.9}, "sim": {"tip_mm_at.140": -3.71}},
+               "ch5/scenario1": {"model": {"area_mm2": 153.1}, "sim": {"tip_mm_at.140": -3.7}},
+               "ch6/sensitivity": {"model": {"reduction_pct.force_N=-3.5, start_mm=10": 79.04}}}
     assert render_notes("x", "tip {model:tip_mm_at.140:.1f} / {sim:tip_mm_at.140} mm, {model:area_mm2:.0f} mm^2",
                         metrics) == "tip -3.7 / -3.71 mm, 94 mm^2"
+    # another scenario's or sweep's run, by name
+    assert render_notes("x", "{model@ch5/scenario1:area_mm2:.0f} / {model@ch6/sensitivity:reduction_pct.force_N=-3.5, "
+                             "start_mm=10:.1f} / {sim@ch6/sensitivity:reduction_pct.force_N=-3.5, start_mm=10}",
+                        metrics) == "153 / 79.0 / -"
+    with pytest.raises(ValueError, match=r"^x: notes quote \{model@ch7/steering:reduction_pct\}, but the report "
+                                         r"has no run of ch7/steering$"):
+        render_notes("x", "{model@ch7/steering:reduction_pct}", metrics)
     with pytest.raises(ValueError, match=r"^ch5/scenario1: notes quote \{sim:area_mm2\}, but its sim run has no "
                                          r"metric 'area_mm2'$"):
         render_notes("ch5/scenario1", "area {sim:area_mm2}", metrics)
@@ -60,7 +69,7 @@ def test_every_bundled_note_renders_from_its_own_run():
             continue
         quoting += 1
         metrics = flatten(needlesim.run(name, engine="model").metrics)
-        rendered = render_notes(name, notes, {"model": metrics, "sim": metrics})
+        rendered = render_notes(name, notes, {name: {"model": metrics, "sim": metrics}})
         assert "{" not in rendered, name
     assert quoting >= 15
 
@@ -101,3 +110,24 @@ def test_report_can_record_each_run_beside_its_figure(tmp_path):
     assert recording.is_file() and RrdReader(recording).recordings()
     assert "recordings/ch6-scenario1-model.rrd" in (out / "README.md").read_text()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_the_readme_quotes_the_reports_highlights_as_the_report_last_wrote_them():
+    """The README's highlights table is the committed report's (needlesim.report.HIGHLIGHTS, every
+    number a placeholder of the runs): regenerate report/ and copy its table when either changes."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+
+    def table(text):
+        start = text.index("| thesis figure | published | needlesim: model engine; sim engine |")
+        return text[start:text.index("\n\n", start)]
+
+    assert table((root / "README.md").read_text()) == table((root / "report" / "README.md").read_text())
+
+
+def test_the_highlights_quote_runs_the_report_has():
+    from needlesim.report import HIGHLIGHTS, highlights_table
+
+    assert highlights_table({}) is None
+    assert HIGHLIGHTS.count("{") >= 30
