@@ -113,8 +113,9 @@ def test_report_can_record_each_run_beside_its_figure(tmp_path):
 
 
 def test_the_readme_quotes_the_reports_highlights_as_the_report_last_wrote_them():
-    """The README's highlights table is the committed report's (needlesim.report.HIGHLIGHTS, every
-    number a placeholder of the runs): regenerate report/ and copy its table when either changes."""
+    """The highlights tables of the README and docs/reproduction.md are the committed report's
+    (needlesim.report.HIGHLIGHTS, every number a placeholder of the runs): regenerate report/ and
+    copy its table when either changes."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
@@ -123,7 +124,9 @@ def test_the_readme_quotes_the_reports_highlights_as_the_report_last_wrote_them(
         start = text.index("| thesis figure | published | needlesim: model engine; sim engine |")
         return text[start:text.index("\n\n", start)]
 
-    assert table((root / "README.md").read_text()) == table((root / "report" / "README.md").read_text())
+    generated = table((root / "report" / "README.md").read_text())
+    for page in ("README.md", "docs/reproduction.md"):
+        assert table((root / page).read_text()) == generated, page
 
 
 def test_the_highlights_quote_runs_the_report_has():
