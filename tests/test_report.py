@@ -134,3 +134,19 @@ def test_the_highlights_quote_runs_the_report_has():
 
     assert highlights_table({}) is None
     assert HIGHLIGHTS.count("{") >= 30
+
+
+def test_report_on_ray_writes_the_local_page(tmp_path):
+    """``needlesim report --executor ray``: the runs go to Ray workers (from the repository root they
+    import the source tree) and come back as the local ones, figures and notes included."""
+    ray = pytest.importorskip("ray", reason='ray is an optional extra (pip install ".[ray]"; CI installs it)')
+    local = write_report(tmp_path / "local", workers=1, progress=False, scenarios=["ch5/scenario3"], engines=("model",))
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        remote = write_report(tmp_path / "remote", progress=False, scenarios=["ch5/scenario3"], engines=("model",),
+                              executor="ray")
+    finally:
+        ray.shutdown()
+    page = (remote / "README.md").read_text()
+    assert page == (local / "README.md").read_text() and "area 94 mm^2 on the model engine" in page
+    assert (remote / "figures" / "ch5-scenario3-model.png").is_file()
