@@ -122,7 +122,10 @@ FIFO): then finished streams are no longer swept (:func:`_sweep_finished_streams
 would wait for that writer."""
 
 _blueprint_stream = None
-"""The one blueprint stream of this process (:func:`_blueprint_storage`)."""
+"""The one blueprint stream of this process (:func:`_save_with_blueprint`)."""
+_blueprint_lock = threading.Lock()
+"""Recorders opened in two threads at once take turns at it (each file's blueprint is logged into
+the stream's memory sink of that moment)."""
 
 
 def _sweep_finished_streams() -> None:
@@ -154,13 +157,14 @@ def _save_with_blueprint(stream, path: Path, three_d: bool) -> None:
     import rerun
     from rerun_bindings import rerun_bindings
 
-    if _blueprint_stream is None:
-        _blueprint_stream = rerun.RecordingStream._from_native(rerun_bindings.new_blueprint(
-            application_id="needlesim", make_default=False, make_thread_default=False, default_enabled=True))
-    _blueprint_stream.set_time("blueprint", sequence=0)
-    storage = _blueprint_stream.memory_recording().storage
-    default_blueprint(three_d).to_blueprint()._log_to_stream(_blueprint_stream)
-    rerun_bindings.save(path=str(path), default_blueprint=storage, recording=stream.to_native(), write_footer=True)
+    with _blueprint_lock:
+        if _blueprint_stream is None:
+            _blueprint_stream = rerun.RecordingStream._from_native(rerun_bindings.new_blueprint(
+                application_id="needlesim", make_default=False, make_thread_default=False, default_enabled=True))
+        _blueprint_stream.set_time("blueprint", sequence=0)
+        storage = _blueprint_stream.memory_recording().storage
+        default_blueprint(three_d).to_blueprint()._log_to_stream(_blueprint_stream)
+        rerun_bindings.save(path=str(path), default_blueprint=storage, recording=stream.to_native(), write_footer=True)
 
 
 def check_record_path(path: str | Path, key: str = "path", out_dir: str | Path | None = None) -> Path:

@@ -260,6 +260,26 @@ def test_recorders_one_after_another_release_their_streams_and_each_file_has_its
         assert ("/plots/tip_x_mm" in origins) == path.stem.endswith("1"), path.name
 
 
+def test_recorders_in_two_threads_at_once_each_write_their_own_blueprint(tmp_path):
+    """The process's one blueprint stream is taken in turns: a planar and a 3D recorder opened in
+    two threads at the same time each get their own layout."""
+    import threading
+
+    def record(stem, three_d):
+        for i in range(4):
+            with NeedleRecorder(tmp_path / f"{stem}-{i}.rrd", three_d=three_d) as recorder:
+                recorder.log_scalars(0.0, 0.0, {"tip_mm/true": 0.1})
+
+    threads = [threading.Thread(target=record, args=(stem, three_d)) for stem, three_d in (("planar", False), ("3d", True))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    for path in sorted(tmp_path.glob("*.rrd")):
+        assert ("/plots/tip_x_mm" in plot_origins(path)) == path.stem.startswith("3d"), path.name
+    assert len(list(tmp_path.glob("*.rrd"))) == 8
+
+
 def test_planar_recording_has_no_3d_plot_view(sim_insertion):
     assert "/plots/tip_x_mm" not in plot_origins(sim_insertion[-1])
     assert not any(e.startswith(("world/obstacles", "world/target", "plots/tip_x_mm")) for e in sim_insertion[4])
