@@ -132,3 +132,29 @@ def test_relative_links_resolve():
             if not re.match(r"[a-z]+://", target) and not (page.parent / target).exists():
                 missing.append(f"{page.relative_to(ROOT)} -> {target}")
     assert not missing, missing
+
+
+def test_the_readmes_scenario_table_lists_every_bundled_scenario_as_its_file_says():
+    """One row per bundled scenario or sweep, none extra, with the file's experiment and (thesis
+    scenarios) its reference, so the table cannot drift from scenarios/."""
+    from needlesim.scenario import bundled_scenarios, load_scenario
+    from needlesim.sweep import is_sweep_file, load_sweep
+
+    rows = {}
+    for line in (ROOT / "README.md").read_text().splitlines():
+        cells = [cell.strip() for cell in line.strip("|").split("|")]
+        if len(cells) == 3 and cells[0].startswith("`") and cells[0].endswith("`") and "/" in cells[0]:
+            rows[cells[0].strip("`")] = (cells[1], cells[2])
+    assert sorted(rows) == sorted(bundled_scenarios())
+    for name, (experiment, reference) in rows.items():
+        if is_sweep_file(name):
+            assert experiment == "sweep", name
+            expected = load_sweep(name).reference
+        else:
+            scenario = load_scenario(name)
+            assert experiment == scenario.experiment, name
+            expected = scenario.reference
+        if name.startswith("beyond/"):
+            assert reference.startswith("beyond the thesis"), name
+        else:
+            assert reference == expected, name
