@@ -477,7 +477,7 @@ def _minor_series(requirement) -> tuple[int, int] | None:
 def test_license_and_pinned_dependencies():
     """Runtime, test and Ray dependencies are each bounded to the minor series the suite passed on, the
     constraints file lies inside those bounds, and this environment holds exactly its versions
-    (README: "Moving a pin")."""
+    (docs/dependencies.md: "Moving a pin")."""
     import tomllib
     from importlib.metadata import PackageNotFoundError, version
 
