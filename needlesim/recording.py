@@ -154,12 +154,11 @@ def _save_with_blueprint(stream, path: Path, three_d: bool) -> None:
     as ``save`` does (``rerun.sinks.save``: Rerun's internal bindings, tied to the pinned 0.41 series;
     tests/test_recording.py checks every file's blueprint and the thread count)."""
     global _blueprint_stream
-    import rerun
     from rerun_bindings import rerun_bindings
 
     with _blueprint_lock:
         if _blueprint_stream is None:
-            _blueprint_stream = rerun.RecordingStream._from_native(rerun_bindings.new_blueprint(
+            _blueprint_stream = _rerun().RecordingStream._from_native(rerun_bindings.new_blueprint(
                 application_id="needlesim", make_default=False, make_thread_default=False, default_enabled=True))
         _blueprint_stream.set_time("blueprint", sequence=0)
         storage = _blueprint_stream.memory_recording().storage

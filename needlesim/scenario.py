@@ -722,7 +722,7 @@ def _bundled_file(name: str):
     """The resource file of the bundled scenario ``name`` (as :func:`bundled_scenarios` names it), or
     None; looked up directly, not by listing the whole tree for every name."""
     *folders, stem = name.split("/")
-    if not stem or any(not part or part.startswith(("_", ".")) or part in ("..",) for part in folders) or stem in (".", ".."):
+    if not stem or stem in (".", "..") or any(not part or part.startswith(("_", ".")) for part in folders):
         return None
     resource = bundled_folder("scenarios")
     for part in (*folders, f"{stem}.toml"):

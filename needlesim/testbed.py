@@ -247,7 +247,9 @@ class Testbed(Bench):
         self._rot_qadr = int(s.twist_qadr[0])
         self._rot_dof = int(m.jnt_dofadr[s.rotation_jnt])
         self._plastic_tip_adr = int(m.flex_plasticadr[0]) + 6 * (n - 1)
+        unbound = set(vars(self))
         self._bind_views()
+        self._views = tuple(sorted(set(vars(self)) - unbound))   # what _bind_views sets (__getstate__)
         self._x0q, self._x1q = int(self._xq[0]), int(self._xq[1])
         self._y0q, self._y1q = int(self._yq[0]), int(self._yq[1])
         self._z0q, self._z1q, self._ztq = int(self._zq[0]), int(self._zq[1]), int(self._zq[-1])
@@ -262,16 +264,11 @@ class Testbed(Bench):
         m.jnt_stiffness[s.vertex_jnt[0, 2]] = INSERTION_SERVO_KP_N_M
         m.jnt_stiffness[s.rotation_jnt] = ROTATION_SERVO_KP_NM_RAD
 
-    _VIEWS = ("_bad_state", "_qpos", "_qpos_spring", "_qvel", "_qacc", "_qfrc_smooth", "_qx", "_qy", "_qz",
-              "_qxy", "_vz", "_kx", "_ky", "_spring_x", "_spring_y", "_plastic_tip", "_xfrc_tip",
-              "_guide_mocap_pos", "_probe_mocap_pos")
-    """The attributes that are live views of ``model``'s and ``data``'s arrays (:meth:`_bind_views`)."""
-
     def _bind_views(self) -> None:
         """Live views of MuJoCo's arrays (strided slices: the scene's joints have a fixed layout),
-        :data:`_VIEWS`. A copy or an unpickled testbed binds them again to its own model and data
-        (a copied NumPy view is an array of its own: the copy's steps would write beside its MuJoCo
-        state, and the warning records do not pickle)."""
+        the attributes named in ``_views``. A copy or an unpickled testbed binds them again to its
+        own model and data (a copied NumPy view is an array of its own: the copy's steps would write
+        beside its MuJoCo state, and the warning records do not pickle)."""
         s, m, d, n = self.scene, self.model, self.data, self._n
         self._bad_state = [(d.warning[int(w)], int(w)) for w in DIVERGENCE_WARNINGS]
         xs, ys, zs = (_strided(f"vertex_qadr[:, {k}]", s.vertex_qadr[:, k]) for k in range(3))
@@ -293,14 +290,12 @@ class Testbed(Bench):
     def __getstate__(self) -> dict:
         """For pickle and copy: everything but the views (bound again by :meth:`__setstate__`) and
         the offscreen renderers (made again on the next render)."""
-        state = {key: value for key, value in self.__dict__.items() if key not in self._VIEWS}
+        state = {key: value for key, value in self.__dict__.items() if key not in self._views}
         state["_renderers"] = {}
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        if self.scene.model is not self.model:   # pickle keeps one model object; be sure of it
-            raise RuntimeError("testbed state: the scene's model is not the testbed's")
         self._bind_views()
 
     def reset(self, seed: int | None = None) -> None:
