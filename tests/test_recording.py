@@ -243,9 +243,18 @@ def test_recording_carries_a_blueprint_with_the_3d_image_and_plot_views(sim_inse
 def test_recorders_one_after_another_release_their_streams_and_each_file_has_its_blueprint(tmp_path):
     """rerun-sdk keeps a closed RecordingStream (two native threads and its data) and every in-memory
     blueprint stream alive: an env with render_mode="rerun" grew by 2.2 MB and 4 threads an episode.
-    Twelve recorders in a row leave at most the streams of one, and every file keeps its blueprint."""
+    Twelve recorders in a row leave at most the streams of one, and every file keeps its blueprint.
+    A closed stream's flush thread lingers a few milliseconds, and other tests' pools may start one
+    now and then: the count is the least of ten readings, and nine recorders may add three threads
+    (a leak of even one thread a recorder adds nine)."""
+    import time
+
     def threads():
-        return len(os.listdir("/proc/self/task"))
+        readings = []
+        for _ in range(10):
+            readings.append(len(os.listdir("/proc/self/task")))
+            time.sleep(0.01)
+        return min(readings)
 
     paths = [tmp_path / f"episode-{i}.rrd" for i in range(12)]
     counts = []
@@ -253,7 +262,7 @@ def test_recorders_one_after_another_release_their_streams_and_each_file_has_its
         with NeedleRecorder(path, three_d=path.stem.endswith("1")) as recorder:
             recorder.log_scalars(0.0, 0.0, {"tip_mm/true": 0.1})
         counts.append(threads())
-    assert counts[-1] <= counts[2], counts
+    assert counts[-1] - counts[2] <= 3, counts
     for path in paths:
         origins = plot_origins(path)
         assert {"/world", "/ultrasound", "/plots/tip_mm"} <= origins, path.name
