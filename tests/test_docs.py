@@ -10,6 +10,7 @@ forgets an import or relies on the repository as its working folder fails.
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import re
 import shlex
 import subprocess
@@ -134,18 +135,33 @@ def test_relative_links_resolve():
     assert not missing, missing
 
 
+def _expand_braces(pattern: str) -> list[str]:
+    """Every name a table row's ``{a,b}`` groups stand for (``x{1,2}-{3,4}``: four names)."""
+    parts = re.split(r"\{([^{}]*)\}", pattern)
+    choices = [[part] if i % 2 == 0 else part.split(",") for i, part in enumerate(parts)]
+    return ["".join(combination) for combination in itertools.product(*choices)]
+
+
+def test_expand_braces():
+    assert _expand_braces("a{1,2}-{x,y}") == ["a1-x", "a1-y", "a2-x", "a2-y"]
+    assert _expand_braces("ch6/scenario1") == ["ch6/scenario1"]
+
+
 def test_the_readmes_scenario_table_lists_every_bundled_scenario_as_its_file_says():
-    """One row per bundled scenario or sweep, none extra, with the file's experiment and (thesis
-    scenarios) its reference, so the table cannot drift from scenarios/."""
+    """Each bundled scenario or sweep in exactly one row (a row's ``{a,b}`` groups stand for one
+    file each), none extra, with the file's experiment and (thesis scenarios) its reference, so the
+    table cannot drift from scenarios/."""
     from needlesim.scenario import bundled_scenarios, load_scenario
     from needlesim.sweep import is_sweep_file, load_sweep
 
-    rows = {}
+    rows, names = {}, []
     for line in (ROOT / "README.md").read_text().splitlines():
         cells = [cell.strip() for cell in line.strip("|").split("|")]
         if len(cells) == 3 and cells[0].startswith("`") and cells[0].endswith("`") and "/" in cells[0]:
-            rows[cells[0].strip("`")] = (cells[1], cells[2])
-    assert sorted(rows) == sorted(bundled_scenarios())
+            for name in _expand_braces(cells[0].strip("`")):
+                names.append(name)
+                rows[name] = (cells[1], cells[2])
+    assert sorted(names) == sorted(bundled_scenarios())
     for name, (experiment, reference) in rows.items():
         if is_sweep_file(name):
             assert experiment == "sweep", name
