@@ -6,6 +6,11 @@ wheel ships them inside the package as ``needlesim.scenarios`` and ``needlesim.s
 :mod:`importlib.resources`. A source checkout imported as it is (``python -m pytest`` or a script
 run from the repository root, a Ray worker started there) has no such subpackages: there the
 folders beside the package are the bundled data.
+
+What kind of file a scenario file is (:func:`file_kind`) is decided here too, from its parsed TOML
+alone, so that ``needlesim list`` can say it without importing the schema (NumPy and the rest):
+:mod:`needlesim.scenario` takes its ``experiment`` default and :mod:`needlesim.sweep` its test for
+a sweep file from this module.
 """
 
 from __future__ import annotations
@@ -13,6 +18,19 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+
+DEFAULT_EXPERIMENT = "insertion"
+"""The ``experiment`` of a scenario file that names none (the schema's default)."""
+
+SWEEP_TABLE = "grid"
+"""The table that makes a file a sweep (one run per grid point) rather than a scenario."""
+
+
+def file_kind(data: dict) -> str:
+    """``"sweep"`` for a sweep file's parsed TOML ``data`` (it has a :data:`SWEEP_TABLE` table),
+    otherwise the scenario's ``experiment`` (:data:`DEFAULT_EXPERIMENT` when it names none)."""
+    return "sweep" if SWEEP_TABLE in data else data.get("experiment", DEFAULT_EXPERIMENT)
 
 
 def bundled_folder(name: str):

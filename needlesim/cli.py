@@ -33,13 +33,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_list(args: argparse.Namespace) -> int:
     import tomllib
 
-    from needlesim.bundled import bundled_scenarios
+    from needlesim.bundled import bundled_scenarios, file_kind
 
     rows = []
     for name, resource in bundled_scenarios().items():  # as written: the suite validates every file
         data = tomllib.loads(resource.read_text(encoding="utf-8"))
-        kind = "sweep" if "grid" in data else data.get("experiment", "insertion")
-        rows.append((name, kind, data.get("reference", "")))
+        rows.append((name, file_kind(data), data.get("reference", "")))
     width = max(len(r[0]) for r in rows)
     kind_width = max(len(r[1]) for r in rows)
     for name, kind, reference in rows:

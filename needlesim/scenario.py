@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from needlesim.agreement import AgreementError, check_agreement
-from needlesim.bundled import bundled_folder, bundled_scenarios
+from needlesim.bundled import DEFAULT_EXPERIMENT, bundled_folder, bundled_scenarios
 from needlesim.conventions import MM
 from needlesim.steering import MAX_ROTATION_SPEED_DEG_S, spin_rate_deg_s
 
@@ -350,7 +350,7 @@ class Scenario:
     reference: str = field(default="", metadata=_key("", "the thesis table/figure it reproduces"))
     notes: str = field(default="", metadata=_key("", "where and why the reproduction differs from the thesis (shown in the report)"))
     experiment: str = field(
-        default="insertion",
+        default=DEFAULT_EXPERIMENT,
         metadata=_key("", "what the runner does; see docs/schema.md", choices=(
             "insertion", "estimation", "bicycle", "control", "sensitivity", "planned_steering",
             "identification", "prediction")),

@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass, field
 
 from needlesim.agreement import AgreementError, check_agreement
+from needlesim.bundled import file_kind
 from needlesim.parallel import check_executor, map_jobs, progress_bar
 from needlesim.results import build_comparison, write_result_dir
 from needlesim.scenario import (Scenario, ScenarioError, check_published, check_text, read_scenario_data,
@@ -67,12 +68,13 @@ def _short(value) -> str:
 
 
 def is_sweep_file(path_or_name) -> bool:
-    """True when the file (path or bundled name) is a sweep (has a ``[grid]`` table)."""
+    """True when the file (path or bundled name) is a sweep (has a ``[grid]`` table,
+    :func:`needlesim.bundled.file_kind`)."""
     try:
         data, _ = read_scenario_data(path_or_name)
     except ScenarioError:
         return False
-    return "grid" in data
+    return file_kind(data) == "sweep"
 
 
 def load_sweep(path_or_name, overrides: dict | None = None) -> Sweep:

@@ -39,6 +39,19 @@ def test_list_shows_bundled_scenarios_with_references():
     assert "ch6/scenario3" in result.stdout and "Table 6.1" in result.stdout
 
 
+def test_list_gives_each_file_the_kind_the_schema_loader_gives_it():
+    """`needlesim list` reads the TOML without the schema (needlesim.bundled.file_kind): every row's
+    kind is what load_sweep / load_scenario make of the file."""
+    from needlesim.scenario import bundled_scenarios, load_scenario
+    from needlesim.sweep import is_sweep_file
+
+    listed = dict(line.split()[:2] for line in needlesim_cmd("list").stdout.splitlines())
+    assert sorted(listed) == sorted(bundled_scenarios())
+    for name, kind in listed.items():
+        assert kind == ("sweep" if is_sweep_file(name) else load_scenario(name).experiment), name
+    assert {"sweep", "insertion", "estimation", "bicycle"} <= set(listed.values())
+
+
 @pytest.mark.parametrize(
     "args, fragment",
     [
