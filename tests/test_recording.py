@@ -244,15 +244,24 @@ def test_recorders_one_after_another_release_their_streams_and_each_file_has_its
     """rerun-sdk keeps a closed RecordingStream (two native threads and its data) and every in-memory
     blueprint stream alive: an env with render_mode="rerun" grew by 2.2 MB and 4 threads an episode.
     Twelve recorders in a row leave at most the streams of one, and every file keeps its blueprint.
-    A closed stream's flush thread lingers a few milliseconds, and other tests' pools may start one
-    now and then: the count is the least of ten readings, and nine recorders may add three threads
+    Only Rerun's own threads are counted (its stream and batcher threads, by name), so pools that
+    other tests of the same worker start or end meanwhile do not enter; a closed stream's thread
+    lingers a few milliseconds, so the count is the least of ten readings, and one may linger
     (a leak of even one thread a recorder adds nine)."""
     import time
 
-    def threads():
+    def rerun_threads():
+        def name(task):
+            try:
+                with open(f"/proc/self/task/{task}/comm") as comm:
+                    return comm.read().strip()
+            except OSError:  # the thread ended between the listing and the read
+                return ""
+
         readings = []
         for _ in range(10):
-            readings.append(len(os.listdir("/proc/self/task")))
+            names = [name(task) for task in os.listdir("/proc/self/task")]
+            readings.append(sum(n.startswith(("RecordingStream", "ChunkBatcher")) for n in names))
             time.sleep(0.01)
         return min(readings)
 
@@ -261,8 +270,9 @@ def test_recorders_one_after_another_release_their_streams_and_each_file_has_its
     for path in paths:
         with NeedleRecorder(path, three_d=path.stem.endswith("1")) as recorder:
             recorder.log_scalars(0.0, 0.0, {"tip_mm/true": 0.1})
-        counts.append(threads())
-    assert counts[-1] - counts[2] <= 3, counts
+        counts.append(rerun_threads())
+    assert counts[2] > 0, counts  # the names are Rerun's: a renamed thread would make this test vacuous
+    assert counts[-1] - counts[2] <= 1, counts
     for path in paths:
         origins = plot_origins(path)
         assert {"/world", "/ultrasound", "/plots/tip_mm"} <= origins, path.name
