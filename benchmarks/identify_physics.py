@@ -27,8 +27,11 @@ the printed values are what the scenario files carry, each with this script name
 The relaxation length ``tissue.path_relaxation_mm = 3.5`` is not identified: scenario 1 fits any
 length with its own ``F_t``, and the only published data it moves, the rotated insertions of Table
 4.2, are kept as validation; it is set to the bevel's axial length, and :func:`sensitivity` prints
-what it changes (``python benchmarks/identify_physics.py sensitivity``: 2 mm would put both Table
-4.2 targeting errors within 2 mm).
+what it changes (``python benchmarks/identify_physics.py sensitivity``). Table 4.1 does not
+identify it with ``K`` and ``delta`` (two published parameters, three unknowns: Tissue 1's fit is
+as good for every length from 1 to 10 mm), and with ``K`` and ``delta`` identified again on Table
+4.1 for each length, no length puts both Table 4.2 targeting errors within 2 mm (Tissue 2 swings
+from +3.6 to -3.6 mm over 1 to 10 mm).
 """
 
 from __future__ import annotations
@@ -61,9 +64,11 @@ TABLE_4_1 = {"ch4/sec42-tissue1": dict(l_mm=(33.33, 11.94), phi_rad=(0.03, 0.003
              "ch4/sec42-tissue2": dict(l_mm=(27.36, 7.37), phi_rad=(0.03, 0.009), theta0_rad=(0.09, 0.02))}
 """Table 4.1: the bicycle parameters (mean, standard deviation over six trials) the thesis fitted to its
 estimated unrotated tip trajectories, per agar tissue (8.3 and 13.33 g/l)."""
-BICYCLE_STIFFNESS_GRID_KPA = (1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 7.0, 10.0)
+BICYCLE_STIFFNESS_GRID_KPA = (0.3, 0.5, 0.7, 1.0, 1.2, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 7.0, 10.0)
 """Spring-bed stiffness searched for the Section 4.2 agars [kPa]: softer than the 22.5 g/l agar of Section 3.2.2
-(10 kPa there) down to a tenth of it."""
+(10 kPa there) down to a thirtieth of it, so that the fit's minimum lies inside the grid for every relaxation
+length :func:`sensitivity` tries (at 5 mm Tissue 2's is 0.7 kPa; the files' 3.0 / 2.0 kPa at 3.5 mm are the same
+on the grid from 1 kPa)."""
 
 
 def bench_tip(name, depths_mm, tip_force_N, cutting_offset_mm, stiffness_kPa=None, relaxation_mm=None):
@@ -130,15 +135,17 @@ def base_clamped_offset(name, depth_mm, tip_mm):
     return delta, delta * float(np.abs(unit[depths <= 20.0]).max())
 
 
-def bicycle_fit(name, stiffness_grid_kPa=BICYCLE_STIFFNESS_GRID_KPA):
+def bicycle_fit(name, stiffness_grid_kPa=BICYCLE_STIFFNESS_GRID_KPA, relaxation_mm=None):
     """``(K [kPa], delta [mm], fit, chi2, tip max over the first 20 mm)`` whose Chapter 4 procedure (the
     scenario's own estimator, noise and bicycle fit on the model engine, seed 0) fits the bicycle
     parameters closest to Table 4.1: ``kappa = tan(phi) / l`` and ``theta_0`` weighted by their standard
     deviations (``kappa``'s from those of ``l`` and ``phi``), among the fits within :data:`EARLY_LIMIT_MM`
     over the first 20 mm. Only the unrotated insertion is identification data; the rotation depth follows
     from the fitted parameters as Table 4.1's does from its own, and the rotated insertion (Table 4.2's
-    targeting error) is validation."""
+    targeting error) is validation. ``relaxation_mm`` None: the file's relaxation length."""
     import needlesim
+
+    relaxation = {} if relaxation_mm is None else {"tissue.path_relaxation_mm": float(relaxation_mm)}
 
     published = TABLE_4_1[name]
     (l, l_sd), (phi, phi_sd), (theta0, theta0_sd) = (published[k] for k in ("l_mm", "phi_rad", "theta0_rad"))
@@ -148,7 +155,7 @@ def bicycle_fit(name, stiffness_grid_kPa=BICYCLE_STIFFNESS_GRID_KPA):
 
     def fitted(K, delta):
         overrides = {"tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": float(K)}],
-                     "tissue.cutting_offset_mm": float(delta)}
+                     "tissue.cutting_offset_mm": float(delta), **relaxation}
         bicycle = needlesim.run(name, engine="model", overrides=overrides).metrics["bicycle"]
         return np.array([bicycle["kappa_per_mm"], bicycle["theta0_rad"]])
 
@@ -160,7 +167,8 @@ def bicycle_fit(name, stiffness_grid_kPa=BICYCLE_STIFFNESS_GRID_KPA):
         delta = float(unit @ (target / sd) / (unit @ unit))
         got = fitted(K, delta)
         chi2 = float(np.sum(((got - target) / sd) ** 2))
-        early = delta * float(np.abs(bench_tip(name, depths, 0.0, 1.0, stiffness_kPa=K)).max())
+        early = delta * float(np.abs(bench_tip(name, depths, 0.0, 1.0, stiffness_kPa=K,
+                                               relaxation_mm=relaxation_mm)).max())
         if early <= EARLY_LIMIT_MM and (best is None or chi2 < best[3]):
             best = (float(K), delta, got, chi2, early)
     return best
@@ -168,20 +176,25 @@ def bicycle_fit(name, stiffness_grid_kPa=BICYCLE_STIFFNESS_GRID_KPA):
 
 def sensitivity():
     """What the relaxation length changes: the template fit (scenario 1 fits any length with its
-    own ``F_t``), and the Chapter 4 rotated insertions (Table 4.2, validation) with the files' agar
-    stiffness and offset, on the model engine: after the rotation the path follows the turned
-    cutting point over that length, so a shorter one corrects more."""
+    own ``F_t``), and the Chapter 4 rotated insertions (Table 4.2, validation) on the model engine,
+    with the agar stiffness and offset identified again on Table 4.1 for each length
+    (:func:`bicycle_fit`, as the files' values were for theirs): after the rotation the path follows
+    the turned cutting point over that length, but the fit to the unrotated insertion moves ``K``
+    and ``delta`` with it, so the length alone does not set the targeting error."""
     from needlesim.runner import run
 
     for relaxation in (2.0, 3.5, 5.0, 10.0):
         force, rms, _, _ = template_force("ch6/scenario1", relaxation_mm=relaxation)
         print(f"path_relaxation_mm = {relaxation:4.1f}: ch6/scenario1 F_t = {force:.3f} N (rms {rms:.3f} mm)")
-    for relaxation in (1.0, 2.0, 3.5, 5.0):
+    for relaxation in (1.0, 2.0, 3.5, 5.0, 10.0):
         cells = []
         for name in TABLE_4_1:
-            metrics = run(name, engine="model", overrides={"tissue.path_relaxation_mm": relaxation}).metrics
-            cells.append(f"{name} rotation at {metrics['rotation_depth_mm']:.0f} mm, targeting error "
-                         f"{metrics['targeting_error_mm']:+.2f} mm")
+            K, delta, _, chi2, _ = bicycle_fit(name, relaxation_mm=relaxation)
+            overrides = {"tissue.path_relaxation_mm": relaxation, "tissue.cutting_offset_mm": delta,
+                         "tissue.layers": [{"start_mm": 0.0, "stiffness_kPa": K}]}
+            metrics = run(name, engine="model", overrides=overrides).metrics
+            cells.append(f"{name} K = {K:.1f} kPa, cutting_offset_mm = {delta:.3f} (chi2 {chi2:.2f}), rotation at "
+                         f"{metrics['rotation_depth_mm']:.0f} mm, targeting error {metrics['targeting_error_mm']:+.2f} mm")
         print(f"path_relaxation_mm = {relaxation:4.1f}: " + "; ".join(cells))
 
 
