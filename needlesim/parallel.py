@@ -3,7 +3,10 @@
 :func:`map_jobs` is what ``needlesim sweep``, ``needlesim evaluate`` and ``needlesim report`` use:
 ``function(job)`` for every job, results in job order. ``"local"`` runs a
 :class:`concurrent.futures.ProcessPoolExecutor` (one process per core by default; one worker runs
-in this process; an error or a stop signal ends the worker processes at once); ``"ray"`` submits one ``ray.remote`` task per job and lets Ray schedule them (an
+in this process; an error or a stop signal ends the worker processes at once, with any process a
+job started: each worker leads its own process group, which a stop kills whole, so that nothing
+outlives the run to write into its output, as the library-probing subprocess ``import mujoco`` starts
+through glfw did); ``"ray"`` submits one ``ray.remote`` task per job and lets Ray schedule them (an
 optional extra, ``pip install ".[ray]"`` in the clone; ``ray_address`` None starts a local instance, or
 joins the cluster of the ``RAY_ADDRESS`` environment variable; an instance the caller already
 started is used and left running). No scheduling of our own.
@@ -74,7 +77,7 @@ def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", wor
         return results
     from concurrent.futures import ProcessPoolExecutor
 
-    pool = ProcessPoolExecutor(max_workers=workers)
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=getattr(os, "setpgrp", None))
     try:
         for result in pool.map(function, jobs, chunksize=1):
             results.append(result)
@@ -89,17 +92,28 @@ def map_jobs(function: Callable, jobs: Sequence, *, executor: str = "local", wor
 
 def _stop_workers(pool) -> None:
     """Cancel what has not started and end the worker processes now (not after their running jobs:
-    a stopped sweep ends within a second, not when its points finish)."""
-    kill = getattr(pool, "kill_workers", None)   # Python 3.14
-    if kill is not None:
-        kill()
-        return
-    processes = list((getattr(pool, "_processes", None) or {}).values())   # before 3.14: no public API
+    a stopped sweep ends within a second, not when its points finish), each with its process group:
+    the processes its job started (a worker is its group's leader, :func:`map_jobs`)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())   # no public API before 3.14
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
-        process.kill()   # SIGKILL: a worker would run our stop handler and report back first
+        _kill_group(process.pid)   # SIGKILL: a worker would run our stop handler and report back first
     for process in processes:
         process.join(5)
+
+
+def _kill_group(pid: int) -> None:
+    """SIGKILL the process group led by ``pid``, or the process alone where it has not made its
+    group yet (killed before its initializer ran) or the platform has no groups."""
+    import signal
+
+    try:
+        os.killpg(pid, signal.SIGKILL)
+    except (AttributeError, ProcessLookupError, PermissionError):
+        try:
+            os.kill(pid, getattr(signal, "SIGKILL", signal.SIGTERM))
+        except ProcessLookupError:
+            pass   # already gone
 
 
 def _map_on_ray(function, jobs, on_done, address):
