@@ -94,26 +94,24 @@ def _stop_workers(pool) -> None:
     """Cancel what has not started and end the worker processes now (not after their running jobs:
     a stopped sweep ends within a second, not when its points finish), each with its process group:
     the processes its job started (a worker is its group's leader, :func:`map_jobs`)."""
-    processes = list((getattr(pool, "_processes", None) or {}).values())   # no public API before 3.14
+    # the pool's own processes: Python 3.14's kill_workers() would spare the groups' other members
+    processes = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
-        _kill_group(process.pid)   # SIGKILL: a worker would run our stop handler and report back first
+        _kill_group(process)   # SIGKILL: a worker would run our stop handler and report back first
     for process in processes:
         process.join(5)
 
 
-def _kill_group(pid: int) -> None:
-    """SIGKILL the process group led by ``pid``, or the process alone where it has not made its
+def _kill_group(process) -> None:
+    """SIGKILL the process group ``process`` leads, or ``process`` alone where it has not made its
     group yet (killed before its initializer ran) or the platform has no groups."""
     import signal
 
     try:
-        os.killpg(pid, signal.SIGKILL)
+        os.killpg(process.pid, signal.SIGKILL)
     except (AttributeError, ProcessLookupError, PermissionError):
-        try:
-            os.kill(pid, getattr(signal, "SIGKILL", signal.SIGTERM))
-        except ProcessLookupError:
-            pass   # already gone
+        process.kill()
 
 
 def _map_on_ray(function, jobs, on_done, address):

@@ -361,13 +361,10 @@ def write_result_dir(payload: dict, out_dir: str | Path, json_name: str = "resul
             (staging / MARKER).write_text(json.dumps(marker, indent=1), encoding="utf-8")
             check_out_dir(out_dir, key)
             _swap_in(staging, out)
-        except OSError as error:
+        except BaseException as error:
             shutil.rmtree(staging, ignore_errors=True)
-            if error.filename is None:   # a write's error (a full disk) names no file: name the result
-                raise OSError(error.errno, error.strerror, str(out)) from error
-            raise
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
+            if isinstance(error, OSError) and error.filename is None:   # a write's error (a full disk)
+                raise OSError(error.errno, error.strerror, str(out)) from error   # names no file: name the result
             raise
     return out
 
